@@ -18,7 +18,10 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
     let dir = tempfile::tempdir().expect("tempdir");
     let json = dir.path().join("eval.json");
     let json_arg = json.to_str().expect("utf-8 path");
+    let report = dir.path().join("report");
     let out = eval_fixtures(&[
+        "--report",
+        report.to_str().expect("utf-8 path"),
         "--outages",
         "30",
         "--scenarios",
@@ -68,6 +71,40 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
         r["velocity"].get("none").is_none(),
         "no correction has no velocity to score"
     );
+    // the drift curve starts near zero and ends at most at the maximum
+    let curve = r["drift_curve"]["none"]["30"].as_array().expect("curve");
+    assert!(curve.len() >= 29, "{} seconds", curve.len());
+    let last = curve.last().and_then(|p| p[1].as_f64()).expect("last");
+    assert!(
+        last <= drift("none") + 1e-9,
+        "mean of the last errors above the mean maximum"
+    );
+
+    // the report folder: the same JSON, the tables and every figure in both formats
+    let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
+    assert!(
+        md.contains("| kinematic |") && md.contains("## Calibration"),
+        "{md}"
+    );
+    let folder_json: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(report.join("report.json")).expect("report.json"),
+    )
+    .expect("parse");
+    assert_eq!(folder_json["drift"], r["drift"]);
+    for name in ["trajectory", "drift", "calibration"] {
+        let svg = std::fs::read_to_string(report.join(format!("{name}.svg"))).expect("svg");
+        assert!(svg.starts_with("<svg"), "{name}.svg");
+        for m in ["kinematic", "correvit"] {
+            assert!(svg.contains(m), "{name}.svg has no {m} legend");
+        }
+        let png = std::fs::read(report.join(format!("{name}.png"))).expect("png");
+        assert!(
+            png.starts_with(b"\x89PNG") && png.len() > 5_000,
+            "{name}.png"
+        );
+    }
+    let trajectory = std::fs::read_to_string(report.join("trajectory.svg")).expect("svg");
+    assert!(trajectory.contains("none") && trajectory.contains("truth"));
 }
 
 #[test]
@@ -142,4 +179,29 @@ fn tune_refines_the_noise_on_a_split_and_eval_applies_it() {
         scaled.stdout, wide.stdout,
         "the noise factor changes the result"
     );
+}
+
+#[test]
+fn bench_replay_times_every_method_on_a_split() {
+    let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/drives");
+    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
+        .args(["bench", "replay", "--data", data, "--split", "train"])
+        .args(["--methods", "none,kinematic", "--gnss-off", "60"])
+        .output()
+        .expect("run driftless bench replay");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("2 drives"), "{stdout}");
+    for row in [
+        "| load (CSV parse) |",
+        "| replay none |",
+        "| replay kinematic |",
+    ] {
+        assert!(stdout.contains(row), "{row} missing: {stdout}");
+    }
+    assert!(!stdout.contains("correvit"), "{stdout}");
 }

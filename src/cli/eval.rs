@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use driftless::eval::{EvalConfig, evaluate, tune_noise};
+use driftless::eval::{EvalConfig, evaluate, tune_noise, write_report};
 use driftless::filter::ImuNoise;
 
 /// Arguments of `driftless eval`.
@@ -38,6 +38,9 @@ pub struct EvalArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write the report folder here: report.md, report.json and the figures (SVG, PNG).
+    #[arg(long)]
+    report: Option<PathBuf>,
 }
 
 /// Arguments of `driftless tune`.
@@ -70,7 +73,7 @@ pub struct TuneArgs {
 }
 
 /// The drive folders of a split.
-fn split_dirs(data: &std::path::Path, split: &str) -> anyhow::Result<Vec<PathBuf>> {
+pub(super) fn split_dirs(data: &std::path::Path, split: &str) -> anyhow::Result<Vec<PathBuf>> {
     let split_file = data.join("split.json");
     let text = std::fs::read_to_string(&split_file)
         .with_context(|| format!("reading {}", split_file.display()))?;
@@ -148,6 +151,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
     if let Some(path) = args.json {
         std::fs::write(&path, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(dir) = args.report {
+        for file in write_report(&report, &dir)? {
+            eprintln!("eval: wrote {}", file.display());
+        }
     }
     Ok(())
 }

@@ -1,5 +1,6 @@
 //! Command-line definitions and dispatch.
 
+mod bench;
 mod drive;
 mod eval;
 
@@ -25,6 +26,11 @@ enum Command {
     /// Refine the filter's IMU noise on a split (validation): pure dead reckoning whose
     /// 2-sigma containment comes closest to 86.5 %.
     Tune(eval::TuneArgs),
+    /// Throughput figures (not tests): offline replay speed.
+    Bench {
+        #[command(subcommand)]
+        command: bench::BenchCommand,
+    },
 }
 
 /// Runs the parsed command.
@@ -33,5 +39,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Drive { command } => drive::run(command),
         Command::Eval(args) => eval::run(args),
         Command::Tune(args) => eval::tune(args),
+        Command::Bench { command } => bench::run(command),
     }
 }

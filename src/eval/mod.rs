@@ -2,6 +2,10 @@
 //! horizontal drift in GNSS outages (Table II) and the calibration of sources with a
 //! variance (Fig. 2), run through the same [`Session`] the service uses.
 
+mod plot;
+
+pub use plot::write_report;
+
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -25,6 +29,12 @@ pub enum EvalError {
     /// The data set or a drive lacks something the evaluation needs.
     #[error("{0}")]
     Missing(String),
+    /// A report file could not be written.
+    #[error("writing the report: {0}")]
+    Io(String),
+    /// A figure could not be drawn.
+    #[error("drawing {0}")]
+    Plot(String),
     /// An unknown method name.
     #[error("unknown method {0:?} (none, kinematic, correvit)")]
     UnknownMethod(String),
@@ -72,8 +82,41 @@ pub struct Report {
     pub drift: BTreeMap<String, BTreeMap<String, DriftStats>>,
     /// `calibration.<method>.<vx|vy>`.
     pub calibration: BTreeMap<String, BTreeMap<String, Calibration>>,
+    /// `drift_curve.<method>.<seconds>`: the mean horizontal error over the windows at
+    /// each whole second into the outage, `[s, m]`.
+    pub drift_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
+    /// The outage windows, the same for every method.
+    pub windows: Vec<OutageWindow>,
     /// The drives evaluated.
     pub drives: Vec<String>,
+    /// Per method, the track of the first window closest to 5 minutes (Fig. 3); not in
+    /// the JSON.
+    #[serde(skip)]
+    pub trajectories: BTreeMap<String, Trajectory>,
+}
+
+/// One GNSS outage of the evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct OutageWindow {
+    /// Drive name.
+    pub drive: String,
+    /// GNSS off from here (s, drive clock).
+    pub start: f64,
+    /// Outage length (s).
+    pub duration: f64,
+}
+
+/// Estimated and true horizontal CoG track (ENU, m) through one outage.
+#[derive(Debug, Clone, Default)]
+pub struct Trajectory {
+    /// Which outage.
+    pub window: Option<OutageWindow>,
+    /// Seconds into the outage of each point.
+    pub t: Vec<f64>,
+    /// The filter's track.
+    pub estimate: Vec<[f64; 2]>,
+    /// The truth.
+    pub truth: Vec<[f64; 2]>,
 }
 
 /// What to evaluate.
@@ -149,15 +192,26 @@ fn truth_at(truth: &[TruthSample], t: f64) -> &TruthSample {
     &truth[i]
 }
 
+/// One IMU sample of an outage: where the filter and the truth put the CoG, the
+/// horizontal error and its Mahalanobis² under the filter's position covariance.
+#[derive(Debug, Clone, Copy)]
+struct OutageSample {
+    t: f64,
+    estimate: Vector2<f64>,
+    truth: Vector2<f64>,
+    error: f64,
+    mahalanobis2: f64,
+}
+
 /// Replays a drive through a session until `until`, with GNSS off in `[off, until]`.
-/// Returns, per IMU sample from `off` on, the horizontal error and the Mahalanobis² of it.
+/// Returns every IMU sample from `off` on.
 fn replay(
     drive: &Drive,
     method: &str,
     noise: ImuNoise,
     off: f64,
     until: f64,
-) -> Result<Vec<(f64, f64, f64)>, EvalError> {
+) -> Result<Vec<OutageSample>, EvalError> {
     let imu = drive.imu.as_deref().unwrap_or(&[]);
     let osd = drive.osd.as_deref().unwrap_or(&[]);
     let gnss = drive.gnss.as_deref().unwrap_or(&[]);
@@ -195,16 +249,39 @@ fn replay(
                     drive.meta.name
                 ))
             })?;
-            let tr = truth_at(truth, s.t);
-            let e = (pose.state.p - tr.position).xy();
-            let m2 = pose
+            let tr = truth_at(truth, s.t).position.xy();
+            let estimate = pose.state.p.xy();
+            let e = estimate - tr;
+            let mahalanobis2 = pose
                 .position_cov
                 .try_inverse()
                 .map_or(f64::INFINITY, |inv| (e.transpose() * inv * e)[(0, 0)]);
-            out.push((s.t, e.norm(), m2));
+            out.push(OutageSample {
+                t: s.t,
+                estimate,
+                truth: tr,
+                error: e.norm(),
+                mahalanobis2,
+            });
         }
     }
     Ok(out)
+}
+
+/// Replays a whole drive through a session with `method`, GNSS off from `gnss_off` on
+/// (the pose is read at every IMU sample from there, as the evaluation does); returns the
+/// number of IMU samples applied. The unit of work of `driftless bench replay`.
+pub fn replay_drive(
+    drive: &Drive,
+    method: &str,
+    noise: ImuNoise,
+    gnss_off: f64,
+) -> Result<usize, EvalError> {
+    let applied = drive
+        .imu
+        .as_deref()
+        .map_or(0, |imu| imu.iter().filter(|s| s.t < gnss_off).count());
+    Ok(applied + replay(drive, method, noise, gnss_off, f64::INFINITY)?.len())
 }
 
 fn standstill_end(drive: &Drive) -> f64 {
@@ -287,6 +364,29 @@ fn calibration(err: &[f64], sigma: &[f64]) -> Calibration {
     }
 }
 
+/// The outage windows: per duration, up to `scenarios` non-overlapping windows over the
+/// drives in order, each after `converge` seconds of GNSS (from the end of the first
+/// standstill, or from the end of the previous window). `(drive, start, duration)`.
+fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)> {
+    let mut plan = Vec::new();
+    for &duration in &config.outages {
+        let mut n = 0;
+        'drives: for (i, d) in drives.iter().enumerate() {
+            let end = d.imu.as_deref().and_then(|s| s.last()).map_or(0.0, |s| s.t);
+            let mut start = standstill_end(d) + config.converge;
+            while start + duration <= end {
+                if n >= config.scenarios {
+                    break 'drives;
+                }
+                plan.push((i, start, duration));
+                n += 1;
+                start += duration + config.converge;
+            }
+        }
+    }
+    plan
+}
+
 /// Evaluates `drives` (folders) with `config`; `progress` is told what runs.
 pub fn evaluate(
     drives: &[&Path],
@@ -299,6 +399,23 @@ pub fn evaluate(
         .map(|d| Drive::load(d))
         .collect::<Result<_, _>>()?;
     report.drives = loaded.iter().map(|d| d.meta.name.clone()).collect();
+    let plan_index = plan_windows(&loaded, config);
+    let plan: Vec<OutageWindow> = plan_index
+        .iter()
+        .map(|&(drive, start, duration)| OutageWindow {
+            drive: loaded[drive].meta.name.clone(),
+            start,
+            duration,
+        })
+        .collect();
+    let total_runs = plan.len() * config.methods.len();
+    let mut done = 0;
+    let fig3_duration = config
+        .outages
+        .iter()
+        .copied()
+        .min_by(|a, b| (a - 300.0).abs().total_cmp(&(b - 300.0).abs()));
+    report.windows = plan.clone();
     for method in &config.methods {
         source(method, &loaded[0])?; // unknown names fail before any work
         // Table I
@@ -327,32 +444,67 @@ pub fn evaluate(
         }
         // Table II
         let mut per_duration = BTreeMap::new();
+        let mut curves = BTreeMap::new();
         for &duration in &config.outages {
+            let key = format!("{duration:.0}");
             let mut maxima = Vec::new();
             let (mut inside, mut total) = (0usize, 0usize);
-            'drives: for d in &loaded {
-                let end = d.imu.as_deref().and_then(|s| s.last()).map_or(0.0, |s| s.t);
-                let mut start = standstill_end(d) + config.converge;
-                while start + duration <= end {
-                    if maxima.len() >= config.scenarios {
-                        break 'drives;
+            let mut sums: Vec<(f64, usize)> = Vec::new();
+            for (window, &(drive, _, _)) in plan.iter().zip(&plan_index) {
+                if window.duration != duration {
+                    continue;
+                }
+                done += 1;
+                let d = &loaded[drive];
+                let run = replay(
+                    d,
+                    method,
+                    config.noise,
+                    window.start,
+                    window.start + duration,
+                )?;
+                let worst = run.iter().map(|r| r.error).fold(0.0, f64::max);
+                progress(&format!(
+                    "[{done}/{total_runs}] {method}: {} outage {duration:.0} s from {:.0} s: max drift {worst:.2} m",
+                    d.meta.name, window.start
+                ));
+                maxima.push(worst);
+                // 2-sigma ellipse in 2-D: Mahalanobis distance <= 2
+                inside += run.iter().filter(|r| r.mahalanobis2 <= 4.0).count();
+                total += run.len();
+                for r in &run {
+                    let second = (r.t - window.start).floor().max(0.0) as usize;
+                    if sums.len() <= second {
+                        sums.resize(second + 1, (0.0, 0));
                     }
-                    let run = replay(d, method, config.noise, start, start + duration)?;
-                    let worst = run.iter().map(|r| r.1).fold(0.0, f64::max);
-                    progress(&format!(
-                        "{method}: {} outage {duration:.0} s from {start:.0} s: max drift {worst:.2} m",
-                        d.meta.name
-                    ));
-                    maxima.push(worst);
-                    // 2-sigma ellipse in 2-D: Mahalanobis distance <= 2
-                    inside += run.iter().filter(|r| r.2 <= 4.0).count();
-                    total += run.len();
-                    start += duration + config.converge;
+                    sums[second].0 += r.error;
+                    sums[second].1 += 1;
+                }
+                if Some(window.duration) == fig3_duration
+                    && !report.trajectories.contains_key(method)
+                {
+                    report.trajectories.insert(
+                        method.clone(),
+                        Trajectory {
+                            window: Some(window.clone()),
+                            t: run.iter().map(|r| r.t - window.start).collect(),
+                            estimate: run.iter().map(|r| [r.estimate.x, r.estimate.y]).collect(),
+                            truth: run.iter().map(|r| [r.truth.x, r.truth.y]).collect(),
+                        },
+                    );
                 }
             }
             let (mean, std) = mean_std(&maxima);
+            curves.insert(
+                key.clone(),
+                sums.iter()
+                    .enumerate()
+                    .filter(|(_, (_, n))| *n > 0)
+                    .map(|(k, (sum, n))| [k as f64, sum / *n as f64])
+                    .collect(),
+            );
             per_duration.insert(
-                format!("{duration:.0}"),
+                key,
                 DriftStats {
                     mean,
                     std,
@@ -365,12 +517,48 @@ pub fn evaluate(
                 },
             );
         }
+        report.drift_curve.insert(method.clone(), curves);
         report.drift.insert(method.clone(), per_duration);
     }
     Ok(report)
 }
 
 impl Report {
+    /// The report folder's `report.md`: the tables, the calibration, the windows and the
+    /// figures.
+    pub fn markdown_document(&self) -> String {
+        let mut s = String::from("# driftless eval\n\n");
+        s += &format!("Drives: {}.\n\n", self.drives.join(", "));
+        s += "## Velocity (Table I, m/s) and maximum horizontal drift in GNSS outages (Table II, m)\n\n";
+        s += &self.markdown();
+        if !self.calibration.is_empty() {
+            s += "\n## Calibration (Fig. 2)\n\nEmpirical coverage of the source's own sigma at 10 % .. 90 %, and the Pearson r of sigma with |error|.\n\n| method | axis | r | coverage at 10 % .. 90 % |\n|---|---|---|---|\n";
+            for (m, per) in &self.calibration {
+                for (axis, c) in per {
+                    let cov: Vec<String> = c
+                        .coverage
+                        .iter()
+                        .map(|x| format!("{:.0}", 100.0 * x))
+                        .collect();
+                    s += &format!(
+                        "| {m} | {axis} | {:.2} | {} |\n",
+                        c.pearson_r,
+                        cov.join(" ")
+                    );
+                }
+            }
+        }
+        s += "\n## Figures\n\n";
+        s += "![trajectory](trajectory.svg)\n\nFig. 3: one outage closest to 5 minutes, every method against the truth.\n\n";
+        s += "![drift](drift.svg)\n\nHorizontal error against time in the longest outage, mean over its windows.\n\n";
+        s += "![calibration](calibration.svg)\n\nFig. 2: expected against empirical coverage per axis.\n\n";
+        s += "## Outage windows\n\n| drive | start (s) | duration (s) |\n|---|---|---|\n";
+        for w in &self.windows {
+            s += &format!("| {} | {:.1} | {:.0} |\n", w.drive, w.start, w.duration);
+        }
+        s
+    }
+
     /// Table I and Table II as Markdown.
     pub fn markdown(&self) -> String {
         let mut s = String::from(
@@ -400,6 +588,10 @@ impl Report {
             s += &format!("| {m} |");
             for d in &durations {
                 let v = &per[d];
+                if v.n == 0 {
+                    s += " – (no window fits) |";
+                    continue;
+                }
                 s += &format!(
                     " {:.2} ± {:.2} (n={}, 2σ {:.0} %) |",
                     v.mean,
