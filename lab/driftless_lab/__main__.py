@@ -43,6 +43,20 @@ def _validate(args) -> int:
     return 1 if bad else 0
 
 
+def _train(args) -> int:
+    from .model.train import train
+
+    train(args)
+    return 0
+
+
+def _export(args) -> int:
+    from .model.export import export
+
+    export(args.checkpoint, args.out, name=args.name, which=args.which, parity_drives=args.parity_drives)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m driftless_lab", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -73,6 +87,42 @@ def main(argv=None) -> int:
     v = sub.add_parser("validate", help="read drives strictly; exit 1 if any is invalid")
     v.add_argument("drives", nargs="+")
     v.set_defaults(fn=_validate)
+
+    t = sub.add_parser("train", help="train EVC-Mamba or the Transformer baseline (CPU) into a checkpoint folder")
+    t.add_argument("--data", required=True, help="data set folder (with split.json)")
+    t.add_argument("--arch", choices=["evc-mamba", "transformer"], default="evc-mamba")
+    t.add_argument("--out", required=True, help="checkpoint folder")
+    t.add_argument("--d-model", type=int, default=64)
+    t.add_argument("--layers", type=int, default=2, help="n_k blocks (Mamba) or encoder layers")
+    t.add_argument("--heads", type=int, default=4, help="transformer: attention heads")
+    t.add_argument("--d-ff", type=int, default=None, help="transformer: feed-forward width (default 2*d)")
+    t.add_argument("--dropout", type=float, default=0.0, help="transformer: dropout")
+    t.add_argument("--minutes", type=float, default=40.0, help="wall-time budget of the optimization")
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--seq-len", type=int, default=400, help="Mamba: training sequence length (from zero state)")
+    t.add_argument("--warmup", type=int, default=50, help="Mamba: first supervised step (1-based)")
+    t.add_argument("--stride", type=int, default=25, help="Mamba: supervise every stride-th step after warm-up")
+    t.add_argument("--lr", type=float, default=1e-3)
+    t.add_argument("--lr-warmup", type=int, default=50, help="linear lr warm-up steps")
+    t.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    t.add_argument("--lam", type=float, default=4.0, help="evidential regularizer weight lambda")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--threads", type=int, default=1, help="torch threads (1 leaves a core free)")
+    t.add_argument("--eval-minutes", type=float, default=4.0, help="validation every so many minutes")
+    t.add_argument("--val-every", type=int, default=50, help="validation windows end every N-th sample")
+    t.add_argument("--test-every", type=int, default=20, help="test windows end every N-th sample")
+    t.add_argument("--cache", default="data/train/cache", help="npz cache of the drives' arrays")
+    t.set_defaults(fn=_train)
+
+    e = sub.add_parser("export", help="write a model bundle (model.json, weights, ONNX, parity, calibration plot)")
+    e.add_argument("checkpoint", help="checkpoint folder written by train")
+    e.add_argument("--out", required=True, help="bundle folder, e.g. models/evc-mamba")
+    e.add_argument("--name", default=None, help="bundle name (default: the folder name)")
+    e.add_argument("--which", default="best", choices=["best", "last"], help="which checkpoint")
+    e.add_argument("--parity-drives", nargs="+", default=["tests/data/drives/sim-s21-000",
+                                                           "tests/data/drives/sim-s21-001"],
+                   help="drives whose OSD give the two parity sequences")
+    e.set_defaults(fn=_export)
 
     args = p.parse_args(argv)
     return args.fn(args)

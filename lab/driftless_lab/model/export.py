@@ -1,0 +1,208 @@
+"""Model bundles (docs/model-bundle.md): model.json, weights.safetensors, window.onnx, step.onnx
+(Mamba), parity.json and calibration.png, from a checkpoint folder written by `train`."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..drive import OSD_CHANNELS
+from .data import UNITS, TARGET, drive_arrays
+from .mamba import StepModule
+from .nig import ORDER
+from .train import RATE_HZ, WINDOW, build_model
+
+FORMAT = "driftless-model/1"
+OPSET = 17
+
+
+def load_checkpoint(ckpt, which="best"):
+    ckpt = Path(ckpt)
+    config = json.loads((ckpt / "config.json").read_text())
+    model = build_model(config["architecture"], config["hyper"])
+    model.load_state_dict(torch.load(ckpt / f"{which}.pt", map_location="cpu"))
+    model.eval()
+    return model, config
+
+
+def export_window_onnx(model, path, batch: int = 2):
+    x = torch.zeros(batch, WINDOW, len(OSD_CHANNELS))
+    with torch.no_grad():
+        torch.onnx.export(model, (x,), str(path), input_names=["osd"], output_names=["nig"],
+                          dynamic_axes={"osd": {0: "batch"}, "nig": {0: "batch"}},
+                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
+
+
+def export_step_onnx(model, path, batch: int = 2):
+    cs, ss = model.zero_state(batch)
+    x = torch.zeros(batch, len(OSD_CHANNELS))
+    with torch.no_grad():
+        torch.onnx.export(StepModule(model), (x, cs, ss), str(path),
+                          input_names=["osd", "conv_state", "ssm_state"],
+                          output_names=["nig", "conv_state_out", "ssm_state_out"],
+                          dynamic_axes={"osd": {0: "batch"}, "conv_state": {1: "batch"}, "ssm_state": {1: "batch"},
+                                        "nig": {0: "batch"}, "conv_state_out": {1: "batch"},
+                                        "ssm_state_out": {1: "batch"}},
+                          opset_version=OPSET, dynamo=False, do_constant_folding=True)
+
+
+@torch.no_grad()
+def step_sequence(model, seq: torch.Tensor) -> torch.Tensor:
+    """PyTorch: step through seq [B, L, 9] from zero state; NIG at every step [B, L, 8]."""
+    cs, ss = model.zero_state(seq.shape[0])
+    outs = []
+    for t in range(seq.shape[1]):
+        nig, cs, ss = model.step(seq[:, t], cs, ss)
+        outs.append(nig)
+    return torch.stack(outs, dim=1)
+
+
+def _diff(a, b):
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return {"max_abs": float(np.max(np.abs(a - b))),
+            "max_rel": float(np.max(np.abs(a - b) / np.maximum(np.abs(b), 1e-6)))}
+
+
+def check_onnx(model, bundle: Path, seqs: np.ndarray) -> dict:
+    """onnxruntime vs PyTorch on seqs [B, 250, 9]: window graph, step graph, 250 steps vs window."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    x = torch.from_numpy(seqs.astype(np.float32))
+    with torch.no_grad():
+        ref = model(x).numpy()
+    sess = ort.InferenceSession(str(bundle / "window.onnx"), opts, providers=["CPUExecutionProvider"])
+    got = sess.run(["nig"], {"osd": seqs.astype(np.float32)})[0]
+    out = {"window_onnx_vs_torch": _diff(got, ref)}
+    if (bundle / "step.onnx").is_file():
+        st = ort.InferenceSession(str(bundle / "step.onnx"), opts, providers=["CPUExecutionProvider"])
+        cs, ss = (t.numpy() for t in model.zero_state(len(seqs)))
+        ref_steps = step_sequence(model, x).numpy()
+        outs = []
+        for t in range(seqs.shape[1]):
+            nig, cs, ss = st.run(None, {"osd": seqs[:, t].astype(np.float32), "conv_state": cs, "ssm_state": ss})
+            outs.append(nig)
+        outs = np.stack(outs, axis=1)
+        out["step_onnx_vs_torch_step"] = _diff(outs, ref_steps)
+        out["step_onnx_250_vs_torch_window"] = _diff(outs[:, -1], ref)
+        out["torch_step_250_vs_torch_window"] = _diff(ref_steps[:, -1], ref)
+    return out
+
+
+def parity_sequences(drives, window=WINDOW) -> np.ndarray:
+    """Two raw OSD sequences of `window` rows taken while driving (moving at > 3 m/s throughout)."""
+    seqs = []
+    for k, d in enumerate(drives):
+        osd, _ = drive_arrays(d)
+        moving = osd[:, 0] > 3.0
+        ok = np.array([moving[s:s + window].all() for s in range(0, len(osd) - window)])
+        starts = np.flatnonzero(ok)
+        if len(starts) == 0:
+            raise ValueError(f"{d}: no {window}-sample stretch of driving for the parity sequence")
+        # the first drive: the first stretch of driving; the second: the one with the most yaw rate
+        if k % 2 == 0:
+            s = int(starts[0])
+        else:
+            yaw = np.convolve(np.abs(osd[:, 2]), np.ones(window), mode="valid")[:len(ok)]
+            s = int(starts[np.argmax(yaw[starts])])
+        seqs.append(osd[s:s + window])
+    return np.stack(seqs).astype(np.float32)
+
+
+def write_parity(model, path: Path, seqs: np.ndarray, streaming: bool):
+    x = torch.from_numpy(seqs)
+    with torch.no_grad():
+        win = model(x).numpy().astype(np.float64)
+    par = {"inputs": seqs.astype(np.float64).tolist(), "window_nig": win.tolist()}
+    if streaming:
+        par["step_nig"] = step_sequence(model, x).numpy().astype(np.float64).tolist()
+    path.write_text(json.dumps(par) + "\n")
+
+
+def calibration_plot(cal: dict, path: Path, title: str):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    levels = cal["levels"]
+    fig, ax = plt.subplots(figsize=(4.6, 4.2), dpi=110)
+    ax.plot([0, 1], [0, 1], "k--", lw=1, label="ideal")
+    for axis, c in (("vx", "C0"), ("vy", "C1")):
+        r = cal[axis]["pearson_r_sigma_abs_error"]
+        ax.plot(levels, cal[axis]["empirical"], "o-", color=c, label=f"$v_{axis[1]}$ (r(σ,|e|) = {r:.2f})")
+    ax.set_xlabel("expected coverage (Student-t predictive)")
+    ax.set_ylabel("empirical coverage (test)")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=8, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def export(ckpt, out, name=None, which="best", parity_drives=()) -> Path:
+    from safetensors.torch import save_file
+
+    t0 = time.time()
+    ckpt, out = Path(ckpt), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model, config = load_checkpoint(ckpt, which)
+    record = json.loads((ckpt / "record.json").read_text()) if (ckpt / "record.json").is_file() else {}
+    arch = config["architecture"]
+    is_mamba = arch == "evc-mamba"
+    name = name or out.name
+    save_file({k: v.detach().float().contiguous() for k, v in model.state_dict().items()},
+              str(out / "weights.safetensors"), metadata={"format": FORMAT, "architecture": arch})
+    export_window_onnx(model, out / "window.onnx")
+    if is_mamba:
+        export_step_onnx(model, out / "step.onnx")
+    elif (out / "step.onnx").exists():
+        (out / "step.onnx").unlink()
+    seqs = parity_sequences(parity_drives)
+    write_parity(model, out / "parity.json", seqs, streaming=is_mamba)
+    onnx_check = check_onnx(model, out, seqs)
+    metrics = record.get("metrics", {})
+    cal = metrics.get("test", {}).get("calibration")
+    if cal:
+        calibration_plot(cal, out / "calibration.png", f"{name} ({arch}), test split, window mode")
+    training = dict(config["training"])
+    training.update({k: record[k] for k in ("steps", "best_step", "best_validation_loss", "train_wall_s",
+                                            "eval_wall_s", "total_wall_s", "sequences_seen") if k in record})
+    training["parameters"] = config.get("parameters")
+    training["curve"] = record.get("curve", [])
+    training["evaluations"] = record.get("evaluations", [])
+    training["checkpoint"] = which
+    stats = config["statistics"]
+    mj = {
+        "format": FORMAT,
+        "name": name,
+        "architecture": arch,
+        "hyper": config["hyper"],
+        "inputs": {"channels": config["channels"], "units": UNITS, "mean": stats["mean"], "std": stats["std"],
+                   "normalization": "(o - mean) / std, inside the graphs (raw SI values in)"},
+        "output": {"frame": "horizontal", "target": TARGET, "head": "nig", "order": ORDER,
+                   "scale": [float(v) for v in model.out_scale], "offset": [float(v) for v in model.out_offset],
+                   "constraints": "gamma = offset + scale*r0; nu = softplus(r1); alpha = softplus(r2) + 1; "
+                                  "beta = softplus(r3) * scale^2 (per axis, physical units)"},
+        "sample_rate_hz": RATE_HZ,
+        "window": WINDOW,
+        "files": {"weights": "weights.safetensors", "window_onnx": "window.onnx",
+                  **({"step_onnx": "step.onnx"} if is_mamba else {}), "parity": "parity.json",
+                  "calibration": "calibration.png"},
+        "onnx": {"opset": OPSET, "exporter": "torch.onnx legacy (TorchScript)", "check": onnx_check},
+        "training": training,
+        "metrics": metrics,
+        "dataset": config["dataset"],
+    }
+    (out / "model.json").write_text(json.dumps(mj, indent=2) + "\n")
+    print(json.dumps({"bundle": str(out), "onnx_check": onnx_check, "seconds": round(time.time() - t0, 1)},
+                     indent=2))
+    return out
