@@ -9,6 +9,7 @@ pub mod drive;
 pub mod eval;
 pub mod filter;
 pub mod geo;
+pub mod server;
 pub mod session;
 pub mod units;
 pub mod velocity;

@@ -111,7 +111,7 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
 fn eval_rejects_an_unknown_method() {
     let out = eval_fixtures(&["--methods", "magic"]);
     assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown method \"magic\""));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown velocity source \"magic\""));
 }
 
 #[test]
@@ -204,4 +204,75 @@ fn bench_replay_times_every_method_on_a_split() {
         assert!(stdout.contains(row), "{row} missing: {stdout}");
     }
     assert!(!stdout.contains("correvit"), "{stdout}");
+}
+
+#[test]
+fn learned_methods_run_on_both_backends_with_the_same_numbers() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("eval.json");
+    let out = eval_fixtures(&[
+        "--methods",
+        "evc-mamba,evc-mamba@onnx",
+        "--outages",
+        "30",
+        "--scenarios",
+        "1",
+        "--converge",
+        "30",
+        "--json",
+        json.to_str().expect("utf-8 path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
+    for axis in ["vx", "vy"] {
+        let native = r["velocity"]["evc-mamba"][axis]["rmse"]
+            .as_f64()
+            .expect("native");
+        let onnx = r["velocity"]["evc-mamba@onnx"][axis]["rmse"]
+            .as_f64()
+            .expect("onnx");
+        assert!(
+            (native - onnx).abs() < 1e-4,
+            "{axis}: native {native}, onnx {onnx}"
+        );
+        let c = &r["calibration"]["evc-mamba"][axis];
+        assert_eq!(c["coverage"].as_array().map(Vec::len), Some(9));
+    }
+    let drift = |m: &str| r["drift"][m]["30"]["mean"].as_f64().expect("drift");
+    assert!((drift("evc-mamba") - drift("evc-mamba@onnx")).abs() < 1e-3);
+    assert_eq!(r["drift"]["evc-mamba"]["30"]["n"].as_u64(), Some(1));
+}
+
+#[test]
+fn a_missing_model_or_runtime_is_a_clear_error() {
+    let out = eval_fixtures(&[
+        "--methods",
+        "evc-mamba@onnx",
+        "--onnxruntime",
+        "/nonexistent/libonnxruntime.so",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("/nonexistent/libonnxruntime.so") && err.contains("fetch-onnxruntime"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    let out = eval_fixtures(&[
+        "--methods",
+        "transformer",
+        "--models",
+        "/nonexistent/models",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("no model bundle for transformer"), "{err}");
+    let out = eval_fixtures(&["--methods", "evc-mamba@tpu"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("evc-mamba@tpu"));
 }

@@ -35,6 +35,8 @@ pub struct ReplayArgs {
     /// source, the pose read at every IMU sample).
     #[arg(long, default_value_t = 120.0)]
     gnss_off: f64,
+    #[command(flatten)]
+    learned: super::eval::LearnedArgs,
 }
 
 /// Runs a bench subcommand.
@@ -46,6 +48,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<()> {
 
 fn replay(args: ReplayArgs) -> anyhow::Result<()> {
     let dirs = split_dirs(&args.data, &args.split)?;
+    let learned = args.learned.options()?;
     let started = Instant::now();
     let drives: Vec<Drive> = dirs
         .iter()
@@ -69,7 +72,7 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         let started = Instant::now();
         let mut samples = 0;
         for d in &drives {
-            samples += replay_drive(d, method, ImuNoise::NAVIGATION, args.gnss_off)?;
+            samples += replay_drive(d, method, ImuNoise::NAVIGATION, &learned, args.gnss_off)?;
         }
         let s = started.elapsed().as_secs_f64();
         println!(

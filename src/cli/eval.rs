@@ -5,8 +5,63 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use driftless::eval::{EvalConfig, evaluate, tune_noise, write_report};
+use driftless::eval::{Backend, EvalConfig, LearnedOptions, evaluate, tune_noise, write_report};
 use driftless::filter::ImuNoise;
+use driftless::velocity::learned::Mode;
+
+/// Where learned models come from and how they run (`evc-mamba`, `transformer`).
+#[derive(Debug, Args)]
+pub struct LearnedArgs {
+    /// Folder of model bundles by method name; evc-mamba falls back to the embedded one.
+    #[arg(long, default_value = "models")]
+    models: PathBuf,
+    /// Backend of evc-mamba (a method NAME@native or NAME@onnx overrides it).
+    #[arg(long, value_enum, default_value_t = BackendArg::Native)]
+    backend: BackendArg,
+    /// Mamba: state carried per sample (stream) or sequence-to-one windows (window).
+    #[arg(long, value_enum, default_value_t = ModeArg::Stream)]
+    mode: ModeArg,
+    /// Samples between two window inferences (window mode, and the Transformer).
+    #[arg(long, default_value_t = 5)]
+    window_stride: usize,
+    /// The ONNX Runtime library (libonnxruntime.so.1.31.1), if not in the default places.
+    #[arg(long)]
+    onnxruntime: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum BackendArg {
+    Native,
+    Onnx,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum ModeArg {
+    Stream,
+    Window,
+}
+
+impl LearnedArgs {
+    /// The library's options.
+    pub fn options(&self) -> anyhow::Result<LearnedOptions> {
+        anyhow::ensure!(self.window_stride > 0, "--window-stride must be at least 1");
+        Ok(LearnedOptions {
+            models: self.models.clone(),
+            backend: match self.backend {
+                BackendArg::Native => Backend::Native,
+                BackendArg::Onnx => Backend::Onnx,
+            },
+            mode: match self.mode {
+                ModeArg::Stream => Mode::Stream,
+                ModeArg::Window => Mode::Window {
+                    stride: self.window_stride,
+                },
+            },
+            window_stride: self.window_stride,
+            onnxruntime: self.onnxruntime.clone(),
+        })
+    }
+}
 
 /// Arguments of `driftless eval`.
 #[derive(Debug, Args)]
@@ -17,7 +72,8 @@ pub struct EvalArgs {
     /// Which split of split.json.
     #[arg(long, default_value = "test")]
     split: String,
-    /// Velocity sources to compare.
+    /// Velocity sources to compare: none, kinematic, correvit, evc-mamba, transformer (a
+    /// learned one may end in @native or @onnx).
     #[arg(long, value_delimiter = ',', default_value = "none,kinematic,correvit")]
     methods: Vec<String>,
     /// Outage durations (s).
@@ -41,6 +97,8 @@ pub struct EvalArgs {
     /// Write the report folder here: report.md, report.json and the figures (SVG, PNG).
     #[arg(long)]
     report: Option<PathBuf>,
+    #[command(flatten)]
+    learned: LearnedArgs,
 }
 
 /// Arguments of `driftless tune`.
@@ -106,6 +164,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         scenarios: args.scenarios,
         converge: args.converge,
         noise: ImuNoise::NAVIGATION,
+        learned: LearnedOptions::default(),
     };
     let (best, points) = tune_noise(&refs, &base, &args.accel_scales, &args.gyro_scales, |p| {
         eprintln!(
@@ -145,6 +204,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             gyro_white: ImuNoise::NAVIGATION.gyro_white * args.gyro_noise_scale,
             ..ImuNoise::NAVIGATION
         },
+        learned: args.learned.options()?,
     };
     let report = evaluate(&refs, &config, |what| eprintln!("eval: {what}"))?;
     println!("{}", report.markdown());

@@ -3,6 +3,8 @@
 mod bench;
 mod drive;
 mod eval;
+mod replay;
+mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -26,6 +28,10 @@ enum Command {
     /// Refine the filter's IMU noise on a split (validation): pure dead reckoning whose
     /// 2-sigma containment comes closest to 86.5 %.
     Tune(eval::TuneArgs),
+    /// The localization service: gRPC streaming and REST over per-vehicle sessions.
+    Serve(serve::ServeArgs),
+    /// Stream a recorded drive to a server over gRPC and report drift and latency.
+    Replay(replay::ReplayArgs),
     /// Throughput figures (not tests): offline replay speed.
     Bench {
         #[command(subcommand)]
@@ -40,5 +46,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Tune(args) => eval::tune(args),
         Command::Bench { command } => bench::run(command),
+        Command::Serve(args) => serve::run(args),
+        Command::Replay(args) => replay::run(args),
     }
 }

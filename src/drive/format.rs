@@ -199,7 +199,7 @@ impl Record for ImuSample {
 }
 
 /// One sample of the nine onboard (CAN) channels, SI units, ISO 8855 signs.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct OsdSample {
     /// CAN receive time (s).
     pub t: f64,

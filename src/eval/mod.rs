@@ -9,16 +9,17 @@ pub use plot::write_report;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use nalgebra::{Vector2, Vector3};
+use nalgebra::Vector2;
 use serde::Serialize;
 use statrs::distribution::{ContinuousCDF, Normal};
 
 use crate::drive::{Drive, DriveError, TruthSample};
 use crate::filter::ImuNoise;
-use crate::session::{Session, SessionConfig};
-use crate::velocity::{
-    External, Kinematic, KinematicParams, NoCorrection, VelocityFrame, VelocitySource,
-};
+use crate::session::{Sample, Session, SessionConfig, drive_samples};
+use crate::velocity::learned::ModelError;
+pub use crate::velocity::registry::{Backend, LearnedOptions};
+use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
+use crate::velocity::{VelocityFrame, VelocitySource};
 
 /// Errors of an evaluation.
 #[derive(Debug, thiserror::Error)]
@@ -35,9 +36,12 @@ pub enum EvalError {
     /// A figure could not be drawn.
     #[error("drawing {0}")]
     Plot(String),
-    /// An unknown method name.
-    #[error("unknown method {0:?} (none, kinematic, correvit)")]
-    UnknownMethod(String),
+    /// A learned model could not be loaded or run.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    /// A velocity source could not be made.
+    #[error(transparent)]
+    Source(#[from] SourceError),
 }
 
 /// Mean absolute and root-mean-square error (m/s).
@@ -132,25 +136,36 @@ pub struct EvalConfig {
     pub converge: f64,
     /// The filter's IMU noise.
     pub noise: ImuNoise,
+    /// The learned models.
+    pub learned: LearnedOptions,
 }
 
-fn source(method: &str, drive: &Drive) -> Result<Box<dyn VelocitySource>, EvalError> {
-    let v = &drive.meta.vehicle;
-    Ok(match method {
-        "none" => Box::new(NoCorrection),
-        "kinematic" => {
-            let ratio = v.steering_ratio.ok_or_else(|| {
-                EvalError::Missing(format!("{}: vehicle.steering_ratio", drive.meta.name))
-            })?;
-            Box::new(Kinematic::new(KinematicParams::new(
-                v.wheelbase_m,
-                v.cog_to_front_axle_m,
-                ratio,
-            )))
-        }
-        "correvit" => Box::new(External::default()),
-        other => return Err(EvalError::UnknownMethod(other.into())),
-    })
+/// The velocity sources of an evaluation: the registry, with a drive's geometry.
+struct Sources(SourceRegistry);
+
+impl Sources {
+    fn new(options: LearnedOptions) -> Sources {
+        Sources(SourceRegistry::new(options))
+    }
+
+    fn prepare(&mut self, method: &str) -> Result<(), EvalError> {
+        Ok(self.0.prepare(method)?)
+    }
+
+    fn make(&self, method: &str, drive: &Drive) -> Result<Box<dyn VelocitySource>, EvalError> {
+        let v = &drive.meta.vehicle;
+        let geometry = Geometry {
+            wheelbase_m: v.wheelbase_m,
+            cog_to_front_axle_m: v.cog_to_front_axle_m,
+            steering_ratio: v.steering_ratio,
+        };
+        self.0.make(method, &geometry).map_err(|e| match e {
+            SourceError::Geometry(what) => {
+                EvalError::Missing(format!("{}: vehicle.{what}", drive.meta.name))
+            }
+            other => other.into(),
+        })
+    }
 }
 
 fn session_config(drive: &Drive, noise: ImuNoise) -> Result<SessionConfig, EvalError> {
@@ -173,17 +188,41 @@ fn session_config(drive: &Drive, noise: ImuNoise) -> Result<SessionConfig, EvalE
         .get("gravity_mps2")
         .and_then(|g| g.as_f64())
         .unwrap_or(9.80665);
-    Ok(SessionConfig {
-        imu_position: imu.position_m,
-        imu_rpy: imu.rpy_rad.unwrap_or([0.0; 3]),
-        antenna: Vector3::from(antenna.position_m),
-        latitude: origin.lat_deg.to_radians(),
+    Ok(SessionConfig::vehicle(
+        imu.position_m,
+        imu.rpy_rad.unwrap_or([0.0; 3]),
+        antenna.position_m,
+        origin.lat_deg.to_radians(),
         gravity,
         noise,
-        vz_var: 0.05 * 0.05,
-        zupt_var: 1e-6,
-        gate: 0.9999,
-    })
+    ))
+}
+
+/// The poses of a drive replayed through a session with `method`, one per IMU sample,
+/// GNSS ignored in `[outage.0, outage.1)`: what the server must answer for the same drive.
+pub fn track(
+    drive: &Drive,
+    method: &str,
+    learned: &LearnedOptions,
+    outage: Option<(f64, f64)>,
+) -> Result<Vec<crate::session::Pose>, EvalError> {
+    let mut sources = Sources::new(learned.clone());
+    sources.prepare(method)?;
+    let mut session = Session::new(
+        session_config(drive, ImuNoise::NAVIGATION)?,
+        sources.make(method, drive)?,
+    );
+    let mut poses = Vec::new();
+    for sample in drive_samples(drive) {
+        if let Sample::Gnss(g) = &sample {
+            session.set_gnss_enabled(outage.is_none_or(|(a, b)| g.t < a || g.t >= b));
+        }
+        sample.apply(&mut session);
+        if let (Sample::Imu(_), Some(p)) = (&sample, session.pose()) {
+            poses.push(p);
+        }
+    }
+    Ok(poses)
 }
 
 /// Truth at time `t` (nearest sample at or after `t`).
@@ -206,42 +245,32 @@ struct OutageSample {
 /// Replays a drive through a session until `until`, with GNSS off in `[off, until]`.
 /// Returns every IMU sample from `off` on.
 fn replay(
+    sources: &Sources,
     drive: &Drive,
     method: &str,
     noise: ImuNoise,
     off: f64,
     until: f64,
 ) -> Result<Vec<OutageSample>, EvalError> {
-    let imu = drive.imu.as_deref().unwrap_or(&[]);
-    let osd = drive.osd.as_deref().unwrap_or(&[]);
-    let gnss = drive.gnss.as_deref().unwrap_or(&[]);
-    let cv = drive.correvit.as_deref().unwrap_or(&[]);
     let truth = drive
         .truth
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
-    let mut session = Session::new(session_config(drive, noise)?, source(method, drive)?);
-    let (mut o, mut g, mut c) = (0, 0, 0);
+    let mut session = Session::new(session_config(drive, noise)?, sources.make(method, drive)?);
     let mut out = Vec::new();
-    for s in imu {
+    // the order the server applies samples in (session::in_order)
+    for sample in drive_samples(drive) {
+        if let Sample::Gnss(g) = &sample {
+            session.set_gnss_enabled(g.t < off);
+        }
+        let Sample::Imu(s) = sample else {
+            sample.apply(&mut session);
+            continue;
+        };
         if s.t > until {
             break;
         }
-        // everything stamped up to this IMU sample first, in time order per stream
-        while o < osd.len() && osd[o].t <= s.t {
-            session.on_osd(&osd[o]);
-            o += 1;
-        }
-        while c < cv.len() && cv[c].t <= s.t {
-            session.on_external(&cv[c]);
-            c += 1;
-        }
-        while g < gnss.len() && gnss[g].t <= s.t {
-            session.set_gnss_enabled(gnss[g].t < off);
-            session.on_gnss(&gnss[g]);
-            g += 1;
-        }
-        session.on_imu(s);
+        session.on_imu(&s);
         if s.t >= off {
             let pose = session.pose().ok_or_else(|| {
                 EvalError::Missing(format!(
@@ -275,13 +304,16 @@ pub fn replay_drive(
     drive: &Drive,
     method: &str,
     noise: ImuNoise,
+    learned: &LearnedOptions,
     gnss_off: f64,
 ) -> Result<usize, EvalError> {
+    let mut sources = Sources::new(learned.clone());
+    sources.prepare(method)?;
     let applied = drive
         .imu
         .as_deref()
         .map_or(0, |imu| imu.iter().filter(|s| s.t < gnss_off).count());
-    Ok(applied + replay(drive, method, noise, gnss_off, f64::INFINITY)?.len())
+    Ok(applied + replay(&sources, drive, method, noise, gnss_off, f64::INFINITY)?.len())
 }
 
 fn standstill_end(drive: &Drive) -> f64 {
@@ -294,11 +326,15 @@ fn standstill_end(drive: &Drive) -> f64 {
 /// A source's error against the truth and its predicted sigma, per axis (m/s).
 type ErrorAndSigma = (Vector2<f64>, Vector2<f64>);
 
-fn velocity_errors(drive: &Drive, method: &str) -> Result<Vec<ErrorAndSigma>, EvalError> {
+fn velocity_errors(
+    sources: &Sources,
+    drive: &Drive,
+    method: &str,
+) -> Result<Vec<ErrorAndSigma>, EvalError> {
     let Some(truth) = drive.truth.as_deref() else {
         return Ok(Vec::new());
     };
-    let mut src = source(method, drive)?;
+    let mut src = sources.make(method, drive)?;
     let mut out = Vec::new();
     let mut push = |e: crate::velocity::VelocityEstimate| {
         let tr = truth_at(truth, e.t);
@@ -416,12 +452,15 @@ pub fn evaluate(
         .copied()
         .min_by(|a, b| (a - 300.0).abs().total_cmp(&(b - 300.0).abs()));
     report.windows = plan.clone();
+    let mut sources = Sources::new(config.learned.clone());
     for method in &config.methods {
-        source(method, &loaded[0])?; // unknown names fail before any work
+        sources.prepare(method)?; // unknown names and missing models fail before any work
+    }
+    for method in &config.methods {
         // Table I
         let mut errs = Vec::new();
         for d in &loaded {
-            errs.extend(velocity_errors(d, method)?);
+            errs.extend(velocity_errors(&sources, d, method)?);
         }
         if !errs.is_empty() {
             let mut per_axis = BTreeMap::new();
@@ -457,6 +496,7 @@ pub fn evaluate(
                 done += 1;
                 let d = &loaded[drive];
                 let run = replay(
+                    &sources,
                     d,
                     method,
                     config.noise,

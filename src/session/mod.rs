@@ -2,7 +2,9 @@
 //! sample in time order. The same code runs in `driftless eval` (and, later, the server
 //! and `driftless replay`), so offline and served numbers are the same numbers.
 
+mod feed;
 mod init;
+mod manager;
 
 use nalgebra::{Matrix2, Matrix3, Vector3};
 
@@ -12,7 +14,11 @@ use crate::filter::{
 };
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
+pub use feed::{BatchError, Feed, FeedLimits, Sample, drive_samples, in_order};
 pub use init::Initializer;
+pub use manager::{
+    Health, Managed, ManagerError, ManagerLimits, OpenSpec, PoseReport, SessionInfo, SessionManager,
+};
 
 /// What a session needs to know about its vehicle and sensors.
 #[derive(Debug, Clone)]
@@ -35,6 +41,33 @@ pub struct SessionConfig {
     pub zupt_var: f64,
     /// Probability of the innovation gate.
     pub gate: f64,
+}
+
+impl SessionConfig {
+    /// A vehicle's configuration with the filter's standard settings: IMU noise
+    /// `noise`, a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
+    /// a 99.99 % innovation gate. The server and `driftless eval` both build sessions
+    /// with it, so that their poses agree.
+    pub fn vehicle(
+        imu_position: [f64; 3],
+        imu_rpy: [f64; 3],
+        antenna: [f64; 3],
+        latitude: f64,
+        gravity: f64,
+        noise: ImuNoise,
+    ) -> SessionConfig {
+        SessionConfig {
+            imu_position,
+            imu_rpy,
+            antenna: Vector3::from(antenna),
+            latitude,
+            gravity,
+            noise,
+            vz_var: 0.05 * 0.05,
+            zupt_var: 1e-6,
+            gate: 0.9999,
+        }
+    }
 }
 
 /// The pose a session reports.

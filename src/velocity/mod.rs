@@ -2,11 +2,13 @@
 //! external sensor) into a planar CoG velocity with a variance, behind one trait.
 //!
 //! A source knows nothing of the filter; the filter knows nothing of sources. The
-//! learned backends (EVC-Mamba, issue 4) implement the same trait.
+//! learned models ([`learned`]) implement the same trait.
 
 mod external;
 mod kinematic;
+pub mod learned;
 mod none;
+pub mod registry;
 
 use nalgebra::Vector2;
 

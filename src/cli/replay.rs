@@ -1,0 +1,348 @@
+//! `driftless replay`: streams a recorded drive to a server over gRPC, as N vehicles, in
+//! real time or faster, with GNSS cut for outages; reports the drift against the truth
+//! and the pose latency (batch sent to its answer received).
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use clap::Args;
+use serde::Serialize;
+use tokio::sync::{Mutex, mpsc};
+use tokio_stream::wrappers::ReceiverStream;
+
+use driftless::drive::Drive;
+use driftless::server::proto::localization_client::LocalizationClient;
+use driftless::server::proto::{self as pb, client_message, server_message};
+use driftless::server::{open_for_drive, wire_batch};
+use driftless::session::{Sample, drive_samples};
+
+/// Arguments of `driftless replay`.
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The server's gRPC address.
+    #[arg(long, default_value = "http://127.0.0.1:50051")]
+    server: String,
+    /// The drive folder to stream.
+    #[arg(long)]
+    drive: PathBuf,
+    /// Concurrent vehicles, each streaming the drive on its own stream.
+    #[arg(long, default_value_t = 1)]
+    vehicles: usize,
+    /// Drive seconds per wall second; 0: as fast as the server answers.
+    #[arg(long, default_value_t = 1.0)]
+    speed: f64,
+    /// Velocity source of the sessions.
+    #[arg(long, default_value = "evc-mamba")]
+    source: String,
+    /// GNSS outages as START:DURATION in drive seconds (repeatable, comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    outage: Vec<String>,
+    /// Drive time per batch (ms).
+    #[arg(long, default_value_t = 100.0)]
+    batch_ms: f64,
+    /// Poses per second asked for.
+    #[arg(long, default_value_t = 10.0)]
+    output_rate: f64,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Debug, Default, Serialize)]
+struct VehicleResult {
+    vehicle: String,
+    poses: usize,
+    rejected_batches: usize,
+    latencies_ms: Vec<f64>,
+    /// Per outage, the maximum horizontal error (m).
+    outage_max_error_m: Vec<f64>,
+    /// Horizontal RMS error over all poses (m).
+    rms_error_m: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    drive: String,
+    vehicles: usize,
+    source: String,
+    speed: f64,
+    poses: usize,
+    rejected_batches: usize,
+    latency_ms: Percentiles,
+    outages: Vec<OutageReport>,
+    rms_error_m: f64,
+    wall_s: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Percentiles {
+    p50: f64,
+    p90: f64,
+    p99: f64,
+    max: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct OutageReport {
+    start_s: f64,
+    duration_s: f64,
+    max_error_mean_m: f64,
+    max_error_max_m: f64,
+}
+
+fn parse_outages(specs: &[String], t0: f64) -> anyhow::Result<Vec<(f64, f64)>> {
+    specs
+        .iter()
+        .map(|s| {
+            let (a, d) = s
+                .split_once(':')
+                .with_context(|| format!("--outage {s:?}: START:DURATION"))?;
+            let (a, d): (f64, f64) = (
+                a.parse()
+                    .with_context(|| format!("--outage {s:?}: START"))?,
+                d.parse()
+                    .with_context(|| format!("--outage {s:?}: DURATION"))?,
+            );
+            anyhow::ensure!(
+                a >= 0.0 && d > 0.0,
+                "--outage {s:?}: START >= 0, DURATION > 0"
+            );
+            Ok((t0 + a, t0 + a + d))
+        })
+        .collect()
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i.min(sorted.len() - 1)]
+}
+
+async fn vehicle(
+    args: Arc<ReplayArgs>,
+    drive: Arc<Drive>,
+    batches: Arc<Vec<(f64, pb::SampleBatch)>>,
+    outages: Arc<Vec<(f64, f64)>>,
+    id: String,
+) -> anyhow::Result<VehicleResult> {
+    let mut client = LocalizationClient::connect(args.server.clone())
+        .await
+        .with_context(|| format!("connecting to {}", args.server))?
+        .max_decoding_message_size(64 << 20);
+    let (tx, rx) = mpsc::channel(16);
+    let open = open_for_drive(&drive.meta, &id, &args.source, args.output_rate);
+    tx.send(pb::ClientMessage {
+        message: Some(client_message::Message::Open(open)),
+    })
+    .await?;
+    let mut answers = client.stream(ReceiverStream::new(rx)).await?.into_inner();
+    let session_id = match answers.message().await? {
+        Some(pb::ServerMessage {
+            message: Some(server_message::Message::Opened(info)),
+        }) => info.session_id,
+        other => anyhow::bail!("{id}: the server did not open the session: {other:?}"),
+    };
+    let sent: Arc<Mutex<VecDeque<Instant>>> = Arc::default();
+    let reader = {
+        let sent = sent.clone();
+        let drive = drive.clone();
+        let outages = outages.clone();
+        let id = id.clone();
+        tokio::spawn(async move {
+            let truth = drive.truth.as_deref().unwrap_or(&[]);
+            let mut r = VehicleResult {
+                vehicle: id,
+                outage_max_error_m: vec![0.0; outages.len()],
+                ..Default::default()
+            };
+            let mut sq = 0.0;
+            while let Some(msg) = answers.message().await? {
+                let at = sent.lock().await.pop_front();
+                if let Some(at) = at {
+                    r.latencies_ms.push(at.elapsed().as_secs_f64() * 1e3);
+                }
+                match msg.message {
+                    Some(server_message::Message::Poses(p)) => {
+                        for pose in p.poses {
+                            r.poses += 1;
+                            let Some(pos) = pose.position_enu else {
+                                continue;
+                            };
+                            let i = truth
+                                .partition_point(|s| s.t < pose.t)
+                                .min(truth.len().saturating_sub(1));
+                            let Some(tr) = truth.get(i) else { continue };
+                            let e = (pos.x - tr.position.x).hypot(pos.y - tr.position.y);
+                            sq += e * e;
+                            for (k, (a, b)) in outages.iter().enumerate() {
+                                if pose.t >= *a && pose.t <= *b {
+                                    r.outage_max_error_m[k] = r.outage_max_error_m[k].max(e);
+                                }
+                            }
+                        }
+                    }
+                    Some(server_message::Message::Rejected(rej)) => {
+                        r.rejected_batches += 1;
+                        tracing::warn!(
+                            "{}: batch rejected: {}: {}",
+                            r.vehicle,
+                            rej.field,
+                            rej.reason
+                        );
+                    }
+                    _ => {}
+                }
+            }
+            r.rms_error_m = (sq / r.poses.max(1) as f64).sqrt();
+            anyhow::Ok(r)
+        })
+    };
+    let start = Instant::now();
+    let t0 = batches.first().map_or(0.0, |b| b.0);
+    for (t_end, batch) in batches.iter() {
+        if args.speed > 0.0 {
+            let due = start + Duration::from_secs_f64(((t_end - t0) / args.speed).max(0.0));
+            tokio::time::sleep_until(due.into()).await;
+        }
+        sent.lock().await.push_back(Instant::now());
+        if tx
+            .send(pb::ClientMessage {
+                message: Some(client_message::Message::Samples(batch.clone())),
+            })
+            .await
+            .is_err()
+        {
+            break;
+        }
+    }
+    drop(tx);
+    let result = reader.await??;
+    client
+        .close_session(pb::SessionRef { session_id })
+        .await
+        .with_context(|| format!("{id}: closing the session"))?;
+    Ok(result)
+}
+
+/// Streams the drive and prints the report.
+pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.vehicles >= 1, "--vehicles must be at least 1");
+    anyhow::ensure!(args.batch_ms > 0.0, "--batch-ms must be > 0");
+    anyhow::ensure!(args.speed >= 0.0, "--speed must be >= 0");
+    let drive = Drive::load(&args.drive)?;
+    let samples = drive_samples(&drive);
+    let t0 = samples.first().map_or(0.0, Sample::t);
+    let outages = parse_outages(&args.outage, t0)?;
+    // batches of batch_ms of drive time, GNSS left out in the outages
+    let width = args.batch_ms / 1e3;
+    let mut batches: Vec<(f64, pb::SampleBatch)> = Vec::new();
+    let mut current: Vec<Sample> = Vec::new();
+    let mut end = t0 + width;
+    for s in samples {
+        if let Sample::Gnss(g) = &s
+            && outages.iter().any(|(a, b)| g.t >= *a && g.t < *b)
+        {
+            continue;
+        }
+        while s.t() > end {
+            if !current.is_empty() {
+                batches.push((end, wire_batch(&current)));
+                current.clear();
+            }
+            end += width;
+        }
+        current.push(s);
+    }
+    if !current.is_empty() {
+        batches.push((end, wire_batch(&current)));
+    }
+    let args = Arc::new(args);
+    let drive = Arc::new(drive);
+    let batches = Arc::new(batches);
+    let outage_windows = Arc::new(outages.clone());
+    let started = Instant::now();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    let results: Vec<VehicleResult> = rt.block_on(async {
+        let mut tasks = Vec::new();
+        for k in 0..args.vehicles {
+            tasks.push(tokio::spawn(vehicle(
+                args.clone(),
+                drive.clone(),
+                batches.clone(),
+                outage_windows.clone(),
+                format!("{}-{k}", drive.meta.name),
+            )));
+        }
+        let mut out = Vec::new();
+        for t in tasks {
+            out.push(t.await??);
+        }
+        anyhow::Ok(out)
+    })?;
+    let mut lat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| r.latencies_ms.iter().copied())
+        .collect();
+    lat.sort_by(f64::total_cmp);
+    let report = Report {
+        drive: drive.meta.name.clone(),
+        vehicles: args.vehicles,
+        source: args.source.clone(),
+        speed: args.speed,
+        poses: results.iter().map(|r| r.poses).sum(),
+        rejected_batches: results.iter().map(|r| r.rejected_batches).sum(),
+        latency_ms: Percentiles {
+            p50: percentile(&lat, 0.5),
+            p90: percentile(&lat, 0.9),
+            p99: percentile(&lat, 0.99),
+            max: lat.last().copied().unwrap_or(0.0),
+        },
+        outages: outages
+            .iter()
+            .enumerate()
+            .map(|(k, (a, b))| {
+                let m: Vec<f64> = results.iter().map(|r| r.outage_max_error_m[k]).collect();
+                OutageReport {
+                    start_s: a - t0,
+                    duration_s: b - a,
+                    max_error_mean_m: m.iter().sum::<f64>() / m.len().max(1) as f64,
+                    max_error_max_m: m.iter().copied().fold(0.0, f64::max),
+                }
+            })
+            .collect(),
+        rms_error_m: (results.iter().map(|r| r.rms_error_m.powi(2)).sum::<f64>()
+            / results.len() as f64)
+            .sqrt(),
+        wall_s: started.elapsed().as_secs_f64(),
+    };
+    println!(
+        "{} vehicle(s), {} poses, {} rejected batches in {:.1} s; pose latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; RMS horizontal error {:.2} m",
+        report.vehicles,
+        report.poses,
+        report.rejected_batches,
+        report.wall_s,
+        report.latency_ms.p50,
+        report.latency_ms.p90,
+        report.latency_ms.p99,
+        report.latency_ms.max,
+        report.rms_error_m
+    );
+    for o in &report.outages {
+        println!(
+            "outage {:.0} s from {:.0} s: max horizontal error {:.2} m (mean over vehicles), {:.2} m (worst)",
+            o.duration_s, o.start_s, o.max_error_mean_m, o.max_error_max_m
+        );
+    }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,119 @@
+//! `driftless serve`: the localization service (gRPC and REST), configured from a TOML
+//! file, `DRIFTLESS_*` environment variables and flags, in rising precedence.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use clap::Args;
+
+use driftless::server::{ServeConfig, Server};
+
+/// Arguments of `driftless serve`.
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    /// TOML configuration file (keys: docs/service.md); flags and environment win.
+    #[arg(long, env = "DRIFTLESS_CONFIG")]
+    config: Option<PathBuf>,
+    /// gRPC listen address.
+    #[arg(long, env = "DRIFTLESS_GRPC_ADDR")]
+    grpc: Option<SocketAddr>,
+    /// REST, health and metrics listen address.
+    #[arg(long, env = "DRIFTLESS_HTTP_ADDR")]
+    http: Option<SocketAddr>,
+    /// Velocity source of sessions that name none (default evc-mamba, the embedded model).
+    #[arg(long, env = "DRIFTLESS_DEFAULT_SOURCE")]
+    default_source: Option<String>,
+    /// Folder of model bundles by name.
+    #[arg(long, env = "DRIFTLESS_MODELS")]
+    models: Option<PathBuf>,
+    /// Backend of Mamba models: native or onnx.
+    #[arg(long, env = "DRIFTLESS_BACKEND")]
+    backend: Option<String>,
+    /// ONNX Runtime library (libonnxruntime.so.1.31.1).
+    #[arg(long, env = "DRIFTLESS_ONNXRUNTIME")]
+    onnxruntime: Option<PathBuf>,
+    /// Most live sessions.
+    #[arg(long, env = "DRIFTLESS_MAX_SESSIONS")]
+    max_sessions: Option<usize>,
+    /// Idle sessions are closed after this many seconds.
+    #[arg(long, env = "DRIFTLESS_IDLE_TIMEOUT_S")]
+    idle_timeout_s: Option<f64>,
+    /// Samples may arrive this many seconds late and still be applied in order.
+    #[arg(long, env = "DRIFTLESS_REORDER_WINDOW_S")]
+    reorder_window_s: Option<f64>,
+    /// Largest gRPC message and REST body (bytes).
+    #[arg(long, env = "DRIFTLESS_MAX_MESSAGE_BYTES")]
+    max_message_bytes: Option<usize>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    print_config: bool,
+}
+
+impl ServeArgs {
+    fn config(&self) -> anyhow::Result<ServeConfig> {
+        let mut c = match &self.config {
+            Some(p) => ServeConfig::from_file(p)?,
+            None => ServeConfig::default(),
+        };
+        macro_rules! over {
+            ($($field:ident => $key:ident),*) => {$(
+                if let Some(v) = &self.$field {
+                    c.$key = v.clone();
+                }
+            )*};
+        }
+        over!(grpc => grpc_addr, http => http_addr, default_source => default_source, models => models,
+              backend => backend, max_sessions => max_sessions, idle_timeout_s => idle_timeout_s,
+              reorder_window_s => reorder_window_s, max_message_bytes => max_message_bytes);
+        if self.onnxruntime.is_some() {
+            c.onnxruntime = self.onnxruntime.clone();
+        }
+        c.check()?;
+        Ok(c)
+    }
+}
+
+async fn signal() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = ctrl_c.await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = ctrl_c => {}
+            _ = term.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
+/// Runs the server until SIGTERM or Ctrl-C.
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let config = args.config()?;
+    if args.print_config {
+        print!("{}", toml::to_string(&config)?);
+        return Ok(());
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    rt.block_on(async move {
+        let server = Server::bind(config).await?;
+        let (g, h) = (server.grpc_addr(), server.http_addr());
+        // one line tests and scripts read the ports from
+        println!(
+            "driftless: serving gRPC on {}, HTTP on {}",
+            g.map_or("?".into(), |a| a.to_string()),
+            h.map_or("?".into(), |a| a.to_string())
+        );
+        server.run(signal()).await?;
+        anyhow::Ok(())
+    })
+}

@@ -1,0 +1,271 @@
+//! Wire messages to domain types and back. Everything a client sends is checked here
+//! or in the session (finite numbers, lengths, required parts); errors name the field.
+
+use nalgebra::{Vector2, Vector3};
+
+use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
+use crate::geo::Geodetic;
+use crate::session::{ManagerError, OpenSpec, PoseReport, Sample, SessionInfo};
+use crate::velocity::VelocityFrame;
+use crate::velocity::registry::Geometry;
+
+use super::proto as pb;
+
+fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ManagerError {
+    ManagerError::Invalid {
+        field: field.into(),
+        reason: reason.into(),
+    }
+}
+
+fn vec3(v: &Option<pb::Vector3>, field: &str) -> Result<Vector3<f64>, ManagerError> {
+    let v = v.as_ref().ok_or_else(|| invalid(field, "missing"))?;
+    Ok(Vector3::new(v.x, v.y, v.z))
+}
+
+fn arr(v: Option<&pb::Vector3>) -> [f64; 3] {
+    v.map_or([0.0; 3], |v| [v.x, v.y, v.z])
+}
+
+/// An open request into what the manager needs (absent mounts: at the CoG, unrotated).
+pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
+    let imu = o.imu.as_ref();
+    let vehicle = o.vehicle.unwrap_or_default();
+    Ok(OpenSpec {
+        vehicle_id: o.vehicle_id.clone(),
+        source: o.velocity_source.clone(),
+        imu_position: arr(imu.and_then(|m| m.position_m.as_ref())),
+        imu_rpy: arr(imu.and_then(|m| m.rpy_rad.as_ref())),
+        antenna: arr(o.gnss_antenna.as_ref().and_then(|m| m.position_m.as_ref())),
+        geometry: Geometry {
+            wheelbase_m: vehicle.wheelbase_m,
+            cog_to_front_axle_m: vehicle.cog_to_front_axle_m,
+            steering_ratio: (vehicle.steering_ratio != 0.0).then_some(vehicle.steering_ratio),
+        },
+        origin: o.origin.map(|g| Geodetic {
+            lat_deg: g.lat_deg,
+            lon_deg: g.lon_deg,
+            alt_m: g.alt_m,
+        }),
+        gravity: if o.gravity_mps2 == 0.0 {
+            9.80665
+        } else {
+            o.gravity_mps2
+        },
+        output_rate_hz: o.output_rate_hz,
+    })
+}
+
+/// A batch into samples, each with its index in its stream (for messages).
+pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError> {
+    let mut out = Vec::with_capacity(
+        b.imu.len() + b.onboard.len() + b.gnss.len() + b.external_velocity.len(),
+    );
+    for (i, s) in b.imu.iter().enumerate() {
+        out.push((
+            i,
+            Sample::Imu(ImuSample {
+                t: s.t,
+                accel: vec3(&s.accel, &format!("samples.imu[{i}].accel"))?,
+                gyro: vec3(&s.gyro, &format!("samples.imu[{i}].gyro"))?,
+            }),
+        ));
+    }
+    for (i, s) in b.onboard.iter().enumerate() {
+        out.push((
+            i,
+            Sample::Osd(OsdSample {
+                t: s.t,
+                speedometer: s.speedometer,
+                steering_wheel_angle: s.steering_wheel_angle,
+                yaw_rate: s.yaw_rate,
+                lateral_acceleration: s.lateral_acceleration,
+                brake_pressure: s.brake_pressure,
+                wheel_speed_fl: s.wheel_speed_fl,
+                wheel_speed_fr: s.wheel_speed_fr,
+                wheel_speed_rl: s.wheel_speed_rl,
+                wheel_speed_rr: s.wheel_speed_rr,
+            }),
+        ));
+    }
+    for (i, s) in b.gnss.iter().enumerate() {
+        out.push((
+            i,
+            Sample::Gnss(GnssSample {
+                t: s.t,
+                position: vec3(&s.position, &format!("samples.gnss[{i}].position"))?,
+                sigma: vec3(&s.sigma, &format!("samples.gnss[{i}].sigma"))?,
+            }),
+        ));
+    }
+    for (i, s) in b.external_velocity.iter().enumerate() {
+        out.push((
+            i,
+            Sample::External(CorrevitSample {
+                t: s.t,
+                velocity: Vector2::new(s.vx, s.vy),
+            }),
+        ));
+    }
+    Ok(out)
+}
+
+/// Samples into a wire batch (the replay client).
+pub fn batch(samples: &[Sample]) -> pb::SampleBatch {
+    let v = |v: &Vector3<f64>| {
+        Some(pb::Vector3 {
+            x: v.x,
+            y: v.y,
+            z: v.z,
+        })
+    };
+    let mut b = pb::SampleBatch::default();
+    for s in samples {
+        match s {
+            Sample::Imu(s) => b.imu.push(pb::ImuSample {
+                t: s.t,
+                accel: v(&s.accel),
+                gyro: v(&s.gyro),
+            }),
+            Sample::Osd(s) => b.onboard.push(pb::OnboardSample {
+                t: s.t,
+                speedometer: s.speedometer,
+                steering_wheel_angle: s.steering_wheel_angle,
+                yaw_rate: s.yaw_rate,
+                lateral_acceleration: s.lateral_acceleration,
+                brake_pressure: s.brake_pressure,
+                wheel_speed_fl: s.wheel_speed_fl,
+                wheel_speed_fr: s.wheel_speed_fr,
+                wheel_speed_rl: s.wheel_speed_rl,
+                wheel_speed_rr: s.wheel_speed_rr,
+            }),
+            Sample::Gnss(s) => b.gnss.push(pb::GnssSample {
+                t: s.t,
+                position: v(&s.position),
+                sigma: v(&s.sigma),
+            }),
+            Sample::External(s) => b.external_velocity.push(pb::ExternalVelocitySample {
+                t: s.t,
+                vx: s.velocity.x,
+                vy: s.velocity.y,
+            }),
+        }
+    }
+    b
+}
+
+/// Session identity to the wire.
+pub fn info(i: &SessionInfo) -> pb::SessionInfo {
+    pb::SessionInfo {
+        session_id: i.session_id.clone(),
+        vehicle_id: i.vehicle_id.clone(),
+        velocity_source: i.source.clone(),
+        resumed: i.resumed,
+    }
+}
+
+/// A pose report to the wire.
+pub fn pose(r: &PoseReport) -> pb::Pose {
+    let x = &r.pose.state;
+    let v3 = |v: &Vector3<f64>| {
+        Some(pb::Vector3 {
+            x: v.x,
+            y: v.y,
+            z: v.z,
+        })
+    };
+    pb::Pose {
+        t: r.pose.t,
+        position_enu: v3(&x.p),
+        position_wgs84: r.geodetic.map(|g| pb::Geodetic {
+            lat_deg: g.lat_deg,
+            lon_deg: g.lon_deg,
+            alt_m: g.alt_m,
+        }),
+        qw: x.q.w,
+        qx: x.q.i,
+        qy: x.q.j,
+        qz: x.q.k,
+        velocity_enu: v3(&x.v),
+        covariance: r.covariance.clone(),
+        virtual_velocity: r.velocity.map(|e| {
+            let parts = e.parts;
+            pb::VirtualVelocity {
+                t: e.t,
+                vx: e.v.x,
+                vy: e.v.y,
+                var_x: e.var.x,
+                var_y: e.var.y,
+                aleatoric_x: parts.map_or(0.0, |p| p.aleatoric.x),
+                aleatoric_y: parts.map_or(0.0, |p| p.aleatoric.y),
+                epistemic_x: parts.map_or(0.0, |p| p.epistemic.x),
+                epistemic_y: parts.map_or(0.0, |p| p.epistemic.y),
+                frame: match e.frame {
+                    VelocityFrame::Horizontal => "horizontal",
+                    VelocityFrame::Body => "body",
+                }
+                .into(),
+            }
+        }),
+        status: Some(pb::Status {
+            initialised: true,
+            since_gnss_s: r.since_gnss.unwrap_or(-1.0),
+            dead_reckoning: r.dead_reckoning,
+            health: r.health.name().into(),
+            rejected: r
+                .rejected
+                .iter()
+                .map(|(reason, count)| pb::RejectionCount {
+                    reason: reason.clone(),
+                    count: *count,
+                })
+                .collect(),
+            source: r.source.clone(),
+        }),
+    }
+}
+
+/// The open request for a recorded drive's vehicle (mounts, geometry, origin, gravity).
+pub fn open_for_drive(
+    meta: &crate::drive::DriveMeta,
+    vehicle_id: &str,
+    source: &str,
+    output_rate_hz: f64,
+) -> pb::OpenSession {
+    let v3 = |a: [f64; 3]| {
+        Some(pb::Vector3 {
+            x: a[0],
+            y: a[1],
+            z: a[2],
+        })
+    };
+    let mount = |m: Option<&crate::drive::Mount>| pb::Mount {
+        position_m: v3(m.map_or([0.0; 3], |m| m.position_m)),
+        rpy_rad: v3(m.and_then(|m| m.rpy_rad).unwrap_or([0.0; 3])),
+    };
+    pb::OpenSession {
+        vehicle_id: vehicle_id.into(),
+        velocity_source: source.into(),
+        model: String::new(),
+        imu: Some(mount(meta.mounts.imu.as_ref())),
+        gnss_antenna: Some(mount(meta.mounts.gnss_antenna.as_ref())),
+        vehicle: Some(pb::VehicleGeometry {
+            wheelbase_m: meta.vehicle.wheelbase_m,
+            cog_to_front_axle_m: meta.vehicle.cog_to_front_axle_m,
+            steering_ratio: meta.vehicle.steering_ratio.unwrap_or(0.0),
+        }),
+        origin: meta.origin.as_ref().map(|o| pb::Origin {
+            lat_deg: o.lat_deg,
+            lon_deg: o.lon_deg,
+            alt_m: o.alt_m,
+        }),
+        output_rate_hz,
+        gravity_mps2: meta
+            .source
+            .details
+            .get("gravity_mps2")
+            .and_then(|g| g.as_f64())
+            .unwrap_or(0.0),
+        snapshot: Vec::new(),
+    }
+}

@@ -1,0 +1,339 @@
+//! Transports only: the tonic gRPC service and the axum REST API over one
+//! [`SessionManager`]; configuration; start and graceful shutdown. Nothing below this
+//! module knows a transport.
+
+mod convert;
+mod grpc;
+pub mod proto;
+mod rest;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+
+use crate::session::{FeedLimits, ManagerLimits, SessionManager};
+use crate::velocity::learned::Mode;
+use crate::velocity::registry::{Backend, LearnedOptions, SourceRegistry};
+
+pub use convert::{batch as wire_batch, open_for_drive};
+pub use grpc::Localization;
+pub use rest::pose_json;
+
+/// Errors starting or running the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// The configuration is wrong.
+    #[error("config: {0}")]
+    Config(String),
+    /// A socket could not be bound or served.
+    #[error("{0}")]
+    Io(String),
+}
+
+/// The server's configuration: a TOML file (`--config`), then `DRIFTLESS_*`
+/// environment variables and flags over it; checked before anything starts.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ServeConfig {
+    /// gRPC listen address.
+    pub grpc_addr: SocketAddr,
+    /// REST, health and metrics listen address.
+    pub http_addr: SocketAddr,
+    /// Velocity source of sessions that name none.
+    pub default_source: String,
+    /// Folder of model bundles by name (the embedded default model needs none).
+    pub models: PathBuf,
+    /// Backend of Mamba models: `native` or `onnx`.
+    pub backend: String,
+    /// ONNX Runtime library, if not in the default places.
+    pub onnxruntime: Option<PathBuf>,
+    /// Most live sessions.
+    pub max_sessions: usize,
+    /// Idle sessions are closed after this long (s).
+    pub idle_timeout_s: f64,
+    /// Samples may arrive this late (s) and still be applied in order.
+    pub reorder_window_s: f64,
+    /// Most samples per batch.
+    pub max_batch_samples: usize,
+    /// Most samples held back per session.
+    pub max_pending_samples: usize,
+    /// Largest gRPC message and REST body (bytes).
+    pub max_message_bytes: usize,
+    /// Answers queued per stream before the server stops reading it.
+    pub stream_queue: usize,
+    /// HTTP/2 initial stream window (bytes).
+    pub http2_stream_window_bytes: u32,
+    /// HTTP/2 initial connection window (bytes).
+    pub http2_connection_window_bytes: u32,
+    /// HTTP/2 streams per connection.
+    pub max_concurrent_streams: u32,
+    /// Streams get this long to finish after SIGTERM (s).
+    pub shutdown_grace_s: f64,
+}
+
+impl Default for ServeConfig {
+    fn default() -> Self {
+        ServeConfig {
+            grpc_addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
+            http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
+            default_source: "evc-mamba".into(),
+            models: PathBuf::from("models"),
+            backend: "native".into(),
+            onnxruntime: None,
+            max_sessions: 1000,
+            idle_timeout_s: 300.0,
+            reorder_window_s: 0.0,
+            max_batch_samples: 10_000,
+            max_pending_samples: 20_000,
+            max_message_bytes: 4 << 20,
+            stream_queue: 32,
+            http2_stream_window_bytes: 1 << 20,
+            http2_connection_window_bytes: 16 << 20,
+            max_concurrent_streams: 10_000,
+            shutdown_grace_s: 10.0,
+        }
+    }
+}
+
+impl ServeConfig {
+    /// Reads a TOML file over the defaults.
+    pub fn from_file(path: &Path) -> Result<ServeConfig, ServeError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ServeError::Config(format!("{}: {e}", path.display())))?;
+        toml::from_str(&text).map_err(|e| ServeError::Config(format!("{}: {e}", path.display())))
+    }
+
+    /// Checks every value; the first problem names its key.
+    pub fn check(&self) -> Result<(), ServeError> {
+        let bad = |key: &str, why: &str| Err(ServeError::Config(format!("{key}: {why}")));
+        if self.max_sessions == 0 {
+            return bad("max_sessions", "must be at least 1");
+        }
+        if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
+            return bad("idle_timeout_s", "must be > 0");
+        }
+        if !(self.reorder_window_s.is_finite() && (0.0..=10.0).contains(&self.reorder_window_s)) {
+            return bad("reorder_window_s", "must be within 0 .. 10 s");
+        }
+        if self.max_batch_samples == 0 || self.max_pending_samples < self.max_batch_samples {
+            return bad(
+                "max_pending_samples",
+                "must be at least max_batch_samples (> 0)",
+            );
+        }
+        if self.max_message_bytes < 1024 {
+            return bad("max_message_bytes", "must be at least 1024");
+        }
+        if self.stream_queue == 0 {
+            return bad("stream_queue", "must be at least 1");
+        }
+        if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
+            return bad("shutdown_grace_s", "must be >= 0");
+        }
+        if !matches!(self.backend.as_str(), "native" | "onnx") {
+            return bad("backend", "native or onnx");
+        }
+        if self.http2_stream_window_bytes < 65_535
+            || self.http2_connection_window_bytes < self.http2_stream_window_bytes
+        {
+            return bad(
+                "http2_connection_window_bytes",
+                "windows must be >= 65535 and connection >= stream",
+            );
+        }
+        Ok(())
+    }
+
+    fn registry(&self) -> SourceRegistry {
+        SourceRegistry::new(LearnedOptions {
+            models: self.models.clone(),
+            backend: if self.backend == "onnx" {
+                Backend::Onnx
+            } else {
+                Backend::Native
+            },
+            mode: Mode::Stream,
+            window_stride: 5,
+            onnxruntime: self.onnxruntime.clone(),
+        })
+    }
+}
+
+/// A bound, not yet serving server.
+pub struct Server {
+    config: ServeConfig,
+    grpc: TcpListener,
+    http: TcpListener,
+    manager: Arc<SessionManager>,
+}
+
+impl Server {
+    /// Checks the configuration, loads the default source (a broken model fails here, not
+    /// at the first vehicle) and binds both sockets.
+    pub async fn bind(config: ServeConfig) -> Result<Server, ServeError> {
+        config.check()?;
+        let registry = config.registry();
+        registry
+            .prepare(&config.default_source)
+            .map_err(|e| ServeError::Config(format!("default_source: {e}")))?;
+        let limits = ManagerLimits {
+            max_sessions: config.max_sessions,
+            idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
+            feed: FeedLimits {
+                reorder_window: config.reorder_window_s,
+                max_pending: config.max_pending_samples,
+                max_batch: config.max_batch_samples,
+                output_rate_hz: 0.0,
+            },
+        };
+        let manager = Arc::new(SessionManager::new(
+            registry,
+            limits,
+            &config.default_source,
+        ));
+        let grpc = TcpListener::bind(config.grpc_addr)
+            .await
+            .map_err(|e| ServeError::Io(format!("binding gRPC {}: {e}", config.grpc_addr)))?;
+        let http = TcpListener::bind(config.http_addr)
+            .await
+            .map_err(|e| ServeError::Io(format!("binding HTTP {}: {e}", config.http_addr)))?;
+        Ok(Server {
+            config,
+            grpc,
+            http,
+            manager,
+        })
+    }
+
+    /// The bound gRPC address (port 0 resolved).
+    pub fn grpc_addr(&self) -> Option<SocketAddr> {
+        self.grpc.local_addr().ok()
+    }
+
+    /// The bound HTTP address.
+    pub fn http_addr(&self) -> Option<SocketAddr> {
+        self.http.local_addr().ok()
+    }
+
+    /// Serves until `shutdown` resolves; then health turns NOT_SERVING, readiness off,
+    /// and open streams get `shutdown_grace_s` to finish.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServeError> {
+        use proto::localization_server::LocalizationServer;
+
+        let metrics = metrics_exporter_prometheus::PrometheusBuilder::new()
+            .set_buckets(&[1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1])
+            .ok()
+            .and_then(|b| b.install_recorder().ok());
+        let (health, health_service) = tonic_health::server::health_reporter();
+        health
+            .set_serving::<LocalizationServer<Localization>>()
+            .await;
+        let reflection_v1 = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1()
+            .map_err(|e| ServeError::Io(format!("reflection: {e}")))?;
+        let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(proto::DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+            .build_v1alpha()
+            .map_err(|e| ServeError::Io(format!("reflection: {e}")))?;
+        let service = LocalizationServer::new(Localization::new(
+            self.manager.clone(),
+            self.config.stream_queue,
+        ))
+        .max_decoding_message_size(self.config.max_message_bytes)
+        .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
+
+        // one signal, three listeners: the gRPC and HTTP servers and the evictor
+        let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+        let ready = Arc::new(AtomicBool::new(true));
+        {
+            let ready = ready.clone();
+            let health = health.clone();
+            tokio::spawn(async move {
+                shutdown.await;
+                tracing::info!("shutting down: NOT_SERVING, draining streams");
+                ready.store(false, Ordering::SeqCst);
+                health
+                    .set_not_serving::<LocalizationServer<Localization>>()
+                    .await;
+                let _ = stop_tx.send(true);
+            });
+        }
+        let wait = |mut rx: tokio::sync::watch::Receiver<bool>| async move {
+            let _ = rx.wait_for(|s| *s).await;
+        };
+        {
+            let manager = self.manager.clone();
+            let mut rx = stop_rx.clone();
+            tokio::spawn(async move {
+                let mut tick = tokio::time::interval(Duration::from_secs(5));
+                loop {
+                    tokio::select! {
+                        _ = tick.tick() => {
+                            let n = manager.evict_idle();
+                            if n > 0 {
+                                tracing::info!("evicted {n} idle sessions");
+                            }
+                        }
+                        _ = rx.wait_for(|s| *s) => break,
+                    }
+                }
+            });
+        }
+        let grace = Duration::from_secs_f64(self.config.shutdown_grace_s);
+        let grpc = tonic::transport::Server::builder()
+            .initial_stream_window_size(self.config.http2_stream_window_bytes)
+            .initial_connection_window_size(self.config.http2_connection_window_bytes)
+            .max_concurrent_streams(self.config.max_concurrent_streams)
+            .http2_max_pending_accept_reset_streams(Some(4096))
+            .http2_keepalive_interval(Some(Duration::from_secs(30)))
+            .tcp_nodelay(true)
+            .add_service(health_service)
+            .add_service(reflection_v1)
+            .add_service(reflection_v1alpha)
+            .add_service(service)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), wait(stop_rx.clone()));
+        let app = rest::router(
+            rest::Rest {
+                manager: self.manager.clone(),
+                metrics,
+                ready,
+            },
+            self.config.max_message_bytes,
+        );
+        let http = axum::serve(self.http, app).with_graceful_shutdown(wait(stop_rx.clone()));
+        let grpc = tokio::spawn(grpc);
+        let http = tokio::spawn(async move { http.await });
+        let mut rx = stop_rx;
+        let drained = async {
+            let g = grpc.await;
+            let h = http.await;
+            (g, h)
+        };
+        tokio::pin!(drained);
+        let (g, h) = tokio::select! {
+            r = &mut drained => r,
+            _ = async { let _ = rx.wait_for(|s| *s).await; tokio::time::sleep(grace).await; } => {
+                tracing::warn!("streams still open after {grace:?}: closing");
+                return Ok(());
+            }
+        };
+        g.map_err(|e| ServeError::Io(e.to_string()))?
+            .map_err(|e| ServeError::Io(format!("gRPC: {e}")))?;
+        h.map_err(|e| ServeError::Io(e.to_string()))?
+            .map_err(|e| ServeError::Io(format!("HTTP: {e}")))?;
+        Ok(())
+    }
+}

@@ -1,0 +1,389 @@
+//! The REST API (axum) over the same session manager as gRPC, for test tooling:
+//! JSON batches in, poses out; errors are 4xx with `{"error": {"field", "reason"}}`.
+
+use std::sync::Arc;
+
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use metrics_exporter_prometheus::PrometheusHandle;
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
+use crate::geo::Geodetic;
+use crate::session::{ManagerError, OpenSpec, PoseReport, Sample, SessionInfo, SessionManager};
+use crate::velocity::registry::{Geometry, SourceError};
+
+/// What the handlers share.
+#[derive(Clone)]
+pub struct Rest {
+    /// The sessions.
+    pub manager: Arc<SessionManager>,
+    /// Prometheus text for `/metrics`.
+    pub metrics: Option<PrometheusHandle>,
+    /// Set while serving; cleared on shutdown (`/readyz`).
+    pub ready: Arc<std::sync::atomic::AtomicBool>,
+}
+
+struct ApiError(StatusCode, String, String);
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        (
+            self.0,
+            axum::Json(json!({"error": {"field": self.1, "reason": self.2}})),
+        )
+            .into_response()
+    }
+}
+
+impl From<ManagerError> for ApiError {
+    fn from(e: ManagerError) -> Self {
+        let code = match &e {
+            ManagerError::NotFound(_) => StatusCode::NOT_FOUND,
+            ManagerError::Full(_) => StatusCode::TOO_MANY_REQUESTS,
+            ManagerError::Source(SourceError::Model(_)) => StatusCode::FAILED_DEPENDENCY,
+            _ => StatusCode::BAD_REQUEST,
+        };
+        match e {
+            ManagerError::Invalid { field, reason } => ApiError(code, field, reason),
+            ManagerError::Batch(b) => ApiError(code, b.field, b.reason),
+            ManagerError::NotFound(id) => ApiError(
+                code,
+                "session_id".into(),
+                format!("session {id:?} not found (unknown, closed or evicted)"),
+            ),
+            other => ApiError(code, String::new(), other.to_string()),
+        }
+    }
+}
+
+/// Parses a JSON body, naming the path of a bad field (`imu[2].accel`).
+fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
+    let de = &mut serde_json::Deserializer::from_slice(body);
+    serde_path_to_error::deserialize(de).map_err(|e| {
+        let path = e.path().to_string();
+        ApiError(
+            StatusCode::BAD_REQUEST,
+            if path == "." { String::new() } else { path },
+            e.into_inner().to_string(),
+        )
+    })
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct MountJson {
+    #[serde(default)]
+    position_m: [f64; 3],
+    #[serde(default)]
+    rpy_rad: [f64; 3],
+}
+
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct VehicleJson {
+    wheelbase_m: f64,
+    cog_to_front_axle_m: f64,
+    #[serde(default)]
+    steering_ratio: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OriginJson {
+    lat_deg: f64,
+    lon_deg: f64,
+    #[serde(default)]
+    alt_m: f64,
+}
+
+/// `POST /v1/sessions`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OpenJson {
+    vehicle_id: String,
+    #[serde(default)]
+    velocity_source: String,
+    #[serde(default)]
+    imu: MountJson,
+    #[serde(default)]
+    gnss_antenna: MountJson,
+    #[serde(default)]
+    vehicle: VehicleJson,
+    #[serde(default)]
+    origin: Option<OriginJson>,
+    #[serde(default)]
+    output_rate_hz: f64,
+    #[serde(default)]
+    gravity_mps2: Option<f64>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ImuJson {
+    t: f64,
+    accel: [f64; 3],
+    gyro: [f64; 3],
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct OnboardJson {
+    t: f64,
+    speedometer: f64,
+    steering_wheel_angle: f64,
+    yaw_rate: f64,
+    lateral_acceleration: f64,
+    brake_pressure: f64,
+    wheel_speed_fl: f64,
+    wheel_speed_fr: f64,
+    wheel_speed_rl: f64,
+    wheel_speed_rr: f64,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct GnssJson {
+    t: f64,
+    position: [f64; 3],
+    sigma: [f64; 3],
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExternalJson {
+    t: f64,
+    vx: f64,
+    vy: f64,
+}
+
+/// `POST /v1/sessions/{id}/samples`.
+#[derive(Debug, Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct BatchJson {
+    #[serde(default)]
+    imu: Vec<ImuJson>,
+    #[serde(default)]
+    onboard: Vec<OnboardJson>,
+    #[serde(default)]
+    gnss: Vec<GnssJson>,
+    #[serde(default)]
+    external_velocity: Vec<ExternalJson>,
+}
+
+impl BatchJson {
+    fn samples(self) -> Vec<(usize, Sample)> {
+        let mut v = Vec::new();
+        v.extend(self.imu.into_iter().enumerate().map(|(i, s)| {
+            (
+                i,
+                Sample::Imu(ImuSample {
+                    t: s.t,
+                    accel: Vector3::from(s.accel),
+                    gyro: Vector3::from(s.gyro),
+                }),
+            )
+        }));
+        v.extend(self.onboard.into_iter().enumerate().map(|(i, s)| {
+            (
+                i,
+                Sample::Osd(OsdSample {
+                    t: s.t,
+                    speedometer: s.speedometer,
+                    steering_wheel_angle: s.steering_wheel_angle,
+                    yaw_rate: s.yaw_rate,
+                    lateral_acceleration: s.lateral_acceleration,
+                    brake_pressure: s.brake_pressure,
+                    wheel_speed_fl: s.wheel_speed_fl,
+                    wheel_speed_fr: s.wheel_speed_fr,
+                    wheel_speed_rl: s.wheel_speed_rl,
+                    wheel_speed_rr: s.wheel_speed_rr,
+                }),
+            )
+        }));
+        v.extend(self.gnss.into_iter().enumerate().map(|(i, s)| {
+            (
+                i,
+                Sample::Gnss(GnssSample {
+                    t: s.t,
+                    position: Vector3::from(s.position),
+                    sigma: Vector3::from(s.sigma),
+                }),
+            )
+        }));
+        v.extend(
+            self.external_velocity
+                .into_iter()
+                .enumerate()
+                .map(|(i, s)| {
+                    (
+                        i,
+                        Sample::External(CorrevitSample {
+                            t: s.t,
+                            velocity: Vector2::new(s.vx, s.vy),
+                        }),
+                    )
+                }),
+        );
+        v
+    }
+}
+
+#[derive(Serialize)]
+struct InfoJson<'a> {
+    session_id: &'a str,
+    vehicle_id: &'a str,
+    velocity_source: &'a str,
+    resumed: bool,
+}
+
+fn info(i: &SessionInfo) -> Value {
+    json!(InfoJson {
+        session_id: &i.session_id,
+        vehicle_id: &i.vehicle_id,
+        velocity_source: &i.source,
+        resumed: i.resumed
+    })
+}
+
+/// A pose report as JSON (the REST mirror of `driftless.v1.Pose`).
+pub fn pose_json(r: &PoseReport) -> Value {
+    let x = &r.pose.state;
+    json!({
+        "t": r.pose.t,
+        "position_enu": [x.p.x, x.p.y, x.p.z],
+        "position_wgs84": r.geodetic.map(|g| json!({"lat_deg": g.lat_deg, "lon_deg": g.lon_deg, "alt_m": g.alt_m})),
+        "orientation_wxyz": [x.q.w, x.q.i, x.q.j, x.q.k],
+        "velocity_enu": [x.v.x, x.v.y, x.v.z],
+        "covariance": r.covariance,
+        "virtual_velocity": r.velocity.map(|e| json!({
+            "t": e.t, "v": [e.v.x, e.v.y], "var": [e.var.x, e.var.y],
+            "aleatoric": e.parts.map(|p| [p.aleatoric.x, p.aleatoric.y]),
+            "epistemic": e.parts.map(|p| [p.epistemic.x, p.epistemic.y]),
+        })),
+        "status": {
+            "since_gnss_s": r.since_gnss,
+            "dead_reckoning": r.dead_reckoning,
+            "health": r.health.name(),
+            "rejected": r.rejected,
+            "source": r.source,
+        },
+    })
+}
+
+async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError> {
+    let o: OpenJson = parse(&body)?;
+    let spec = OpenSpec {
+        vehicle_id: o.vehicle_id,
+        source: o.velocity_source,
+        imu_position: o.imu.position_m,
+        imu_rpy: o.imu.rpy_rad,
+        antenna: o.gnss_antenna.position_m,
+        geometry: Geometry {
+            wheelbase_m: o.vehicle.wheelbase_m,
+            cog_to_front_axle_m: o.vehicle.cog_to_front_axle_m,
+            steering_ratio: o.vehicle.steering_ratio,
+        },
+        origin: o.origin.map(|g| Geodetic {
+            lat_deg: g.lat_deg,
+            lon_deg: g.lon_deg,
+            alt_m: g.alt_m,
+        }),
+        gravity: o.gravity_mps2.unwrap_or(9.80665),
+        output_rate_hz: o.output_rate_hz,
+    };
+    let i = s.manager.open(spec)?;
+    let code = if i.resumed {
+        StatusCode::OK
+    } else {
+        StatusCode::CREATED
+    };
+    Ok((code, axum::Json(info(&i))).into_response())
+}
+
+async fn push(
+    State(s): State<Rest>,
+    Path(id): Path<String>,
+    body: Bytes,
+) -> Result<Response, ApiError> {
+    // unknown sessions before body errors: the session is what the client got wrong
+    s.manager.get(&id)?;
+    let batch: BatchJson = parse(&body)?;
+    let poses = s.manager.push(&id, batch.samples())?;
+    Ok(
+        axum::Json(json!({"poses": poses.iter().map(pose_json).collect::<Vec<_>>()}))
+            .into_response(),
+    )
+}
+
+async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let v = s.manager.with(
+        &id,
+        |m| json!({"session": info(m.info()), "pose": m.current().map(|p| pose_json(&p))}),
+    )?;
+    Ok(axum::Json(v).into_response())
+}
+
+async fn delete(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    Ok(axum::Json(info(&s.manager.close(&id)?)).into_response())
+}
+
+async fn list(State(s): State<Rest>) -> Response {
+    axum::Json(json!({"sessions": s.manager.list().iter().map(info).collect::<Vec<_>>()}))
+        .into_response()
+}
+
+async fn healthz() -> Response {
+    axum::Json(json!({"status": "ok"})).into_response()
+}
+
+async fn readyz(State(s): State<Rest>) -> Response {
+    if s.ready.load(std::sync::atomic::Ordering::SeqCst) {
+        axum::Json(json!({"status": "ready"})).into_response()
+    } else {
+        (
+            StatusCode::SERVICE_UNAVAILABLE,
+            axum::Json(json!({"status": "shutting down"})),
+        )
+            .into_response()
+    }
+}
+
+async fn metrics(State(s): State<Rest>) -> Response {
+    match &s.metrics {
+        Some(h) => (
+            [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+            h.render(),
+        )
+            .into_response(),
+        None => (StatusCode::NOT_FOUND, "metrics are off").into_response(),
+    }
+}
+
+async fn not_found() -> ApiError {
+    ApiError(
+        StatusCode::NOT_FOUND,
+        "path".into(),
+        "no such endpoint".into(),
+    )
+}
+
+/// The router; `max_body` bounds a request body (bytes).
+pub fn router(state: Rest, max_body: usize) -> Router {
+    Router::new()
+        .route("/v1/sessions", get(list).post(create))
+        .route("/v1/sessions/{id}", get(get_one).delete(delete))
+        .route("/v1/sessions/{id}/samples", axum::routing::post(push))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(max_body))
+        .with_state(state)
+}

@@ -1,0 +1,298 @@
+//! Feeding a session from a stream of batches: validation (a batch is applied whole or
+//! not at all), the one order in which samples are applied (also the order of
+//! `driftless eval`), a bounded reorder window, and the poses a batch yields.
+
+use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
+
+use super::{Pose, Session};
+
+/// One sample of any stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sample {
+    /// Onboard (CAN) channels.
+    Osd(OsdSample),
+    /// External velocity sensor.
+    External(CorrevitSample),
+    /// GNSS antenna fix.
+    Gnss(GnssSample),
+    /// IMU interval mean: the filter advances on these.
+    Imu(ImuSample),
+}
+
+impl Sample {
+    /// Its timestamp (s).
+    pub fn t(&self) -> f64 {
+        match self {
+            Sample::Osd(s) => s.t,
+            Sample::External(s) => s.t,
+            Sample::Gnss(s) => s.t,
+            Sample::Imu(s) => s.t,
+        }
+    }
+
+    /// Rank at equal time: everything stamped at or before an IMU sample is applied
+    /// before it, onboard first (its velocity), then external, then GNSS.
+    fn rank(&self) -> u8 {
+        match self {
+            Sample::Osd(_) => 0,
+            Sample::External(_) => 1,
+            Sample::Gnss(_) => 2,
+            Sample::Imu(_) => 3,
+        }
+    }
+
+    /// The application order key.
+    pub fn key(&self) -> (f64, u8) {
+        (self.t(), self.rank())
+    }
+
+    /// The stream's name, for messages.
+    pub fn stream(&self) -> &'static str {
+        match self {
+            Sample::Osd(_) => "onboard",
+            Sample::External(_) => "external_velocity",
+            Sample::Gnss(_) => "gnss",
+            Sample::Imu(_) => "imu",
+        }
+    }
+
+    /// The first non-finite or impossible field, as `(field, reason)`.
+    fn problem(&self) -> Option<(&'static str, &'static str)> {
+        const NOT_FINITE: &str = "not a finite number";
+        let t = self.t();
+        if !t.is_finite() {
+            return Some(("t", NOT_FINITE));
+        }
+        let bad = |fields: &[(&'static str, f64)]| {
+            fields
+                .iter()
+                .find(|(_, v)| !v.is_finite())
+                .map(|(f, _)| (*f, NOT_FINITE))
+        };
+        match self {
+            Sample::Imu(s) => bad(&[
+                ("accel.x", s.accel.x),
+                ("accel.y", s.accel.y),
+                ("accel.z", s.accel.z),
+                ("gyro.x", s.gyro.x),
+                ("gyro.y", s.gyro.y),
+                ("gyro.z", s.gyro.z),
+            ]),
+            Sample::Osd(s) => bad(&[
+                ("speedometer", s.speedometer),
+                ("steering_wheel_angle", s.steering_wheel_angle),
+                ("yaw_rate", s.yaw_rate),
+                ("lateral_acceleration", s.lateral_acceleration),
+                ("brake_pressure", s.brake_pressure),
+                ("wheel_speed_fl", s.wheel_speed_fl),
+                ("wheel_speed_fr", s.wheel_speed_fr),
+                ("wheel_speed_rl", s.wheel_speed_rl),
+                ("wheel_speed_rr", s.wheel_speed_rr),
+            ]),
+            Sample::External(s) => bad(&[("vx", s.velocity.x), ("vy", s.velocity.y)]),
+            Sample::Gnss(s) => bad(&[
+                ("position.x", s.position.x),
+                ("position.y", s.position.y),
+                ("position.z", s.position.z),
+                ("sigma.x", s.sigma.x),
+                ("sigma.y", s.sigma.y),
+                ("sigma.z", s.sigma.z),
+            ])
+            .or_else(|| (s.sigma.iter().any(|v| *v <= 0.0)).then_some(("sigma", "must be > 0"))),
+        }
+    }
+
+    /// Applies it to a session.
+    pub fn apply(&self, session: &mut Session) {
+        match self {
+            Sample::Osd(s) => session.on_osd(s),
+            Sample::External(s) => session.on_external(s),
+            Sample::Gnss(s) => session.on_gnss(s),
+            Sample::Imu(s) => session.on_imu(s),
+        }
+    }
+}
+
+/// Every sample of a recorded drive, in the application order.
+pub fn drive_samples(drive: &crate::drive::Drive) -> Vec<Sample> {
+    let mut v: Vec<Sample> = Vec::new();
+    v.extend(drive.osd.iter().flatten().copied().map(Sample::Osd));
+    v.extend(
+        drive
+            .correvit
+            .iter()
+            .flatten()
+            .copied()
+            .map(Sample::External),
+    );
+    v.extend(drive.gnss.iter().flatten().copied().map(Sample::Gnss));
+    v.extend(drive.imu.iter().flatten().copied().map(Sample::Imu));
+    in_order(&mut v);
+    v
+}
+
+/// Sorts samples into the application order (stable: equal keys keep their order).
+pub fn in_order(samples: &mut [Sample]) {
+    samples.sort_by(|a, b| {
+        let (ka, kb) = (a.key(), b.key());
+        ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
+    });
+}
+
+/// Why a batch was refused; the session is unchanged.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {reason}")]
+pub struct BatchError {
+    /// The field at fault, e.g. `samples.imu[3].accel.x`.
+    pub field: String,
+    /// What is wrong.
+    pub reason: String,
+    /// A short label for counters: `not_finite`, `invalid`, `late`, `too_many`.
+    pub kind: &'static str,
+}
+
+/// Limits of a feed.
+#[derive(Debug, Clone, Copy)]
+pub struct FeedLimits {
+    /// Samples may arrive up to this late (s) and are still applied in order; they are
+    /// held back this long.
+    pub reorder_window: f64,
+    /// Most samples held back at once.
+    pub max_pending: usize,
+    /// Most samples in one batch.
+    pub max_batch: usize,
+    /// Poses per second in the answers; 0: one per batch.
+    pub output_rate_hz: f64,
+}
+
+impl Default for FeedLimits {
+    fn default() -> Self {
+        FeedLimits {
+            reorder_window: 0.0,
+            max_pending: 20_000,
+            max_batch: 10_000,
+            output_rate_hz: 0.0,
+        }
+    }
+}
+
+/// A session's input side: what is held back, what was applied last.
+#[derive(Debug, Clone, Default)]
+pub struct Feed {
+    pending: Vec<Sample>,
+    last_applied: Option<(f64, u8)>,
+    newest: Option<f64>,
+    last_output: Option<f64>,
+}
+
+impl Feed {
+    /// Checks a batch against the feed without changing anything.
+    pub fn check(&self, batch: &[(usize, Sample)], limits: &FeedLimits) -> Result<(), BatchError> {
+        if batch.len() > limits.max_batch {
+            return Err(BatchError {
+                field: "samples".into(),
+                reason: format!(
+                    "{} samples, at most {} per batch",
+                    batch.len(),
+                    limits.max_batch
+                ),
+                kind: "too_many",
+            });
+        }
+        if self.pending.len() + batch.len() > limits.max_pending {
+            return Err(BatchError {
+                field: "samples".into(),
+                reason: format!(
+                    "{} samples would be held back, at most {}",
+                    self.pending.len() + batch.len(),
+                    limits.max_pending
+                ),
+                kind: "too_many",
+            });
+        }
+        for (i, s) in batch {
+            let name = format!("samples.{}[{i}]", s.stream());
+            if let Some((field, reason)) = s.problem() {
+                return Err(BatchError {
+                    field: format!("{name}.{field}"),
+                    reason: reason.into(),
+                    kind: if reason.starts_with("not a finite") {
+                        "not_finite"
+                    } else {
+                        "invalid"
+                    },
+                });
+            }
+            if let Some(last) = self.last_applied {
+                let k = s.key();
+                if k.0 < last.0 || (k.0 == last.0 && k.1 < last.1) {
+                    return Err(BatchError {
+                        field: format!("{name}.t"),
+                        reason: format!(
+                            "{} s is older than the last applied sample ({} s) by more than the reorder window ({} s)",
+                            k.0, last.0, limits.reorder_window
+                        ),
+                        kind: "late",
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Takes a checked batch: holds it back, applies what is older than the newest time
+    /// minus the reorder window in order, and returns the poses to send.
+    pub fn take(
+        &mut self,
+        session: &mut Session,
+        batch: Vec<Sample>,
+        limits: &FeedLimits,
+    ) -> Vec<Pose> {
+        for s in &batch {
+            self.newest = Some(self.newest.map_or(s.t(), |n| n.max(s.t())));
+        }
+        self.pending.extend(batch);
+        in_order(&mut self.pending);
+        let Some(newest) = self.newest else {
+            return Vec::new();
+        };
+        let cut = newest - limits.reorder_window;
+        let ready = self.pending.partition_point(|s| s.t() <= cut);
+        let mut poses = Vec::new();
+        let mut applied_imu = false;
+        for s in self.pending.drain(..ready) {
+            s.apply(session);
+            self.last_applied = Some(s.key());
+            if let Sample::Imu(imu) = s {
+                applied_imu = true;
+                if limits.output_rate_hz > 0.0 {
+                    let due = self
+                        .last_output
+                        .is_none_or(|t0| imu.t - t0 >= 1.0 / limits.output_rate_hz - 1e-9);
+                    if due && let Some(p) = session.pose() {
+                        self.last_output = Some(imu.t);
+                        poses.push(p);
+                    }
+                }
+            }
+        }
+        if limits.output_rate_hz <= 0.0
+            && applied_imu
+            && let Some(p) = session.pose()
+        {
+            self.last_output = Some(p.t);
+            poses.push(p);
+        }
+        poses
+    }
+
+    /// Samples held back.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// Forgets everything (a session reset).
+    pub fn clear(&mut self) {
+        *self = Feed::default();
+    }
+}

@@ -1,0 +1,289 @@
+//! The small f32 kernels of the native backend, written so that the compiler vectorizes
+//! them on the baseline x86-64 target (no fast-math, no target-cpu flags): an 8-lane dot
+//! product, a branch-free `exp`, and the activations of the Mamba block.
+
+/// `out = W x` for a row-major `W` of `out.len()` rows. Every row is summed the same
+/// way (one 8-lane accumulator, then a fixed reduction), here and in [`matvec_batch`], so
+/// that a window (rows batched over time) and a stream (one row at a time) give the same
+/// bits.
+#[inline]
+pub fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if simd::available() {
+        // SAFETY: the CPU has AVX2 and FMA
+        return unsafe { simd::matvec(w, x, out) };
+    }
+    for (o, row) in out.iter_mut().zip(w.chunks_exact(x.len())) {
+        *o = portable::dot(row, x);
+    }
+}
+
+/// `out[b] = W x[b]` for a batch of inputs (rows of `n_in`), outputs in rows of `n_out`:
+/// blocks of weight rows stay in cache for the whole batch; each row is summed as in
+/// [`dot`].
+pub fn matvec_batch(w: &[f32], xs: &[f32], n_in: usize, outs: &mut [f32], n_out: usize) {
+    const BLOCK: usize = 16;
+    let batch = xs.len() / n_in;
+    for o0 in (0..n_out).step_by(BLOCK) {
+        let o1 = (o0 + BLOCK).min(n_out);
+        let rows = &w[o0 * n_in..o1 * n_in];
+        for b in 0..batch {
+            matvec(
+                rows,
+                &xs[b * n_in..(b + 1) * n_in],
+                &mut outs[b * n_out + o0..b * n_out + o1],
+            );
+        }
+    }
+}
+
+/// Whether the AVX2 + FMA kernels run on this CPU.
+#[cfg(target_arch = "x86_64")]
+pub fn simd_available() -> bool {
+    simd::available()
+}
+
+/// The portable arithmetic: eight lanes in an array, which the compiler keeps in SSE
+/// registers.
+pub(super) mod portable {
+    /// The portable `dot`, inlinable into any caller.
+    #[inline(always)]
+    pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let mut acc = [0.0f32; 8];
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for i in 0..8 {
+                acc[i] += x[i] * y[i];
+            }
+        }
+        let mut s =
+            ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+        for (x, y) in ra.iter().zip(rb) {
+            s += x * y;
+        }
+        s
+    }
+}
+
+/// AVX2 + FMA, chosen at run time: one 8-lane FMA accumulator per row, four rows at a
+/// time in [`matvec`](simd::matvec) so that each load of `x` serves four rows.
+#[cfg(target_arch = "x86_64")]
+mod simd {
+    use std::arch::x86_64::*;
+    use std::sync::OnceLock;
+
+    pub fn available() -> bool {
+        static AVAILABLE: OnceLock<bool> = OnceLock::new();
+        *AVAILABLE
+            .get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum(v: __m256) -> f32 {
+        // the same order as the portable path: (0+4, 1+5, 2+6, 3+7), then pairs
+        let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+        let mut l = [0.0f32; 4];
+        // SAFETY: `l` has room for four lanes
+        unsafe { _mm_storeu_ps(l.as_mut_ptr(), s) };
+        (l[0] + l[1]) + (l[2] + l[3])
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn tail(a: &[f32], b: &[f32], mut s: f32) -> f32 {
+        for (x, y) in a.iter().zip(b) {
+            s += x * y;
+        }
+        s
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn dot(a: &[f32], b: &[f32]) -> f32 {
+        let n = a.len().min(b.len());
+        let full = n / 8 * 8;
+        let mut acc = _mm256_setzero_ps();
+        let mut i = 0;
+        while i < full {
+            // SAFETY: i + 8 <= full <= len of both
+            let (x, y) = unsafe {
+                (
+                    _mm256_loadu_ps(a.as_ptr().add(i)),
+                    _mm256_loadu_ps(b.as_ptr().add(i)),
+                )
+            };
+            acc = _mm256_fmadd_ps(x, y, acc);
+            i += 8;
+        }
+        tail(&a[full..n], &b[full..n], hsum(acc))
+    }
+
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
+        let n = x.len();
+        let full = n / 8 * 8;
+        let rows = out.len().min(w.len() / n.max(1));
+        let mut o = 0;
+        while o + 4 <= rows {
+            let r = [
+                &w[o * n..(o + 1) * n],
+                &w[(o + 1) * n..(o + 2) * n],
+                &w[(o + 2) * n..(o + 3) * n],
+                &w[(o + 3) * n..(o + 4) * n],
+            ];
+            let mut acc = [_mm256_setzero_ps(); 4];
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n, the length of x and of every row
+                unsafe {
+                    let xv = _mm256_loadu_ps(x.as_ptr().add(i));
+                    for k in 0..4 {
+                        acc[k] = _mm256_fmadd_ps(_mm256_loadu_ps(r[k].as_ptr().add(i)), xv, acc[k]);
+                    }
+                }
+                i += 8;
+            }
+            for k in 0..4 {
+                out[o + k] = tail(&r[k][full..], &x[full..], hsum(acc[k]));
+            }
+            o += 4;
+        }
+        while o < rows {
+            // SAFETY: the caller's guarantee
+            out[o] = unsafe { dot(&w[o * n..(o + 1) * n], x) };
+            o += 1;
+        }
+    }
+}
+
+/// `e^x` to about 2 ulp, branch-free (Cephes `expf`: `2^n` by the exponent bits times a
+/// degree-6 polynomial on `|r| <= ln2/2`), so that the SSM's `exp(delta * A)` over the
+/// state vectorizes. Inputs are clamped to `[-87, 88]` (normal results only).
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let t = x * LOG2E + ROUND;
+    // the integer n sits in the low mantissa bits of t: no float-to-int cast needed
+    let n_bits = t.to_bits().wrapping_sub(ROUND.to_bits()) as i32;
+    let n = t - ROUND;
+    let r = x - n * C1 - n * C2;
+    let p = ((((1.987_569_1e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
+        + 1.666_666_5e-1)
+        * r
+        + 0.5;
+    let p = p * r * r + r + 1.0;
+    p * f32::from_bits((n_bits.wrapping_add(127) << 23) as u32)
+}
+
+/// `ln(1 + y)` for `y` in `[0, 1]`, branch-free: `2 atanh(s)` with `s = y / (2 + y)`
+/// (`s <= 1/3`), as an odd series to `s^17`; accurate to a few ulp, tiny `y` included.
+#[inline(always)]
+fn ln_1p_unit(y: f32) -> f32 {
+    let s = y / (2.0 + y);
+    let s2 = s * s;
+    let p = ((((((((1.0 / 17.0) * s2 + 1.0 / 15.0) * s2 + 1.0 / 13.0) * s2 + 1.0 / 11.0) * s2
+        + 1.0 / 9.0)
+        * s2
+        + 1.0 / 7.0)
+        * s2
+        + 1.0 / 5.0)
+        * s2
+        + 1.0 / 3.0)
+        * s2;
+    2.0 * (s + s * p)
+}
+
+/// `x * sigmoid(x)`.
+#[inline(always)]
+pub fn silu(x: f32) -> f32 {
+    x / (1.0 + exp(-x))
+}
+
+/// `ln(1 + e^x)` as `max(x, 0) + ln(1 + e^-|x|)`, branch-free; PyTorch's `softplus`
+/// (which is linear above 20) to within an ulp or two.
+#[inline(always)]
+pub fn softplus(x: f32) -> f32 {
+    x.max(0.0) + ln_1p_unit(exp(-x.abs()))
+}
+
+/// LayerNorm in place (biased variance, as PyTorch).
+pub fn layer_norm(x: &mut [f32], weight: &[f32], bias: &[f32], eps: f32) {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let inv = 1.0 / (var + eps).sqrt();
+    for ((v, w), b) in x.iter_mut().zip(weight).zip(bias) {
+        *v = (*v - mean) * inv * w + b;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_accurate_over_the_range_the_ssm_uses() {
+        let mut worst: f64 = 0.0;
+        // below -80 the results approach the denormals (and are 0 for the SSM's purposes)
+        for k in -80_000..=20_000 {
+            let x = k as f32 * 1e-3;
+            let rel = ((exp(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
+            worst = worst.max(rel);
+        }
+        assert!(worst < 5e-7, "relative error {worst}");
+        assert_eq!(exp(-1000.0), exp(-87.0), "clamped, not a denormal or NaN");
+    }
+
+    #[test]
+    fn dot_and_matvec_match_a_plain_sum() {
+        let a: Vec<f32> = (0..37).map(|i| (i as f32 * 0.37).sin()).collect();
+        let b: Vec<f32> = (0..37).map(|i| (i as f32 * 0.11).cos()).collect();
+        let plain: f64 = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| f64::from(*x) * f64::from(*y))
+            .sum();
+        let mut one = [0.0];
+        matvec(&a, &b, &mut one);
+        assert!((f64::from(one[0]) - plain).abs() < 1e-5);
+        assert!((f64::from(portable::dot(&a, &b)) - plain).abs() < 1e-5);
+        let w: Vec<f32> = (0..3 * 37).map(|i| (i as f32 * 0.05).sin()).collect();
+        let mut single = [0.0; 3];
+        matvec(&w, &a, &mut single);
+        let xs = [a.clone(), b.clone()].concat();
+        let mut batched = [0.0; 6];
+        matvec_batch(&w, &xs, 37, &mut batched, 3);
+        assert_eq!(&batched[..3], &single, "batched rows are bit-identical");
+    }
+
+    #[test]
+    fn activations_match_their_definitions() {
+        for k in -4000..=4000 {
+            let x = k as f32 * 0.01;
+            let xs = f64::from(x);
+            assert!(
+                (f64::from(silu(x)) - xs / (1.0 + (-xs).exp())).abs() < 1e-6 * xs.abs().max(1.0)
+            );
+            let sp = xs.exp().ln_1p();
+            assert!(
+                (f64::from(softplus(x)) - sp).abs() <= 4e-7 * sp.max(1e-30),
+                "softplus({x}): {} against {sp}",
+                softplus(x)
+            );
+        }
+        let mut v = [1.0f32, 2.0, 4.0, 7.0];
+        layer_norm(&mut v, &[1.0; 4], &[0.0; 4], 1e-5);
+        assert!(v.iter().sum::<f32>().abs() < 1e-5);
+        let var: f32 = v.iter().map(|x| x * x).sum::<f32>() / 4.0;
+        assert!((var - 1.0).abs() < 1e-3);
+    }
+}

@@ -1,0 +1,498 @@
+//! EVC-Mamba in pure Rust, from `weights.safetensors` (tensor names in
+//! `docs/model-bundle.md`): normalization, up-projection, `n_k` post-norm Mamba blocks
+//! `H <- LN(H + Mamba(H))`, the NIG head on the last hidden state.
+//!
+//! Two modes with the same arithmetic: [`Mamba::window`] runs a window layer by layer
+//! from zero state (the paper's sequence-to-one inference); [`Mamba::step`] advances one
+//! vehicle's [`MambaState`] by one sample, O(1) per estimate. [`Mamba::step_batch`] steps
+//! many vehicles at once, reading each weight row once for the whole batch.
+
+use safetensors::{Dtype, SafeTensors};
+
+use super::bundle::{Architecture, Bundle, ModelError};
+use super::kernels::{self, exp, layer_norm, matvec, matvec_batch, portable, silu, softplus};
+
+/// LayerNorm epsilon (PyTorch's default, used in training).
+const LN_EPS: f32 = 1e-5;
+
+/// One Mamba block's weights.
+#[derive(Debug, Clone)]
+struct Layer {
+    /// `[2 di, d]`: the `x` and gate `z` projections.
+    in_w: Vec<f32>,
+    /// `[di, k]` depthwise causal convolution.
+    conv_w: Vec<f32>,
+    conv_b: Vec<f32>,
+    /// `[r + 2N, di]`: `Delta` (rank r), `B`, `C`.
+    x_w: Vec<f32>,
+    /// `[di, r]`.
+    dt_w: Vec<f32>,
+    dt_b: Vec<f32>,
+    /// `A = -exp(A_log)`, `[di, N]`.
+    a: Vec<f32>,
+    /// Skip `D`, `[di]`.
+    d_skip: Vec<f32>,
+    /// `[d, di]`.
+    out_w: Vec<f32>,
+    ln_w: Vec<f32>,
+    ln_b: Vec<f32>,
+}
+
+/// The network, shared read-only by every session that uses it.
+#[derive(Debug, Clone)]
+pub struct Mamba {
+    m: usize,
+    d: usize,
+    di: usize,
+    n: usize,
+    r: usize,
+    k: usize,
+    norm_mean: Vec<f32>,
+    norm_std: Vec<f32>,
+    up_w: Vec<f32>,
+    up_b: Vec<f32>,
+    layers: Vec<Layer>,
+    head_w: Vec<f32>,
+    head_b: Vec<f32>,
+    out_scale: [f32; 2],
+    out_offset: [f32; 2],
+}
+
+/// One vehicle's recurrent state: per layer the last `k - 1` convolution inputs (oldest
+/// first) and the SSM state; the same layout as `step.onnx`'s state at batch 1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MambaState {
+    /// `[layers, di, k - 1]`.
+    pub conv: Vec<f32>,
+    /// `[layers, di, N]`.
+    pub ssm: Vec<f32>,
+}
+
+impl MambaState {
+    /// Size in bytes of the state (what a session carries per vehicle).
+    pub fn bytes(&self) -> usize {
+        (self.conv.len() + self.ssm.len()) * std::mem::size_of::<f32>()
+    }
+
+    /// Back to the zero state (the start of a window).
+    pub fn clear(&mut self) {
+        self.conv.fill(0.0);
+        self.ssm.fill(0.0);
+    }
+
+    /// Little-endian bytes: conv then ssm (a session snapshot).
+    pub fn to_bytes(&self) -> Vec<u8> {
+        self.conv
+            .iter()
+            .chain(&self.ssm)
+            .flat_map(|v| v.to_le_bytes())
+            .collect()
+    }
+
+    /// Restores [`MambaState::to_bytes`] into a state of this shape.
+    pub fn load_bytes(&mut self, bytes: &[u8]) -> Result<(), ModelError> {
+        if bytes.len() != self.bytes() {
+            return Err(ModelError::invalid(
+                "state",
+                format!(
+                    "{} bytes, this model's state has {}",
+                    bytes.len(),
+                    self.bytes()
+                ),
+            ));
+        }
+        let mut values = bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
+        for v in self.conv.iter_mut().chain(self.ssm.iter_mut()) {
+            *v = values.next().unwrap_or(0.0);
+        }
+        Ok(())
+    }
+}
+
+/// Scratch vectors of one step.
+struct Scratch {
+    xz: Vec<f32>,
+    u: Vec<f32>,
+    dbc: Vec<f32>,
+    y: Vec<f32>,
+    out: Vec<f32>,
+}
+
+fn tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
+    let file = format!("weights.safetensors: {name}");
+    let t = st
+        .tensor(name)
+        .map_err(|e| ModelError::invalid(&file, e.to_string()))?;
+    if t.dtype() != Dtype::F32 {
+        return Err(ModelError::invalid(
+            &file,
+            format!("{:?}, expected F32", t.dtype()),
+        ));
+    }
+    if t.shape() != shape {
+        return Err(ModelError::invalid(
+            &file,
+            format!("shape {:?}, expected {shape:?}", t.shape()),
+        ));
+    }
+    let v: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    if v.iter().any(|x| !x.is_finite()) {
+        return Err(ModelError::invalid(&file, "not finite"));
+    }
+    Ok(v)
+}
+
+impl Mamba {
+    /// Reads the weights of a Mamba bundle, checking every tensor's shape against
+    /// `model.json`.
+    pub fn from_bundle(bundle: &Bundle) -> Result<Mamba, ModelError> {
+        let meta = &bundle.meta;
+        if meta.architecture != Architecture::EvcMamba {
+            return Err(ModelError::invalid(
+                format!("{}/model.json: architecture", bundle.origin),
+                format!(
+                    "{}: the native backend runs Mamba bundles",
+                    meta.architecture.name()
+                ),
+            ));
+        }
+        let h = &meta.hyper;
+        let need = |v: Option<usize>, field: &str| {
+            v.filter(|x| *x > 0).ok_or_else(|| {
+                ModelError::invalid(
+                    format!("{}/model.json: hyper.{field}", bundle.origin),
+                    "missing or zero",
+                )
+            })
+        };
+        let (m, d) = (meta.inputs.channels.len(), h.d_model);
+        let n = need(h.d_state, "d_state")?;
+        let k = need(h.d_conv, "d_conv")?;
+        let di = need(h.d_inner, "d_inner")?;
+        let r = need(h.dt_rank, "dt_rank")?;
+        let bytes = bundle.weights.as_deref().ok_or_else(|| {
+            ModelError::invalid(format!("{}/weights.safetensors", bundle.origin), "missing")
+        })?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| {
+            ModelError::invalid(
+                format!("{}/weights.safetensors", bundle.origin),
+                e.to_string(),
+            )
+        })?;
+        let mut layers = Vec::with_capacity(h.n_layers);
+        for l in 0..h.n_layers {
+            let p = |name: &str| format!("layers.{l}.{name}");
+            let a_log = tensor(&st, &p("mixer.A_log"), &[di, n])?;
+            layers.push(Layer {
+                in_w: tensor(&st, &p("mixer.in_proj.weight"), &[2 * di, d])?,
+                conv_w: tensor(&st, &p("mixer.conv1d.weight"), &[di, 1, k])?,
+                conv_b: tensor(&st, &p("mixer.conv1d.bias"), &[di])?,
+                x_w: tensor(&st, &p("mixer.x_proj.weight"), &[r + 2 * n, di])?,
+                dt_w: tensor(&st, &p("mixer.dt_proj.weight"), &[di, r])?,
+                dt_b: tensor(&st, &p("mixer.dt_proj.bias"), &[di])?,
+                a: a_log.iter().map(|v| -v.exp()).collect(),
+                d_skip: tensor(&st, &p("mixer.D"), &[di])?,
+                out_w: tensor(&st, &p("mixer.out_proj.weight"), &[d, di])?,
+                ln_w: tensor(&st, &p("norm.weight"), &[d])?,
+                ln_b: tensor(&st, &p("norm.bias"), &[d])?,
+            });
+        }
+        let pair = |name: &str| -> Result<[f32; 2], ModelError> {
+            let v = tensor(&st, name, &[2])?;
+            Ok([v[0], v[1]])
+        };
+        Ok(Mamba {
+            m,
+            d,
+            di,
+            n,
+            r,
+            k,
+            norm_mean: tensor(&st, "norm_mean", &[m])?,
+            norm_std: tensor(&st, "norm_std", &[m])?,
+            up_w: tensor(&st, "up.weight", &[d, m])?,
+            up_b: tensor(&st, "up.bias", &[d])?,
+            layers,
+            head_w: tensor(&st, "head.weight", &[8, d])?,
+            head_b: tensor(&st, "head.bias", &[8])?,
+            out_scale: pair("out_scale")?,
+            out_offset: pair("out_offset")?,
+        })
+    }
+
+    /// Number of input channels.
+    pub fn inputs(&self) -> usize {
+        self.m
+    }
+
+    /// A zero state for one vehicle.
+    pub fn state(&self) -> MambaState {
+        MambaState {
+            conv: vec![0.0; self.layers.len() * self.di * (self.k - 1)],
+            ssm: vec![0.0; self.layers.len() * self.di * self.n],
+        }
+    }
+
+    fn scratch(&self, batch: usize) -> Scratch {
+        Scratch {
+            xz: vec![0.0; batch * 2 * self.di],
+            u: vec![0.0; batch * self.di],
+            dbc: vec![0.0; batch * (self.r + 2 * self.n)],
+            y: vec![0.0; batch * self.di],
+            out: vec![0.0; batch * self.d],
+        }
+    }
+
+    /// Normalization and up-projection of one raw input row into `h` (`[d]`).
+    fn embed(&self, input: &[f32], h: &mut [f32]) {
+        let x: Vec<f32> = input
+            .iter()
+            .zip(&self.norm_mean)
+            .zip(&self.norm_std)
+            .map(|((v, m), s)| (v - m) / s)
+            .collect();
+        matvec(&self.up_w, &x, h);
+        for (v, b) in h.iter_mut().zip(&self.up_b) {
+            *v += b;
+        }
+    }
+
+    /// The head on the last hidden state, to physical NIG parameters in bundle order.
+    fn head(&self, h: &[f32]) -> [f32; 8] {
+        let mut raw = [0.0f32; 8];
+        matvec(&self.head_w, h, &mut raw);
+        for (v, b) in raw.iter_mut().zip(&self.head_b) {
+            *v += b;
+        }
+        let (s, o) = (self.out_scale, self.out_offset);
+        [
+            o[0] + s[0] * raw[0],
+            o[1] + s[1] * raw[1],
+            softplus(raw[2]),
+            softplus(raw[3]),
+            softplus(raw[4]) + 1.0,
+            softplus(raw[5]) + 1.0,
+            softplus(raw[6]) * (s[0] * s[0]),
+            softplus(raw[7]) * (s[1] * s[1]),
+        ]
+    }
+
+    /// Convolution, SSM and gate for one sample, given its `xz` projection; updates the
+    /// layer's state of this vehicle and writes `y` (`[di]`). Compiled twice (AVX2 and
+    /// portable) from one body with the same IEEE operations, so both give the same bits.
+    fn mix(
+        &self,
+        layer: &Layer,
+        xz: &[f32],
+        conv: &mut [f32],
+        ssm: &mut [f32],
+        s: &mut ScratchOne<'_>,
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        if kernels::simd_available() {
+            // SAFETY: the CPU has AVX2 and FMA
+            return unsafe { self.mix_avx2(layer, xz, conv, ssm, s) };
+        }
+        self.mix_body(layer, xz, conv, ssm, s)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn mix_avx2(
+        &self,
+        layer: &Layer,
+        xz: &[f32],
+        conv: &mut [f32],
+        ssm: &mut [f32],
+        s: &mut ScratchOne<'_>,
+    ) {
+        self.mix_body(layer, xz, conv, ssm, s)
+    }
+
+    #[inline(always)]
+    fn mix_body(
+        &self,
+        layer: &Layer,
+        xz: &[f32],
+        conv: &mut [f32],
+        ssm: &mut [f32],
+        s: &mut ScratchOne<'_>,
+    ) {
+        let (di, k, n, r) = (self.di, self.k, self.n, self.r);
+        let (x, z) = xz.split_at(di);
+        for c in 0..di {
+            let w = &layer.conv_w[c * k..(c + 1) * k];
+            let st = &mut conv[c * (k - 1)..(c + 1) * (k - 1)];
+            let mut acc = layer.conv_b[c];
+            for j in 0..k - 1 {
+                acc += w[j] * st[j];
+            }
+            acc += w[k - 1] * x[c];
+            st.copy_within(1.., 0);
+            st[k - 2] = x[c];
+            s.u[c] = acc;
+        }
+        for u in s.u.iter_mut() {
+            *u = silu(*u);
+        }
+        matvec(&layer.x_w, s.u, s.dbc);
+        let (dt_in, bc) = s.dbc.split_at(r);
+        let (b, cm) = bc.split_at(n);
+        matvec(&layer.dt_w, dt_in, s.delta);
+        for (dl, bias) in s.delta.iter_mut().zip(&layer.dt_b) {
+            *dl = softplus(*dl + bias);
+        }
+        for c in 0..di {
+            let delta = s.delta[c];
+            let a = &layer.a[c * n..(c + 1) * n];
+            let h = &mut ssm[c * n..(c + 1) * n];
+            let du = delta * s.u[c];
+            // no reduction in this loop, so that it vectorizes (exp included)
+            for j in 0..n {
+                h[j] = exp(delta * a[j]) * h[j] + du * b[j];
+            }
+            s.y[c] = portable::dot(cm, h) + layer.d_skip[c] * s.u[c];
+        }
+        for (y, zc) in s.y.iter_mut().zip(z) {
+            *y *= silu(*zc);
+        }
+    }
+
+    /// Residual and LayerNorm: `h <- LN(h + out)`.
+    fn residual(layer: &Layer, h: &mut [f32], out: &[f32]) {
+        for (v, o) in h.iter_mut().zip(out) {
+            *v += o;
+        }
+        layer_norm(h, &layer.ln_w, &layer.ln_b, LN_EPS);
+    }
+
+    /// Advances one vehicle by one raw input row; the NIG parameters at this sample.
+    pub fn step(&self, state: &mut MambaState, input: &[f32]) -> [f32; 8] {
+        let mut h = vec![0.0; self.d];
+        self.embed(input, &mut h);
+        let mut sc = self.scratch(1);
+        let (cw, sw) = (self.di * (self.k - 1), self.di * self.n);
+        let mut delta = vec![0.0; self.di];
+        for (l, layer) in self.layers.iter().enumerate() {
+            matvec(&layer.in_w, &h, &mut sc.xz);
+            let mut one = ScratchOne {
+                u: &mut sc.u,
+                delta: &mut delta,
+                dbc: &mut sc.dbc,
+                y: &mut sc.y,
+            };
+            self.mix(
+                layer,
+                &sc.xz,
+                &mut state.conv[l * cw..(l + 1) * cw],
+                &mut state.ssm[l * sw..(l + 1) * sw],
+                &mut one,
+            );
+            matvec(&layer.out_w, &sc.y, &mut sc.out);
+            Self::residual(layer, &mut h, &sc.out);
+        }
+        self.head(&h)
+    }
+
+    /// Advances many vehicles by one sample each (`inputs` holds one raw row per state),
+    /// with the same arithmetic as [`Mamba::step`]; each weight row is read once.
+    pub fn step_batch(&self, states: &mut [&mut MambaState], inputs: &[f32]) -> Vec<[f32; 8]> {
+        let batch = states.len();
+        let (d, di) = (self.d, self.di);
+        let mut h = vec![0.0; batch * d];
+        for (b, row) in inputs.chunks_exact(self.m).take(batch).enumerate() {
+            self.embed(row, &mut h[b * d..(b + 1) * d]);
+        }
+        let mut sc = self.scratch(batch);
+        let (cw, sw) = (di * (self.k - 1), di * self.n);
+        let mut u = vec![0.0; di];
+        let mut dbc = vec![0.0; self.r + 2 * self.n];
+        let mut delta = vec![0.0; di];
+        for (l, layer) in self.layers.iter().enumerate() {
+            matvec_batch(&layer.in_w, &h, d, &mut sc.xz, 2 * di);
+            for (b, state) in states.iter_mut().enumerate() {
+                let mut one = ScratchOne {
+                    u: &mut u,
+                    delta: &mut delta,
+                    dbc: &mut dbc,
+                    y: &mut sc.y[b * di..(b + 1) * di],
+                };
+                self.mix(
+                    layer,
+                    &sc.xz[b * 2 * di..(b + 1) * 2 * di],
+                    &mut state.conv[l * cw..(l + 1) * cw],
+                    &mut state.ssm[l * sw..(l + 1) * sw],
+                    &mut one,
+                );
+            }
+            matvec_batch(&layer.out_w, &sc.y, di, &mut sc.out, d);
+            for b in 0..batch {
+                Self::residual(
+                    layer,
+                    &mut h[b * d..(b + 1) * d],
+                    &sc.out[b * d..(b + 1) * d],
+                );
+            }
+        }
+        h.chunks_exact(d).map(|row| self.head(row)).collect()
+    }
+
+    /// Sequence-to-one over a window of raw rows (`[L, m]`, oldest first) from zero
+    /// state, computed layer by layer over the whole window as in training.
+    pub fn window(&self, rows: &[f32]) -> [f32; 8] {
+        let (d, di, l_len) = (self.d, self.di, rows.len() / self.m);
+        if l_len == 0 {
+            return self.head(&vec![0.0; d]);
+        }
+        let mut h = vec![0.0; l_len * d];
+        for (t, row) in rows.chunks_exact(self.m).enumerate() {
+            self.embed(row, &mut h[t * d..(t + 1) * d]);
+        }
+        let mut xz = vec![0.0; l_len * 2 * di];
+        let mut ys = vec![0.0; l_len * di];
+        let mut out = vec![0.0; l_len * d];
+        let mut u = vec![0.0; di];
+        let mut dbc = vec![0.0; self.r + 2 * self.n];
+        let mut delta = vec![0.0; di];
+        for layer in &self.layers {
+            // the projections batched over the window; only conv and scan run in time order
+            matvec_batch(&layer.in_w, &h, d, &mut xz, 2 * di);
+            let mut conv = vec![0.0; di * (self.k - 1)];
+            let mut ssm = vec![0.0; di * self.n];
+            for t in 0..l_len {
+                let mut one = ScratchOne {
+                    u: &mut u,
+                    delta: &mut delta,
+                    dbc: &mut dbc,
+                    y: &mut ys[t * di..(t + 1) * di],
+                };
+                self.mix(
+                    layer,
+                    &xz[t * 2 * di..(t + 1) * 2 * di],
+                    &mut conv,
+                    &mut ssm,
+                    &mut one,
+                );
+            }
+            matvec_batch(&layer.out_w, &ys, di, &mut out, d);
+            for t in 0..l_len {
+                Self::residual(layer, &mut h[t * d..(t + 1) * d], &out[t * d..(t + 1) * d]);
+            }
+        }
+        self.head(&h[(l_len - 1) * d..])
+    }
+}
+
+/// The per-sample scratch of [`Mamba::mix`].
+struct ScratchOne<'a> {
+    u: &'a mut [f32],
+    delta: &'a mut [f32],
+    dbc: &'a mut [f32],
+    y: &'a mut [f32],
+}

@@ -1,0 +1,232 @@
+//! A learned model as a [`VelocitySource`]: onboard samples in, NIG estimates out.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use super::bundle::{Architecture, Bundle, ModelError};
+use super::native::{Mamba, MambaState};
+use super::nig::Nig;
+use super::onnx::{OnnxRuntime, OnnxStep, OnnxWindow};
+use crate::drive::OsdSample;
+use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
+
+/// How the model sees the stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// State carried from sample to sample (Mamba only): O(1) per estimate, one estimate
+    /// per sample once a window's worth of samples has been seen.
+    Stream,
+    /// The paper's sequence-to-one inference over the last `L` samples, every `stride`
+    /// samples.
+    Window {
+        /// Samples between two estimates.
+        stride: usize,
+    },
+}
+
+/// What runs the network.
+pub enum Engine {
+    /// The pure-Rust Mamba.
+    Native(Arc<Mamba>),
+    /// `step.onnx` (stream) or `window.onnx` (window) in ONNX Runtime.
+    Onnx {
+        /// Set in stream mode.
+        step: Option<OnnxStep>,
+        /// Set in window mode.
+        window: Option<OnnxWindow>,
+    },
+}
+
+impl Engine {
+    /// The native engine for a Mamba bundle.
+    pub fn native(bundle: &Bundle) -> Result<Engine, ModelError> {
+        Ok(Engine::Native(Arc::new(Mamba::from_bundle(bundle)?)))
+    }
+
+    /// An ONNX Runtime engine for `mode`.
+    pub fn onnx(bundle: &Bundle, mode: Mode, runtime: &OnnxRuntime) -> Result<Engine, ModelError> {
+        Ok(match mode {
+            Mode::Stream => Engine::Onnx {
+                step: Some(OnnxStep::new(bundle, runtime)?),
+                window: None,
+            },
+            Mode::Window { .. } => Engine::Onnx {
+                step: None,
+                window: Some(OnnxWindow::new(bundle, runtime)?),
+            },
+        })
+    }
+}
+
+/// A learned virtual velocity sensor.
+pub struct Learned {
+    name: &'static str,
+    bundle: Arc<Bundle>,
+    engine: Engine,
+    mode: Mode,
+    frame: VelocityFrame,
+    window: usize,
+    /// The last `window` raw input rows (window mode), or just their count (stream).
+    rows: VecDeque<Vec<f32>>,
+    seen: usize,
+    state: MambaState,
+    last_t: Option<f64>,
+    /// A gap longer than this (s) restarts the model: its inputs assume a steady rate.
+    max_gap: f64,
+    failures: u64,
+}
+
+impl std::fmt::Debug for Learned {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Learned")
+            .field("name", &self.name)
+            .field("mode", &self.mode)
+            .finish()
+    }
+}
+
+impl Learned {
+    /// A source running `bundle` on `engine` in `mode`. Stream mode needs a Mamba bundle.
+    pub fn new(bundle: Arc<Bundle>, engine: Engine, mode: Mode) -> Result<Learned, ModelError> {
+        let meta = &bundle.meta;
+        let state = match (&engine, mode) {
+            (_, Mode::Window { stride: 0 }) => {
+                return Err(ModelError::invalid(
+                    "mode",
+                    "window stride must be at least 1",
+                ));
+            }
+            (Engine::Native(m), _) => m.state(),
+            (Engine::Onnx { step: Some(s), .. }, Mode::Stream) => s.state(),
+            (
+                Engine::Onnx {
+                    window: Some(_), ..
+                },
+                Mode::Window { .. },
+            ) => MambaState {
+                conv: Vec::new(),
+                ssm: Vec::new(),
+            },
+            _ => {
+                return Err(ModelError::invalid(
+                    "mode",
+                    "the engine was built for the other mode",
+                ));
+            }
+        };
+        if mode == Mode::Stream && meta.architecture != Architecture::EvcMamba {
+            return Err(ModelError::invalid(
+                format!("{}/model.json: architecture", bundle.origin),
+                format!(
+                    "{} has no recurrent state: use window mode",
+                    meta.architecture.name()
+                ),
+            ));
+        }
+        Ok(Learned {
+            name: meta.architecture.name(),
+            frame: meta.frame(),
+            window: meta.window,
+            max_gap: 5.0 / meta.sample_rate_hz,
+            bundle,
+            engine,
+            mode,
+            rows: VecDeque::new(),
+            seen: 0,
+            state,
+            last_t: None,
+            failures: 0,
+        })
+    }
+
+    /// Inferences that failed (a backend error or invalid NIG parameters); no estimate
+    /// is made from them.
+    pub fn failures(&self) -> u64 {
+        self.failures
+    }
+
+    /// The recurrent state (stream mode).
+    pub fn state(&self) -> &MambaState {
+        &self.state
+    }
+
+    fn infer(&mut self, input: &[f32]) -> Result<Option<[f32; 8]>, ModelError> {
+        match (self.mode, &mut self.engine) {
+            (Mode::Stream, Engine::Native(m)) => Ok(Some(m.step(&mut self.state, input))),
+            (Mode::Stream, Engine::Onnx { step: Some(s), .. }) => {
+                s.step(&mut self.state, input).map(Some)
+            }
+            (Mode::Window { stride }, engine) => {
+                if self.rows.len() == self.window {
+                    self.rows.pop_front();
+                }
+                self.rows.push_back(input.to_vec());
+                if self.rows.len() < self.window
+                    || !(self.seen - self.window).is_multiple_of(stride)
+                {
+                    return Ok(None);
+                }
+                let flat: Vec<f32> = self.rows.iter().flatten().copied().collect();
+                match engine {
+                    Engine::Native(m) => Ok(Some(m.window(&flat))),
+                    Engine::Onnx {
+                        window: Some(w), ..
+                    } => Ok(w.run(&flat)?.first().copied()),
+                    Engine::Onnx { .. } => Err(ModelError::invalid("mode", "no window engine")),
+                }
+            }
+            (Mode::Stream, Engine::Onnx { .. }) => {
+                Err(ModelError::invalid("mode", "no step engine"))
+            }
+        }
+    }
+}
+
+impl VelocitySource for Learned {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn on_osd(&mut self, s: &OsdSample) -> Option<VelocityEstimate> {
+        let input = self.bundle.inputs(s);
+        if input.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
+        if self
+            .last_t
+            .is_some_and(|t| s.t - t > self.max_gap || s.t < t)
+        {
+            self.reset();
+        }
+        self.last_t = Some(s.t);
+        self.seen += 1;
+        match self.infer(&input) {
+            Ok(Some(out)) => {
+                // a stream needs a window's worth of samples before its state means much
+                if self.seen < self.window {
+                    return None;
+                }
+                let nig = Nig::from_output(&out);
+                if nig.is_valid() {
+                    Some(nig.estimate(s.t, self.frame))
+                } else {
+                    self.failures += 1;
+                    None
+                }
+            }
+            Ok(None) => None,
+            Err(e) => {
+                self.failures += 1;
+                tracing::warn!("{}: inference failed: {e}", self.name);
+                None
+            }
+        }
+    }
+
+    fn reset(&mut self) {
+        self.rows.clear();
+        self.state.clear();
+        self.seen = 0;
+        self.last_t = None;
+    }
+}

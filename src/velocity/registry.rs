@@ -1,0 +1,209 @@
+//! Velocity sources by name (`none`, `kinematic`, `correvit`, `evc-mamba`,
+//! `transformer`, a learned one optionally `NAME@native` / `NAME@onnx`), with the learned
+//! bundles loaded once and shared: what `driftless eval` and the server build sessions
+//! from.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::{Arc, RwLock};
+
+use super::learned::{Architecture, Bundle, Engine, Learned, Mamba, Mode, ModelError, OnnxRuntime};
+use super::{External, Kinematic, KinematicParams, NoCorrection, VelocitySource};
+
+/// Why a source could not be made.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// Not a source this build knows.
+    #[error(
+        "unknown velocity source {0:?} (none, kinematic, correvit, evc-mamba, transformer; a learned one may end in @native or @onnx)"
+    )]
+    Unknown(String),
+    /// The vehicle lacks what the source needs.
+    #[error("the kinematic source needs {0}")]
+    Geometry(&'static str),
+    /// No bundle for a learned source.
+    #[error("{0}: no model bundle for {1}")]
+    NoBundle(String, String),
+    /// A learned model could not be loaded or run.
+    #[error(transparent)]
+    Model(#[from] ModelError),
+}
+
+/// Which backend runs a learned model.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    /// The pure-Rust Mamba (Mamba bundles only).
+    Native,
+    /// ONNX Runtime (`step.onnx` in stream mode, `window.onnx` in window mode).
+    Onnx,
+}
+
+/// Where learned models come from and how they run.
+#[derive(Debug, Clone)]
+pub struct LearnedOptions {
+    /// Folder holding bundles by name (`<dir>/evc-mamba`, `<dir>/transformer`);
+    /// `evc-mamba` falls back to the embedded default bundle when absent.
+    pub models: PathBuf,
+    /// Backend of Mamba bundles (`NAME@native` or `NAME@onnx` overrides it); the
+    /// Transformer always runs in ONNX Runtime.
+    pub backend: Backend,
+    /// Stream or window mode for Mamba; the Transformer always runs windows.
+    pub mode: Mode,
+    /// Samples between two window inferences (window mode).
+    pub window_stride: usize,
+    /// ONNX Runtime library, if not found by the default lookup.
+    pub onnxruntime: Option<PathBuf>,
+}
+
+impl Default for LearnedOptions {
+    fn default() -> Self {
+        LearnedOptions {
+            models: PathBuf::from("models"),
+            backend: Backend::Native,
+            mode: Mode::Stream,
+            window_stride: 5,
+            onnxruntime: None,
+        }
+    }
+}
+
+/// What the kinematic source needs of the vehicle.
+#[derive(Debug, Clone, Copy)]
+pub struct Geometry {
+    /// Wheelbase (m).
+    pub wheelbase_m: f64,
+    /// CoG to front axle (m).
+    pub cog_to_front_axle_m: f64,
+    /// Steering-wheel to road-wheel ratio, where known.
+    pub steering_ratio: Option<f64>,
+}
+
+type Loaded = (Arc<Bundle>, Option<Arc<Mamba>>);
+
+/// Makes sources by name; learned bundles are loaded on first use and shared.
+#[derive(Debug)]
+pub struct SourceRegistry {
+    options: LearnedOptions,
+    bundles: RwLock<BTreeMap<String, Loaded>>,
+}
+
+impl SourceRegistry {
+    /// A registry with these options.
+    pub fn new(options: LearnedOptions) -> SourceRegistry {
+        SourceRegistry {
+            options,
+            bundles: RwLock::new(BTreeMap::new()),
+        }
+    }
+
+    /// The options.
+    pub fn options(&self) -> &LearnedOptions {
+        &self.options
+    }
+
+    /// `NAME[@backend]` into the model name and its backend.
+    fn split(&self, method: &str) -> Result<(String, Backend), SourceError> {
+        let (name, backend) = match method.split_once('@') {
+            None => (method, self.options.backend),
+            Some((name, "native")) => (name, Backend::Native),
+            Some((name, "onnx")) => (name, Backend::Onnx),
+            Some(_) => return Err(SourceError::Unknown(method.into())),
+        };
+        Ok((name.to_string(), backend))
+    }
+
+    /// Checks a name and loads what it needs (a bundle, ONNX Runtime), once.
+    pub fn prepare(&self, method: &str) -> Result<(), SourceError> {
+        let (name, backend) = self.split(method)?;
+        if matches!(name.as_str(), "none" | "kinematic" | "correvit") && !method.contains('@') {
+            return Ok(());
+        }
+        if !matches!(name.as_str(), "evc-mamba" | "transformer") {
+            return Err(SourceError::Unknown(method.into()));
+        }
+        self.loaded(&name)?;
+        if backend == Backend::Onnx || name == "transformer" {
+            OnnxRuntime::get(self.options.onnxruntime.as_deref())?;
+        }
+        Ok(())
+    }
+
+    fn loaded(&self, name: &str) -> Result<Loaded, SourceError> {
+        if let Some(l) = self.bundles.read().ok().and_then(|b| b.get(name).cloned()) {
+            return Ok(l);
+        }
+        let dir = self.options.models.join(name);
+        let bundle = if dir.join("model.json").is_file() {
+            Bundle::load(&dir)?
+        } else if name == "evc-mamba" {
+            Bundle::embedded()
+        } else {
+            return Err(SourceError::NoBundle(
+                dir.display().to_string(),
+                name.into(),
+            ));
+        };
+        let native = match bundle.meta.architecture {
+            Architecture::EvcMamba => Some(Arc::new(Mamba::from_bundle(&bundle)?)),
+            Architecture::Transformer => None,
+        };
+        let loaded = (Arc::new(bundle), native);
+        if let Ok(mut b) = self.bundles.write() {
+            b.insert(name.to_string(), loaded.clone());
+        }
+        Ok(loaded)
+    }
+
+    /// A fresh source for one vehicle.
+    pub fn make(
+        &self,
+        method: &str,
+        vehicle: &Geometry,
+    ) -> Result<Box<dyn VelocitySource>, SourceError> {
+        Ok(match method {
+            "none" => Box::new(NoCorrection),
+            "kinematic" => {
+                let ratio = vehicle
+                    .steering_ratio
+                    .filter(|r| r.is_finite() && *r > 0.0)
+                    .ok_or(SourceError::Geometry("steering_ratio"))?;
+                if !(vehicle.wheelbase_m > 0.0 && vehicle.cog_to_front_axle_m.is_finite()) {
+                    return Err(SourceError::Geometry("wheelbase_m and cog_to_front_axle_m"));
+                }
+                Box::new(Kinematic::new(KinematicParams::new(
+                    vehicle.wheelbase_m,
+                    vehicle.cog_to_front_axle_m,
+                    ratio,
+                )))
+            }
+            "correvit" => Box::new(External::default()),
+            _ => {
+                let (name, backend) = self.split(method)?;
+                if !matches!(name.as_str(), "evc-mamba" | "transformer") {
+                    return Err(SourceError::Unknown(method.into()));
+                }
+                let (bundle, native) = self.loaded(&name)?;
+                let window = Mode::Window {
+                    stride: self.options.window_stride,
+                };
+                let runtime = || OnnxRuntime::get(self.options.onnxruntime.as_deref());
+                let (engine, mode) = match (&native, backend, self.options.mode) {
+                    (Some(m), Backend::Native, Mode::Stream) => {
+                        (Engine::Native(m.clone()), Mode::Stream)
+                    }
+                    (Some(m), Backend::Native, Mode::Window { .. }) => {
+                        (Engine::Native(m.clone()), window)
+                    }
+                    (Some(_), Backend::Onnx, Mode::Stream) => (
+                        Engine::onnx(&bundle, Mode::Stream, runtime()?)?,
+                        Mode::Stream,
+                    ),
+                    (Some(_), Backend::Onnx, Mode::Window { .. }) | (None, _, _) => {
+                        (Engine::onnx(&bundle, window, runtime()?)?, window)
+                    }
+                };
+                Box::new(Learned::new(bundle, engine, mode)?)
+            }
+        })
+    }
+}

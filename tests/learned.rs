@@ -1,0 +1,292 @@
+//! Parity of the learned backends on the shipped bundles: PyTorch's own outputs
+//! (`parity.json`, written by `python -m driftless_lab export`) against the native Mamba
+//! and ONNX Runtime, window and stream mode, single and batched.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use driftless::drive::OsdSample;
+use driftless::velocity::VelocitySource;
+use driftless::velocity::learned::{
+    Bundle, Engine, Learned, Mamba, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
+};
+
+/// PyTorch against the backends.
+const PARITY: f32 = 1e-4;
+
+fn bundle_dir(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("models")
+        .join(name)
+}
+
+struct Parity {
+    /// `[seq][t][channel]`
+    inputs: Vec<Vec<Vec<f32>>>,
+    /// `[seq][8]`
+    window: Vec<Vec<f32>>,
+    /// `[seq][t][8]`, Mamba only
+    step: Option<Vec<Vec<Vec<f32>>>>,
+}
+
+fn parity(name: &str) -> Parity {
+    let text = std::fs::read_to_string(bundle_dir(name).join("parity.json")).expect("parity.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("parse parity.json");
+    let conv = |v: &serde_json::Value| -> Vec<f32> {
+        v.as_array()
+            .expect("array")
+            .iter()
+            .map(|x| x.as_f64().expect("number") as f32)
+            .collect()
+    };
+    let nested = |v: &serde_json::Value| -> Vec<Vec<Vec<f32>>> {
+        v.as_array()
+            .expect("array")
+            .iter()
+            .map(|s| s.as_array().expect("array").iter().map(conv).collect())
+            .collect()
+    };
+    Parity {
+        inputs: nested(&v["inputs"]),
+        window: v["window_nig"]
+            .as_array()
+            .expect("window_nig")
+            .iter()
+            .map(conv)
+            .collect(),
+        step: v.get("step_nig").map(nested),
+    }
+}
+
+fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}");
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= tol,
+            "{what}[{i}]: {g} against {w} (|diff| {} > {tol})",
+            (g - w).abs()
+        );
+    }
+}
+
+fn runtime() -> &'static OnnxRuntime {
+    OnnxRuntime::get(None).unwrap_or_else(|e| {
+        panic!("{e} (scripts/test runs scripts/fetch-onnxruntime before the tests)")
+    })
+}
+
+#[test]
+fn native_mamba_matches_pytorch_in_window_and_stream_mode() {
+    let bundle = Bundle::load(&bundle_dir("evc-mamba")).expect("bundle");
+    let mamba = Mamba::from_bundle(&bundle).expect("weights");
+    let p = parity("evc-mamba");
+    let steps = p.step.as_ref().expect("a Mamba bundle has step_nig");
+    for (s, seq) in p.inputs.iter().enumerate() {
+        let flat: Vec<f32> = seq.iter().flatten().copied().collect();
+        let window = mamba.window(&flat);
+        assert_close(
+            &window,
+            &p.window[s],
+            PARITY,
+            &format!("native window, sequence {s}"),
+        );
+        let mut state = mamba.state();
+        let mut last = [0.0; 8];
+        for (t, row) in seq.iter().enumerate() {
+            last = mamba.step(&mut state, row);
+            assert_close(
+                &last,
+                &steps[s][t],
+                PARITY,
+                &format!("native step {t}, sequence {s}"),
+            );
+        }
+        assert_close(
+            &last,
+            &window,
+            1e-5,
+            &format!("native stream against native window, sequence {s}"),
+        );
+    }
+}
+
+#[test]
+fn batched_native_steps_equal_single_steps() {
+    let bundle = Bundle::load(&bundle_dir("evc-mamba")).expect("bundle");
+    let mamba = Mamba::from_bundle(&bundle).expect("weights");
+    let p = parity("evc-mamba");
+    // 32 vehicles, each on its own stretch of the two sequences
+    let sessions = 32;
+    let mut single: Vec<_> = (0..sessions).map(|_| mamba.state()).collect();
+    let mut batched: Vec<_> = (0..sessions).map(|_| mamba.state()).collect();
+    for t in 0..60 {
+        let rows: Vec<&Vec<f32>> = (0..sessions)
+            .map(|v| &p.inputs[v % 2][(t + 3 * v) % 250])
+            .collect();
+        let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+        let mut refs: Vec<&mut _> = batched.iter_mut().collect();
+        let out = mamba.step_batch(&mut refs, &flat);
+        for (v, row) in rows.iter().enumerate() {
+            let one = mamba.step(&mut single[v], row);
+            assert_eq!(out[v], one, "vehicle {v}, step {t}");
+        }
+    }
+    assert_eq!(single, batched);
+}
+
+#[test]
+fn a_state_snapshot_restores_the_stream() {
+    let bundle = Bundle::load(&bundle_dir("evc-mamba")).expect("bundle");
+    let mamba = Mamba::from_bundle(&bundle).expect("weights");
+    let p = parity("evc-mamba");
+    let mut a = mamba.state();
+    for row in &p.inputs[0][..100] {
+        mamba.step(&mut a, row);
+    }
+    let bytes = a.to_bytes();
+    assert_eq!(bytes.len(), a.bytes());
+    let mut b = mamba.state();
+    b.load_bytes(&bytes).expect("restore");
+    for row in &p.inputs[0][100..] {
+        assert_eq!(mamba.step(&mut a, row), mamba.step(&mut b, row));
+    }
+    assert!(
+        b.load_bytes(&bytes[1..]).is_err(),
+        "a truncated snapshot is refused"
+    );
+}
+
+#[test]
+fn onnx_runtime_matches_pytorch_for_both_bundles() {
+    let rt = runtime();
+    for name in ["evc-mamba", "transformer"] {
+        let dir = bundle_dir(name);
+        if name == "transformer" && !dir.join("model.json").is_file() {
+            panic!("models/transformer is missing");
+        }
+        let bundle = Bundle::load(&dir).expect("bundle");
+        let p = parity(name);
+        let mut window = OnnxWindow::new(&bundle, rt).expect("window.onnx");
+        let flat: Vec<f32> = p.inputs.iter().flatten().flatten().copied().collect();
+        let out = window.run(&flat).expect("batch of windows");
+        for (s, want) in p.window.iter().enumerate() {
+            assert_close(
+                &out[s],
+                want,
+                PARITY,
+                &format!("{name}: onnx window, sequence {s}"),
+            );
+        }
+        if let Some(steps) = &p.step {
+            let mut step = OnnxStep::new(&bundle, rt).expect("step.onnx");
+            let mamba = Mamba::from_bundle(&bundle).expect("weights");
+            for (s, seq) in p.inputs.iter().enumerate() {
+                let mut state = step.state();
+                let mut native = mamba.state();
+                for (t, row) in seq.iter().enumerate() {
+                    let got = step.step(&mut state, row).expect("step");
+                    assert_close(
+                        &got,
+                        &steps[s][t],
+                        PARITY,
+                        &format!("onnx step {t}, sequence {s}"),
+                    );
+                    mamba.step(&mut native, row);
+                }
+                // the ONNX state layout is the native one
+                assert_close(&state.ssm, &native.ssm, 1e-4, "ssm state");
+                assert_close(&state.conv, &native.conv, 1e-4, "conv state");
+            }
+        }
+    }
+}
+
+fn osd(row: &[f32], t: f64) -> OsdSample {
+    let v = |i: usize| f64::from(row[i]);
+    OsdSample {
+        t,
+        speedometer: v(0),
+        steering_wheel_angle: v(1),
+        yaw_rate: v(2),
+        lateral_acceleration: v(3),
+        brake_pressure: v(4),
+        wheel_speed_fl: v(5),
+        wheel_speed_fr: v(6),
+        wheel_speed_rl: v(7),
+        wheel_speed_rr: v(8),
+    }
+}
+
+#[test]
+fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
+    let bundle = Arc::new(Bundle::load(&bundle_dir("evc-mamba")).expect("bundle"));
+    assert_eq!(
+        bundle.meta.inputs.channels[..],
+        [
+            "speedometer",
+            "steering_wheel_angle",
+            "yaw_rate",
+            "lateral_acceleration",
+            "brake_pressure",
+            "wheel_speed_fl",
+            "wheel_speed_fr",
+            "wheel_speed_rl",
+            "wheel_speed_rr"
+        ],
+        "parity rows are in this order"
+    );
+    let p = parity("evc-mamba");
+    let steps = p.step.as_ref().expect("steps");
+    for (engine, mode) in [
+        (Engine::native(&bundle).expect("native"), Mode::Stream),
+        (
+            Engine::onnx(&bundle, Mode::Stream, runtime()).expect("onnx"),
+            Mode::Stream,
+        ),
+        (
+            Engine::native(&bundle).expect("native"),
+            Mode::Window { stride: 1 },
+        ),
+    ] {
+        let mut src = Learned::new(bundle.clone(), engine, mode).expect("source");
+        let mut last = None;
+        for (t, row) in p.inputs[1].iter().enumerate() {
+            let e = src.on_osd(&osd(row, t as f64 * 0.02));
+            assert_eq!(
+                e.is_some(),
+                t == 249,
+                "{mode:?}: an estimate once a window is seen, at {t}"
+            );
+            last = e.or(last);
+        }
+        let e = last.expect("estimate");
+        let want = &steps[1][249];
+        assert!(
+            (e.v.x - f64::from(want[0])).abs() < 1e-4 && (e.v.y - f64::from(want[1])).abs() < 1e-4
+        );
+        let parts = e.parts.expect("aleatoric and epistemic");
+        let alea = f64::from(want[6]) / (f64::from(want[4]) - 1.0);
+        assert!((parts.aleatoric.x - alea).abs() < 1e-4 * alea.max(1.0));
+        assert!((e.var - parts.aleatoric - parts.epistemic).norm() < 1e-12);
+        // a NaN input is skipped, not fed to the state
+        let mut bad = osd(&p.inputs[1][0], 5.0);
+        bad.yaw_rate = f64::NAN;
+        assert!(src.on_osd(&bad).is_none());
+    }
+}
+
+#[test]
+fn stream_mode_needs_a_mamba_bundle() {
+    let dir = bundle_dir("transformer");
+    let bundle = Arc::new(Bundle::load(&dir).expect("bundle"));
+    assert!(
+        Mamba::from_bundle(&bundle).is_err(),
+        "no native Transformer"
+    );
+    let engine = Engine::onnx(&bundle, Mode::Window { stride: 1 }, runtime()).expect("window");
+    assert!(Learned::new(bundle.clone(), engine, Mode::Stream).is_err());
+    assert!(
+        OnnxStep::new(&bundle, runtime()).is_err(),
+        "a Transformer bundle has no step.onnx"
+    );
+}

@@ -1,0 +1,578 @@
+//! The real server (`driftless serve`, ephemeral ports) with real clients: a fixture
+//! drive over gRPC gives exactly `driftless eval`'s poses; the REST flow; bad input is
+//! refused naming the field and changes nothing; many vehicles at once.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use driftless::drive::Drive;
+use driftless::eval::{LearnedOptions, track};
+use driftless::server::proto::localization_client::LocalizationClient;
+use driftless::server::proto::{self as pb, client_message, server_message};
+use driftless::server::{open_for_drive, wire_batch};
+use driftless::session::{Sample, drive_samples};
+
+/// A running server, killed on drop.
+struct Server {
+    child: Child,
+    grpc: String,
+    http: String,
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn start(extra: &[&str]) -> Server {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_driftless"))
+        .args(["serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
+        .args(["--models", concat!(env!("CARGO_MANIFEST_DIR"), "/models")])
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start driftless serve");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout)
+        .read_line(&mut line)
+        .expect("the serving line");
+    // "driftless: serving gRPC on A, HTTP on B"
+    let grpc = line
+        .split("gRPC on ")
+        .nth(1)
+        .and_then(|s| s.split(',').next())
+        .expect("gRPC address")
+        .trim()
+        .to_string();
+    let http = line
+        .split("HTTP on ")
+        .nth(1)
+        .expect("HTTP address")
+        .trim()
+        .to_string();
+    Server {
+        child,
+        grpc: format!("http://{grpc}"),
+        http: format!("http://{http}"),
+    }
+}
+
+fn fixture(name: &str) -> Drive {
+    Drive::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/drives")
+            .join(name),
+    )
+    .expect("fixture drive")
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// Batches of 100 ms of the drive, GNSS left out in `outage`.
+fn batches(drive: &Drive, outage: (f64, f64)) -> Vec<pb::SampleBatch> {
+    let samples = drive_samples(drive);
+    let mut out = Vec::new();
+    let mut current = Vec::new();
+    let mut end = samples[0].t() + 0.1;
+    for s in samples {
+        if matches!(s, Sample::Gnss(g) if g.t >= outage.0 && g.t < outage.1) {
+            continue;
+        }
+        while s.t() > end {
+            if !current.is_empty() {
+                out.push(wire_batch(&current));
+                current.clear();
+            }
+            end += 0.1;
+        }
+        current.push(s);
+    }
+    out.push(wire_batch(&current));
+    out
+}
+
+fn samples_msg(b: pb::SampleBatch) -> pb::ClientMessage {
+    pb::ClientMessage {
+        message: Some(client_message::Message::Samples(b)),
+    }
+}
+
+/// Opens a stream for `open` and sends `batches`; every answer.
+async fn stream(
+    url: &str,
+    open: pb::OpenSession,
+    batches: Vec<pb::SampleBatch>,
+) -> Vec<server_message::Message> {
+    let mut client = LocalizationClient::connect(url.to_string())
+        .await
+        .expect("connect");
+    let (tx, rx) = mpsc::channel(8);
+    tx.send(pb::ClientMessage {
+        message: Some(client_message::Message::Open(open)),
+    })
+    .await
+    .expect("send open");
+    let mut answers = client
+        .stream(ReceiverStream::new(rx))
+        .await
+        .expect("stream")
+        .into_inner();
+    let sender = tokio::spawn(async move {
+        for b in batches {
+            if tx.send(samples_msg(b)).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut out = Vec::new();
+    while let Some(m) = answers.message().await.expect("answer") {
+        out.extend(m.message);
+    }
+    sender.await.expect("sender");
+    out
+}
+
+#[test]
+fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-000");
+    let outage = (70.0, 100.0);
+    for source in ["kinematic", "evc-mamba"] {
+        let offline =
+            track(&drive, source, &LearnedOptions::default(), Some(outage)).expect("offline track");
+        // 1000 Hz asks for a pose at every IMU sample
+        let open = open_for_drive(&drive.meta, &format!("grpc-{source}"), source, 1000.0);
+        let answers = rt().block_on(stream(&server.grpc, open, batches(&drive, outage)));
+        let mut served = Vec::new();
+        for a in &answers {
+            match a {
+                server_message::Message::Opened(info) => assert_eq!(info.velocity_source, source),
+                server_message::Message::Poses(p) => served.extend(p.poses.iter().cloned()),
+                server_message::Message::Rejected(r) => panic!("{source}: rejected {r:?}"),
+            }
+        }
+        assert_eq!(
+            served.len(),
+            offline.len(),
+            "{source}: one pose per IMU sample once initialised"
+        );
+        for (s, o) in served.iter().zip(&offline) {
+            let p = s.position_enu.expect("position");
+            let v = s.velocity_enu.expect("velocity");
+            assert_eq!(s.t, o.t);
+            assert_eq!(
+                [p.x, p.y, p.z],
+                [o.state.p.x, o.state.p.y, o.state.p.z],
+                "{source} at {}",
+                s.t
+            );
+            assert_eq!(
+                [v.x, v.y, v.z],
+                [o.state.v.x, o.state.v.y, o.state.v.z],
+                "{source} at {}",
+                s.t
+            );
+            assert_eq!(
+                [s.qw, s.qx, s.qy, s.qz],
+                [o.state.q.w, o.state.q.i, o.state.q.j, o.state.q.k]
+            );
+        }
+        let last = served.last().expect("poses");
+        let status = last.status.as_ref().expect("status");
+        assert_eq!(status.source, source);
+        assert_eq!(last.covariance.len(), 81);
+        assert!(last.position_wgs84.is_some(), "the drive has an origin");
+        if source == "evc-mamba" {
+            let vv = last.virtual_velocity.as_ref().expect("virtual velocity");
+            assert!(vv.aleatoric_x > 0.0 && vv.epistemic_x > 0.0, "{vv:?}");
+        }
+        // inside the outage the pose says it dead-reckons
+        let inside = served
+            .iter()
+            .find(|p| p.t > outage.0 + 5.0)
+            .expect("pose in outage");
+        assert!(inside.status.as_ref().is_some_and(|s| s.dead_reckoning));
+    }
+}
+
+fn nan_batch(drive: &Drive) -> pb::SampleBatch {
+    let mut b = batches(drive, (0.0, 0.0)).remove(0);
+    b.imu[3].accel.as_mut().expect("accel").x = f64::NAN;
+    b
+}
+
+#[test]
+fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
+    let server = start(&["--max-message-bytes", "65536"]);
+    let drive = fixture("sim-s21-001");
+    let all = batches(&drive, (0.0, 0.0));
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        // unknown source, bad lever arm, samples before an open
+        let mut open = open_for_drive(&drive.meta, "bad", "warp-drive", 0.0);
+        let e = client
+            .create_session(open.clone())
+            .await
+            .expect_err("unknown source");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("warp-drive"), "{}", e.message());
+        open.velocity_source = "kinematic".into();
+        open.imu
+            .as_mut()
+            .and_then(|m| m.position_m.as_mut())
+            .expect("imu")
+            .x = f64::INFINITY;
+        let e = client
+            .create_session(open)
+            .await
+            .expect_err("infinite lever arm");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().contains("imu.position_m"), "{}", e.message());
+        let e = client
+            .get_session(pb::SessionRef {
+                session_id: "s999999".into(),
+            })
+            .await
+            .expect_err("unknown");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+
+        // a stream: good batches, then NaN, a batch from the past, an empty message
+        let open = open_for_drive(&drive.meta, "careful", "kinematic", 0.0);
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open)),
+        })
+        .await
+        .expect("open");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("stream")
+            .into_inner();
+        let Some(server_message::Message::Opened(info)) = answers
+            .message()
+            .await
+            .expect("opened")
+            .and_then(|m| m.message)
+        else {
+            panic!("not opened")
+        };
+        for b in &all[..300] {
+            tx.send(samples_msg(b.clone())).await.expect("send");
+            answers.message().await.expect("answer");
+        }
+        let state = |c: &mut LocalizationClient<tonic::transport::Channel>| {
+            let id = info.session_id.clone();
+            let mut c = c.clone();
+            async move {
+                c.get_session(pb::SessionRef { session_id: id })
+                    .await
+                    .expect("get")
+                    .into_inner()
+            }
+        };
+        let before = state(&mut client).await;
+        let mut bad = nan_batch(&drive);
+        bad.imu.iter_mut().for_each(|s| s.t += 30.0);
+        let mut past = all[10].clone();
+        past.imu.truncate(1);
+        for (msg, field) in [
+            (samples_msg(bad), "samples.imu[3].accel.x"),
+            (samples_msg(past), "samples.imu[0].t"),
+            (pb::ClientMessage { message: None }, "message"),
+        ] {
+            tx.send(msg).await.expect("send");
+            match answers
+                .message()
+                .await
+                .expect("answer")
+                .and_then(|m| m.message)
+            {
+                Some(server_message::Message::Rejected(r)) => assert_eq!(r.field, field, "{r:?}"),
+                other => panic!("expected a rejection of {field}, got {other:?}"),
+            }
+        }
+        let after = state(&mut client).await;
+        assert_eq!(
+            before.pose, after.pose,
+            "a refused batch leaves the session as it was"
+        );
+        assert_eq!(before.covariance15, after.covariance15);
+        // and the stream goes on
+        tx.send(samples_msg(all[300].clone())).await.expect("send");
+        assert!(matches!(
+            answers
+                .message()
+                .await
+                .expect("answer")
+                .and_then(|m| m.message),
+            Some(server_message::Message::Poses(_))
+        ));
+    });
+
+    // REST: malformed JSON, a short vector, an oversized body, unknown sessions
+    let http = &server.http;
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let post = |path: &str, body: &str| {
+        let mut r = agent
+            .post(&format!("{http}{path}"))
+            .header("content-type", "application/json")
+            .send(body)
+            .expect("post");
+        let code = r.status().as_u16();
+        let text = r.body_mut().read_to_string().unwrap_or_default();
+        (code, text)
+    };
+    let (code, text) = post("/v1/sessions", "{\"vehicle_id\": ");
+    assert_eq!(code, 400, "{text}");
+    let (code, text) = post(
+        "/v1/sessions",
+        r#"{"vehicle_id": "r", "imu": {"position_m": [1, 2]}}"#,
+    );
+    assert_eq!(code, 400);
+    assert!(text.contains("\"field\":\"imu.position_m\""), "{text}");
+    let (code, text) = post("/v1/sessions/s999999/samples", "{}");
+    assert_eq!(code, 404, "{text}");
+    let big = format!(
+        "{{\"imu\": [{}]}}",
+        vec!["{\"t\": 1, \"accel\": [0,0,9.8], \"gyro\": [0,0,0]}"; 2_000].join(",")
+    );
+    let (code, _) = post("/v1/sessions/s999999/samples", &big);
+    assert_eq!(code, 413, "a body over max_message_bytes");
+}
+
+#[test]
+fn the_rest_flow_end_to_end() {
+    let server = start(&[]);
+    let http = &server.http;
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let json = |r: &mut ureq::http::Response<ureq::Body>| -> serde_json::Value {
+        serde_json::from_str(&r.body_mut().read_to_string().expect("body")).expect("json")
+    };
+    let drive = fixture("sim-s21-000");
+    let m = &drive.meta;
+    let imu = m.mounts.imu.as_ref().expect("imu");
+    let open = serde_json::json!({
+        "vehicle_id": "rest-1",
+        "velocity_source": "kinematic",
+        "imu": {"position_m": imu.position_m, "rpy_rad": imu.rpy_rad.unwrap_or([0.0; 3])},
+        "gnss_antenna": {"position_m": m.mounts.gnss_antenna.as_ref().expect("antenna").position_m},
+        "vehicle": {"wheelbase_m": m.vehicle.wheelbase_m, "cog_to_front_axle_m": m.vehicle.cog_to_front_axle_m,
+                    "steering_ratio": m.vehicle.steering_ratio},
+        "origin": m.origin.as_ref().map(|o| serde_json::json!({"lat_deg": o.lat_deg, "lon_deg": o.lon_deg, "alt_m": o.alt_m})),
+        "gravity_mps2": 9.81,
+    });
+    let mut r = agent
+        .post(&format!("{http}/v1/sessions"))
+        .send_json(&open)
+        .expect("create");
+    assert_eq!(r.status().as_u16(), 201);
+    let id = json(&mut r)["session_id"].as_str().expect("id").to_string();
+    // 60 s of the drive, 1 s per request
+    let samples = drive_samples(&drive);
+    let mut last = serde_json::Value::Null;
+    for second in 0..60 {
+        let (a, b) = (second as f64, second as f64 + 1.0);
+        let pick = |s: &&Sample| s.t() > a && s.t() <= b;
+        let batch = serde_json::json!({
+            "imu": samples.iter().filter(pick).filter_map(|s| match s { Sample::Imu(s) => Some(serde_json::json!({"t": s.t, "accel": [s.accel.x, s.accel.y, s.accel.z], "gyro": [s.gyro.x, s.gyro.y, s.gyro.z]})), _ => None }).collect::<Vec<_>>(),
+            "onboard": samples.iter().filter(pick).filter_map(|s| match s { Sample::Osd(o) => Some(serde_json::json!({"t": o.t, "speedometer": o.speedometer, "steering_wheel_angle": o.steering_wheel_angle, "yaw_rate": o.yaw_rate, "lateral_acceleration": o.lateral_acceleration, "brake_pressure": o.brake_pressure, "wheel_speed_fl": o.wheel_speed_fl, "wheel_speed_fr": o.wheel_speed_fr, "wheel_speed_rl": o.wheel_speed_rl, "wheel_speed_rr": o.wheel_speed_rr})), _ => None }).collect::<Vec<_>>(),
+            "gnss": samples.iter().filter(pick).filter_map(|s| match s { Sample::Gnss(g) => Some(serde_json::json!({"t": g.t, "position": [g.position.x, g.position.y, g.position.z], "sigma": [g.sigma.x, g.sigma.y, g.sigma.z]})), _ => None }).collect::<Vec<_>>(),
+        });
+        let mut r = agent
+            .post(&format!("{http}/v1/sessions/{id}/samples"))
+            .send_json(&batch)
+            .expect("samples");
+        assert_eq!(r.status().as_u16(), 200);
+        last = json(&mut r);
+    }
+    let pose = &last["poses"][0];
+    assert!(
+        pose["position_enu"]
+            .as_array()
+            .is_some_and(|p| p.len() == 3),
+        "{last}"
+    );
+    let offline = track(&drive, "kinematic", &LearnedOptions::default(), None).expect("offline");
+    let t = pose["t"].as_f64().expect("t");
+    let o = offline
+        .iter()
+        .find(|p| p.t == t)
+        .expect("the same time offline");
+    assert_eq!(
+        pose["position_enu"][0].as_f64(),
+        Some(o.state.p.x),
+        "REST gives the offline pose"
+    );
+
+    let mut r = agent
+        .get(&format!("{http}/v1/sessions/{id}"))
+        .call()
+        .expect("get");
+    assert_eq!(json(&mut r)["pose"]["t"].as_f64(), Some(t));
+    let mut r = agent
+        .get(&format!("{http}/v1/sessions"))
+        .call()
+        .expect("list");
+    assert!(
+        json(&mut r)["sessions"]
+            .as_array()
+            .is_some_and(|s| s.len() == 1)
+    );
+    let r = agent
+        .delete(&format!("{http}/v1/sessions/{id}"))
+        .call()
+        .expect("delete");
+    assert_eq!(r.status().as_u16(), 200);
+    let r = agent
+        .get(&format!("{http}/v1/sessions/{id}"))
+        .call()
+        .expect("get closed");
+    assert_eq!(r.status().as_u16(), 404);
+    for path in ["/healthz", "/readyz"] {
+        assert_eq!(
+            agent
+                .get(&format!("{http}{path}"))
+                .call()
+                .expect(path)
+                .status()
+                .as_u16(),
+            200
+        );
+    }
+    let mut r = agent
+        .get(&format!("{http}/metrics"))
+        .call()
+        .expect("metrics");
+    let text = r.body_mut().read_to_string().expect("metrics text");
+    assert!(
+        text.contains("driftless_samples_total") && text.contains("driftless_batch_seconds_bucket"),
+        "{text}"
+    );
+}
+
+#[test]
+fn many_vehicles_at_once_stay_apart_and_health_serves() {
+    let server = start(&["--max-sessions", "12"]);
+    let drive = fixture("sim-s21-001");
+    let all = batches(&drive, (0.0, 0.0));
+    rt().block_on(async {
+        let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
+            .expect("url")
+            .connect()
+            .await
+            .expect("connect");
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        let status = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "driftless.v1.Localization".into(),
+            })
+            .await
+            .expect("check")
+            .into_inner();
+        assert_eq!(
+            status.status,
+            tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        );
+        let mut tasks = Vec::new();
+        for k in 0..10 {
+            let mut batches = all.clone();
+            if k == 3 {
+                // one vehicle sends garbage halfway: only it is told, nobody else notices
+                batches.insert(200, nan_batch(&drive));
+            }
+            let open = open_for_drive(&drive.meta, &format!("fleet-{k}"), "kinematic", 0.0);
+            let url = server.grpc.clone();
+            tasks.push(tokio::spawn(
+                async move { stream(&url, open, batches).await },
+            ));
+        }
+        let mut finals = Vec::new();
+        for (k, t) in tasks.into_iter().enumerate() {
+            let answers = t.await.expect("vehicle");
+            let rejected = answers
+                .iter()
+                .filter(|a| matches!(a, server_message::Message::Rejected(_)))
+                .count();
+            assert_eq!(rejected, usize::from(k == 3), "vehicle {k}");
+            let last = answers.iter().rev().find_map(|a| match a {
+                server_message::Message::Poses(p) => p.poses.last().cloned(),
+                _ => None,
+            });
+            finals.push(last.expect("poses").position_enu.expect("position"));
+        }
+        // the same drive, so the same answer, bad batch or not
+        for p in &finals {
+            assert_eq!((p.x, p.y), (finals[0].x, finals[0].y));
+        }
+        // the limit on sessions
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        for k in 10..12 {
+            client
+                .create_session(open_for_drive(
+                    &drive.meta,
+                    &format!("extra-{k}"),
+                    "none",
+                    0.0,
+                ))
+                .await
+                .expect("room");
+        }
+        let e = client
+            .create_session(open_for_drive(&drive.meta, "one-too-many", "none", 0.0))
+            .await
+            .expect_err("full");
+        assert_eq!(e.code(), tonic::Code::ResourceExhausted);
+    });
+}
+
+#[test]
+fn the_configuration_is_checked_at_start_naming_the_key() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let run = |toml: &str, env: &[(&str, &str)], flags: &[&str]| {
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, toml).expect("write");
+        let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
+            .args(["serve", "--config", path.to_str().expect("utf-8"), "--print-config"])
+            .args(flags)
+            .envs(env.iter().copied())
+            .output()
+            .expect("run");
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string())
+    };
+    let (ok, _, err) = run("max_sessions = 0\n", &[], &[]);
+    assert!(!ok && err.contains("max_sessions"), "{err}");
+    let (ok, _, err) = run("max_sesions = 10\n", &[], &[]);
+    assert!(!ok && err.contains("max_sesions"), "a misspelt key: {err}");
+    let (ok, _, err) = run("backend = \"gpu\"\n", &[], &[]);
+    assert!(!ok && err.contains("backend"), "{err}");
+    // file < environment < flags
+    let (ok, out, err) = run("max_sessions = 7\nidle_timeout_s = 9.0\n", &[("DRIFTLESS_MAX_SESSIONS", "8")], &["--idle-timeout-s", "11"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("max_sessions = 8") && out.contains("idle_timeout_s = 11.0"), "{out}");
+}
