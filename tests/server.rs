@@ -558,12 +558,21 @@ fn the_configuration_is_checked_at_start_naming_the_key() {
         let path = dir.path().join("c.toml");
         std::fs::write(&path, toml).expect("write");
         let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
-            .args(["serve", "--config", path.to_str().expect("utf-8"), "--print-config"])
+            .args([
+                "serve",
+                "--config",
+                path.to_str().expect("utf-8"),
+                "--print-config",
+            ])
             .args(flags)
             .envs(env.iter().copied())
             .output()
             .expect("run");
-        (out.status.success(), String::from_utf8_lossy(&out.stdout).to_string(), String::from_utf8_lossy(&out.stderr).to_string())
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
     };
     let (ok, _, err) = run("max_sessions = 0\n", &[], &[]);
     assert!(!ok && err.contains("max_sessions"), "{err}");
@@ -572,7 +581,78 @@ fn the_configuration_is_checked_at_start_naming_the_key() {
     let (ok, _, err) = run("backend = \"gpu\"\n", &[], &[]);
     assert!(!ok && err.contains("backend"), "{err}");
     // file < environment < flags
-    let (ok, out, err) = run("max_sessions = 7\nidle_timeout_s = 9.0\n", &[("DRIFTLESS_MAX_SESSIONS", "8")], &["--idle-timeout-s", "11"]);
+    let (ok, out, err) = run(
+        "max_sessions = 7\nidle_timeout_s = 9.0\n",
+        &[("DRIFTLESS_MAX_SESSIONS", "8")],
+        &["--idle-timeout-s", "11"],
+    );
     assert!(ok, "{err}");
-    assert!(out.contains("max_sessions = 8") && out.contains("idle_timeout_s = 11.0"), "{out}");
+    assert!(
+        out.contains("max_sessions = 8") && out.contains("idle_timeout_s = 11.0"),
+        "{out}"
+    );
+}
+
+#[test]
+fn a_snapshot_continues_a_session_exactly_on_another_session() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-000");
+    let all = batches(&drive, (0.0, 0.0));
+    let offline = track(&drive, "evc-mamba", &LearnedOptions::default(), None).expect("offline");
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let first = stream(
+            &server.grpc,
+            open_for_drive(&drive.meta, "snap-a", "evc-mamba", 0.0),
+            all[..700].to_vec(),
+        )
+        .await;
+        let Some(server_message::Message::Opened(a)) = first.first() else {
+            panic!("not opened")
+        };
+        let state = client
+            .get_session(pb::SessionRef {
+                session_id: a.session_id.clone(),
+            })
+            .await
+            .expect("get")
+            .into_inner();
+        assert!(!state.snapshot.is_empty());
+        client
+            .close_session(pb::SessionRef {
+                session_id: a.session_id.clone(),
+            })
+            .await
+            .expect("close");
+        // a corrupt snapshot is refused, naming the field
+        let mut open = open_for_drive(&drive.meta, "snap-b", "evc-mamba", 0.0);
+        open.snapshot = state.snapshot[..state.snapshot.len() / 2].to_vec();
+        let e = client
+            .create_session(open.clone())
+            .await
+            .expect_err("corrupt");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+        assert!(e.message().starts_with("snapshot"), "{}", e.message());
+        // the whole one continues where the first session stopped
+        open.snapshot = state.snapshot.clone();
+        let rest = stream(&server.grpc, open, all[700..].to_vec()).await;
+        let last = rest
+            .iter()
+            .rev()
+            .find_map(|a| match a {
+                server_message::Message::Poses(p) => p.poses.last().cloned(),
+                _ => None,
+            })
+            .expect("poses");
+        let o = offline.last().expect("offline poses");
+        let p = last.position_enu.expect("position");
+        assert_eq!(last.t, o.t);
+        assert_eq!(
+            [p.x, p.y, p.z],
+            [o.state.p.x, o.state.p.y, o.state.p.z],
+            "bit for bit the uninterrupted run"
+        );
+    });
 }

@@ -3,7 +3,7 @@
 //! typed samples they hold.
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// The format string every `drive.json` carries.
 pub const FORMAT: &str = "driftless-drive/1";
@@ -169,7 +169,7 @@ pub trait Record: Sized {
 }
 
 /// One IMU reading in the IMU's own sensor frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ImuSample {
     /// Time (s).
     pub t: f64,
@@ -199,7 +199,7 @@ impl Record for ImuSample {
 }
 
 /// One sample of the nine onboard (CAN) channels, SI units, ISO 8855 signs.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct OsdSample {
     /// CAN receive time (s).
     pub t: f64,
@@ -290,7 +290,7 @@ impl Record for OsdSample {
 }
 
 /// One GNSS fix of the antenna.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct GnssSample {
     /// Time of fix (s).
     pub t: f64,
@@ -320,7 +320,7 @@ impl Record for GnssSample {
 }
 
 /// One reading of an external optical velocity sensor, already at the CoG.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct CorrevitSample {
     /// Time (s).
     pub t: f64,

@@ -113,6 +113,19 @@ pub enum UpdateOutcome {
     NotPositiveDefinite,
 }
 
+/// A filter's state in a session snapshot.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EskfState {
+    /// Nominal state.
+    pub x: Nominal,
+    /// Error-state covariance, column-major (nalgebra's order).
+    pub p: Vec<f64>,
+    /// Gated updates by kind.
+    pub gated: std::collections::BTreeMap<String, u64>,
+    /// Refused (not positive definite) updates by kind.
+    pub not_positive_definite: std::collections::BTreeMap<String, u64>,
+}
+
 /// The 15-state error-state EKF.
 #[derive(Debug, Clone)]
 pub struct Eskf {
@@ -156,6 +169,54 @@ impl Eskf {
     }
 
     /// Rejections so far, by reason and kind.
+    /// What a session snapshot keeps: the state, the covariance (column-major), the
+    /// rejection counters. Noise, gravity, Earth rate and gate come from the session's
+    /// configuration.
+    pub fn state(&self) -> EskfState {
+        let name = |m: &std::collections::BTreeMap<&'static str, u64>| {
+            m.iter().map(|(k, v)| (k.to_string(), *v)).collect()
+        };
+        EskfState {
+            x: self.x,
+            p: self.p.iter().copied().collect(),
+            gated: name(&self.rejections.gated),
+            not_positive_definite: name(&self.rejections.not_positive_definite),
+        }
+    }
+
+    /// Restores [`Eskf::state`]; the covariance must be 15x15 and finite.
+    pub fn set_state(&mut self, s: &EskfState) -> Result<(), String> {
+        if s.p.len() != N * N || s.p.iter().any(|v| !v.is_finite()) {
+            return Err(format!(
+                "covariance: {} values, expected {} finite",
+                s.p.len(),
+                N * N
+            ));
+        }
+        self.x = s.x;
+        self.p = Cov15::from_column_slice(&s.p);
+        let kind = |k: &str| -> Option<&'static str> {
+            ["velocity", "gnss", "zero_velocity"]
+                .into_iter()
+                .find(|n| *n == k)
+        };
+        for (src, dst) in [
+            (&s.gated, &mut self.rejections.gated),
+            (
+                &s.not_positive_definite,
+                &mut self.rejections.not_positive_definite,
+            ),
+        ] {
+            dst.clear();
+            for (k, v) in src {
+                if let Some(k) = kind(k) {
+                    dst.insert(k, *v);
+                }
+            }
+        }
+        Ok(())
+    }
+
     pub fn rejections(&self) -> &Rejections {
         &self.rejections
     }

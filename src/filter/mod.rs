@@ -13,7 +13,7 @@ pub mod mount;
 pub mod so3;
 pub mod state;
 
-pub use eskf::{Eskf, ImuNoise, UpdateOutcome};
+pub use eskf::{Eskf, EskfState, ImuNoise, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use measurement::Measurement;
 pub use mount::ImuMount;

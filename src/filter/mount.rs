@@ -12,6 +12,17 @@ pub struct ImuMount {
 }
 
 impl ImuMount {
+    /// The previous gyro reading (time, rate) the angular acceleration is taken from: a
+    /// session snapshot carries it.
+    pub fn previous(&self) -> Option<(f64, Vector3<f64>)> {
+        self.previous
+    }
+
+    /// Restores [`ImuMount::previous`].
+    pub fn set_previous(&mut self, previous: Option<(f64, Vector3<f64>)>) {
+        self.previous = previous;
+    }
+
     /// From the drive format's mount: position (m) and roll, pitch, yaw (rad),
     /// `R = Rz(yaw) Ry(pitch) Rx(roll)`.
     pub fn new(position_m: [f64; 3], rpy_rad: [f64; 3]) -> ImuMount {

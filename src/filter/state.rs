@@ -29,7 +29,7 @@ impl ErrorIndex {
 }
 
 /// The nominal state: CoG position and velocity in ENU, body-to-ENU attitude, IMU biases.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Nominal {
     /// Position (m), ENU.
     pub p: Vector3<f64>,

@@ -53,6 +53,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
             o.gravity_mps2
         },
         output_rate_hz: o.output_rate_hz,
+        snapshot: o.snapshot.clone(),
     })
 }
 

@@ -155,7 +155,7 @@ impl pb::localization_server::Localization for Localization {
                 info: Some(convert::info(m.info())),
                 pose: m.current().map(|p| convert::pose(&p)),
                 covariance15: m.covariance15().unwrap_or_default(),
-                snapshot: Vec::new(),
+                snapshot: m.snapshot(),
             })
             .map_err(status)?;
         Ok(Response::new(state))

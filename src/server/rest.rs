@@ -297,6 +297,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         }),
         gravity: o.gravity_mps2.unwrap_or(9.80665),
         output_rate_hz: o.output_rate_hz,
+        snapshot: Vec::new(),
     };
     let i = s.manager.open(spec)?;
     let code = if i.resumed {

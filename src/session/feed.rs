@@ -2,12 +2,14 @@
 //! not at all), the one order in which samples are applied (also the order of
 //! `driftless eval`), a bounded reorder window, and the poses a batch yields.
 
+use serde::{Deserialize, Serialize};
+
 use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
 
 use super::{Pose, Session};
 
 /// One sample of any stream.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub enum Sample {
     /// Onboard (CAN) channels.
     Osd(OsdSample),
@@ -177,7 +179,7 @@ impl Default for FeedLimits {
 }
 
 /// A session's input side: what is held back, what was applied last.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Feed {
     pending: Vec<Sample>,
     last_applied: Option<(f64, u8)>,

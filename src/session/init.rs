@@ -14,7 +14,7 @@ const MAX_YAW_RATE: f64 = 0.02;
 const MAX_ACCEL: f64 = 0.5;
 
 /// Collects what initialisation needs; yields the first state and covariance.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Initializer {
     antenna: Vector3<f64>,
     earth: Vector3<f64>,

@@ -36,6 +36,8 @@ pub struct OpenSpec {
     pub gravity: f64,
     /// Poses per second in answers; 0: one per batch.
     pub output_rate_hz: f64,
+    /// A snapshot to continue from (empty: start fresh).
+    pub snapshot: Vec<u8>,
 }
 
 /// Errors of the manager (the transports map them to status codes).
@@ -169,6 +171,48 @@ impl Managed {
         self.session.pose().map(|p| self.report(p))
     }
 
+    /// The session as bytes (`driftless-snapshot/1`, JSON): filter, estimator state,
+    /// held-back samples, counters. [`SessionManager::open`] with these bytes continues
+    /// it, on this server or another.
+    pub fn snapshot(&self) -> Vec<u8> {
+        let doc = serde_json::json!({
+            "format": SNAPSHOT_FORMAT,
+            "vehicle_id": self.info.vehicle_id,
+            "session": self.session.snapshot(),
+            "feed": self.feed,
+            "last_gnss": self.last_gnss,
+            "rejected": self.rejected,
+        });
+        serde_json::to_vec(&doc).unwrap_or_default()
+    }
+
+    fn restore(&mut self, bytes: &[u8]) -> Result<(), ManagerError> {
+        #[derive(serde::Deserialize)]
+        struct Doc {
+            format: String,
+            session: super::SessionSnapshot,
+            feed: Feed,
+            last_gnss: Option<f64>,
+            rejected: BTreeMap<String, u64>,
+        }
+        let bad = |reason: String| ManagerError::Invalid {
+            field: "snapshot".into(),
+            reason,
+        };
+        let doc: Doc = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
+        if doc.format != SNAPSHOT_FORMAT {
+            return Err(bad(format!(
+                "format {:?}, expected {SNAPSHOT_FORMAT}",
+                doc.format
+            )));
+        }
+        self.session.restore(&doc.session).map_err(bad)?;
+        self.feed = doc.feed;
+        self.last_gnss = doc.last_gnss;
+        self.rejected = doc.rejected;
+        Ok(())
+    }
+
     /// The full 15x15 error-state covariance, row-major.
     pub fn covariance15(&self) -> Option<Vec<f64>> {
         let f = self.session.filter()?;
@@ -235,6 +279,9 @@ impl Managed {
         }
     }
 }
+
+/// The snapshot format.
+pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/1";
 
 /// Limits of the manager.
 #[derive(Debug, Clone, Copy)]
@@ -392,7 +439,7 @@ impl SessionManager {
             output_rate_hz: spec.output_rate_hz,
             ..self.limits.feed
         };
-        let managed = Managed {
+        let mut managed = Managed {
             info: info.clone(),
             frame: spec.origin.map(EnuFrame::new),
             spec,
@@ -403,6 +450,10 @@ impl SessionManager {
             rejected: BTreeMap::new(),
             last_seen: Instant::now(),
         };
+        if !managed.spec.snapshot.is_empty() {
+            let bytes = std::mem::take(&mut managed.spec.snapshot);
+            managed.restore(&bytes)?;
+        }
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
         sessions.insert(id, Arc::new(Mutex::new(managed)));

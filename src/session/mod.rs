@@ -81,6 +81,23 @@ pub struct Pose {
     pub position_cov: Matrix2<f64>,
 }
 
+/// Everything of a session that changes as it runs, for a snapshot; with the same
+/// configuration and source it continues exactly where it was taken.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct SessionSnapshot {
+    init: Initializer,
+    mount_previous: Option<(f64, Vector3<f64>)>,
+    filter: Option<crate::filter::EskfState>,
+    last_imu: Option<f64>,
+    gnss_enabled: bool,
+    standstill: bool,
+    last_velocity: Option<VelocityEstimate>,
+    gnss_gated_run: u32,
+    recoveries: u32,
+    source: String,
+    source_state: serde_json::Value,
+}
+
 /// One vehicle's estimator.
 pub struct Session {
     config: SessionConfig,
@@ -117,6 +134,52 @@ impl Session {
             gnss_gated_run: 0,
             recoveries: 0,
         }
+    }
+
+    /// The session's changing state.
+    pub fn snapshot(&self) -> SessionSnapshot {
+        SessionSnapshot {
+            init: self.init.clone(),
+            mount_previous: self.mount.previous(),
+            filter: self.filter.as_ref().map(Eskf::state),
+            last_imu: self.last_imu,
+            gnss_enabled: self.gnss_enabled,
+            standstill: self.standstill,
+            last_velocity: self.last_velocity,
+            gnss_gated_run: self.gnss_gated_run,
+            recoveries: self.recoveries,
+            source: self.source.name().to_string(),
+            source_state: self.source.save(),
+        }
+    }
+
+    /// Continues from a snapshot of a session with the same configuration and source.
+    pub fn restore(&mut self, s: &SessionSnapshot) -> Result<(), String> {
+        if s.source != self.source.name() {
+            return Err(format!(
+                "the snapshot is of a {} session, this one runs {}",
+                s.source,
+                self.source.name()
+            ));
+        }
+        self.source.load(&s.source_state)?;
+        self.filter = match &s.filter {
+            Some(st) => {
+                let mut f = self.start(st.x, Cov15::zeros());
+                f.set_state(st)?;
+                Some(f)
+            }
+            None => None,
+        };
+        self.init = s.init.clone();
+        self.mount.set_previous(s.mount_previous);
+        self.last_imu = s.last_imu;
+        self.gnss_enabled = s.gnss_enabled;
+        self.standstill = s.standstill;
+        self.last_velocity = s.last_velocity;
+        self.gnss_gated_run = s.gnss_gated_run;
+        self.recoveries = s.recoveries;
+        Ok(())
     }
 
     /// The velocity source's name.

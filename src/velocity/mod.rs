@@ -19,7 +19,7 @@ pub use kinematic::{Kinematic, KinematicParams};
 pub use none::NoCorrection;
 
 /// The frame a source's `[v_x, v_y]` is given in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum VelocityFrame {
     /// Yaw-aligned and levelled (the ReV-StED INS target, the Correvit).
     Horizontal,
@@ -28,7 +28,7 @@ pub enum VelocityFrame {
 }
 
 /// One velocity estimate of the CoG.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct VelocityEstimate {
     /// Time the estimate is valid for (s).
     pub t: f64,
@@ -43,7 +43,7 @@ pub struct VelocityEstimate {
 }
 
 /// The two parts of a variance.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Variance {
     /// Noise in the data (m²/s²).
     pub aleatoric: Vector2<f64>,
@@ -63,4 +63,12 @@ pub trait VelocitySource: Send {
     }
     /// Forget any state (a new drive or a session reset).
     fn reset(&mut self) {}
+    /// The source's state for a session snapshot (stateless sources: null).
+    fn save(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+    /// Restores [`VelocitySource::save`]'s output; an error says what does not fit.
+    fn load(&mut self, _state: &serde_json::Value) -> Result<(), String> {
+        Ok(())
+    }
 }

@@ -223,6 +223,45 @@ impl VelocitySource for Learned {
         }
     }
 
+    fn save(&self) -> serde_json::Value {
+        serde_json::json!({
+            "conv": self.state.conv,
+            "ssm": self.state.ssm,
+            "rows": self.rows,
+            "seen": self.seen,
+            "last_t": self.last_t,
+        })
+    }
+
+    fn load(&mut self, v: &serde_json::Value) -> Result<(), String> {
+        #[derive(serde::Deserialize)]
+        struct Saved {
+            conv: Vec<f32>,
+            ssm: Vec<f32>,
+            rows: VecDeque<Vec<f32>>,
+            seen: usize,
+            last_t: Option<f64>,
+        }
+        let s: Saved =
+            serde_json::from_value(v.clone()).map_err(|e| format!("{} state: {e}", self.name))?;
+        let m = self.bundle.meta.inputs.channels.len();
+        if s.conv.len() != self.state.conv.len()
+            || s.ssm.len() != self.state.ssm.len()
+            || s.rows.len() > self.window
+            || s.rows.iter().any(|r| r.len() != m)
+        {
+            return Err(format!("{} state: does not fit this model", self.name));
+        }
+        self.state = MambaState {
+            conv: s.conv,
+            ssm: s.ssm,
+        };
+        self.rows = s.rows;
+        self.seen = s.seen;
+        self.last_t = s.last_t;
+        Ok(())
+    }
+
     fn reset(&mut self) {
         self.rows.clear();
         self.state.clear();
