@@ -76,7 +76,7 @@ fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
     })
 }
 
-#[derive(Debug, Deserialize, Default)]
+#[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct MountJson {
     #[serde(default)]
@@ -85,7 +85,7 @@ struct MountJson {
     rpy_rad: [f64; 3],
 }
 
-#[derive(Debug, Deserialize, Default)]
+#[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct VehicleJson {
     wheelbase_m: f64,
@@ -94,7 +94,7 @@ struct VehicleJson {
     steering_ratio: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OriginJson {
     lat_deg: f64,
@@ -104,7 +104,7 @@ struct OriginJson {
 }
 
 /// `POST /v1/sessions`.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OpenJson {
     vehicle_id: String,
@@ -124,7 +124,7 @@ struct OpenJson {
     gravity_mps2: Option<f64>,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct ImuJson {
     t: f64,
@@ -132,7 +132,7 @@ struct ImuJson {
     gyro: [f64; 3],
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OnboardJson {
     t: f64,
@@ -147,7 +147,7 @@ struct OnboardJson {
     wheel_speed_rr: f64,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct GnssJson {
     t: f64,
@@ -155,7 +155,7 @@ struct GnssJson {
     sigma: [f64; 3],
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct ExternalJson {
     t: f64,
@@ -164,7 +164,7 @@ struct ExternalJson {
 }
 
 /// `POST /v1/sessions/{id}/samples`.
-#[derive(Debug, Deserialize, Default)]
+#[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct BatchJson {
     #[serde(default)]
@@ -235,7 +235,7 @@ impl BatchJson {
     }
 }
 
-#[derive(Serialize)]
+#[derive(Serialize, utoipa::ToSchema)]
 struct InfoJson<'a> {
     session_id: &'a str,
     vehicle_id: &'a str,
@@ -277,6 +277,10 @@ pub fn pose_json(r: &PoseReport) -> Value {
     })
 }
 
+/// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
+#[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
+    responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
+              (status = 400, description = "a field is wrong (the body names it)"), (status = 429, description = "at max_sessions")))]
 async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError> {
     let o: OpenJson = parse(&body)?;
     let spec = OpenSpec {
@@ -308,6 +312,10 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
     Ok((code, axum::Json(info(&i))).into_response())
 }
 
+/// Applies a batch of samples whole (or refuses it whole); the poses it yields.
+#[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
+    responses((status = 200, description = "`{\"poses\": [Pose]}`"), (status = 400, description = "refused; the session is unchanged"),
+              (status = 404, description = "unknown session"), (status = 413, description = "body over max_message_bytes")))]
 async fn push(
     State(s): State<Rest>,
     Path(id): Path<String>,
@@ -323,6 +331,9 @@ async fn push(
     )
 }
 
+/// The session and its current pose.
+#[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
+    responses((status = 200, description = "`{\"session\": SessionInfo, \"pose\": Pose | null}`"), (status = 404, description = "unknown session")))]
 async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
     let v = s.manager.with(
         &id,
@@ -331,19 +342,28 @@ async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Respon
     Ok(axum::Json(v).into_response())
 }
 
+/// Closes a session.
+#[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
+    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session")))]
 async fn delete(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
     Ok(axum::Json(info(&s.manager.close(&id)?)).into_response())
 }
 
+/// The live sessions.
+#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`")))]
 async fn list(State(s): State<Rest>) -> Response {
     axum::Json(json!({"sessions": s.manager.list().iter().map(info).collect::<Vec<_>>()}))
         .into_response()
 }
 
+/// Liveness.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
 async fn healthz() -> Response {
     axum::Json(json!({"status": "ok"})).into_response()
 }
 
+/// Readiness: 503 once shutting down.
+#[utoipa::path(get, path = "/readyz", responses((status = 200, description = "ready"), (status = 503, description = "shutting down")))]
 async fn readyz(State(s): State<Rest>) -> Response {
     if s.ready.load(std::sync::atomic::Ordering::SeqCst) {
         axum::Json(json!({"status": "ready"})).into_response()
@@ -356,6 +376,8 @@ async fn readyz(State(s): State<Rest>) -> Response {
     }
 }
 
+/// Prometheus metrics.
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
 async fn metrics(State(s): State<Rest>) -> Response {
     match &s.metrics {
         Some(h) => (
@@ -375,6 +397,34 @@ async fn not_found() -> ApiError {
     )
 }
 
+/// The OpenAPI document of these handlers.
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    info(
+        title = "driftless REST API",
+        description = "Per-vehicle localization sessions: JSON batches in, poses out (the REST mirror of driftless.v1)."
+    ),
+    paths(create, push, get_one, delete, list, healthz, readyz, metrics),
+    components(schemas(
+        OpenJson,
+        MountJson,
+        VehicleJson,
+        OriginJson,
+        BatchJson,
+        ImuJson,
+        OnboardJson,
+        GnssJson,
+        ExternalJson,
+        InfoJson
+    ))
+)]
+struct ApiDoc;
+
+/// `GET /openapi.json`.
+async fn openapi() -> Response {
+    axum::Json(<ApiDoc as utoipa::OpenApi>::openapi()).into_response()
+}
+
 /// The router; `max_body` bounds a request body (bytes).
 pub fn router(state: Rest, max_body: usize) -> Router {
     Router::new()
@@ -384,6 +434,7 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(max_body))
         .with_state(state)
