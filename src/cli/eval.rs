@@ -24,6 +24,10 @@ pub struct LearnedArgs {
     /// Samples between two window inferences (window mode, and the Transformer).
     #[arg(long, default_value_t = 5)]
     window_stride: usize,
+    /// Stream mode: samples between two estimates given to the filter (the model still
+    /// steps on every sample).
+    #[arg(long, default_value_t = driftless::velocity::registry::STREAM_EVERY)]
+    stream_every: usize,
     /// The ONNX Runtime library (libonnxruntime.so.1.31.1), if not in the default places.
     #[arg(long)]
     onnxruntime: Option<PathBuf>,
@@ -58,6 +62,7 @@ impl LearnedArgs {
                 },
             },
             window_stride: self.window_stride,
+            stream_every: self.stream_every.max(1),
             onnxruntime: self.onnxruntime.clone(),
         })
     }

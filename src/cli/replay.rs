@@ -40,6 +40,9 @@ pub struct ReplayArgs {
     /// GNSS outages as START:DURATION in drive seconds (repeatable, comma-separated).
     #[arg(long, value_delimiter = ',')]
     outage: Vec<String>,
+    /// Stream only the first this many seconds of the drive.
+    #[arg(long)]
+    seconds: Option<f64>,
     /// Drive time per batch (ms).
     #[arg(long, default_value_t = 100.0)]
     batch_ms: f64,
@@ -243,7 +246,11 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let mut batches: Vec<(f64, pb::SampleBatch)> = Vec::new();
     let mut current: Vec<Sample> = Vec::new();
     let mut end = t0 + width;
+    let stop = args.seconds.map_or(f64::INFINITY, |s| t0 + s);
     for s in samples {
+        if s.t() > stop {
+            break;
+        }
         if let Sample::Gnss(g) = &s
             && outages.iter().any(|(a, b)| g.t >= *a && g.t < *b)
         {

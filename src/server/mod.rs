@@ -54,6 +54,8 @@ pub struct ServeConfig {
     pub backend: String,
     /// ONNX Runtime library, if not in the default places.
     pub onnxruntime: Option<PathBuf>,
+    /// Learned sources in stream mode: onboard samples between two velocity updates.
+    pub learned_update_every: usize,
     /// Most live sessions.
     pub max_sessions: usize,
     /// Idle sessions are closed after this long (s).
@@ -87,6 +89,7 @@ impl Default for ServeConfig {
             models: PathBuf::from("models"),
             backend: "native".into(),
             onnxruntime: None,
+            learned_update_every: crate::velocity::registry::STREAM_EVERY,
             max_sessions: 1000,
             idle_timeout_s: 300.0,
             reorder_window_s: 0.0,
@@ -131,6 +134,9 @@ impl ServeConfig {
         if self.max_message_bytes < 1024 {
             return bad("max_message_bytes", "must be at least 1024");
         }
+        if self.learned_update_every == 0 {
+            return bad("learned_update_every", "must be at least 1");
+        }
         if self.stream_queue == 0 {
             return bad("stream_queue", "must be at least 1");
         }
@@ -161,6 +167,7 @@ impl ServeConfig {
             },
             mode: Mode::Stream,
             window_stride: 5,
+            stream_every: self.learned_update_every,
             onnxruntime: self.onnxruntime.clone(),
         })
     }

@@ -29,6 +29,11 @@ pub enum SourceError {
     Model(#[from] ModelError),
 }
 
+/// Stream mode's default: a velocity update every 10th onboard sample (5 Hz). Chosen on
+/// the validation split (`docs/learned.md`): 1, 5, 10, 25 gave 1.77, 1.38, 1.37, 1.40 m
+/// of 10-minute drift, with 2-sigma containment rising from 3 % to 48 % at 10.
+pub const STREAM_EVERY: usize = 10;
+
 /// Which backend runs a learned model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Backend {
@@ -51,6 +56,8 @@ pub struct LearnedOptions {
     pub mode: Mode,
     /// Samples between two window inferences (window mode).
     pub window_stride: usize,
+    /// Stream mode: samples between two estimates given to the filter.
+    pub stream_every: usize,
     /// ONNX Runtime library, if not found by the default lookup.
     pub onnxruntime: Option<PathBuf>,
 }
@@ -62,6 +69,7 @@ impl Default for LearnedOptions {
             backend: Backend::Native,
             mode: Mode::Stream,
             window_stride: 5,
+            stream_every: STREAM_EVERY,
             onnxruntime: None,
         }
     }
@@ -202,7 +210,10 @@ impl SourceRegistry {
                         (Engine::onnx(&bundle, window, runtime()?)?, window)
                     }
                 };
-                Box::new(Learned::new(bundle, engine, mode)?)
+                Box::new(
+                    Learned::new(bundle, engine, mode)?
+                        .with_stream_every(self.options.stream_every),
+                )
             }
         })
     }

@@ -74,6 +74,8 @@ pub struct Learned {
     /// A gap longer than this (s) restarts the model: its inputs assume a steady rate.
     max_gap: f64,
     failures: u64,
+    /// Stream mode: an estimate every this many samples (the state advances on all).
+    every: usize,
 }
 
 impl std::fmt::Debug for Learned {
@@ -136,7 +138,17 @@ impl Learned {
             state,
             last_t: None,
             failures: 0,
+            every: 1,
         })
+    }
+
+    /// Stream mode: give an estimate every `n` samples only (the state still advances
+    /// on every sample). The filter takes each estimate as independent; the model's
+    /// errors are correlated over seconds, so fewer updates keep it from trusting a
+    /// biased stretch `n` times over.
+    pub fn with_stream_every(mut self, n: usize) -> Learned {
+        self.every = n.max(1);
+        self
     }
 
     /// Inferences that failed (a backend error or invalid NIG parameters); no estimate
@@ -204,6 +216,11 @@ impl VelocitySource for Learned {
             Ok(Some(out)) => {
                 // a stream needs a window's worth of samples before its state means much
                 if self.seen < self.window {
+                    return None;
+                }
+                if self.mode == Mode::Stream
+                    && !(self.seen - self.window).is_multiple_of(self.every)
+                {
                     return None;
                 }
                 let nig = Nig::from_output(&out);
