@@ -132,6 +132,7 @@ async fn vehicle(
     batches: Arc<Vec<(f64, pb::SampleBatch)>>,
     outages: Arc<Vec<(f64, f64)>>,
     id: String,
+    offset: Duration,
 ) -> anyhow::Result<VehicleResult> {
     let mut client = LocalizationClient::connect(args.server.clone())
         .await
@@ -205,7 +206,8 @@ async fn vehicle(
             anyhow::Ok(r)
         })
     };
-    let start = Instant::now();
+    // vehicles of a fleet do not send in step: each starts at its own offset in the period
+    let start = Instant::now() + offset;
     let t0 = batches.first().map_or(0.0, |b| b.0);
     for (t_end, batch) in batches.iter() {
         if args.speed > 0.0 {
@@ -285,6 +287,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
                 batches.clone(),
                 outage_windows.clone(),
                 format!("{}-{k}", drive.meta.name),
+                Duration::from_secs_f64(args.batch_ms / 1e3 * k as f64 / args.vehicles as f64),
             )));
         }
         let mut out = Vec::new();
