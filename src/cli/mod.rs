@@ -3,6 +3,7 @@
 mod bench;
 mod drive;
 mod eval;
+mod health;
 mod replay;
 mod serve;
 
@@ -32,6 +33,8 @@ enum Command {
     Serve(serve::ServeArgs),
     /// Stream a recorded drive to a server over gRPC and report drift and latency.
     Replay(replay::ReplayArgs),
+    /// Ask a server's gRPC health service; exit 0 when it is serving.
+    Health(health::HealthArgs),
     /// Throughput figures (not tests): offline replay speed.
     Bench {
         #[command(subcommand)]
@@ -48,5 +51,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { command } => bench::run(command),
         Command::Serve(args) => serve::run(args),
         Command::Replay(args) => replay::run(args),
+        Command::Health(args) => health::run(args),
     }
 }
