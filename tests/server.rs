@@ -656,3 +656,109 @@ fn a_snapshot_continues_a_session_exactly_on_another_session() {
         );
     });
 }
+
+#[test]
+fn idle_sessions_are_evicted() {
+    let server = start(&["--idle-timeout-s", "1"]);
+    let drive = fixture("sim-s21-000");
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let info = client
+            .create_session(open_for_drive(&drive.meta, "idle", "none", 0.0))
+            .await
+            .expect("create")
+            .into_inner();
+        // the evictor looks every 5 s
+        tokio::time::sleep(std::time::Duration::from_secs(7)).await;
+        let e = client
+            .get_session(pb::SessionRef {
+                session_id: info.session_id,
+            })
+            .await
+            .expect_err("evicted");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+        assert!(
+            client
+                .list_sessions(pb::ListSessionsRequest {})
+                .await
+                .expect("list")
+                .into_inner()
+                .sessions
+                .is_empty()
+        );
+    });
+}
+
+#[test]
+fn sigterm_turns_health_off_and_lets_open_streams_finish() {
+    let mut server = start(&["--idle-timeout-s", "60"]);
+    let drive = fixture("sim-s21-000");
+    let all = batches(&drive, (0.0, 0.0));
+    let pid = server.child.id().to_string();
+    rt().block_on(async {
+        let channel = tonic::transport::Channel::from_shared(server.grpc.clone())
+            .expect("url")
+            .connect()
+            .await
+            .expect("connect");
+        let mut client = LocalizationClient::new(channel.clone());
+        let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open_for_drive(
+                &drive.meta,
+                "draining",
+                "none",
+                0.0,
+            ))),
+        })
+        .await
+        .expect("open");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("stream")
+            .into_inner();
+        answers.message().await.expect("opened");
+        tx.send(samples_msg(all[0].clone())).await.expect("send");
+        answers.message().await.expect("answer");
+
+        let killed = Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .expect("kill");
+        assert!(killed.success());
+        tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+        let status = health
+            .check(tonic_health::pb::HealthCheckRequest {
+                service: "driftless.v1.Localization".into(),
+            })
+            .await
+            .expect("check")
+            .into_inner();
+        assert_eq!(
+            status.status,
+            tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
+        );
+        // the open stream is still served
+        for b in &all[1..20] {
+            tx.send(samples_msg(b.clone()))
+                .await
+                .expect("send while draining");
+            assert!(matches!(
+                answers
+                    .message()
+                    .await
+                    .expect("answer while draining")
+                    .and_then(|m| m.message),
+                Some(server_message::Message::Poses(_))
+            ));
+        }
+        drop(tx);
+        while answers.message().await.ok().flatten().is_some() {}
+    });
+    let status = server.child.wait().expect("exit");
+    assert!(status.success(), "a clean exit after draining: {status:?}");
+}

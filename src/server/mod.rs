@@ -76,7 +76,10 @@ pub struct ServeConfig {
     pub http2_connection_window_bytes: u32,
     /// HTTP/2 streams per connection.
     pub max_concurrent_streams: u32,
-    /// Streams get this long to finish after SIGTERM (s).
+    /// After SIGTERM the server keeps accepting, NOT_SERVING, this long (s), so that load
+    /// balancers see it leave before connections are told to go away.
+    pub shutdown_delay_s: f64,
+    /// Then open streams get this long to finish (s).
     pub shutdown_grace_s: f64,
 }
 
@@ -100,6 +103,7 @@ impl Default for ServeConfig {
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
             max_concurrent_streams: 10_000,
+            shutdown_delay_s: 2.0,
             shutdown_grace_s: 10.0,
         }
     }
@@ -139,6 +143,9 @@ impl ServeConfig {
         }
         if self.stream_queue == 0 {
             return bad("stream_queue", "must be at least 1");
+        }
+        if !(self.shutdown_delay_s.is_finite() && (0.0..=60.0).contains(&self.shutdown_delay_s)) {
+            return bad("shutdown_delay_s", "must be within 0 .. 60 s");
         }
         if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
             return bad("shutdown_grace_s", "must be >= 0");
@@ -268,13 +275,15 @@ impl Server {
         {
             let ready = ready.clone();
             let health = health.clone();
+            let delay = Duration::from_secs_f64(self.config.shutdown_delay_s);
             tokio::spawn(async move {
                 shutdown.await;
-                tracing::info!("shutting down: NOT_SERVING, draining streams");
+                tracing::info!("shutting down: NOT_SERVING for {delay:?}, then draining streams");
                 ready.store(false, Ordering::SeqCst);
                 health
                     .set_not_serving::<LocalizationServer<Localization>>()
                     .await;
+                tokio::time::sleep(delay).await;
                 let _ = stop_tx.send(true);
             });
         }

@@ -298,3 +298,117 @@ impl Feed {
         *self = Feed::default();
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::filter::ImuNoise;
+    use crate::session::SessionConfig;
+    use crate::velocity::NoCorrection;
+
+    fn imu(t: f64) -> Sample {
+        Sample::Imu(ImuSample {
+            t,
+            accel: Vector3::new(0.0, 0.0, 9.81),
+            gyro: Vector3::zeros(),
+        })
+    }
+
+    fn osd(t: f64) -> Sample {
+        Sample::Osd(OsdSample {
+            t,
+            ..OsdSample::default()
+        })
+    }
+
+    fn session() -> Session {
+        let config = SessionConfig::vehicle(
+            [0.0; 3],
+            [0.0; 3],
+            [0.0; 3],
+            0.8,
+            9.81,
+            ImuNoise::NAVIGATION,
+        );
+        Session::new(config, Box::new(NoCorrection))
+    }
+
+    fn indexed(v: Vec<Sample>) -> Vec<(usize, Sample)> {
+        v.into_iter().enumerate().collect()
+    }
+
+    #[test]
+    fn a_late_sample_inside_the_reorder_window_is_applied_in_order() {
+        let limits = FeedLimits {
+            reorder_window: 0.05,
+            ..FeedLimits::default()
+        };
+        let (mut feed, mut s) = (Feed::default(), session());
+        let batch = vec![imu(1.00), imu(1.01), imu(1.02), imu(1.10)];
+        feed.check(&indexed(batch.clone()), &limits).expect("fine");
+        feed.take(&mut s, batch, &limits);
+        // held back: everything newer than 1.10 - 0.05
+        assert_eq!(feed.pending(), 1);
+        // an onboard sample from 1.06 arrives after 1.10, but inside the window
+        let late = vec![osd(1.06)];
+        feed.check(&indexed(late.clone()), &limits)
+            .expect("inside the window");
+        // one from before the last applied sample (1.02) is refused, and changes nothing
+        let too_late = vec![osd(1.015)];
+        let e = feed.check(&indexed(too_late), &limits).expect_err("late");
+        assert_eq!((e.kind, e.field.as_str()), ("late", "samples.onboard[0].t"));
+        let before = feed.clone();
+        feed.take(&mut s, late, &limits);
+        assert_eq!(feed.pending(), 2, "1.06 and 1.10 wait for newer data");
+        assert!(before.pending() < feed.pending());
+        // newer data releases both, in time order
+        feed.take(&mut s, vec![imu(1.20)], &limits);
+        assert_eq!(feed.pending(), 1);
+        assert_eq!(feed.last_applied, Some((1.10, 3)));
+    }
+
+    #[test]
+    fn batches_over_the_limits_are_refused_whole() {
+        let limits = FeedLimits {
+            max_batch: 3,
+            max_pending: 3,
+            ..FeedLimits::default()
+        };
+        let feed = Feed::default();
+        let e = feed
+            .check(
+                &indexed(vec![imu(1.0), imu(1.01), imu(1.02), imu(1.03)]),
+                &limits,
+            )
+            .expect_err("too many");
+        assert_eq!(e.kind, "too_many");
+        let mut bad = vec![imu(1.0), imu(1.01)];
+        if let Sample::Imu(s) = &mut bad[1] {
+            s.gyro.y = f64::INFINITY;
+        }
+        let e = feed.check(&indexed(bad), &limits).expect_err("not finite");
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            ("not_finite", "samples.imu[1].gyro.y")
+        );
+        let gnss = Sample::Gnss(GnssSample {
+            t: 1.0,
+            position: Vector3::zeros(),
+            sigma: Vector3::new(0.1, 0.0, 0.1),
+        });
+        let e = feed
+            .check(&indexed(vec![gnss]), &limits)
+            .expect_err("zero sigma");
+        assert_eq!(e.field, "samples.gnss[0].sigma");
+    }
+
+    #[test]
+    fn the_application_order_puts_onboard_external_gnss_before_imu_at_one_time() {
+        let mut v = vec![imu(2.0), osd(2.0), imu(1.0), osd(1.5)];
+        in_order(&mut v);
+        let keys: Vec<(f64, u8)> = v.iter().map(Sample::key).collect();
+        assert_eq!(keys, vec![(1.0, 3), (1.5, 0), (2.0, 0), (2.0, 3)]);
+    }
+}

@@ -212,7 +212,11 @@ impl VelocitySource for Learned {
         }
         self.last_t = Some(s.t);
         self.seen += 1;
-        match self.infer(&input) {
+        let started = std::time::Instant::now();
+        let inferred = self.infer(&input);
+        metrics::histogram!("driftless_inference_seconds", "source" => self.name)
+            .record(started.elapsed().as_secs_f64());
+        match inferred {
             Ok(Some(out)) => {
                 // a stream needs a window's worth of samples before its state means much
                 if self.seen < self.window {
