@@ -762,3 +762,36 @@ fn sigterm_turns_health_off_and_lets_open_streams_finish() {
     let status = server.child.wait().expect("exit");
     assert!(status.success(), "a clean exit after draining: {status:?}");
 }
+
+#[test]
+fn open_session_picks_the_model_bundle_by_name() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-000");
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let mut open = open_for_drive(&drive.meta, "m1", "transformer", 0.0);
+        open.model = "transformer".into();
+        let info = client
+            .create_session(open.clone())
+            .await
+            .expect("the transformer bundle")
+            .into_inner();
+        assert_eq!(info.velocity_source, "transformer:transformer");
+        open.vehicle_id = "m2".into();
+        open.velocity_source = "evc-mamba".into();
+        let e = client
+            .create_session(open.clone())
+            .await
+            .expect_err("a transformer bundle for evc-mamba");
+        assert!(
+            e.message().contains("is not a evc-mamba bundle"),
+            "{}",
+            e.message()
+        );
+        open.model = "../../etc".into();
+        let e = client.create_session(open).await.expect_err("a path");
+        assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    });
+}

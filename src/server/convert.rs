@@ -34,6 +34,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
     Ok(OpenSpec {
         vehicle_id: o.vehicle_id.clone(),
         source: o.velocity_source.clone(),
+        model: o.model.clone(),
         imu_position: arr(imu.and_then(|m| m.position_m.as_ref())),
         imu_rpy: arr(imu.and_then(|m| m.rpy_rad.as_ref())),
         antenna: arr(o.gnss_antenna.as_ref().and_then(|m| m.position_m.as_ref())),

@@ -111,6 +111,8 @@ struct OpenJson {
     #[serde(default)]
     velocity_source: String,
     #[serde(default)]
+    model: String,
+    #[serde(default)]
     imu: MountJson,
     #[serde(default)]
     gnss_antenna: MountJson,
@@ -286,6 +288,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
     let spec = OpenSpec {
         vehicle_id: o.vehicle_id,
         source: o.velocity_source,
+        model: o.model,
         imu_position: o.imu.position_m,
         imu_rpy: o.imu.rpy_rad,
         antenna: o.gnss_antenna.position_m,

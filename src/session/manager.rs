@@ -22,6 +22,9 @@ pub struct OpenSpec {
     pub vehicle_id: String,
     /// Velocity source name; empty: the manager's default.
     pub source: String,
+    /// Bundle folder name under the models folder for a learned source; empty: the
+    /// source's own (`evc-mamba`, `transformer`).
+    pub model: String,
     /// IMU position (m, vehicle frame from the CoG) and mounting rotation (rad).
     pub imu_position: [f64; 3],
     /// See `imu_position`.
@@ -412,6 +415,18 @@ impl SessionManager {
         Self::check(&spec)?;
         if spec.source.is_empty() {
             spec.source = self.default_source.clone();
+        }
+        if !spec.model.is_empty() {
+            if spec.source.contains(':') {
+                return Err(ManagerError::Invalid {
+                    field: "model".into(),
+                    reason: "give the bundle either in model or as SOURCE:BUNDLE, not both".into(),
+                });
+            }
+            spec.source = match spec.source.split_once('@') {
+                Some((name, backend)) => format!("{name}:{}@{backend}", spec.model),
+                None => format!("{}:{}", spec.source, spec.model),
+            };
         }
         if let Some(id) = self.lock_vehicles().get(&spec.vehicle_id).cloned()
             && let Some(s) = self.lock_sessions().get(&id).cloned()

@@ -109,15 +109,30 @@ impl SourceRegistry {
         &self.options
     }
 
-    /// `NAME[@backend]` into the model name and its backend.
-    fn split(&self, method: &str) -> Result<(String, Backend), SourceError> {
-        let (name, backend) = match method.split_once('@') {
+    /// `NAME[:BUNDLE][@backend]` into the source name, the bundle folder name (by default
+    /// the source's) and the backend.
+    fn parse(&self, method: &str) -> Result<(String, String, Backend), SourceError> {
+        let (rest, backend) = match method.split_once('@') {
             None => (method, self.options.backend),
-            Some((name, "native")) => (name, Backend::Native),
-            Some((name, "onnx")) => (name, Backend::Onnx),
+            Some((rest, "native")) => (rest, Backend::Native),
+            Some((rest, "onnx")) => (rest, Backend::Onnx),
             Some(_) => return Err(SourceError::Unknown(method.into())),
         };
-        Ok((name.to_string(), backend))
+        let (name, bundle) = rest.split_once(':').unwrap_or((rest, rest));
+        // a bundle is a folder name under the models folder, never a path
+        if bundle.is_empty()
+            || !bundle
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+            || bundle.starts_with('.')
+        {
+            return Err(SourceError::Unknown(method.into()));
+        }
+        Ok((name.to_string(), bundle.to_string(), backend))
+    }
+
+    fn split(&self, method: &str) -> Result<(String, Backend), SourceError> {
+        self.parse(method).map(|(name, _, backend)| (name, backend))
     }
 
     /// Checks a name and loads what it needs (a bundle, ONNX Runtime), once.
@@ -129,26 +144,47 @@ impl SourceRegistry {
         if !matches!(name.as_str(), "evc-mamba" | "transformer") {
             return Err(SourceError::Unknown(method.into()));
         }
-        self.loaded(&name)?;
+        let (_, bundle, _) = self.parse(method)?;
+        self.loaded(&name, &bundle)?;
         if backend == Backend::Onnx || name == "transformer" {
             OnnxRuntime::get(self.options.onnxruntime.as_deref())?;
         }
         Ok(())
     }
 
-    fn loaded(&self, name: &str) -> Result<Loaded, SourceError> {
-        if let Some(l) = self.bundles.read().ok().and_then(|b| b.get(name).cloned()) {
+    /// The bundle `bundle` for source `name`, loaded once; its architecture must be the
+    /// source's.
+    fn loaded(&self, name: &str, bundle_name: &str) -> Result<Loaded, SourceError> {
+        let l = self.load(bundle_name)?;
+        if l.0.meta.architecture.name() != name {
+            return Err(SourceError::Model(
+                crate::velocity::learned::ModelError::invalid(
+                    format!("{}/model.json: architecture", l.0.origin),
+                    format!("{} is not a {name} bundle", l.0.meta.architecture.name()),
+                ),
+            ));
+        }
+        Ok(l)
+    }
+
+    fn load(&self, bundle_name: &str) -> Result<Loaded, SourceError> {
+        if let Some(l) = self
+            .bundles
+            .read()
+            .ok()
+            .and_then(|b| b.get(bundle_name).cloned())
+        {
             return Ok(l);
         }
-        let dir = self.options.models.join(name);
+        let dir = self.options.models.join(bundle_name);
         let bundle = if dir.join("model.json").is_file() {
             Bundle::load(&dir)?
-        } else if name == "evc-mamba" {
+        } else if bundle_name == "evc-mamba" {
             Bundle::embedded()
         } else {
             return Err(SourceError::NoBundle(
                 dir.display().to_string(),
-                name.into(),
+                bundle_name.into(),
             ));
         };
         let native = match bundle.meta.architecture {
@@ -157,7 +193,7 @@ impl SourceRegistry {
         };
         let loaded = (Arc::new(bundle), native);
         if let Ok(mut b) = self.bundles.write() {
-            b.insert(name.to_string(), loaded.clone());
+            b.insert(bundle_name.to_string(), loaded.clone());
         }
         Ok(loaded)
     }
@@ -186,11 +222,11 @@ impl SourceRegistry {
             }
             "correvit" => Box::new(External::default()),
             _ => {
-                let (name, backend) = self.split(method)?;
+                let (name, bundle_name, backend) = self.parse(method)?;
                 if !matches!(name.as_str(), "evc-mamba" | "transformer") {
                     return Err(SourceError::Unknown(method.into()));
                 }
-                let (bundle, native) = self.loaded(&name)?;
+                let (bundle, native) = self.loaded(&name, &bundle_name)?;
                 let window = Mode::Window {
                     stride: self.options.window_stride,
                 };
