@@ -55,9 +55,16 @@ fn bench(c: &mut Criterion) {
         let h = &bundle.meta.hyper;
         let name = format!(
             "inference/{} (d={}, n_k={})",
-            bundle.meta.name, h.d_model, h.n_layers
+            dir.file_name()
+                .map_or("bundle".into(), |f| f.to_string_lossy()),
+            h.d_model,
+            h.n_layers
         );
-        eprintln!("{name}: per-session state {} bytes", mamba.state().bytes());
+        eprintln!(
+            "{name}: per-session state {} bytes, weight matrices {} bytes",
+            mamba.state().bytes(),
+            mamba.matrix_bytes()
+        );
         let mut g = c.benchmark_group(name);
         g.bench_function("native step, 1 session", |b| {
             let mut state = mamba.state();

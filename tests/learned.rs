@@ -20,6 +20,22 @@ fn bundle_dir(name: &str) -> PathBuf {
         .join(name)
 }
 
+/// The shipped bundles of the parity tests, plus any bundle folders in
+/// `DRIFTLESS_PARITY_BUNDLES` (comma-separated: e.g. the paper-size bundle, too large
+/// to commit).
+fn parity_bundles(shipped: &[&str]) -> Vec<PathBuf> {
+    let mut dirs: Vec<PathBuf> = shipped.iter().map(|n| bundle_dir(n)).collect();
+    if let Ok(extra) = std::env::var("DRIFTLESS_PARITY_BUNDLES") {
+        dirs.extend(
+            extra
+                .split(',')
+                .filter(|p| !p.is_empty())
+                .map(|p| Path::new(env!("CARGO_MANIFEST_DIR")).join(p)),
+        );
+    }
+    dirs
+}
+
 struct Parity {
     /// `[seq][t][channel]`
     inputs: Vec<Vec<Vec<f32>>>,
@@ -30,7 +46,11 @@ struct Parity {
 }
 
 fn parity(name: &str) -> Parity {
-    let text = std::fs::read_to_string(bundle_dir(name).join("parity.json")).expect("parity.json");
+    parity_in(&bundle_dir(name))
+}
+
+fn parity_in(dir: &Path) -> Parity {
+    let text = std::fs::read_to_string(dir.join("parity.json")).expect("parity.json");
     let v: serde_json::Value = serde_json::from_str(&text).expect("parse parity.json");
     let conv = |v: &serde_json::Value| -> Vec<f32> {
         v.as_array()
@@ -77,9 +97,15 @@ fn runtime() -> &'static OnnxRuntime {
 
 #[test]
 fn native_mamba_matches_pytorch_in_window_and_stream_mode() {
-    let bundle = Bundle::load(&bundle_dir("evc-mamba")).expect("bundle");
+    for dir in parity_bundles(&["evc-mamba"]) {
+        native_parity(&dir);
+    }
+}
+
+fn native_parity(dir: &Path) {
+    let bundle = Bundle::load(dir).expect("bundle");
     let mamba = Mamba::from_bundle(&bundle).expect("weights");
-    let p = parity("evc-mamba");
+    let p = parity_in(dir);
     let steps = p.step.as_ref().expect("a Mamba bundle has step_nig");
     for (s, seq) in p.inputs.iter().enumerate() {
         let flat: Vec<f32> = seq.iter().flatten().copied().collect();
@@ -159,13 +185,15 @@ fn a_state_snapshot_restores_the_stream() {
 #[test]
 fn onnx_runtime_matches_pytorch_for_both_bundles() {
     let rt = runtime();
-    for name in ["evc-mamba", "transformer"] {
-        let dir = bundle_dir(name);
-        if name == "transformer" && !dir.join("model.json").is_file() {
-            panic!("models/transformer is missing");
-        }
+    for dir in parity_bundles(&["evc-mamba", "transformer"]) {
+        assert!(
+            dir.join("model.json").is_file(),
+            "{} is missing",
+            dir.display()
+        );
+        let name = dir.display().to_string();
         let bundle = Bundle::load(&dir).expect("bundle");
-        let p = parity(name);
+        let p = parity_in(&dir);
         let mut window = OnnxWindow::new(&bundle, rt).expect("window.onnx");
         let flat: Vec<f32> = p.inputs.iter().flatten().flatten().copied().collect();
         let out = window.run(&flat).expect("batch of windows");

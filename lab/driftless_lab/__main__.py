@@ -53,7 +53,8 @@ def _train(args) -> int:
 def _export(args) -> int:
     from .model.export import export
 
-    export(args.checkpoint, args.out, name=args.name, which=args.which, parity_drives=args.parity_drives)
+    export(args.checkpoint, args.out, name=args.name, which=args.which, parity_drives=args.parity_drives,
+           weights=args.weights)
     return 0
 
 
@@ -119,6 +120,9 @@ def main(argv=None) -> int:
     e.add_argument("--out", required=True, help="bundle folder, e.g. models/evc-mamba")
     e.add_argument("--name", default=None, help="bundle name (default: the folder name)")
     e.add_argument("--which", default="best", choices=["best", "last"], help="which checkpoint")
+    e.add_argument("--weights", default="f32", choices=["f32", "f16"],
+                   help="matrices' storage: f16 rounds every projection to f16 (the ONNX graphs get the same "
+                        "values in f32); half the bytes a native streaming step reads")
     e.add_argument("--parity-drives", nargs="+", default=["tests/data/drives/sim-s21-000",
                                                            "tests/data/drives/sim-s21-001"],
                    help="drives whose OSD give the two parity sequences")

@@ -233,6 +233,28 @@ def test_train_and_export_end_to_end(tmp_path):
     par = json.loads((out / "parity.json").read_text())
     assert np.array(par["inputs"]).shape == (2, 250, 9) and np.array(par["step_nig"]).shape == (2, 250, 8)
 
+    # f16 matrices: stored as F16, the graphs hold the same values in f32, parity from the rounded model
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    out16 = ex.export(ck, tmp_path / "bundle16", weights="f16",
+                      parity_drives=[FIXTURES / "sim-s21-000", FIXTURES / "sim-s21-001"])
+    mj16 = json.loads((out16 / "model.json").read_text())
+    assert mj16["weights"]["matrices"] == "f16" and "layers.0.mixer.in_proj.weight" in mj16["weights"]["f16_tensors"]
+    assert mj["weights"] == {"matrices": "f32", "f16_tensors": []}
+    with safe_open(str(out16 / "weights.safetensors"), "pt") as f:
+        dtypes = {k: f.get_tensor(k).dtype for k in f.keys()}
+    assert dtypes["layers.0.mixer.in_proj.weight"] == torch.float16 and dtypes["layers.0.mixer.A_log"] == torch.float32
+    assert all(v["max_abs"] < 1e-4 for v in mj16["onnx"]["check"].values()), mj16["onnx"]["check"]
+    m16 = build_model("evc-mamba", mj16["hyper"])
+    m16.load_state_dict(load_file(str(out16 / "weights.safetensors")))
+    m16.eval()
+    par16 = json.loads((out16 / "parity.json").read_text())
+    with torch.no_grad():
+        got = m16(torch.tensor(par16["inputs"], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(got, np.array(par16["window_nig"]), rtol=1e-6, atol=1e-6)
+    assert (out16 / "weights.safetensors").stat().st_size < (out / "weights.safetensors").stat().st_size
+
 
 BUNDLES = ["evc-mamba", "transformer"]
 

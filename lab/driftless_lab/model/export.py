@@ -148,7 +148,20 @@ def calibration_plot(cal: dict, path: Path, title: str):
     plt.close(fig)
 
 
-def export(ckpt, out, name=None, which="best", parity_drives=()) -> Path:
+def f16_weights(model) -> list[str]:
+    """Rounds the model's matrices (2-D `...weight` tensors: every projection) to the nearest f16 in place,
+    so that the f16 tensors of `weights.safetensors` and the f32 ONNX graphs hold the same values; returns
+    their names."""
+    names = []
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if p.ndim == 2 and n.endswith("weight"):
+                p.copy_(p.half().float())
+                names.append(n)
+    return names
+
+
+def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") -> Path:
     from safetensors.torch import save_file
 
     t0 = time.time()
@@ -159,14 +172,24 @@ def export(ckpt, out, name=None, which="best", parity_drives=()) -> Path:
     arch = config["architecture"]
     is_mamba = arch == "evc-mamba"
     name = name or out.name
-    save_file({k: v.detach().float().contiguous() for k, v in model.state_dict().items()},
+    seqs = parity_sequences(parity_drives)
+    precision = {"matrices": weights, "f16_tensors": []}
+    if weights == "f16":
+        with torch.no_grad():
+            before = model(torch.from_numpy(seqs))
+        precision["f16_tensors"] = f16_weights(model)
+        with torch.no_grad():
+            after = model(torch.from_numpy(seqs))
+        precision["rounding_effect_on_parity_nig"] = _diff(after, before)
+    half = set(precision["f16_tensors"])
+    save_file({k: (v.detach().half() if k in half else v.detach().float()).contiguous()
+               for k, v in model.state_dict().items()},
               str(out / "weights.safetensors"), metadata={"format": FORMAT, "architecture": arch})
     export_window_onnx(model, out / "window.onnx")
     if is_mamba:
         export_step_onnx(model, out / "step.onnx")
     elif (out / "step.onnx").exists():
         (out / "step.onnx").unlink()
-    seqs = parity_sequences(parity_drives)
     write_parity(model, out / "parity.json", seqs, streaming=is_mamba)
     onnx_check = check_onnx(model, out, seqs)
     metrics = record.get("metrics", {})
@@ -194,6 +217,7 @@ def export(ckpt, out, name=None, which="best", parity_drives=()) -> Path:
                                   "beta = softplus(r3) * scale^2 (per axis, physical units)"},
         "sample_rate_hz": RATE_HZ,
         "window": WINDOW,
+        "weights": precision,
         "files": {"weights": "weights.safetensors", "window_onnx": "window.onnx",
                   **({"step_onnx": "step.onnx"} if is_mamba else {}), "parity": "parity.json",
                   "calibration": "calibration.png"},

@@ -2,12 +2,117 @@
 //! them on the baseline x86-64 target (no fast-math, no target-cpu flags): an 8-lane dot
 //! product, a branch-free `exp`, and the activations of the Mamba block.
 
-/// `out = W x` for a row-major `W` of `out.len()` rows. Every row is summed the same
-/// way (one 8-lane accumulator, then a fixed reduction), here and in [`matvec_batch`], so
-/// that a window (rows batched over time) and a stream (one row at a time) give the same
-/// bits.
+use half::f16;
+
+/// A row-major weight matrix, in f32 or in f16. A bundle may store its matrices in f16
+/// (values exact in f16, so ONNX Runtime's f32 graphs hold the same numbers). Where the
+/// CPU widens f16 in hardware (F16C) they stay f16 in memory, which halves the bytes a
+/// streaming step reads, and are widened in registers: the same sums, the same bits as
+/// the f32 matrix of the same values. Elsewhere they are widened once, at load.
+#[derive(Debug, Clone)]
+pub struct Matrix {
+    rows: usize,
+    cols: usize,
+    data: Data,
+}
+
+#[derive(Debug, Clone)]
+enum Data {
+    F32(Vec<f32>),
+    F16(Vec<u16>),
+}
+
+impl Matrix {
+    /// A `rows x cols` matrix from row-major f32 values (`rows * cols` of them).
+    pub fn from_f32(rows: usize, cols: usize, values: Vec<f32>) -> Matrix {
+        debug_assert_eq!(values.len(), rows * cols);
+        Matrix {
+            rows,
+            cols,
+            data: Data::F32(values),
+        }
+    }
+
+    /// A `rows x cols` matrix from row-major f16 bit patterns.
+    pub fn from_f16(rows: usize, cols: usize, bits: Vec<u16>) -> Matrix {
+        debug_assert_eq!(bits.len(), rows * cols);
+        #[cfg(target_arch = "x86_64")]
+        if simd::f16_available() {
+            return Matrix {
+                rows,
+                cols,
+                data: Data::F16(bits),
+            };
+        }
+        let values = bits.iter().map(|b| f16::from_bits(*b).to_f32()).collect();
+        Matrix::from_f32(rows, cols, values)
+    }
+
+    /// Whether the values are kept in f16.
+    #[cfg(test)]
+    pub fn is_f16(&self) -> bool {
+        matches!(self.data, Data::F16(_))
+    }
+
+    /// Bytes of weight data (what one pass over the matrix reads).
+    pub fn bytes(&self) -> usize {
+        match &self.data {
+            Data::F32(v) => v.len() * 4,
+            Data::F16(v) => v.len() * 2,
+        }
+    }
+
+    /// `out = W x` (`x` of `cols`, `out` of `rows`). Every row is summed the same way (one
+    /// 8-lane accumulator, then a fixed reduction), here and in [`Matrix::matvec_batch`],
+    /// so that a window (rows batched over time) and a stream (one row at a time) give
+    /// the same bits.
+    #[inline]
+    pub fn matvec(&self, x: &[f32], out: &mut [f32]) {
+        self.rows_matvec(0, self.rows, x, out);
+    }
+
+    /// `outs[b] = W xs[b]` for a batch of inputs (rows of `cols`), outputs in rows of
+    /// `rows`: blocks of weight rows stay in cache for the whole batch; each row is
+    /// summed as in [`Matrix::matvec`].
+    pub fn matvec_batch(&self, xs: &[f32], outs: &mut [f32]) {
+        const BLOCK: usize = 16;
+        let (n_in, n_out) = (self.cols, self.rows);
+        let batch = xs.len() / n_in.max(1);
+        for o0 in (0..n_out).step_by(BLOCK) {
+            let o1 = (o0 + BLOCK).min(n_out);
+            for b in 0..batch {
+                self.rows_matvec(
+                    o0,
+                    o1,
+                    &xs[b * n_in..(b + 1) * n_in],
+                    &mut outs[b * n_out + o0..b * n_out + o1],
+                );
+            }
+        }
+    }
+
+    /// Rows `r0..r1` of `W x` into `out` (`r1 - r0` long).
+    #[inline]
+    fn rows_matvec(&self, r0: usize, r1: usize, x: &[f32], out: &mut [f32]) {
+        let n = self.cols;
+        match &self.data {
+            Data::F32(w) => matvec_f32(&w[r0 * n..r1 * n], x, out),
+            Data::F16(w) => {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    // SAFETY: F16 storage exists only where the CPU has AVX2, FMA and F16C
+                    unsafe { simd::matvec_f16(&w[r0 * n..r1 * n], x, out) }
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                unreachable!("f16 storage is x86-64 only: {}", w.len())
+            }
+        }
+    }
+}
+
+/// `out = W x` for a row-major f32 `W` of `out.len()` rows.
 #[inline]
-pub fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
+fn matvec_f32(w: &[f32], x: &[f32], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     if simd::available() {
         // SAFETY: the CPU has AVX2 and FMA
@@ -15,25 +120,6 @@ pub fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
     }
     for (o, row) in out.iter_mut().zip(w.chunks_exact(x.len())) {
         *o = portable::dot(row, x);
-    }
-}
-
-/// `out[b] = W x[b]` for a batch of inputs (rows of `n_in`), outputs in rows of `n_out`:
-/// blocks of weight rows stay in cache for the whole batch; each row is summed as in
-/// [`dot`].
-pub fn matvec_batch(w: &[f32], xs: &[f32], n_in: usize, outs: &mut [f32], n_out: usize) {
-    const BLOCK: usize = 16;
-    let batch = xs.len() / n_in;
-    for o0 in (0..n_out).step_by(BLOCK) {
-        let o1 = (o0 + BLOCK).min(n_out);
-        let rows = &w[o0 * n_in..o1 * n_in];
-        for b in 0..batch {
-            matvec(
-                rows,
-                &xs[b * n_in..(b + 1) * n_in],
-                &mut outs[b * n_out + o0..b * n_out + o1],
-            );
-        }
     }
 }
 
@@ -77,6 +163,12 @@ mod simd {
         static AVAILABLE: OnceLock<bool> = OnceLock::new();
         *AVAILABLE
             .get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+
+    /// AVX2, FMA and F16C (hardware f16 widening).
+    pub fn f16_available() -> bool {
+        static AVAILABLE: OnceLock<bool> = OnceLock::new();
+        *AVAILABLE.get_or_init(|| available() && is_x86_feature_detected!("f16c"))
     }
 
     #[inline]
@@ -156,6 +248,81 @@ mod simd {
         while o < rows {
             // SAFETY: the caller's guarantee
             out[o] = unsafe { dot(&w[o * n..(o + 1) * n], x) };
+            o += 1;
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    fn tail_f16(a: &[u16], b: &[f32], mut s: f32) -> f32 {
+        for (x, y) in a.iter().zip(b) {
+            s += super::f16::from_bits(*x).to_f32() * y;
+        }
+        s
+    }
+
+    /// Eight f16 values from `p`, widened.
+    ///
+    /// # Safety
+    /// `p` must point at eight readable `u16`s; the CPU must have F16C.
+    #[inline]
+    #[target_feature(enable = "avx2,fma,f16c")]
+    unsafe fn load8(p: *const u16) -> __m256 {
+        // SAFETY: the caller's guarantee
+        unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p.cast::<__m128i>())) }
+    }
+
+    /// [`matvec`] over f16 rows, widened in registers: the same operations in the same
+    /// order on the same (exactly widened) values, so the same bits.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, FMA and F16C.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn matvec_f16(w: &[u16], x: &[f32], out: &mut [f32]) {
+        let n = x.len();
+        let full = n / 8 * 8;
+        let rows = out.len().min(w.len() / n.max(1));
+        let mut o = 0;
+        while o + 4 <= rows {
+            let r = [
+                &w[o * n..(o + 1) * n],
+                &w[(o + 1) * n..(o + 2) * n],
+                &w[(o + 2) * n..(o + 3) * n],
+                &w[(o + 3) * n..(o + 4) * n],
+            ];
+            let mut acc = [_mm256_setzero_ps(); 4];
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n, the length of x and of every row
+                unsafe {
+                    let xv = _mm256_loadu_ps(x.as_ptr().add(i));
+                    for k in 0..4 {
+                        acc[k] = _mm256_fmadd_ps(load8(r[k].as_ptr().add(i)), xv, acc[k]);
+                    }
+                }
+                i += 8;
+            }
+            for k in 0..4 {
+                out[o + k] = tail_f16(&r[k][full..], &x[full..], hsum(acc[k]));
+            }
+            o += 4;
+        }
+        while o < rows {
+            let row = &w[o * n..(o + 1) * n];
+            let mut acc = _mm256_setzero_ps();
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n
+                unsafe {
+                    acc = _mm256_fmadd_ps(
+                        load8(row.as_ptr().add(i)),
+                        _mm256_loadu_ps(x.as_ptr().add(i)),
+                        acc,
+                    );
+                }
+                i += 8;
+            }
+            out[o] = tail_f16(&row[full..], &x[full..], hsum(acc));
             o += 1;
         }
     }
@@ -253,16 +420,44 @@ mod tests {
             .map(|(x, y)| f64::from(*x) * f64::from(*y))
             .sum();
         let mut one = [0.0];
-        matvec(&a, &b, &mut one);
+        Matrix::from_f32(1, 37, a.clone()).matvec(&b, &mut one);
         assert!((f64::from(one[0]) - plain).abs() < 1e-5);
         assert!((f64::from(portable::dot(&a, &b)) - plain).abs() < 1e-5);
         let w: Vec<f32> = (0..3 * 37).map(|i| (i as f32 * 0.05).sin()).collect();
+        let w = Matrix::from_f32(3, 37, w);
         let mut single = [0.0; 3];
-        matvec(&w, &a, &mut single);
+        w.matvec(&a, &mut single);
         let xs = [a.clone(), b.clone()].concat();
         let mut batched = [0.0; 6];
-        matvec_batch(&w, &xs, 37, &mut batched, 3);
+        w.matvec_batch(&xs, &mut batched);
         assert_eq!(&batched[..3], &single, "batched rows are bit-identical");
+    }
+
+    #[test]
+    fn f16_matrices_give_the_bits_of_their_f32_values() {
+        // 7 rows (a 4-row block, then single rows) of 37 (a tail after 32), values of
+        // every magnitude f16 holds, subnormals included
+        let (rows, cols) = (7, 37);
+        let bits: Vec<u16> = (0..rows * cols)
+            .map(|i| {
+                f16::from_f32(((i as f32) * 0.731).sin() * 10f32.powi(i as i32 % 9 - 6)).to_bits()
+            })
+            .collect();
+        let values: Vec<f32> = bits.iter().map(|b| f16::from_bits(*b).to_f32()).collect();
+        let (h, f) = (
+            Matrix::from_f16(rows, cols, bits),
+            Matrix::from_f32(rows, cols, values),
+        );
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(h.is_f16(), simd::f16_available());
+        assert_eq!(f.bytes(), rows * cols * 4);
+        let xs: Vec<f32> = (0..3 * cols).map(|i| (i as f32 * 0.13).cos()).collect();
+        let (mut a, mut b) = (vec![0.0; 3 * rows], vec![0.0; 3 * rows]);
+        h.matvec_batch(&xs, &mut a);
+        f.matvec_batch(&xs, &mut b);
+        assert_eq!(a, b);
+        h.matvec(&xs[..cols], &mut a[..rows]);
+        assert_eq!(a[..rows], b[..rows]);
     }
 
     #[test]

@@ -10,7 +10,7 @@
 use safetensors::{Dtype, SafeTensors};
 
 use super::bundle::{Architecture, Bundle, ModelError};
-use super::kernels::{self, exp, layer_norm, matvec, matvec_batch, portable, silu, softplus};
+use super::kernels::{self, Matrix, exp, layer_norm, portable, silu, softplus};
 
 /// LayerNorm epsilon (PyTorch's default, used in training).
 const LN_EPS: f32 = 1e-5;
@@ -19,21 +19,21 @@ const LN_EPS: f32 = 1e-5;
 #[derive(Debug, Clone)]
 struct Layer {
     /// `[2 di, d]`: the `x` and gate `z` projections.
-    in_w: Vec<f32>,
+    in_w: Matrix,
     /// `[di, k]` depthwise causal convolution.
     conv_w: Vec<f32>,
     conv_b: Vec<f32>,
     /// `[r + 2N, di]`: `Delta` (rank r), `B`, `C`.
-    x_w: Vec<f32>,
+    x_w: Matrix,
     /// `[di, r]`.
-    dt_w: Vec<f32>,
+    dt_w: Matrix,
     dt_b: Vec<f32>,
     /// `A = -exp(A_log)`, `[di, N]`.
     a: Vec<f32>,
     /// Skip `D`, `[di]`.
     d_skip: Vec<f32>,
     /// `[d, di]`.
-    out_w: Vec<f32>,
+    out_w: Matrix,
     ln_w: Vec<f32>,
     ln_b: Vec<f32>,
 }
@@ -49,10 +49,10 @@ pub struct Mamba {
     k: usize,
     norm_mean: Vec<f32>,
     norm_std: Vec<f32>,
-    up_w: Vec<f32>,
+    up_w: Matrix,
     up_b: Vec<f32>,
     layers: Vec<Layer>,
-    head_w: Vec<f32>,
+    head_w: Matrix,
     head_b: Vec<f32>,
     out_scale: [f32; 2],
     out_offset: [f32; 2],
@@ -120,32 +120,78 @@ struct Scratch {
     out: Vec<f32>,
 }
 
-fn tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
+/// A tensor's values as stored: f32, or f16 bit patterns.
+enum Values {
+    F32(Vec<f32>),
+    F16(Vec<u16>),
+}
+
+/// Reads one tensor (F32 or F16) of the given shape, all values finite.
+fn values(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Values, ModelError> {
     let file = format!("weights.safetensors: {name}");
     let t = st
         .tensor(name)
         .map_err(|e| ModelError::invalid(&file, e.to_string()))?;
-    if t.dtype() != Dtype::F32 {
-        return Err(ModelError::invalid(
-            &file,
-            format!("{:?}, expected F32", t.dtype()),
-        ));
-    }
     if t.shape() != shape {
         return Err(ModelError::invalid(
             &file,
             format!("shape {:?}, expected {shape:?}", t.shape()),
         ));
     }
-    let v: Vec<f32> = t
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    if v.iter().any(|x| !x.is_finite()) {
+    let (values, finite) = match t.dtype() {
+        Dtype::F32 => {
+            let v: Vec<f32> = t
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            let finite = v.iter().all(|x| x.is_finite());
+            (Values::F32(v), finite)
+        }
+        Dtype::F16 => {
+            let v: Vec<u16> = t
+                .data()
+                .chunks_exact(2)
+                .map(|c| u16::from_le_bytes([c[0], c[1]]))
+                .collect();
+            let finite = v.iter().all(|b| half::f16::from_bits(*b).is_finite());
+            (Values::F16(v), finite)
+        }
+        other => {
+            return Err(ModelError::invalid(
+                &file,
+                format!("{other:?}, expected F32 or F16"),
+            ));
+        }
+    };
+    if !finite {
         return Err(ModelError::invalid(&file, "not finite"));
     }
-    Ok(v)
+    Ok(values)
+}
+
+/// A tensor widened to f32.
+fn tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
+    Ok(match values(st, name, shape)? {
+        Values::F32(v) => v,
+        Values::F16(v) => v
+            .iter()
+            .map(|b| half::f16::from_bits(*b).to_f32())
+            .collect(),
+    })
+}
+
+/// A `[rows, cols]` weight matrix, kept in f16 where the bundle stores it so.
+fn matrix(
+    st: &SafeTensors<'_>,
+    name: &str,
+    rows: usize,
+    cols: usize,
+) -> Result<Matrix, ModelError> {
+    Ok(match values(st, name, &[rows, cols])? {
+        Values::F32(v) => Matrix::from_f32(rows, cols, v),
+        Values::F16(v) => Matrix::from_f16(rows, cols, v),
+    })
 }
 
 impl Mamba {
@@ -190,15 +236,15 @@ impl Mamba {
             let p = |name: &str| format!("layers.{l}.{name}");
             let a_log = tensor(&st, &p("mixer.A_log"), &[di, n])?;
             layers.push(Layer {
-                in_w: tensor(&st, &p("mixer.in_proj.weight"), &[2 * di, d])?,
+                in_w: matrix(&st, &p("mixer.in_proj.weight"), 2 * di, d)?,
                 conv_w: tensor(&st, &p("mixer.conv1d.weight"), &[di, 1, k])?,
                 conv_b: tensor(&st, &p("mixer.conv1d.bias"), &[di])?,
-                x_w: tensor(&st, &p("mixer.x_proj.weight"), &[r + 2 * n, di])?,
-                dt_w: tensor(&st, &p("mixer.dt_proj.weight"), &[di, r])?,
+                x_w: matrix(&st, &p("mixer.x_proj.weight"), r + 2 * n, di)?,
+                dt_w: matrix(&st, &p("mixer.dt_proj.weight"), di, r)?,
                 dt_b: tensor(&st, &p("mixer.dt_proj.bias"), &[di])?,
                 a: a_log.iter().map(|v| -v.exp()).collect(),
                 d_skip: tensor(&st, &p("mixer.D"), &[di])?,
-                out_w: tensor(&st, &p("mixer.out_proj.weight"), &[d, di])?,
+                out_w: matrix(&st, &p("mixer.out_proj.weight"), d, di)?,
                 ln_w: tensor(&st, &p("norm.weight"), &[d])?,
                 ln_b: tensor(&st, &p("norm.bias"), &[d])?,
             });
@@ -216,10 +262,10 @@ impl Mamba {
             k,
             norm_mean: tensor(&st, "norm_mean", &[m])?,
             norm_std: tensor(&st, "norm_std", &[m])?,
-            up_w: tensor(&st, "up.weight", &[d, m])?,
+            up_w: matrix(&st, "up.weight", d, m)?,
             up_b: tensor(&st, "up.bias", &[d])?,
             layers,
-            head_w: tensor(&st, "head.weight", &[8, d])?,
+            head_w: matrix(&st, "head.weight", 8, d)?,
             head_b: tensor(&st, "head.bias", &[8])?,
             out_scale: pair("out_scale")?,
             out_offset: pair("out_offset")?,
@@ -229,6 +275,17 @@ impl Mamba {
     /// Number of input channels.
     pub fn inputs(&self) -> usize {
         self.m
+    }
+
+    /// Bytes of weight matrices one step reads (f16 matrices count 2 bytes a value).
+    pub fn matrix_bytes(&self) -> usize {
+        self.up_w.bytes()
+            + self.head_w.bytes()
+            + self
+                .layers
+                .iter()
+                .map(|l| l.in_w.bytes() + l.x_w.bytes() + l.dt_w.bytes() + l.out_w.bytes())
+                .sum::<usize>()
     }
 
     /// A zero state for one vehicle.
@@ -257,7 +314,7 @@ impl Mamba {
             .zip(&self.norm_std)
             .map(|((v, m), s)| (v - m) / s)
             .collect();
-        matvec(&self.up_w, &x, h);
+        self.up_w.matvec(&x, h);
         for (v, b) in h.iter_mut().zip(&self.up_b) {
             *v += b;
         }
@@ -266,7 +323,7 @@ impl Mamba {
     /// The head on the last hidden state, to physical NIG parameters in bundle order.
     fn head(&self, h: &[f32]) -> [f32; 8] {
         let mut raw = [0.0f32; 8];
-        matvec(&self.head_w, h, &mut raw);
+        self.head_w.matvec(h, &mut raw);
         for (v, b) in raw.iter_mut().zip(&self.head_b) {
             *v += b;
         }
@@ -341,10 +398,10 @@ impl Mamba {
         for u in s.u.iter_mut() {
             *u = silu(*u);
         }
-        matvec(&layer.x_w, s.u, s.dbc);
+        layer.x_w.matvec(s.u, s.dbc);
         let (dt_in, bc) = s.dbc.split_at(r);
         let (b, cm) = bc.split_at(n);
-        matvec(&layer.dt_w, dt_in, s.delta);
+        layer.dt_w.matvec(dt_in, s.delta);
         for (dl, bias) in s.delta.iter_mut().zip(&layer.dt_b) {
             *dl = softplus(*dl + bias);
         }
@@ -380,7 +437,7 @@ impl Mamba {
         let (cw, sw) = (self.di * (self.k - 1), self.di * self.n);
         let mut delta = vec![0.0; self.di];
         for (l, layer) in self.layers.iter().enumerate() {
-            matvec(&layer.in_w, &h, &mut sc.xz);
+            layer.in_w.matvec(&h, &mut sc.xz);
             let mut one = ScratchOne {
                 u: &mut sc.u,
                 delta: &mut delta,
@@ -394,7 +451,7 @@ impl Mamba {
                 &mut state.ssm[l * sw..(l + 1) * sw],
                 &mut one,
             );
-            matvec(&layer.out_w, &sc.y, &mut sc.out);
+            layer.out_w.matvec(&sc.y, &mut sc.out);
             Self::residual(layer, &mut h, &sc.out);
         }
         self.head(&h)
@@ -415,7 +472,7 @@ impl Mamba {
         let mut dbc = vec![0.0; self.r + 2 * self.n];
         let mut delta = vec![0.0; di];
         for (l, layer) in self.layers.iter().enumerate() {
-            matvec_batch(&layer.in_w, &h, d, &mut sc.xz, 2 * di);
+            layer.in_w.matvec_batch(&h, &mut sc.xz);
             for (b, state) in states.iter_mut().enumerate() {
                 let mut one = ScratchOne {
                     u: &mut u,
@@ -431,7 +488,7 @@ impl Mamba {
                     &mut one,
                 );
             }
-            matvec_batch(&layer.out_w, &sc.y, di, &mut sc.out, d);
+            layer.out_w.matvec_batch(&sc.y, &mut sc.out);
             for b in 0..batch {
                 Self::residual(
                     layer,
@@ -462,7 +519,7 @@ impl Mamba {
         let mut delta = vec![0.0; di];
         for layer in &self.layers {
             // the projections batched over the window; only conv and scan run in time order
-            matvec_batch(&layer.in_w, &h, d, &mut xz, 2 * di);
+            layer.in_w.matvec_batch(&h, &mut xz);
             let mut conv = vec![0.0; di * (self.k - 1)];
             let mut ssm = vec![0.0; di * self.n];
             for t in 0..l_len {
@@ -480,7 +537,7 @@ impl Mamba {
                     &mut one,
                 );
             }
-            matvec_batch(&layer.out_w, &ys, di, &mut out, d);
+            layer.out_w.matvec_batch(&ys, &mut out);
             for t in 0..l_len {
                 Self::residual(layer, &mut h[t * d..(t + 1) * d], &out[t * d..(t + 1) * d]);
             }
@@ -495,4 +552,99 @@ struct ScratchOne<'a> {
     delta: &'a mut [f32],
     dbc: &'a mut [f32],
     y: &'a mut [f32],
+}
+
+#[cfg(test)]
+mod tests {
+    use std::borrow::Cow;
+    use std::collections::BTreeMap;
+
+    use half::f16;
+    use safetensors::tensor::TensorView;
+
+    use super::*;
+
+    /// The embedded bundle with every matrix rounded to f16, stored once as f16 and
+    /// once as the same values in f32.
+    fn rounded_pair() -> (Bundle, Bundle) {
+        let bundle = Bundle::embedded();
+        let bytes = bundle.weights.as_deref().expect("weights");
+        let st = SafeTensors::deserialize(bytes).expect("safetensors");
+        let (mut as_f16, mut as_f32) = (BTreeMap::new(), BTreeMap::new());
+        for (name, view) in st.tensors() {
+            let values: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            let shape = view.shape().to_vec();
+            if shape.len() == 2 && name.ends_with("weight") {
+                let half: Vec<f16> = values.iter().map(|v| f16::from_f32(*v)).collect();
+                let h: Vec<u8> = half.iter().flat_map(|v| v.to_le_bytes()).collect();
+                let f: Vec<u8> = half.iter().flat_map(|v| v.to_f32().to_le_bytes()).collect();
+                as_f16.insert(name.clone(), (Dtype::F16, shape.clone(), h));
+                as_f32.insert(name, (Dtype::F32, shape, f));
+            } else {
+                as_f16.insert(
+                    name.clone(),
+                    (Dtype::F32, shape.clone(), view.data().to_vec()),
+                );
+                as_f32.insert(name, (Dtype::F32, shape, view.data().to_vec()));
+            }
+        }
+        let write = |tensors: &BTreeMap<String, (Dtype, Vec<usize>, Vec<u8>)>| {
+            let views: Vec<(String, TensorView<'_>)> = tensors
+                .iter()
+                .map(|(n, (d, s, b))| (n.clone(), TensorView::new(*d, s.clone(), b).expect("view")))
+                .collect();
+            let mut b = bundle.clone();
+            b.weights = Some(Cow::Owned(
+                safetensors::serialize(views, None).expect("serialize"),
+            ));
+            b
+        };
+        (write(&as_f16), write(&as_f32))
+    }
+
+    #[test]
+    fn f16_weights_give_the_bits_of_their_f32_values_at_half_the_bytes() {
+        let (h, f) = rounded_pair();
+        let (h, f) = (
+            Mamba::from_bundle(&h).expect("f16"),
+            Mamba::from_bundle(&f).expect("f32"),
+        );
+        #[cfg(target_arch = "x86_64")]
+        if kernels::simd_available() && std::arch::is_x86_feature_detected!("f16c") {
+            assert_eq!(2 * h.matrix_bytes(), f.matrix_bytes());
+        }
+        let rows: Vec<f32> = (0..250 * h.inputs())
+            .map(|i| 5.0 + 3.0 * (i as f32 * 0.37).sin())
+            .collect();
+        assert_eq!(h.window(&rows), f.window(&rows));
+        let (mut sh, mut sf) = (h.state(), f.state());
+        for row in rows.chunks_exact(h.inputs()).take(50) {
+            assert_eq!(h.step(&mut sh, row), f.step(&mut sf, row));
+        }
+        assert_eq!(sh, sf);
+    }
+
+    #[test]
+    fn other_dtypes_are_refused_with_the_tensor_named() {
+        let bundle = Bundle::embedded();
+        let st = SafeTensors::deserialize(bundle.weights.as_deref().expect("weights"))
+            .expect("safetensors");
+        let mut tensors: Vec<(String, TensorView<'_>)> = st.tensors();
+        let data = vec![0u8; 8 * 8];
+        for (name, view) in tensors.iter_mut() {
+            if name == "head.bias" {
+                *view = TensorView::new(Dtype::F64, vec![8], &data).expect("view");
+            }
+        }
+        let mut b = bundle.clone();
+        b.weights = Some(Cow::Owned(
+            safetensors::serialize(tensors, None).expect("serialize"),
+        ));
+        let e = Mamba::from_bundle(&b).expect_err("f64 refused").to_string();
+        assert!(e.contains("head.bias") && e.contains("F64"), "{e}");
+    }
 }
