@@ -6,7 +6,7 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use driftless::filter::{Cov15, Eskf, Gate, ImuNoise, Measurement, Nominal};
+use driftless::filter::{Cov, Eskf, Gate, ImuNoise, Measurement, Nominal};
 use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
 
 const ACCEL: [f64; 3] = [0.8, -1.2, 9.9];
@@ -20,10 +20,11 @@ fn ours() -> Eskf {
         q: UnitQuaternion::from_euler_angles(0.01, -0.02, 0.7),
         b_a: Vector3::zeros(),
         b_w: Vector3::zeros(),
+        s: 0.0,
     };
     Eskf::new(
         x,
-        Cov15::identity() * 1e-4,
+        Cov::identity() * 1e-4,
         ImuNoise::NAVIGATION,
         9.81,
         Eskf::earth_rate_enu(48.8f64.to_radians()),
@@ -36,7 +37,7 @@ fn bench(c: &mut Criterion) {
     let accel = Vector3::from(ACCEL);
     let gyro = Vector3::from(GYRO);
     let mut f = ours();
-    g.bench_function("driftless predict (f64, 15 states)", |b| {
+    g.bench_function("driftless predict (f64, 16 states)", |b| {
         b.iter(|| f.predict(black_box(&accel), black_box(&gyro), black_box(DT)))
     });
     let mut other = eskf::Builder::new()

@@ -10,7 +10,7 @@ use std::path::Path;
 
 use driftless::drive::Drive;
 use driftless::filter::{
-    Cov15, ErrorIndex as I, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal,
+    Cov, ErrorIndex as I, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal,
 };
 use nalgebra::{Matrix3, Vector3};
 use statrs::distribution::{ChiSquared, ContinuousCDF};
@@ -51,8 +51,9 @@ fn run_with(dir: &Path, ba_sigma: f64, bw_sigma: f64) -> Run {
         q: t0.orientation,
         b_a: Vector3::zeros(),
         b_w: Vector3::zeros(),
+        s: 0.0,
     };
-    let mut p = Cov15::zeros();
+    let mut p = Cov::zeros();
     for (block, var) in [
         (I::P, 1e-4),
         (I::V, 1e-6),

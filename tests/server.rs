@@ -194,6 +194,12 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
         let status = last.status.as_ref().expect("status");
         assert_eq!(status.source, source);
         assert_eq!(last.covariance.len(), 81);
+        // the scale factor is the filter's, with its uncertainty below the source's prior
+        assert!(status.velocity_scale.abs() < 0.1, "{status:?}");
+        assert!(
+            status.velocity_scale_std > 0.0 && status.velocity_scale_std < 0.02,
+            "{status:?}"
+        );
         assert!(last.position_wgs84.is_some(), "the drive has an origin");
         if source == "evc-mamba" {
             let vv = last.virtual_velocity.as_ref().expect("virtual velocity");

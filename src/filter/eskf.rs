@@ -5,7 +5,7 @@ use nalgebra::{Matrix3, SMatrix, Vector3};
 use super::gating::{Gate, Rejections};
 use super::measurement::{self, Linearized, Measurement};
 use super::so3::{exp_m, exp_q, right_jacobian, skew};
-use super::state::{Cov15, ErrorIndex as I, N, Nominal, Vec15};
+use super::state::{Cov, ErrorIndex as I, ErrorVec, N, Nominal};
 
 /// Continuous-time IMU noise densities for the process noise.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -55,8 +55,8 @@ impl Transition {
     }
 
     /// `E M` for the rows of `E` that are not zero (the other rows of `E M` are zero).
-    fn left(&self, m: &Cov15) -> Cov15 {
-        let mut out = Cov15::zeros();
+    fn left(&self, m: &Cov) -> Cov {
+        let mut out = Cov::zeros();
         for (row, blocks, cols) in self.rows() {
             let mut acc = SMatrix::<f64, 3, N>::zeros();
             for (b, &c) in blocks.iter().zip(cols) {
@@ -68,7 +68,7 @@ impl Transition {
     }
 
     /// `F P Fᵀ = P + E P + (E P)ᵀ + E P Eᵀ`, with `E` sparse; symmetric for a symmetric `P`.
-    fn propagate(&self, p: &Cov15) -> Cov15 {
+    fn propagate(&self, p: &Cov) -> Cov {
         let ep = self.left(p);
         let ept = ep.transpose();
         let epet = self.left(&ept);
@@ -84,8 +84,8 @@ impl Transition {
         out
     }
 
-    fn dense(&self) -> Cov15 {
-        let mut f = Cov15::identity();
+    fn dense(&self) -> Cov {
+        let mut f = Cov::identity();
         for (row, blocks, cols) in self.rows() {
             for (b, &c) in blocks.iter().zip(cols) {
                 let mut view = f.fixed_view_mut::<3, 3>(row, c);
@@ -126,14 +126,16 @@ pub struct EskfState {
     pub not_positive_definite: std::collections::BTreeMap<String, u64>,
 }
 
-/// The 15-state error-state EKF.
+/// The error-state EKF: 15 navigation states and the velocity source's scale factor.
 #[derive(Debug, Clone)]
 pub struct Eskf {
     /// Nominal state.
     pub x: Nominal,
     /// Error-state covariance.
-    pub p: Cov15,
+    pub p: Cov,
     noise: ImuNoise,
+    /// Random walk of the velocity-source scale factor (1/√s).
+    scale_walk: f64,
     gravity: Vector3<f64>,
     earth_rate: Vector3<f64>,
     gate: Gate,
@@ -145,7 +147,7 @@ impl Eskf {
     /// `earth_rate` the Earth's rotation in the navigation frame (rad/s; zero to ignore it).
     pub fn new(
         x: Nominal,
-        p: Cov15,
+        p: Cov,
         noise: ImuNoise,
         gravity: f64,
         earth_rate: Vector3<f64>,
@@ -155,11 +157,19 @@ impl Eskf {
             x,
             p,
             noise,
+            scale_walk: 0.0,
             gravity: Vector3::new(0.0, 0.0, -gravity),
             earth_rate,
             gate,
             rejections: Rejections::default(),
         }
+    }
+
+    /// The velocity-source scale factor drifts as a random walk of `density` (1/√s)
+    /// (tyre wear and pressure, load, temperature); without it the scale is a constant.
+    pub fn with_scale_walk(mut self, density: f64) -> Eskf {
+        self.scale_walk = density;
+        self
     }
 
     /// The Earth's rotation in a local ENU frame at latitude `lat_rad`.
@@ -194,7 +204,7 @@ impl Eskf {
             ));
         }
         self.x = s.x;
-        self.p = Cov15::from_column_slice(&s.p);
+        self.p = Cov::from_column_slice(&s.p);
         let kind = |k: &str| -> Option<&'static str> {
             ["velocity", "gnss", "zero_velocity"]
                 .into_iter()
@@ -242,6 +252,7 @@ impl Eskf {
             q: x.q * exp_q(&(w * dt)),
             b_a: x.b_a,
             b_w: x.b_w,
+            s: x.s,
         }
     }
 
@@ -252,7 +263,7 @@ impl Eskf {
         accel: &Vector3<f64>,
         gyro: &Vector3<f64>,
         dt: f64,
-    ) -> Cov15 {
+    ) -> Cov {
         self.transition_blocks(x, accel, gyro, dt).dense()
     }
 
@@ -292,9 +303,10 @@ impl Eskf {
         }
     }
 
-    /// Discrete process noise over `dt` (Solà, eq. 262: V, Θ, A, Ω on v, θ, b_a, b_w).
-    pub fn process_noise(&self, dt: f64) -> Cov15 {
-        let mut q = Cov15::zeros();
+    /// Discrete process noise over `dt` (Solà, eq. 262: V, Θ, A, Ω on v, θ, b_a, b_w;
+    /// and the scale factor's walk).
+    pub fn process_noise(&self, dt: f64) -> Cov {
+        let mut q = Cov::zeros();
         let n = &self.noise;
         for (block, density) in [
             (I::V, n.accel_white),
@@ -306,6 +318,7 @@ impl Eskf {
                 q[(block + k, block + k)] = density * density * dt;
             }
         }
+        q[(I::SCALE, I::SCALE)] = self.scale_walk * self.scale_walk * dt;
         q
     }
 
@@ -357,23 +370,40 @@ impl Eskf {
             return UpdateOutcome::Gated { nis };
         }
         let k: SMatrix<f64, N, M> = self.p * ht * s_inv;
-        let ikh = Cov15::identity() - k * h;
+        let ikh = Cov::identity() - k * h;
         let mut p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
         p = 0.5 * (p + p.transpose());
-        if p.cholesky().is_none() {
+        if !positive_definite(&p) {
             self.rejections.not_positive_definite(kind);
             return UpdateOutcome::NotPositiveDefinite;
         }
-        let dx: Vec15 = k * y;
+        let dx: ErrorVec = k * y;
         self.x = self.x.inject(&dx);
         // reset: the error is now about the new nominal (Solà eq. 287)
-        let mut g = Cov15::identity();
+        let mut g = Cov::identity();
         let dtheta = Vector3::new(dx[I::THETA], dx[I::THETA + 1], dx[I::THETA + 2]);
         g.fixed_view_mut::<3, 3>(I::THETA, I::THETA)
             .copy_from(&(Matrix3::identity() - 0.5 * skew(&dtheta)));
         self.p = g * p * g.transpose();
         UpdateOutcome::Applied { nis }
     }
+}
+
+/// Whether `p` is positive definite over the states that are not held fixed. A state
+/// with zero variance (the scale factor switched off) keeps a zero row and column
+/// through every update, which a plain Cholesky factorization refuses.
+fn positive_definite(p: &Cov) -> bool {
+    if p.cholesky().is_some() {
+        return true;
+    }
+    let (free, fixed): (Vec<usize>, Vec<usize>) = (0..N).partition(|&i| p[(i, i)] != 0.0);
+    !fixed.is_empty()
+        && fixed
+            .iter()
+            .all(|&i| (0..N).all(|j| p[(i, j)] == 0.0 && p[(j, i)] == 0.0))
+        && nalgebra::DMatrix::from_fn(free.len(), free.len(), |r, c| p[(free[r], free[c])])
+            .cholesky()
+            .is_some()
 }
 
 #[cfg(test)]
@@ -389,8 +419,9 @@ mod tests {
             q: UnitQuaternion::from_euler_angles(0.03, -0.02, 0.9),
             b_a: Vector3::new(0.02, -0.01, 0.03),
             b_w: Vector3::new(2e-4, -1e-4, 3e-4),
+            s: 0.01,
         };
-        let mut p = Cov15::zeros();
+        let mut p = Cov::zeros();
         for (block, var) in [
             (I::P, 1e-2),
             (I::V, 1e-2),
@@ -402,6 +433,7 @@ mod tests {
                 p[(block + k, block + k)] = var;
             }
         }
+        p[(I::SCALE, I::SCALE)] = 1e-4;
         Eskf::new(
             x,
             p,
@@ -423,7 +455,7 @@ mod tests {
         let eps = 1e-6;
         let mut worst: f64 = 0.0;
         for i in 0..N {
-            let mut d = Vec15::zeros();
+            let mut d = ErrorVec::zeros();
             d[i] = eps;
             let plus = f
                 .propagate_nominal(&f.x.inject(&d), &accel, &gyro, dt)
@@ -445,7 +477,7 @@ mod tests {
         let accel = Vector3::new(1.5, -2.0, 9.9);
         let gyro = Vector3::new(0.05, -0.03, 0.4);
         let t = f.transition_blocks(&f.x, &accel, &gyro, 0.01);
-        let p = Cov15::from_fn(|i, j| {
+        let p = Cov::from_fn(|i, j| {
             if i == j {
                 1.0 + i as f64
             } else {
@@ -462,7 +494,7 @@ mod tests {
         let x = Nominal::identity();
         let mut f = Eskf::new(
             x,
-            Cov15::identity() * 1e-4,
+            Cov::identity() * 1e-4,
             ImuNoise::NAVIGATION,
             9.81,
             Vector3::zeros(),
@@ -508,6 +540,52 @@ mod tests {
         assert_eq!(f.p, before.p);
         assert_eq!(f.rejections().gated.get("velocity"), Some(&1));
         assert_eq!(f.rejections().total(), 1);
+    }
+
+    #[test]
+    fn a_scale_factor_held_fixed_leaves_the_other_updates_working() {
+        let mut f = filter();
+        for i in 0..N {
+            f.p[(I::SCALE, i)] = 0.0;
+            f.p[(i, I::SCALE)] = 0.0;
+        }
+        let lever = Vector3::new(-0.4, 0.0, 0.95);
+        let z = f.x.p + Vector3::new(0.05, -0.03, 0.02) + f.x.q * lever;
+        let cov = Matrix3::identity() * 1e-4;
+        let out = f.update(&Measurement::Gnss { z, cov, lever });
+        assert!(matches!(out, UpdateOutcome::Applied { .. }));
+        let s = f.x.s;
+        let body = measurement::body_velocity(&f.x);
+        let v = f.update(&Measurement::BodyVelocity {
+            z: Vector2::new(body.x + 0.02, body.y),
+            cov: Matrix2::identity() * 1e-3,
+            vz_var: body.z * body.z + 1e-3,
+        });
+        assert!(matches!(v, UpdateOutcome::Applied { .. }));
+        assert_eq!(f.x.s, s, "a state with zero variance does not move");
+        assert!(f.p.row(I::SCALE).iter().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn the_scale_factor_is_learned_from_a_scaled_velocity() {
+        // the source reads 2 % fast while the velocity is known well (as with GNSS):
+        // the filter puts the difference into s, not into v
+        let mut f = filter();
+        f.x.v = f.x.q * Vector3::new(12.0, 0.3, 0.0);
+        f.x.s = 0.0;
+        f.p = Cov::identity() * 1e-10;
+        f.p[(I::SCALE, I::SCALE)] = 0.02f64.powi(2);
+        let truth = measurement::body_velocity(&f.x);
+        let v = f.x.v;
+        for _ in 0..50 {
+            f.update(&Measurement::BodyVelocity {
+                z: Vector2::new(1.02 * truth.x, truth.y),
+                cov: Matrix2::identity() * 1e-2,
+                vz_var: 1e-2,
+            });
+        }
+        assert!((f.x.s - 0.02).abs() < 1e-3, "s = {}", f.x.s);
+        assert!((f.x.v - v).norm() < 1e-3);
     }
 
     #[test]

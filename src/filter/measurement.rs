@@ -13,7 +13,8 @@ use super::state::{ErrorIndex, N, Nominal};
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Measurement {
     /// CoG velocity `[v_x, v_y]` in the horizontal vehicle frame (m/s) with its covariance,
-    /// and the body-frame non-holonomic `v_z = 0` with its variance.
+    /// and the body-frame non-holonomic `v_z = 0` with its variance. The source's `v_x`
+    /// is taken as `(1 + s)` times the true one (the scale state).
     HorizontalVelocity {
         /// `[v_x, v_y]`, horizontal frame.
         z: Vector2<f64>,
@@ -23,7 +24,7 @@ pub enum Measurement {
         vz_var: f64,
     },
     /// CoG velocity `[v_x, v_y]` in the body frame (m/s) with its covariance, and the
-    /// body-frame `v_z = 0` with its variance (wheel-based sources).
+    /// body-frame `v_z = 0` with its variance (wheel-based sources); `v_x` scaled as above.
     BodyVelocity {
         /// `[v_x, v_y]`, body frame.
         z: Vector2<f64>,
@@ -117,7 +118,8 @@ pub(crate) fn velocity(
     h.fixed_view_mut::<1, 3>(2, ErrorIndex::THETA)
         .copy_from(&skew(&v_body).row(2));
     let pred = horizontal_velocity(x);
-    let residual = SVector::<f64, 3>::new(z.x - pred.x, z.y - pred.y, -v_body.z);
+    scale_row_x(&mut h, x.s, pred.x);
+    let residual = SVector::<f64, 3>::new(z.x - measured_vx(x, pred.x), z.y - pred.y, -v_body.z);
     let mut rm = SMatrix::<f64, 3, 3>::zeros();
     rm.fixed_view_mut::<2, 2>(0, 0).copy_from(cov);
     rm[(2, 2)] = vz_var;
@@ -127,6 +129,20 @@ pub(crate) fn velocity(
 /// The CoG velocity in the body frame.
 pub fn body_velocity(x: &Nominal) -> Vector3<f64> {
     x.q.inverse() * x.v
+}
+
+/// Row 0 (`v_x`) of a velocity Jacobian for the measured `(1 + s) v_x`: the unscaled
+/// row times `1 + s`, and `v_x` in the scale column.
+fn scale_row_x(h: &mut SMatrix<f64, 3, N>, s: f64, v_x: f64) {
+    for j in 0..N {
+        h[(0, j)] *= 1.0 + s;
+    }
+    h[(0, ErrorIndex::SCALE)] = v_x;
+}
+
+/// The source's `v_x` as the state predicts it: `(1 + s)` times the body's.
+pub fn measured_vx(x: &Nominal, true_vx: f64) -> f64 {
+    (1.0 + x.s) * true_vx
 }
 
 pub(crate) fn velocity_body(
@@ -143,7 +159,9 @@ pub(crate) fn velocity_body(
         .copy_from(&r.transpose());
     h.fixed_view_mut::<3, 3>(0, ErrorIndex::THETA)
         .copy_from(&skew(&v_body));
-    let residual = SVector::<f64, 3>::new(z.x - v_body.x, z.y - v_body.y, -v_body.z);
+    scale_row_x(&mut h, x.s, v_body.x);
+    let residual =
+        SVector::<f64, 3>::new(z.x - measured_vx(x, v_body.x), z.y - v_body.y, -v_body.z);
     let mut rm = SMatrix::<f64, 3, 3>::zeros();
     rm.fixed_view_mut::<2, 2>(0, 0).copy_from(cov);
     rm[(2, 2)] = vz_var;
@@ -185,7 +203,7 @@ mod tests {
     use nalgebra::{DMatrix, UnitQuaternion};
 
     use super::*;
-    use crate::filter::state::Vec15;
+    use crate::filter::state::ErrorVec;
 
     fn state() -> Nominal {
         Nominal {
@@ -194,6 +212,7 @@ mod tests {
             q: UnitQuaternion::from_euler_angles(0.05, -0.08, 0.7),
             b_a: Vector3::new(0.01, -0.02, 0.03),
             b_w: Vector3::new(1e-4, -2e-4, 3e-4),
+            s: -0.015,
         }
     }
 
@@ -203,7 +222,7 @@ mod tests {
         let mut j = DMatrix::zeros(m, N);
         let eps = 1e-6;
         for i in 0..N {
-            let mut d = Vec15::zeros();
+            let mut d = ErrorVec::zeros();
             d[i] = eps;
             let plus = f(&x.inject(&d));
             d[i] = -eps;
@@ -227,7 +246,7 @@ mod tests {
         let fd = numeric(
             |y| {
                 let h = horizontal_velocity(y);
-                vec![h.x, h.y, body_vertical_velocity(y)]
+                vec![measured_vx(y, h.x), h.y, body_vertical_velocity(y)]
             },
             &x,
         );
@@ -238,7 +257,13 @@ mod tests {
     fn body_velocity_jacobian_matches_finite_differences() {
         let x = state();
         let lin = velocity_body(&x, &Vector2::zeros(), &Matrix2::identity(), 1.0);
-        let fd = numeric(|y| body_velocity(y).as_slice().to_vec(), &x);
+        let fd = numeric(
+            |y| {
+                let b = body_velocity(y);
+                vec![measured_vx(y, b.x), b.y, b.z]
+            },
+            &x,
+        );
         assert_close(&DMatrix::from_column_slice(3, N, lin.h.as_slice()), &fd);
     }
 

@@ -17,4 +17,4 @@ pub use eskf::{Eskf, EskfState, ImuNoise, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use measurement::Measurement;
 pub use mount::ImuMount;
-pub use state::{Cov15, ErrorIndex, N, Nominal, Vec15};
+pub use state::{Cov, ErrorIndex, ErrorVec, N, Nominal};

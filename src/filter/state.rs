@@ -4,12 +4,12 @@ use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector3};
 
 use super::so3::exp_q;
 
-/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w]`.
-pub const N: usize = 15;
-/// A 15-vector.
-pub type Vec15 = SVector<f64, N>;
-/// A 15 x 15 matrix.
-pub type Cov15 = SMatrix<f64, N, N>;
+/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs]`.
+pub const N: usize = 16;
+/// An error-state vector.
+pub type ErrorVec = SVector<f64, N>;
+/// An error-state covariance (or any N x N matrix).
+pub type Cov = SMatrix<f64, N, N>;
 
 /// Offsets of the error-state blocks.
 #[derive(Debug, Clone, Copy)]
@@ -26,6 +26,10 @@ impl ErrorIndex {
     pub const BA: usize = 9;
     /// Gyro bias (rad/s).
     pub const BW: usize = 12;
+    /// Velocity-source scale factor (1).
+    pub const SCALE: usize = 15;
+    /// The navigation states (p, v, θ, b_a, b_w), the block the wire reports.
+    pub const NAVIGATION: usize = 15;
 }
 
 /// The nominal state: CoG position and velocity in ENU, body-to-ENU attitude, IMU biases.
@@ -41,6 +45,10 @@ pub struct Nominal {
     pub b_a: Vector3<f64>,
     /// Gyro bias (rad/s), vehicle frame.
     pub b_w: Vector3<f64>,
+    /// Scale factor of the velocity source's `v_x`: it reads `(1 + s)` times the true
+    /// one (a tyre-radius error in wheel speeds, and in what a model learned from them).
+    #[serde(default)]
+    pub s: f64,
 }
 
 impl Nominal {
@@ -52,11 +60,12 @@ impl Nominal {
             q: UnitQuaternion::identity(),
             b_a: Vector3::zeros(),
             b_w: Vector3::zeros(),
+            s: 0.0,
         }
     }
 
     /// `x ⊕ δx`: additive for position, velocity and biases, `q Exp(δθ)` for attitude.
-    pub fn inject(&self, dx: &Vec15) -> Nominal {
+    pub fn inject(&self, dx: &ErrorVec) -> Nominal {
         let b = |i: usize| Vector3::new(dx[i], dx[i + 1], dx[i + 2]);
         Nominal {
             p: self.p + b(ErrorIndex::P),
@@ -64,12 +73,13 @@ impl Nominal {
             q: self.q * exp_q(&b(ErrorIndex::THETA)),
             b_a: self.b_a + b(ErrorIndex::BA),
             b_w: self.b_w + b(ErrorIndex::BW),
+            s: self.s + dx[ErrorIndex::SCALE],
         }
     }
 
     /// `x ⊖ y`: the error state that takes `y` to `x` (inverse of [`Nominal::inject`]).
-    pub fn difference(&self, y: &Nominal) -> Vec15 {
-        let mut d = Vec15::zeros();
+    pub fn difference(&self, y: &Nominal) -> ErrorVec {
+        let mut d = ErrorVec::zeros();
         d.fixed_rows_mut::<3>(ErrorIndex::P)
             .copy_from(&(self.p - y.p));
         d.fixed_rows_mut::<3>(ErrorIndex::V)
@@ -80,6 +90,7 @@ impl Nominal {
             .copy_from(&(self.b_a - y.b_a));
         d.fixed_rows_mut::<3>(ErrorIndex::BW)
             .copy_from(&(self.b_w - y.b_w));
+        d[ErrorIndex::SCALE] = self.s - y.s;
         d
     }
 }
@@ -96,9 +107,10 @@ mod tests {
             q: UnitQuaternion::from_euler_angles(0.1, -0.05, 2.0),
             b_a: Vector3::new(1e-3, -2e-3, 3e-3),
             b_w: Vector3::new(1e-5, 2e-5, -3e-5),
+            s: 0.012,
         };
         let dx =
-            Vec15::from_fn(|i, _| 0.01 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 });
+            ErrorVec::from_fn(|i, _| 0.01 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 });
         let y = x.inject(&dx);
         assert!((y.difference(&x) - dx).norm() < 1e-12);
     }

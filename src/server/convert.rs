@@ -223,6 +223,8 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
                 })
                 .collect(),
             source: r.source.clone(),
+            velocity_scale: r.pose.state.s,
+            velocity_scale_std: r.velocity_scale_std,
         }),
     }
 }

@@ -275,6 +275,8 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "health": r.health.name(),
             "rejected": r.rejected,
             "source": r.source,
+            "velocity_scale": x.s,
+            "velocity_scale_std": r.velocity_scale_std,
         },
     })
 }

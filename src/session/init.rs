@@ -4,7 +4,7 @@
 use nalgebra::{UnitQuaternion, Vector3};
 
 use crate::drive::{GnssSample, OsdSample};
-use crate::filter::{Cov15, ErrorIndex as I, Eskf, Nominal};
+use crate::filter::{Cov, ErrorIndex as I, Eskf, Nominal};
 
 /// Speed over ground (m/s) from which the GNSS course is trusted as the heading.
 const MIN_SPEED: f64 = 3.0;
@@ -68,7 +68,7 @@ impl Initializer {
         _t: f64,
         accel: &Vector3<f64>,
         gyro: &Vector3<f64>,
-    ) -> Option<(Nominal, Cov15)> {
+    ) -> Option<(Nominal, Cov)> {
         if self.standstill {
             self.sum_f += accel;
             self.sum_w += gyro;
@@ -97,8 +97,9 @@ impl Initializer {
             q,
             b_a: Vector3::zeros(),
             b_w,
+            s: 0.0,
         };
-        let mut p = Cov15::zeros();
+        let mut p = Cov::zeros();
         let bw_var = if gyro_mean.is_some() { 1e-11 } else { 1e-8 };
         for (block, var) in [
             (I::P, 0.05f64.powi(2)),
@@ -112,6 +113,8 @@ impl Initializer {
             }
         }
         p[(I::THETA + 2, I::THETA + 2)] = 0.03f64.powi(2); // heading from the GNSS course
+        // the wheel-speed prior; the session puts its source's in its place
+        p[(I::SCALE, I::SCALE)] = crate::velocity::WHEEL_SCALE_STD.powi(2);
         Some((x, p))
     }
 }

@@ -124,6 +124,8 @@ pub struct PoseReport {
     pub rejected: BTreeMap<String, u64>,
     /// Source name.
     pub source: String,
+    /// Standard deviation of the velocity scale factor (`pose.state.s`).
+    pub velocity_scale_std: f64,
 }
 
 /// One vehicle's session and its feed.
@@ -216,12 +218,13 @@ impl Managed {
         Ok(())
     }
 
-    /// The full 15x15 error-state covariance, row-major.
+    /// The 15x15 covariance of the navigation error state, row-major.
     pub fn covariance15(&self) -> Option<Vec<f64>> {
         let f = self.session.filter()?;
+        let n = I::NAVIGATION;
         Some(
-            (0..15)
-                .flat_map(|r| (0..15).map(move |c| f.p[(r, c)]))
+            (0..n)
+                .flat_map(|r| (0..n).map(move |c| f.p[(r, c)]))
                 .collect(),
         )
     }
@@ -238,7 +241,9 @@ impl Managed {
         let mut rejected = self.rejected.clone();
         let mut health = Health::Uninitialised;
         let mut covariance = Vec::new();
+        let mut velocity_scale_std = 0.0;
         if let Some(f) = self.session.filter() {
+            velocity_scale_std = f.p[(I::SCALE, I::SCALE)].max(0.0).sqrt();
             health = if self.session.recoveries() > 0 {
                 Health::Recovering
             } else {
@@ -278,6 +283,7 @@ impl Managed {
             health,
             rejected,
             source: self.info.source.clone(),
+            velocity_scale_std,
             pose,
         }
     }

@@ -10,7 +10,7 @@ use nalgebra::{Matrix2, Matrix3, Vector3};
 
 use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
 use crate::filter::{
-    Cov15, ErrorIndex as I, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal, UpdateOutcome,
+    Cov, ErrorIndex as I, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal, UpdateOutcome,
 };
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
@@ -41,12 +41,19 @@ pub struct SessionConfig {
     pub zupt_var: f64,
     /// Probability of the innovation gate.
     pub gate: f64,
+    /// Prior standard deviation of the velocity source's scale factor (1), learned while
+    /// GNSS is there and held through an outage; `None`: the source's own
+    /// ([`VelocitySource::scale_std`]); 0 turns the scale state off.
+    pub velocity_scale_std: Option<f64>,
+    /// Random walk of that scale factor (1/√s).
+    pub velocity_scale_walk: f64,
 }
 
 impl SessionConfig {
     /// A vehicle's configuration with the filter's standard settings: IMU noise
     /// `noise`, a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
-    /// a 99.99 % innovation gate. The server and `driftless eval` both build sessions
+    /// a 99.99 % innovation gate, the source's prior on its scale factor and a 3e-5/√s
+    /// walk. The server and `driftless eval` both build sessions
     /// with it, so that their poses agree.
     pub fn vehicle(
         imu_position: [f64; 3],
@@ -66,9 +73,15 @@ impl SessionConfig {
             vz_var: 0.05 * 0.05,
             zupt_var: 1e-6,
             gate: 0.9999,
+            velocity_scale_std: None,
+            velocity_scale_walk: VELOCITY_SCALE_WALK,
         }
     }
 }
+
+/// The random walk of the velocity scale factor (1/√s): 0.07 % over ten minutes (chosen
+/// on the validation split from 1e-5, 3e-5, 1e-4 and 3e-4).
+pub const VELOCITY_SCALE_WALK: f64 = 3e-5;
 
 /// The pose a session reports.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -165,7 +178,7 @@ impl Session {
         self.source.load(&s.source_state)?;
         self.filter = match &s.filter {
             Some(st) => {
-                let mut f = self.start(st.x, Cov15::zeros());
+                let mut f = self.start(st.x, Cov::zeros());
                 f.set_state(st)?;
                 Some(f)
             }
@@ -308,7 +321,11 @@ impl Session {
         });
     }
 
-    fn start(&self, x: Nominal, p: Cov15) -> Eskf {
+    /// A filter from the initializer's navigation state and covariance, with the scale
+    /// factor's prior.
+    fn start(&self, x: Nominal, mut p: Cov) -> Eskf {
+        let std = (self.config.velocity_scale_std).unwrap_or_else(|| self.source.scale_std());
+        p[(I::SCALE, I::SCALE)] = std.powi(2);
         Eskf::new(
             x,
             p,
@@ -317,5 +334,6 @@ impl Session {
             Eskf::earth_rate_enu(self.config.latitude),
             Gate::new(self.config.gate),
         )
+        .with_scale_walk(self.config.velocity_scale_walk)
     }
 }

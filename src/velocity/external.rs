@@ -34,6 +34,11 @@ impl VelocitySource for External {
         None
     }
 
+    /// A calibrated optical sensor: its specified accuracy, `rel` of the speed.
+    fn scale_std(&self) -> f64 {
+        self.rel
+    }
+
     fn on_external(&mut self, s: &CorrevitSample) -> Option<VelocityEstimate> {
         let sigma = self.rel * s.velocity.norm() + self.abs;
         Some(VelocityEstimate {

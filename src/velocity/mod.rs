@@ -51,6 +51,10 @@ pub struct Variance {
     pub epistemic: Vector2<f64>,
 }
 
+/// Tyre-radius errors (wear, pressure, load) of a few percent: the scale prior of sources
+/// built on wheel speeds.
+pub const WHEEL_SCALE_STD: f64 = 0.02;
+
 /// A virtual velocity sensor, fed sample by sample in time order.
 pub trait VelocitySource: Send {
     /// The method's name in reports (`none`, `kinematic`, `correvit`, ...).
@@ -60,6 +64,13 @@ pub trait VelocitySource: Send {
     /// One external velocity reading; only sources built on such a sensor use it.
     fn on_external(&mut self, _sample: &CorrevitSample) -> Option<VelocityEstimate> {
         None
+    }
+    /// Prior standard deviation of the scale factor of this source's `v_x` (1), which
+    /// the filter learns while GNSS is there and holds through an outage. Wheel speeds,
+    /// and models learned from them, carry the vehicle's tyre-radius error of a few
+    /// percent (the default); a calibrated sensor overrides it with its specification.
+    fn scale_std(&self) -> f64 {
+        WHEEL_SCALE_STD
     }
     /// Forget any state (a new drive or a session reset).
     fn reset(&mut self) {}
