@@ -182,6 +182,34 @@ fn tune_refines_the_noise_on_a_split_and_eval_applies_it() {
 }
 
 #[test]
+fn the_scale_state_can_be_held_fixed_for_an_ablation() {
+    let base = [
+        "--methods",
+        "kinematic",
+        "--outages",
+        "30",
+        "--scenarios",
+        "2",
+        "--converge",
+        "30",
+    ];
+    let learned = eval_fixtures(&base);
+    let fixed = eval_fixtures(&[&base[..], &["--velocity-scale-std", "0"]].concat());
+    assert!(learned.status.success() && fixed.status.success());
+    assert_ne!(
+        learned.stdout, fixed.stdout,
+        "the scale state changes the kinematic result"
+    );
+    let bad = eval_fixtures(&[&base[..], &["--velocity-scale-std=-1"]].concat());
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        err.contains("--velocity-scale-std") && err.contains(">= 0"),
+        "{err}"
+    );
+}
+
+#[test]
 fn bench_replay_times_every_method_on_a_split() {
     let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/drives");
     let out = Command::new(env!("CARGO_BIN_EXE_driftless"))

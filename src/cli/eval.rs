@@ -96,6 +96,10 @@ pub struct EvalArgs {
     /// Factor on the filter's gyro white noise (from `driftless tune`).
     #[arg(long, default_value_t = 1.0)]
     gyro_noise_scale: f64,
+    /// Prior standard deviation of the velocity scale-factor state for every method
+    /// (default: each source's own; 0 holds the scale fixed, an ablation).
+    #[arg(long, value_parser = non_negative)]
+    velocity_scale_std: Option<f64>,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -159,6 +163,13 @@ pub(super) fn split_dirs(data: &std::path::Path, split: &str) -> anyhow::Result<
     Ok(dirs)
 }
 
+fn non_negative(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("{s:?} is not a number >= 0")),
+    }
+}
+
 /// Refines the filter's IMU white noise on a split and prints the best factors.
 pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
     let dirs = split_dirs(&args.data, &args.split)?;
@@ -169,6 +180,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         scenarios: args.scenarios,
         converge: args.converge,
         noise: ImuNoise::NAVIGATION,
+        velocity_scale_std: None,
         learned: LearnedOptions::default(),
     };
     let (best, points) = tune_noise(&refs, &base, &args.accel_scales, &args.gyro_scales, |p| {
@@ -209,6 +221,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
             gyro_white: ImuNoise::NAVIGATION.gyro_white * args.gyro_noise_scale,
             ..ImuNoise::NAVIGATION
         },
+        velocity_scale_std: args.velocity_scale_std,
         learned: args.learned.options()?,
     };
     let report = evaluate(&refs, &config, |what| eprintln!("eval: {what}"))?;

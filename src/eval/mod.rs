@@ -136,6 +136,8 @@ pub struct EvalConfig {
     pub converge: f64,
     /// The filter's IMU noise.
     pub noise: ImuNoise,
+    /// Prior of the velocity scale-factor state (`None`: each source's own; 0: off).
+    pub velocity_scale_std: Option<f64>,
     /// The learned models.
     pub learned: LearnedOptions,
 }
@@ -168,7 +170,11 @@ impl Sources {
     }
 }
 
-fn session_config(drive: &Drive, noise: ImuNoise) -> Result<SessionConfig, EvalError> {
+fn session_config(
+    drive: &Drive,
+    noise: ImuNoise,
+    velocity_scale_std: Option<f64>,
+) -> Result<SessionConfig, EvalError> {
     let meta = &drive.meta;
     let missing = |what: &str| EvalError::Missing(format!("{}: {what}", meta.name));
     let imu = meta
@@ -188,14 +194,17 @@ fn session_config(drive: &Drive, noise: ImuNoise) -> Result<SessionConfig, EvalE
         .get("gravity_mps2")
         .and_then(|g| g.as_f64())
         .unwrap_or(9.80665);
-    Ok(SessionConfig::vehicle(
-        imu.position_m,
-        imu.rpy_rad.unwrap_or([0.0; 3]),
-        antenna.position_m,
-        origin.lat_deg.to_radians(),
-        gravity,
-        noise,
-    ))
+    Ok(SessionConfig {
+        velocity_scale_std,
+        ..SessionConfig::vehicle(
+            imu.position_m,
+            imu.rpy_rad.unwrap_or([0.0; 3]),
+            antenna.position_m,
+            origin.lat_deg.to_radians(),
+            gravity,
+            noise,
+        )
+    })
 }
 
 /// The poses of a drive replayed through a session with `method`, one per IMU sample,
@@ -209,7 +218,7 @@ pub fn track(
     let mut sources = Sources::new(learned.clone());
     sources.prepare(method)?;
     let mut session = Session::new(
-        session_config(drive, ImuNoise::NAVIGATION)?,
+        session_config(drive, ImuNoise::NAVIGATION, None)?,
         sources.make(method, drive)?,
     );
     let mut poses = Vec::new();
@@ -248,7 +257,7 @@ fn replay(
     sources: &Sources,
     drive: &Drive,
     method: &str,
-    noise: ImuNoise,
+    (noise, velocity_scale_std): (ImuNoise, Option<f64>),
     off: f64,
     until: f64,
 ) -> Result<Vec<OutageSample>, EvalError> {
@@ -256,7 +265,10 @@ fn replay(
         .truth
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
-    let mut session = Session::new(session_config(drive, noise)?, sources.make(method, drive)?);
+    let mut session = Session::new(
+        session_config(drive, noise, velocity_scale_std)?,
+        sources.make(method, drive)?,
+    );
     let mut out = Vec::new();
     // the order the server applies samples in (session::in_order)
     for sample in drive_samples(drive) {
@@ -313,7 +325,15 @@ pub fn replay_drive(
         .imu
         .as_deref()
         .map_or(0, |imu| imu.iter().filter(|s| s.t < gnss_off).count());
-    Ok(applied + replay(&sources, drive, method, noise, gnss_off, f64::INFINITY)?.len())
+    let run = replay(
+        &sources,
+        drive,
+        method,
+        (noise, None),
+        gnss_off,
+        f64::INFINITY,
+    )?;
+    Ok(applied + run.len())
 }
 
 fn standstill_end(drive: &Drive) -> f64 {
@@ -499,7 +519,7 @@ pub fn evaluate(
                     &sources,
                     d,
                     method,
-                    config.noise,
+                    (config.noise, config.velocity_scale_std),
                     window.start,
                     window.start + duration,
                 )?;
