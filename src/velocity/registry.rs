@@ -29,10 +29,10 @@ pub enum SourceError {
     Model(#[from] ModelError),
 }
 
-/// Stream mode's default: a velocity update every 10th onboard sample (5 Hz). Chosen on
-/// the validation split (`docs/learned.md`): 1, 5, 10, 25 gave 1.77, 1.38, 1.37, 1.40 m
-/// of 10-minute drift, with 2-sigma containment rising from 3 % to 48 % at 10.
-pub const STREAM_EVERY: usize = 10;
+/// Stream mode's default: a velocity update every 5th onboard sample (10 Hz). Chosen on
+/// the validation split by the 10-minute drift (`docs/learned.md`): with the filter's
+/// scale-factor state, 1, 5, 10, 20 gave 1.19, 0.96, 1.09, 1.16 m.
+pub const STREAM_EVERY: usize = 5;
 
 /// Which backend runs a learned model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
