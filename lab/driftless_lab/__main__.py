@@ -120,9 +120,10 @@ def main(argv=None) -> int:
     e.add_argument("--out", required=True, help="bundle folder, e.g. models/evc-mamba")
     e.add_argument("--name", default=None, help="bundle name (default: the folder name)")
     e.add_argument("--which", default="best", choices=["best", "last"], help="which checkpoint")
-    e.add_argument("--weights", default="f32", choices=["f32", "f16"],
-                   help="matrices' storage: f16 rounds every projection to f16 (the ONNX graphs get the same "
-                        "values in f32); half the bytes a native streaming step reads")
+    e.add_argument("--weights", default="f32", choices=["f32", "f16", "int8"],
+                   help="matrices' storage: f16 rounds every projection to f16, int8 quantizes the Mamba blocks' "
+                        "in/out projections per row (the rest f16); the ONNX graphs get the same values in f32; "
+                        "a half or a quarter of the bytes a native streaming step reads")
     e.add_argument("--parity-drives", nargs="+", default=["tests/data/drives/sim-s21-000",
                                                            "tests/data/drives/sim-s21-001"],
                    help="drives whose OSD give the two parity sequences")

@@ -255,6 +255,27 @@ def test_train_and_export_end_to_end(tmp_path):
     np.testing.assert_allclose(got, np.array(par16["window_nig"]), rtol=1e-6, atol=1e-6)
     assert (out16 / "weights.safetensors").stat().st_size < (out / "weights.safetensors").stat().st_size
 
+    # int8 in/out projections with power-of-two row scales, the rest f16; the graphs hold q * scale
+    out8 = ex.export(ck, tmp_path / "bundle8", weights="int8",
+                     parity_drives=[FIXTURES / "sim-s21-000", FIXTURES / "sim-s21-001"])
+    mj8 = json.loads((out8 / "model.json").read_text())
+    assert mj8["weights"]["int8_tensors"] == ["layers.0.mixer.in_proj.weight", "layers.0.mixer.out_proj.weight"]
+    assert "layers.0.mixer.in_proj.weight" not in mj8["weights"]["f16_tensors"]
+    with safe_open(str(out8 / "weights.safetensors"), "pt") as f:
+        q = f.get_tensor("layers.0.mixer.in_proj.weight")
+        scale = f.get_tensor("layers.0.mixer.in_proj.weight_scale")
+    assert q.dtype == torch.int8 and int(q.abs().max()) <= 127 and scale.shape == (q.shape[0],)
+    mant, _ = torch.frexp(scale)
+    assert torch.all(mant == 0.5), "power-of-two scales"
+    assert all(v["max_abs"] < 1e-4 for v in mj8["onnx"]["check"].values()), mj8["onnx"]["check"]
+    m8 = build_model("evc-mamba", mj8["hyper"])
+    m8.load_state_dict(ex.read_weights(out8 / "weights.safetensors"))
+    m8.eval()
+    par8 = json.loads((out8 / "parity.json").read_text())
+    with torch.no_grad():
+        got = m8(torch.tensor(par8["inputs"], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(got, np.array(par8["window_nig"]), rtol=1e-6, atol=1e-6)
+
 
 BUNDLES = ["evc-mamba", "transformer"]
 

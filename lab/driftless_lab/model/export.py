@@ -161,6 +161,44 @@ def f16_weights(model) -> list[str]:
     return names
 
 
+INT8_MATRICES = ("mixer.in_proj.weight", "mixer.out_proj.weight")
+
+
+def int8_weights(model) -> dict:
+    """Quantizes the Mamba blocks' in- and out-projections (nine tenths of the weights) to int8 with one
+    power-of-two scale per row (symmetric: the smallest 2^k with max |w| <= 127 * 2^k), in place: each
+    weight becomes `q * scale` (exact in f32), the value the ONNX graphs hold. A power of two makes
+    `scale * (q . x)` the same bits as `(q * scale) . x`. Returns {name: (q int8, scale f32)}."""
+    out = {}
+    with torch.no_grad():
+        for n, p in model.named_parameters():
+            if p.ndim == 2 and n.endswith(INT8_MATRICES):
+                amax = p.abs().amax(dim=1)
+                scale = torch.exp2(torch.ceil(torch.log2(torch.where(amax > 0, amax / 127.0,
+                                                                     torch.ones_like(amax))))).float()
+                q = torch.clamp(torch.round(p / scale[:, None]), -127, 127).to(torch.int8)
+                p.copy_(q.float() * scale[:, None])
+                out[n] = (q, scale)
+    return out
+
+
+def read_weights(path) -> dict:
+    """`weights.safetensors` as a float32 state_dict: F16 widened, int8 matrices times their `_scale`."""
+    from safetensors.torch import load_file
+
+    raw = load_file(str(path))
+    sd = {}
+    for k, v in raw.items():
+        base = k[:-len("_scale")]
+        if k.endswith("_scale") and base in raw and raw[base].dtype == torch.int8:
+            continue
+        if v.dtype == torch.int8:
+            sd[k] = v.float() * raw[k + "_scale"][:, None]
+        else:
+            sd[k] = v.float()
+    return sd
+
+
 def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") -> Path:
     from safetensors.torch import save_file
 
@@ -174,17 +212,26 @@ def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") 
     name = name or out.name
     seqs = parity_sequences(parity_drives)
     precision = {"matrices": weights, "f16_tensors": []}
-    if weights == "f16":
+    quantized = {}
+    if weights in ("f16", "int8"):
         with torch.no_grad():
             before = model(torch.from_numpy(seqs))
-        precision["f16_tensors"] = f16_weights(model)
+        if weights == "int8":
+            quantized = int8_weights(model)
+            precision["int8_tensors"] = sorted(quantized)
+        precision["f16_tensors"] = [n for n in f16_weights(model) if n not in quantized]
         with torch.no_grad():
             after = model(torch.from_numpy(seqs))
         precision["rounding_effect_on_parity_nig"] = _diff(after, before)
     half = set(precision["f16_tensors"])
-    save_file({k: (v.detach().half() if k in half else v.detach().float()).contiguous()
-               for k, v in model.state_dict().items()},
-              str(out / "weights.safetensors"), metadata={"format": FORMAT, "architecture": arch})
+    tensors = {}
+    for k, v in model.state_dict().items():
+        if k in quantized:
+            tensors[k] = quantized[k][0].contiguous()
+            tensors[k + "_scale"] = quantized[k][1].contiguous()
+        else:
+            tensors[k] = (v.detach().half() if k in half else v.detach().float()).contiguous()
+    save_file(tensors, str(out / "weights.safetensors"), metadata={"format": FORMAT, "architecture": arch})
     export_window_onnx(model, out / "window.onnx")
     if is_mamba:
         export_step_onnx(model, out / "step.onnx")

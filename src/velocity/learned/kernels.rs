@@ -20,6 +20,12 @@ pub struct Matrix {
 enum Data {
     F32(Vec<f32>),
     F16(Vec<u16>),
+    /// `W[r] = scale[r] * q[r]` with `scale[r]` a power of two: a row's sum is taken over
+    /// `q` (exact in f32) and then scaled, which is exact, so the same bits as the f32 row.
+    I8 {
+        q: Vec<i8>,
+        scale: Vec<f32>,
+    },
 }
 
 impl Matrix {
@@ -48,6 +54,20 @@ impl Matrix {
         Matrix::from_f32(rows, cols, values)
     }
 
+    /// A `rows x cols` matrix of int8 values with one power-of-two scale per row:
+    /// `W[r] = scale[r] q[r]`. A row's product `scale[r] * (q[r] . x)` scales every partial
+    /// sum by a power of two, so it has the bits of the f32 product of the same values
+    /// (a quarter of the bytes; products far below 1e-38 aside).
+    pub fn from_i8(rows: usize, cols: usize, q: Vec<i8>, scale: Vec<f32>) -> Matrix {
+        debug_assert_eq!(q.len(), rows * cols);
+        debug_assert_eq!(scale.len(), rows);
+        Matrix {
+            rows,
+            cols,
+            data: Data::I8 { q, scale },
+        }
+    }
+
     /// Whether the values are kept in f16.
     #[cfg(test)]
     pub fn is_f16(&self) -> bool {
@@ -59,6 +79,7 @@ impl Matrix {
         match &self.data {
             Data::F32(v) => v.len() * 4,
             Data::F16(v) => v.len() * 2,
+            Data::I8 { q, scale } => q.len() + scale.len() * 4,
         }
     }
 
@@ -106,6 +127,21 @@ impl Matrix {
                 #[cfg(not(target_arch = "x86_64"))]
                 unreachable!("f16 storage is x86-64 only: {}", w.len())
             }
+            Data::I8 { q, scale } => {
+                let q = &q[r0 * n..r1 * n];
+                #[cfg(target_arch = "x86_64")]
+                if simd::available() {
+                    // SAFETY: the CPU has AVX2 and FMA
+                    unsafe { simd::matvec_i8(q, x, out) };
+                    for (o, s) in out.iter_mut().zip(&scale[r0..r1]) {
+                        *o *= s;
+                    }
+                    return;
+                }
+                for ((o, row), s) in out.iter_mut().zip(q.chunks_exact(n)).zip(&scale[r0..r1]) {
+                    *o = portable::dot_i8(row, x) * s;
+                }
+            }
         }
     }
 }
@@ -147,6 +183,25 @@ pub(super) mod portable {
             ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
         for (x, y) in ra.iter().zip(rb) {
             s += x * y;
+        }
+        s
+    }
+
+    /// [`dot`] with int8 `a` (widened exactly), the same order.
+    #[inline(always)]
+    pub fn dot_i8(a: &[i8], b: &[f32]) -> f32 {
+        let mut acc = [0.0f32; 8];
+        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+        let (ra, rb) = (ca.remainder(), cb.remainder());
+        for (x, y) in ca.zip(cb) {
+            for i in 0..8 {
+                acc[i] += f32::from(x[i]) * y[i];
+            }
+        }
+        let mut s =
+            ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+        for (x, y) in ra.iter().zip(rb) {
+            s += f32::from(*x) * y;
         }
         s
     }
@@ -248,6 +303,80 @@ mod simd {
         while o < rows {
             // SAFETY: the caller's guarantee
             out[o] = unsafe { dot(&w[o * n..(o + 1) * n], x) };
+            o += 1;
+        }
+    }
+
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn tail_i8(a: &[i8], b: &[f32], mut s: f32) -> f32 {
+        for (x, y) in a.iter().zip(b) {
+            s += f32::from(*x) * y;
+        }
+        s
+    }
+
+    /// Eight int8 values from `p`, widened to f32 (exactly).
+    ///
+    /// # Safety
+    /// `p` must point at eight readable bytes; the CPU must have AVX2.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn load8_i8(p: *const i8) -> __m256 {
+        // SAFETY: the caller's guarantee
+        unsafe { _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p.cast::<__m128i>()))) }
+    }
+
+    /// The unscaled row sums `q[r] . x` of int8 rows, in [`matvec`]'s order.
+    ///
+    /// # Safety
+    /// The CPU must have AVX2 and FMA.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn matvec_i8(w: &[i8], x: &[f32], out: &mut [f32]) {
+        let n = x.len();
+        let full = n / 8 * 8;
+        let rows = out.len().min(w.len() / n.max(1));
+        let mut o = 0;
+        while o + 4 <= rows {
+            let r = [
+                &w[o * n..(o + 1) * n],
+                &w[(o + 1) * n..(o + 2) * n],
+                &w[(o + 2) * n..(o + 3) * n],
+                &w[(o + 3) * n..(o + 4) * n],
+            ];
+            let mut acc = [_mm256_setzero_ps(); 4];
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n, the length of x and of every row
+                unsafe {
+                    let xv = _mm256_loadu_ps(x.as_ptr().add(i));
+                    for k in 0..4 {
+                        acc[k] = _mm256_fmadd_ps(load8_i8(r[k].as_ptr().add(i)), xv, acc[k]);
+                    }
+                }
+                i += 8;
+            }
+            for k in 0..4 {
+                out[o + k] = tail_i8(&r[k][full..], &x[full..], hsum(acc[k]));
+            }
+            o += 4;
+        }
+        while o < rows {
+            let row = &w[o * n..(o + 1) * n];
+            let mut acc = _mm256_setzero_ps();
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n
+                unsafe {
+                    acc = _mm256_fmadd_ps(
+                        load8_i8(row.as_ptr().add(i)),
+                        _mm256_loadu_ps(x.as_ptr().add(i)),
+                        acc,
+                    );
+                }
+                i += 8;
+            }
+            out[o] = tail_i8(&row[full..], &x[full..], hsum(acc));
             o += 1;
         }
     }
@@ -431,6 +560,49 @@ mod tests {
         let mut batched = [0.0; 6];
         w.matvec_batch(&xs, &mut batched);
         assert_eq!(&batched[..3], &single, "batched rows are bit-identical");
+    }
+
+    #[test]
+    fn int8_rows_with_power_of_two_scales_give_the_bits_of_their_f32_values() {
+        let (rows, cols) = (7, 37);
+        let q: Vec<i8> = (0..rows * cols)
+            .map(|i| ((i * 37 % 255) as i32 - 127) as i8)
+            .collect();
+        let scale: Vec<f32> = (0..rows).map(|r| 2f32.powi(-(r as i32) - 3)).collect();
+        let m = Matrix::from_i8(rows, cols, q.clone(), scale.clone());
+        let values: Vec<f32> = (0..rows * cols)
+            .map(|i| f32::from(q[i]) * scale[i / cols])
+            .collect();
+        let f = Matrix::from_f32(rows, cols, values);
+        assert_eq!(m.bytes(), rows * cols + rows * 4);
+        let x: Vec<f32> = (0..cols).map(|i| (i as f32 * 0.21).sin()).collect();
+        let mut got = vec![0.0; rows];
+        m.matvec(&x, &mut got);
+        for r in 0..rows {
+            let row = &q[r * cols..(r + 1) * cols];
+            let portable = portable::dot_i8(row, &x) * scale[r];
+            assert!(
+                (got[r] - portable).abs() <= 1e-6 * portable.abs().max(1.0),
+                "row {r}"
+            );
+            let exact: f64 = row
+                .iter()
+                .zip(&x)
+                .map(|(a, b)| f64::from(*a) * f64::from(scale[r]) * f64::from(*b))
+                .sum();
+            assert!((f64::from(got[r]) - exact).abs() < 1e-5 * exact.abs().max(1.0));
+        }
+        let mut as_f32 = vec![0.0; rows];
+        f.matvec(&x, &mut as_f32);
+        assert_eq!(
+            got, as_f32,
+            "power-of-two scales: the bits of the f32 matrix"
+        );
+        let xs = [x.clone(), x.clone()].concat();
+        let mut batched = vec![0.0; 2 * rows];
+        m.matvec_batch(&xs, &mut batched);
+        assert_eq!(&batched[..rows], &got[..]);
+        assert_eq!(&batched[rows..], &got[..]);
     }
 
     #[test]

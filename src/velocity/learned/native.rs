@@ -120,13 +120,14 @@ struct Scratch {
     out: Vec<f32>,
 }
 
-/// A tensor's values as stored: f32, or f16 bit patterns.
+/// A tensor's values as stored: f32, f16 bit patterns, or int8.
 enum Values {
     F32(Vec<f32>),
     F16(Vec<u16>),
+    I8(Vec<i8>),
 }
 
-/// Reads one tensor (F32 or F16) of the given shape, all values finite.
+/// Reads one tensor (F32, F16 or I8) of the given shape, all values finite.
 fn values(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Values, ModelError> {
     let file = format!("weights.safetensors: {name}");
     let t = st
@@ -157,10 +158,14 @@ fn values(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Values, M
             let finite = v.iter().all(|b| half::f16::from_bits(*b).is_finite());
             (Values::F16(v), finite)
         }
+        Dtype::I8 => (
+            Values::I8(t.data().iter().map(|b| i8::from_le_bytes([*b])).collect()),
+            true,
+        ),
         other => {
             return Err(ModelError::invalid(
                 &file,
-                format!("{other:?}, expected F32 or F16"),
+                format!("{other:?}, expected F32, F16 or I8"),
             ));
         }
     };
@@ -170,7 +175,7 @@ fn values(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Values, M
     Ok(values)
 }
 
-/// A tensor widened to f32.
+/// A tensor widened to f32 (int8 only for matrices, with their scales).
 fn tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>, ModelError> {
     Ok(match values(st, name, shape)? {
         Values::F32(v) => v,
@@ -178,10 +183,17 @@ fn tensor(st: &SafeTensors<'_>, name: &str, shape: &[usize]) -> Result<Vec<f32>,
             .iter()
             .map(|b| half::f16::from_bits(*b).to_f32())
             .collect(),
+        Values::I8(_) => {
+            return Err(ModelError::invalid(
+                format!("weights.safetensors: {name}"),
+                "I8, expected F32 or F16 (int8 is for weight matrices)",
+            ));
+        }
     })
 }
 
-/// A `[rows, cols]` weight matrix, kept in f16 where the bundle stores it so.
+/// A `[rows, cols]` weight matrix, kept in f16 or int8 where the bundle stores it so (an
+/// int8 matrix with its per-row scales, `{name}_scale`, powers of two).
 fn matrix(
     st: &SafeTensors<'_>,
     name: &str,
@@ -191,6 +203,21 @@ fn matrix(
     Ok(match values(st, name, &[rows, cols])? {
         Values::F32(v) => Matrix::from_f32(rows, cols, v),
         Values::F16(v) => Matrix::from_f16(rows, cols, v),
+        Values::I8(q) => {
+            let scale_name = format!("{name}_scale");
+            let scale = tensor(st, &scale_name, &[rows])?;
+            // a power of two: a positive normal number with an empty mantissa
+            if scale
+                .iter()
+                .any(|s| !s.is_normal() || *s < 0.0 || s.to_bits() & 0x007f_ffff != 0)
+            {
+                return Err(ModelError::invalid(
+                    format!("weights.safetensors: {scale_name}"),
+                    "not a positive power of two",
+                ));
+            }
+            Matrix::from_i8(rows, cols, q, scale)
+        }
     })
 }
 
@@ -626,6 +653,74 @@ mod tests {
             assert_eq!(h.step(&mut sh, row), f.step(&mut sf, row));
         }
         assert_eq!(sh, sf);
+    }
+
+    /// The embedded bundle with layer 0's in-projection as int8 with row scales `scale`
+    /// (`i8`), and the same values in f32.
+    fn int8_pair(scale: f32) -> (Bundle, Bundle) {
+        let bundle = Bundle::embedded();
+        let st = SafeTensors::deserialize(bundle.weights.as_deref().expect("weights"))
+            .expect("safetensors");
+        let name = "layers.0.mixer.in_proj.weight";
+        let view = st.tensor(name).expect("in_proj");
+        let (rows, cols) = (view.shape()[0], view.shape()[1]);
+        let q: Vec<i8> = (0..rows * cols)
+            .map(|i| ((i * 37 % 255) as i32 - 127) as i8)
+            .collect();
+        let q_bytes: Vec<u8> = q.iter().map(|v| v.to_le_bytes()[0]).collect();
+        let scales: Vec<u8> = (0..rows).flat_map(|_| scale.to_le_bytes()).collect();
+        let deq: Vec<u8> = q
+            .iter()
+            .flat_map(|v| (f32::from(*v) * scale).to_le_bytes())
+            .collect();
+        let build = |int8: bool| {
+            let mut views: Vec<(String, TensorView<'_>)> = st
+                .tensors()
+                .into_iter()
+                .filter(|(n, _)| n != name)
+                .collect();
+            if int8 {
+                views.push((
+                    name.into(),
+                    TensorView::new(Dtype::I8, vec![rows, cols], &q_bytes).expect("q"),
+                ));
+                views.push((
+                    format!("{name}_scale"),
+                    TensorView::new(Dtype::F32, vec![rows], &scales).expect("scale"),
+                ));
+            } else {
+                views.push((
+                    name.into(),
+                    TensorView::new(Dtype::F32, vec![rows, cols], &deq).expect("w"),
+                ));
+            }
+            let mut b = bundle.clone();
+            b.weights = Some(Cow::Owned(
+                safetensors::serialize(views, None).expect("serialize"),
+            ));
+            b
+        };
+        (build(true), build(false))
+    }
+
+    #[test]
+    fn int8_matrices_with_power_of_two_scales_give_the_bits_of_their_f32_values() {
+        let (q, f) = int8_pair(2f32.powi(-9));
+        let (q, f) = (
+            Mamba::from_bundle(&q).expect("int8"),
+            Mamba::from_bundle(&f).expect("f32"),
+        );
+        assert!(q.matrix_bytes() < f.matrix_bytes());
+        let rows: Vec<f32> = (0..250 * q.inputs())
+            .map(|i| 5.0 + 3.0 * (i as f32 * 0.37).sin())
+            .collect();
+        assert_eq!(q.window(&rows), f.window(&rows));
+        let (bad, _) = int8_pair(0.003);
+        let e = Mamba::from_bundle(&bad).expect_err("refused").to_string();
+        assert!(
+            e.contains("in_proj.weight_scale") && e.contains("power of two"),
+            "{e}"
+        );
     }
 
     #[test]
