@@ -432,16 +432,11 @@ impl Mamba {
         for (dl, bias) in s.delta.iter_mut().zip(&layer.dt_b) {
             *dl = softplus(*dl + bias);
         }
-        for c in 0..di {
-            let delta = s.delta[c];
-            let a = &layer.a[c * n..(c + 1) * n];
-            let h = &mut ssm[c * n..(c + 1) * n];
-            let du = delta * s.u[c];
-            // no reduction in this loop, so that it vectorizes (exp included)
-            for j in 0..n {
-                h[j] = exp(delta * a[j]) * h[j] + du * b[j];
-            }
-            s.y[c] = portable::dot(cm, h) + layer.d_skip[c] * s.u[c];
+        if n == STATE {
+            // the paper's state size as fixed-size rows: the same operations, unrolled
+            scan::<STATE>(layer, ssm, (b, cm), s.delta, s.u, s.y);
+        } else {
+            scan_any(n, layer, ssm, (b, cm), s.delta, s.u, s.y);
         }
         for (y, zc) in s.y.iter_mut().zip(z) {
             *y *= silu(*zc);
@@ -570,6 +565,59 @@ impl Mamba {
             }
         }
         self.head(&h[(l_len - 1) * d..])
+    }
+}
+
+/// The selective scan for any state size `n` (see [`scan`]).
+fn scan_any(
+    n: usize,
+    layer: &Layer,
+    ssm: &mut [f32],
+    (b, cm): (&[f32], &[f32]),
+    delta: &[f32],
+    u: &[f32],
+    y: &mut [f32],
+) {
+    for (c, yc) in y.iter_mut().enumerate().take(ssm.len() / n.max(1)) {
+        let (dl, uc) = (delta[c], u[c]);
+        let a = &layer.a[c * n..(c + 1) * n];
+        let h = &mut ssm[c * n..(c + 1) * n];
+        let du = dl * uc;
+        // no reduction in this loop, so that it vectorizes (exp included)
+        for j in 0..n {
+            h[j] = exp(dl * a[j]) * h[j] + du * b[j];
+        }
+        *yc = portable::dot(cm, h) + layer.d_skip[c] * uc;
+    }
+}
+
+/// The state size of the paper (and of every bundle so far), which [`scan`] unrolls.
+const STATE: usize = 16;
+
+/// The selective scan of one sample over all channels for a state size `N` known at
+/// compile time: `h <- exp(delta A) h + delta u B`, `y = C . h + D u`, with the
+/// operations (and so the bits) of the general loop in [`Mamba::mix_body`].
+#[inline(always)]
+fn scan<const N: usize>(
+    layer: &Layer,
+    ssm: &mut [f32],
+    (b, cm): (&[f32], &[f32]),
+    delta: &[f32],
+    u: &[f32],
+    y: &mut [f32],
+) {
+    let (Ok(b), Ok(cm)) = (<&[f32; N]>::try_from(b), <&[f32; N]>::try_from(cm)) else {
+        return;
+    };
+    let (a_rows, _) = layer.a.as_chunks::<N>();
+    let (h_rows, _) = ssm.as_chunks_mut::<N>();
+    for (c, (h, a)) in h_rows.iter_mut().zip(a_rows).enumerate() {
+        let (dl, uc) = (delta[c], u[c]);
+        let du = dl * uc;
+        for j in 0..N {
+            h[j] = exp(dl * a[j]) * h[j] + du * b[j];
+        }
+        y[c] = portable::dot(cm, h) + layer.d_skip[c] * uc;
     }
 }
 
@@ -721,6 +769,27 @@ mod tests {
             e.contains("in_proj.weight_scale") && e.contains("power of two"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_unrolled_scan_gives_the_bits_of_the_general_one() {
+        let m = Mamba::from_bundle(&Bundle::embedded()).expect("weights");
+        assert_eq!(m.n, STATE);
+        let layer = &m.layers[0];
+        let di = m.di;
+        let wave =
+            |k: usize, f: f32| -> Vec<f32> { (0..k).map(|i| (i as f32 * f).sin()).collect() };
+        let (b, cm) = (wave(STATE, 0.7), wave(STATE, 1.3));
+        let delta: Vec<f32> = wave(di, 0.11).iter().map(|v| 0.05 + 0.04 * v).collect();
+        let u = wave(di, 0.23);
+        let (mut h1, mut h2) = (wave(di * STATE, 0.017), wave(di * STATE, 0.017));
+        let (mut y1, mut y2) = (vec![0.0; di], vec![0.0; di]);
+        for _ in 0..3 {
+            scan::<STATE>(layer, &mut h1, (&b, &cm), &delta, &u, &mut y1);
+            scan_any(STATE, layer, &mut h2, (&b, &cm), &delta, &u, &mut y2);
+        }
+        assert_eq!(h1, h2);
+        assert_eq!(y1, y2);
     }
 
     #[test]
