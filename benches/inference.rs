@@ -4,8 +4,10 @@
 //! window, and the native window, plus the per-session state in bytes.
 //!
 //! Bundles: `DRIFTLESS_BENCH_BUNDLES` (comma-separated folders), by default
-//! `models/evc-mamba` and `data/models/evc-mamba-paper` (the paper's size, d = 256,
-//! n_k = 4; too large to commit: `lab/README.md` has the command that makes it).
+//! `models/evc-mamba`, `data/models/evc-mamba-paper-i8`, `data/models/evc-mamba-paper`
+//! (f16) and `data/models/evc-mamba-paper-f32` (the paper's size, d = 256, n_k = 4; too
+//! large to commit: `lab/README.md` has the commands that make them; missing ones are
+//! skipped).
 
 use std::hint::black_box;
 use std::path::{Path, PathBuf};
@@ -17,7 +19,11 @@ use driftless::velocity::learned::{Bundle, Mamba, OnnxRuntime, OnnxStep, OnnxWin
 fn bundles() -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     std::env::var("DRIFTLESS_BENCH_BUNDLES")
-        .unwrap_or_else(|_| "models/evc-mamba,data/models/evc-mamba-paper".into())
+        .unwrap_or_else(|_| {
+            "models/evc-mamba,data/models/evc-mamba-paper-i8,data/models/evc-mamba-paper,\
+             data/models/evc-mamba-paper-f32"
+                .into()
+        })
         .split(',')
         .map(|p| root.join(p))
         .collect()
