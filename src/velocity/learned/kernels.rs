@@ -208,7 +208,8 @@ pub(super) mod portable {
 }
 
 /// AVX2 + FMA, chosen at run time: one 8-lane FMA accumulator per row, four rows at a
-/// time in [`matvec`](simd::matvec) so that each load of `x` serves four rows.
+/// time so that each load of `x` serves four rows. One kernel body ([`simd::rows`]) for
+/// every weight type; each entry point enables the CPU features its type needs.
 #[cfg(target_arch = "x86_64")]
 mod simd {
     use std::arch::x86_64::*;
@@ -226,6 +227,56 @@ mod simd {
         *AVAILABLE.get_or_init(|| available() && is_x86_feature_detected!("f16c"))
     }
 
+    /// A stored weight: f32, f16 bits or int8, widened exactly to f32.
+    pub trait Weight: Copy {
+        /// Eight weights from `p` as f32 lanes.
+        ///
+        /// # Safety
+        /// `p` must point at eight readable weights, and the CPU must have the features
+        /// of the entry point the kernel runs in.
+        unsafe fn load8(p: *const Self) -> __m256;
+        /// One weight as f32.
+        fn widen(self) -> f32;
+    }
+
+    impl Weight for f32 {
+        #[inline(always)]
+        unsafe fn load8(p: *const f32) -> __m256 {
+            // SAFETY: the caller's guarantee (AVX)
+            unsafe { _mm256_loadu_ps(p) }
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            self
+        }
+    }
+
+    impl Weight for u16 {
+        #[inline(always)]
+        unsafe fn load8(p: *const u16) -> __m256 {
+            // SAFETY: the caller's guarantee (F16C)
+            unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p.cast::<__m128i>())) }
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            super::f16::from_bits(self).to_f32()
+        }
+    }
+
+    impl Weight for i8 {
+        #[inline(always)]
+        unsafe fn load8(p: *const i8) -> __m256 {
+            // SAFETY: the caller's guarantee (AVX2)
+            unsafe {
+                _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p.cast::<__m128i>())))
+            }
+        }
+        #[inline(always)]
+        fn widen(self) -> f32 {
+            f32::from(self)
+        }
+    }
+
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn hsum(v: __m256) -> f32 {
@@ -237,41 +288,22 @@ mod simd {
         (l[0] + l[1]) + (l[2] + l[3])
     }
 
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn tail(a: &[f32], b: &[f32], mut s: f32) -> f32 {
+    /// The scalar tail of a row after its full blocks of eight, added to `s` in order.
+    #[inline(always)]
+    fn tail<T: Weight>(a: &[T], b: &[f32], mut s: f32) -> f32 {
         for (x, y) in a.iter().zip(b) {
-            s += x * y;
+            s += x.widen() * y;
         }
         s
     }
 
+    /// `out[r] = w[r] . x` for the rows of `w` (row length `x.len()`); the body of every
+    /// entry point below, inlined into it so that it runs with the entry's features.
+    ///
     /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn dot(a: &[f32], b: &[f32]) -> f32 {
-        let n = a.len().min(b.len());
-        let full = n / 8 * 8;
-        let mut acc = _mm256_setzero_ps();
-        let mut i = 0;
-        while i < full {
-            // SAFETY: i + 8 <= full <= len of both
-            let (x, y) = unsafe {
-                (
-                    _mm256_loadu_ps(a.as_ptr().add(i)),
-                    _mm256_loadu_ps(b.as_ptr().add(i)),
-                )
-            };
-            acc = _mm256_fmadd_ps(x, y, acc);
-            i += 8;
-        }
-        tail(&a[full..n], &b[full..n], hsum(acc))
-    }
-
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
+    /// The CPU must have AVX2, FMA and what `T::load8` needs.
+    #[inline(always)]
+    unsafe fn rows<T: Weight>(w: &[T], x: &[f32], out: &mut [f32]) {
         let n = x.len();
         let full = n / 8 * 8;
         let rows = out.len().min(w.len() / n.max(1));
@@ -283,48 +315,66 @@ mod simd {
                 &w[(o + 2) * n..(o + 3) * n],
                 &w[(o + 3) * n..(o + 4) * n],
             ];
-            let mut acc = [_mm256_setzero_ps(); 4];
+            // SAFETY: the caller's guarantee (AVX)
+            let mut acc = [unsafe { _mm256_setzero_ps() }; 4];
             let mut i = 0;
             while i < full {
                 // SAFETY: i + 8 <= full <= n, the length of x and of every row
                 unsafe {
                     let xv = _mm256_loadu_ps(x.as_ptr().add(i));
                     for k in 0..4 {
-                        acc[k] = _mm256_fmadd_ps(_mm256_loadu_ps(r[k].as_ptr().add(i)), xv, acc[k]);
+                        acc[k] = _mm256_fmadd_ps(T::load8(r[k].as_ptr().add(i)), xv, acc[k]);
                     }
                 }
                 i += 8;
             }
             for k in 0..4 {
-                out[o + k] = tail(&r[k][full..], &x[full..], hsum(acc[k]));
+                // SAFETY: the caller's guarantee
+                out[o + k] = tail(&r[k][full..], &x[full..], unsafe { hsum(acc[k]) });
             }
             o += 4;
         }
         while o < rows {
+            let row = &w[o * n..(o + 1) * n];
+            // SAFETY: the caller's guarantee (AVX)
+            let mut acc = unsafe { _mm256_setzero_ps() };
+            let mut i = 0;
+            while i < full {
+                // SAFETY: i + 8 <= full <= n
+                unsafe {
+                    acc = _mm256_fmadd_ps(
+                        T::load8(row.as_ptr().add(i)),
+                        _mm256_loadu_ps(x.as_ptr().add(i)),
+                        acc,
+                    );
+                }
+                i += 8;
+            }
             // SAFETY: the caller's guarantee
-            out[o] = unsafe { dot(&w[o * n..(o + 1) * n], x) };
+            out[o] = tail(&row[full..], &x[full..], unsafe { hsum(acc) });
             o += 1;
         }
     }
 
-    #[inline]
-    #[target_feature(enable = "avx2,fma")]
-    fn tail_i8(a: &[i8], b: &[f32], mut s: f32) -> f32 {
-        for (x, y) in a.iter().zip(b) {
-            s += f32::from(*x) * y;
-        }
-        s
-    }
-
-    /// Eight int8 values from `p`, widened to f32 (exactly).
+    /// f32 rows.
     ///
     /// # Safety
-    /// `p` must point at eight readable bytes; the CPU must have AVX2.
-    #[inline]
+    /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn load8_i8(p: *const i8) -> __m256 {
-        // SAFETY: the caller's guarantee
-        unsafe { _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p.cast::<__m128i>()))) }
+    pub unsafe fn matvec(w: &[f32], x: &[f32], out: &mut [f32]) {
+        // SAFETY: this function's features
+        unsafe { rows(w, x, out) }
+    }
+
+    /// f16 rows, widened in registers: the same operations in the same order on the
+    /// same (exactly widened) values, so the same bits as [`matvec`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX2, FMA and F16C.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    pub unsafe fn matvec_f16(w: &[u16], x: &[f32], out: &mut [f32]) {
+        // SAFETY: this function's features
+        unsafe { rows(w, x, out) }
     }
 
     /// The unscaled row sums `q[r] . x` of int8 rows, in [`matvec`]'s order.
@@ -333,127 +383,8 @@ mod simd {
     /// The CPU must have AVX2 and FMA.
     #[target_feature(enable = "avx2,fma")]
     pub unsafe fn matvec_i8(w: &[i8], x: &[f32], out: &mut [f32]) {
-        let n = x.len();
-        let full = n / 8 * 8;
-        let rows = out.len().min(w.len() / n.max(1));
-        let mut o = 0;
-        while o + 4 <= rows {
-            let r = [
-                &w[o * n..(o + 1) * n],
-                &w[(o + 1) * n..(o + 2) * n],
-                &w[(o + 2) * n..(o + 3) * n],
-                &w[(o + 3) * n..(o + 4) * n],
-            ];
-            let mut acc = [_mm256_setzero_ps(); 4];
-            let mut i = 0;
-            while i < full {
-                // SAFETY: i + 8 <= full <= n, the length of x and of every row
-                unsafe {
-                    let xv = _mm256_loadu_ps(x.as_ptr().add(i));
-                    for k in 0..4 {
-                        acc[k] = _mm256_fmadd_ps(load8_i8(r[k].as_ptr().add(i)), xv, acc[k]);
-                    }
-                }
-                i += 8;
-            }
-            for k in 0..4 {
-                out[o + k] = tail_i8(&r[k][full..], &x[full..], hsum(acc[k]));
-            }
-            o += 4;
-        }
-        while o < rows {
-            let row = &w[o * n..(o + 1) * n];
-            let mut acc = _mm256_setzero_ps();
-            let mut i = 0;
-            while i < full {
-                // SAFETY: i + 8 <= full <= n
-                unsafe {
-                    acc = _mm256_fmadd_ps(
-                        load8_i8(row.as_ptr().add(i)),
-                        _mm256_loadu_ps(x.as_ptr().add(i)),
-                        acc,
-                    );
-                }
-                i += 8;
-            }
-            out[o] = tail_i8(&row[full..], &x[full..], hsum(acc));
-            o += 1;
-        }
-    }
-
-    #[inline]
-    #[target_feature(enable = "avx2,fma,f16c")]
-    fn tail_f16(a: &[u16], b: &[f32], mut s: f32) -> f32 {
-        for (x, y) in a.iter().zip(b) {
-            s += super::f16::from_bits(*x).to_f32() * y;
-        }
-        s
-    }
-
-    /// Eight f16 values from `p`, widened.
-    ///
-    /// # Safety
-    /// `p` must point at eight readable `u16`s; the CPU must have F16C.
-    #[inline]
-    #[target_feature(enable = "avx2,fma,f16c")]
-    unsafe fn load8(p: *const u16) -> __m256 {
-        // SAFETY: the caller's guarantee
-        unsafe { _mm256_cvtph_ps(_mm_loadu_si128(p.cast::<__m128i>())) }
-    }
-
-    /// [`matvec`] over f16 rows, widened in registers: the same operations in the same
-    /// order on the same (exactly widened) values, so the same bits.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2, FMA and F16C.
-    #[target_feature(enable = "avx2,fma,f16c")]
-    pub unsafe fn matvec_f16(w: &[u16], x: &[f32], out: &mut [f32]) {
-        let n = x.len();
-        let full = n / 8 * 8;
-        let rows = out.len().min(w.len() / n.max(1));
-        let mut o = 0;
-        while o + 4 <= rows {
-            let r = [
-                &w[o * n..(o + 1) * n],
-                &w[(o + 1) * n..(o + 2) * n],
-                &w[(o + 2) * n..(o + 3) * n],
-                &w[(o + 3) * n..(o + 4) * n],
-            ];
-            let mut acc = [_mm256_setzero_ps(); 4];
-            let mut i = 0;
-            while i < full {
-                // SAFETY: i + 8 <= full <= n, the length of x and of every row
-                unsafe {
-                    let xv = _mm256_loadu_ps(x.as_ptr().add(i));
-                    for k in 0..4 {
-                        acc[k] = _mm256_fmadd_ps(load8(r[k].as_ptr().add(i)), xv, acc[k]);
-                    }
-                }
-                i += 8;
-            }
-            for k in 0..4 {
-                out[o + k] = tail_f16(&r[k][full..], &x[full..], hsum(acc[k]));
-            }
-            o += 4;
-        }
-        while o < rows {
-            let row = &w[o * n..(o + 1) * n];
-            let mut acc = _mm256_setzero_ps();
-            let mut i = 0;
-            while i < full {
-                // SAFETY: i + 8 <= full <= n
-                unsafe {
-                    acc = _mm256_fmadd_ps(
-                        load8(row.as_ptr().add(i)),
-                        _mm256_loadu_ps(x.as_ptr().add(i)),
-                        acc,
-                    );
-                }
-                i += 8;
-            }
-            out[o] = tail_f16(&row[full..], &x[full..], hsum(acc));
-            o += 1;
-        }
+        // SAFETY: this function's features
+        unsafe { rows(w, x, out) }
     }
 }
 
