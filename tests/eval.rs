@@ -3,6 +3,9 @@
 
 use std::process::{Command, Output};
 
+/// Two 30 s outages after 30 s of GNSS: a short evaluation of the fixture drives.
+const SHORT_OUTAGES: [&str; 6] = ["--outages", "30", "--scenarios", "2", "--converge", "30"];
+
 /// `driftless eval` on the fixture drives' train split, with more arguments.
 fn eval_fixtures(args: &[&str]) -> Output {
     let data = format!("{}/tests/data/drives", env!("CARGO_MANIFEST_DIR"));
@@ -162,16 +165,7 @@ fn tune_refines_the_noise_on_a_split_and_eval_applies_it() {
     let best = r["best"]["accel_scale"].as_f64().expect("best");
     assert!(best == 1.0 || best == 16.0);
     // eval takes the factors
-    let base = [
-        "--methods",
-        "none",
-        "--outages",
-        "30",
-        "--scenarios",
-        "2",
-        "--converge",
-        "30",
-    ];
+    let base = [&["--methods", "none"][..], &SHORT_OUTAGES[..]].concat();
     let scaled = eval_fixtures(&base);
     let wide = eval_fixtures(&[&base[..], &["--accel-noise-scale", "16"]].concat());
     assert!(scaled.status.success() && wide.status.success());
@@ -183,16 +177,7 @@ fn tune_refines_the_noise_on_a_split_and_eval_applies_it() {
 
 #[test]
 fn the_scale_state_can_be_held_fixed_for_an_ablation() {
-    let base = [
-        "--methods",
-        "kinematic",
-        "--outages",
-        "30",
-        "--scenarios",
-        "2",
-        "--converge",
-        "30",
-    ];
+    let base = [&["--methods", "kinematic"][..], &SHORT_OUTAGES[..]].concat();
     let learned = eval_fixtures(&base);
     let fixed = eval_fixtures(&[&base[..], &["--velocity-scale-std", "0"]].concat());
     assert!(learned.status.success() && fixed.status.success());

@@ -211,6 +211,17 @@ def test_tiny_training_lowers_the_loss(fixture_data):
     assert losses[-1] < 0.7 * losses[0], losses
 
 
+def assert_reproduces_parity(bundle, mj, tol):
+    """The bundle's weights (any precision), loaded into PyTorch, give its parity.json window outputs."""
+    m = build_model(mj["architecture"], mj["hyper"])
+    m.load_state_dict(ex.read_weights(bundle / "weights.safetensors"))
+    m.eval()
+    par = json.loads((bundle / "parity.json").read_text())
+    with torch.no_grad():
+        got = m(torch.tensor(par["inputs"], dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(got, np.array(par["window_nig"]), rtol=tol, atol=tol)
+
+
 def test_train_and_export_end_to_end(tmp_path):
     """The CLI path: train (a few seconds) on the fixture drives, export, read the bundle."""
     data = tmp_path / "data"
@@ -235,7 +246,6 @@ def test_train_and_export_end_to_end(tmp_path):
 
     # f16 matrices: stored as F16, the graphs hold the same values in f32, parity from the rounded model
     from safetensors import safe_open
-    from safetensors.torch import load_file
 
     out16 = ex.export(ck, tmp_path / "bundle16", weights="f16",
                       parity_drives=[FIXTURES / "sim-s21-000", FIXTURES / "sim-s21-001"])
@@ -246,13 +256,7 @@ def test_train_and_export_end_to_end(tmp_path):
         dtypes = {k: f.get_tensor(k).dtype for k in f.keys()}
     assert dtypes["layers.0.mixer.in_proj.weight"] == torch.float16 and dtypes["layers.0.mixer.A_log"] == torch.float32
     assert all(v["max_abs"] < 1e-4 for v in mj16["onnx"]["check"].values()), mj16["onnx"]["check"]
-    m16 = build_model("evc-mamba", mj16["hyper"])
-    m16.load_state_dict(load_file(str(out16 / "weights.safetensors")))
-    m16.eval()
-    par16 = json.loads((out16 / "parity.json").read_text())
-    with torch.no_grad():
-        got = m16(torch.tensor(par16["inputs"], dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(got, np.array(par16["window_nig"]), rtol=1e-6, atol=1e-6)
+    assert_reproduces_parity(out16, mj16, 1e-6)
     assert (out16 / "weights.safetensors").stat().st_size < (out / "weights.safetensors").stat().st_size
 
     # int8 in/out projections with power-of-two row scales, the rest f16; the graphs hold q * scale
@@ -268,13 +272,7 @@ def test_train_and_export_end_to_end(tmp_path):
     mant, _ = torch.frexp(scale)
     assert torch.all(mant == 0.5), "power-of-two scales"
     assert all(v["max_abs"] < 1e-4 for v in mj8["onnx"]["check"].values()), mj8["onnx"]["check"]
-    m8 = build_model("evc-mamba", mj8["hyper"])
-    m8.load_state_dict(ex.read_weights(out8 / "weights.safetensors"))
-    m8.eval()
-    par8 = json.loads((out8 / "parity.json").read_text())
-    with torch.no_grad():
-        got = m8(torch.tensor(par8["inputs"], dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(got, np.array(par8["window_nig"]), rtol=1e-6, atol=1e-6)
+    assert_reproduces_parity(out8, mj8, 1e-6)
 
 
 BUNDLES = ["evc-mamba", "transformer"]
@@ -301,13 +299,5 @@ def test_shipped_bundle(name):
         total += (b / f).stat().st_size
     assert total < 2 * 1024 * 1024
     # the weights reproduce the parity numbers
-    from safetensors.torch import load_file
-
-    m = build_model(mj["architecture"], mj["hyper"])
-    m.load_state_dict(load_file(str(b / "weights.safetensors")))
-    m.eval()
-    par = json.loads((b / "parity.json").read_text())
-    with torch.no_grad():
-        got = m(torch.tensor(par["inputs"], dtype=torch.float32)).numpy()
-    np.testing.assert_allclose(got, np.array(par["window_nig"]), rtol=1e-5, atol=1e-5)
+    assert_reproduces_parity(b, mj, 1e-5)
     assert math.isfinite(mj["metrics"]["test"]["window"]["vx"]["mae"])

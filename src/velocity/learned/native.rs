@@ -579,16 +579,25 @@ fn scan_any(
     y: &mut [f32],
 ) {
     for (c, yc) in y.iter_mut().enumerate().take(ssm.len() / n.max(1)) {
-        let (dl, uc) = (delta[c], u[c]);
-        let a = &layer.a[c * n..(c + 1) * n];
-        let h = &mut ssm[c * n..(c + 1) * n];
-        let du = dl * uc;
-        // no reduction in this loop, so that it vectorizes (exp included)
-        for j in 0..n {
-            h[j] = exp(dl * a[j]) * h[j] + du * b[j];
-        }
-        *yc = portable::dot(cm, h) + layer.d_skip[c] * uc;
+        let (a, h) = (&layer.a[c * n..(c + 1) * n], &mut ssm[c * n..(c + 1) * n]);
+        *yc = scan_channel(h, a, (b, cm), (delta[c], u[c], layer.d_skip[c]));
     }
+}
+
+/// One channel of the scan: `h <- exp(delta a) h + delta u b`, then `cm . h + d u`.
+#[inline(always)]
+fn scan_channel(
+    h: &mut [f32],
+    a: &[f32],
+    (b, cm): (&[f32], &[f32]),
+    (delta, u, d): (f32, f32, f32),
+) -> f32 {
+    let du = delta * u;
+    // no reduction in this loop, so that it vectorizes (exp included)
+    for j in 0..h.len() {
+        h[j] = exp(delta * a[j]) * h[j] + du * b[j];
+    }
+    portable::dot(cm, h) + d * u
 }
 
 /// The state size of the paper (and of every bundle so far), which [`scan`] unrolls.
@@ -612,12 +621,7 @@ fn scan<const N: usize>(
     let (a_rows, _) = layer.a.as_chunks::<N>();
     let (h_rows, _) = ssm.as_chunks_mut::<N>();
     for (c, (h, a)) in h_rows.iter_mut().zip(a_rows).enumerate() {
-        let (dl, uc) = (delta[c], u[c]);
-        let du = dl * uc;
-        for j in 0..N {
-            h[j] = exp(dl * a[j]) * h[j] + du * b[j];
-        }
-        y[c] = portable::dot(cm, h) + layer.d_skip[c] * uc;
+        y[c] = scan_channel(h, a, (b, cm), (delta[c], u[c], layer.d_skip[c]));
     }
 }
 
