@@ -4,6 +4,8 @@
 
 use half::f16;
 
+use super::int8;
+
 /// A row-major weight matrix, in f32 or in f16. A bundle may store its matrices in f16
 /// (values exact in f16, so ONNX Runtime's f32 graphs hold the same numbers). Where the
 /// CPU widens f16 in hardware (F16C) they stay f16 in memory, which halves the bytes a
@@ -20,11 +22,12 @@ pub struct Matrix {
 enum Data {
     F32(Vec<f32>),
     F16(Vec<u16>),
-    /// `W[r] = scale[r] * q[r]` with `scale[r]` a power of two: a row's sum is taken over
-    /// `q` (exact in f32) and then scaled, which is exact, so the same bits as the f32 row.
+    /// `W[r] = scale[r] * q[r]`, multiplied in exact integer arithmetic ([`int8`]);
+    /// `row_sums[r] = sum(q[r])` undoes the offset of the unsigned fixed-point inputs.
     I8 {
         q: Vec<i8>,
         scale: Vec<f32>,
+        row_sums: Vec<i32>,
     },
 }
 
@@ -54,17 +57,22 @@ impl Matrix {
         Matrix::from_f32(rows, cols, values)
     }
 
-    /// A `rows x cols` matrix of int8 values with one power-of-two scale per row:
-    /// `W[r] = scale[r] q[r]`. A row's product `scale[r] * (q[r] . x)` scales every partial
-    /// sum by a power of two, so it has the bits of the f32 product of the same values
-    /// (a quarter of the bytes; products far below 1e-38 aside).
+    /// A `rows x cols` matrix of int8 values with one scale per row, `W[r] = scale[r]
+    /// q[r]` (a quarter of the bytes of f32), for at most [`int8::MAX_COLS`] columns.
+    /// Its products are exact integer sums over the input in 24-bit fixed point, rounded
+    /// once ([`int8`]): the same bits on every CPU, batched or not.
     pub fn from_i8(rows: usize, cols: usize, q: Vec<i8>, scale: Vec<f32>) -> Matrix {
         debug_assert_eq!(q.len(), rows * cols);
         debug_assert_eq!(scale.len(), rows);
+        debug_assert!(cols <= int8::MAX_COLS);
+        let row_sums = q
+            .chunks_exact(cols.max(1))
+            .map(|r| r.iter().map(|v| i32::from(*v)).sum())
+            .collect();
         Matrix {
             rows,
             cols,
-            data: Data::I8 { q, scale },
+            data: Data::I8 { q, scale, row_sums },
         }
     }
 
@@ -79,7 +87,7 @@ impl Matrix {
         match &self.data {
             Data::F32(v) => v.len() * 4,
             Data::F16(v) => v.len() * 2,
-            Data::I8 { q, scale } => q.len() + scale.len() * 4,
+            Data::I8 { q, scale, .. } => q.len() + scale.len() * 4,
         }
     }
 
@@ -89,6 +97,9 @@ impl Matrix {
     /// the same bits.
     #[inline]
     pub fn matvec(&self, x: &[f32], out: &mut [f32]) {
+        if let Data::I8 { .. } = self.data {
+            return self.int8_matvec(0, self.rows, &int8::Fixed::new(x), x, out);
+        }
         self.rows_matvec(0, self.rows, x, out);
     }
 
@@ -99,6 +110,19 @@ impl Matrix {
         const BLOCK: usize = 16;
         let (n_in, n_out) = (self.cols, self.rows);
         let batch = xs.len() / n_in.max(1);
+        if let Data::I8 { .. } = self.data {
+            // every input in fixed point once, for all the blocks of rows
+            let xs: Vec<&[f32]> = xs.chunks_exact(n_in.max(1)).collect();
+            let fixed: Vec<int8::Fixed> = xs.iter().map(|x| int8::Fixed::new(x)).collect();
+            for o0 in (0..n_out).step_by(BLOCK) {
+                let o1 = (o0 + BLOCK).min(n_out);
+                for b in 0..batch {
+                    let out = &mut outs[b * n_out + o0..b * n_out + o1];
+                    self.int8_matvec(o0, o1, &fixed[b], xs[b], out);
+                }
+            }
+            return;
+        }
         for o0 in (0..n_out).step_by(BLOCK) {
             let o1 = (o0 + BLOCK).min(n_out);
             for b in 0..batch {
@@ -127,21 +151,26 @@ impl Matrix {
                 #[cfg(not(target_arch = "x86_64"))]
                 unreachable!("f16 storage is x86-64 only: {}", w.len())
             }
-            Data::I8 { q, scale } => {
-                let q = &q[r0 * n..r1 * n];
-                #[cfg(target_arch = "x86_64")]
-                if simd::available() {
-                    // SAFETY: the CPU has AVX2 and FMA
-                    unsafe { simd::matvec_i8(q, x, out) };
-                    for (o, s) in out.iter_mut().zip(&scale[r0..r1]) {
-                        *o *= s;
-                    }
-                    return;
-                }
-                for ((o, row), s) in out.iter_mut().zip(q.chunks_exact(n)).zip(&scale[r0..r1]) {
-                    *o = portable::dot_i8(row, x) * s;
-                }
-            }
+            Data::I8 { .. } => self.int8_matvec(r0, r1, &int8::Fixed::new(x), x, out),
+        }
+    }
+
+    /// Rows `r0..r1` of an int8 `W x`, given `x` in fixed point: exact integer sums, or
+    /// for an input with a NaN or an infinity the f32 sums, which propagate it.
+    fn int8_matvec(&self, r0: usize, r1: usize, fixed: &int8::Fixed, x: &[f32], out: &mut [f32]) {
+        let Data::I8 { q, scale, row_sums } = &self.data else {
+            return;
+        };
+        let (n, q, scale) = (
+            self.cols,
+            &q[r0 * self.cols..r1 * self.cols],
+            &scale[r0..r1],
+        );
+        if fixed.is_finite() {
+            return int8::matvec(q, &row_sums[r0..r1], scale, fixed, out);
+        }
+        for ((o, row), s) in out.iter_mut().zip(q.chunks_exact(n.max(1))).zip(scale) {
+            *o = portable::dot_i8(row, x) * s;
         }
     }
 }
@@ -157,6 +186,26 @@ fn matvec_f32(w: &[f32], x: &[f32], out: &mut [f32]) {
     for (o, row) in out.iter_mut().zip(w.chunks_exact(x.len())) {
         *o = portable::dot(row, x);
     }
+}
+
+/// Per row of `p`, the pairwise tree `((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))`.
+#[inline(always)]
+pub fn sum_rows8(p: &[[f32; 8]; 8]) -> [f32; 8] {
+    p.map(|r| ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7])))
+}
+
+/// [`sum_rows8`] with AVX: `hadd` of row pairs twice (adjacent pairs, then their sums),
+/// one exchange of register halves, and one add: the same additions in the same order.
+/// Only for callers compiled with AVX2 (such as [`Mamba`](super::Mamba)'s AVX2 body); elsewhere
+/// it is [`sum_rows8`].
+#[inline(always)]
+pub fn sum_rows8_simd(p: &[[f32; 8]; 8]) -> [f32; 8] {
+    #[cfg(target_arch = "x86_64")]
+    if simd::available() {
+        // SAFETY: the CPU has AVX2
+        return unsafe { simd::sum_rows8(p) };
+    }
+    sum_rows8(p)
 }
 
 /// Whether the AVX2 + FMA kernels run on this CPU.
@@ -209,7 +258,7 @@ pub(super) mod portable {
 
 /// AVX2 + FMA, chosen at run time: one 8-lane FMA accumulator per row, four rows at a
 /// time so that each load of `x` serves four rows. One kernel body ([`simd::rows`]) for
-/// every weight type; each entry point enables the CPU features its type needs.
+/// f32 and f16 weights; each entry point enables the CPU features its type needs.
 #[cfg(target_arch = "x86_64")]
 mod simd {
     use std::arch::x86_64::*;
@@ -227,7 +276,7 @@ mod simd {
         *AVAILABLE.get_or_init(|| available() && is_x86_feature_detected!("f16c"))
     }
 
-    /// A stored weight: f32, f16 bits or int8, widened exactly to f32.
+    /// A stored weight: f32 or f16 bits, widened exactly to f32.
     pub trait Weight: Copy {
         /// Eight weights from `p` as f32 lanes.
         ///
@@ -263,20 +312,6 @@ mod simd {
         }
     }
 
-    impl Weight for i8 {
-        #[inline(always)]
-        unsafe fn load8(p: *const i8) -> __m256 {
-            // SAFETY: the caller's guarantee (AVX2)
-            unsafe {
-                _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_loadl_epi64(p.cast::<__m128i>())))
-            }
-        }
-        #[inline(always)]
-        fn widen(self) -> f32 {
-            f32::from(self)
-        }
-    }
-
     #[inline]
     #[target_feature(enable = "avx2,fma")]
     fn hsum(v: __m256) -> f32 {
@@ -286,6 +321,19 @@ mod simd {
         // SAFETY: `l` has room for four lanes
         unsafe { _mm_storeu_ps(l.as_mut_ptr(), s) };
         (l[0] + l[1]) + (l[2] + l[3])
+    }
+
+    /// [`hsum`] of four registers at once: the same additions, by `hadd`.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn hsum4(v: [__m256; 4]) -> [f32; 4] {
+        let s = v.map(|v| _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1)));
+        // [s0+s1, s2+s3] of two rows, then of those pairs: (s0+s1)+(s2+s3) per row
+        let t = _mm_hadd_ps(_mm_hadd_ps(s[0], s[1]), _mm_hadd_ps(s[2], s[3]));
+        let mut out = [0.0f32; 4];
+        // SAFETY: `out` has room for four lanes
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), t) };
+        out
     }
 
     /// The scalar tail of a row after its full blocks of eight, added to `s` in order.
@@ -328,9 +376,10 @@ mod simd {
                 }
                 i += 8;
             }
+            // SAFETY: the caller's guarantee
+            let sums = unsafe { hsum4(acc) };
             for k in 0..4 {
-                // SAFETY: the caller's guarantee
-                out[o + k] = tail(&r[k][full..], &x[full..], unsafe { hsum(acc[k]) });
+                out[o + k] = tail(&r[k][full..], &x[full..], sums[k]);
             }
             o += 4;
         }
@@ -356,6 +405,28 @@ mod simd {
         }
     }
 
+    /// See [`super::sum_rows8_simd`].
+    ///
+    /// # Safety
+    /// The CPU must have AVX.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub unsafe fn sum_rows8(p: &[[f32; 8]; 8]) -> [f32; 8] {
+        // SAFETY: eight rows of eight floats
+        let r = |k: usize| unsafe { _mm256_loadu_ps(p[k].as_ptr()) };
+        // per 128-bit half: [a0+a1, a2+a3, b0+b1, b2+b3]
+        let (t01, t23) = (_mm256_hadd_ps(r(0), r(1)), _mm256_hadd_ps(r(2), r(3)));
+        let (t45, t67) = (_mm256_hadd_ps(r(4), r(5)), _mm256_hadd_ps(r(6), r(7)));
+        // rows 0-3 (then 4-7): (p0+p1)+(p2+p3) in the low half, (p4+p5)+(p6+p7) in the high
+        let (u0, u1) = (_mm256_hadd_ps(t01, t23), _mm256_hadd_ps(t45, t67));
+        let lo = _mm256_permute2f128_ps::<0x20>(u0, u1);
+        let hi = _mm256_permute2f128_ps::<0x31>(u0, u1);
+        let mut out = [0.0f32; 8];
+        // SAFETY: `out` has room for eight lanes
+        unsafe { _mm256_storeu_ps(out.as_mut_ptr(), _mm256_add_ps(lo, hi)) };
+        out
+    }
+
     /// f32 rows.
     ///
     /// # Safety
@@ -376,16 +447,6 @@ mod simd {
         // SAFETY: this function's features
         unsafe { rows(w, x, out) }
     }
-
-    /// The unscaled row sums `q[r] . x` of int8 rows, in [`matvec`]'s order.
-    ///
-    /// # Safety
-    /// The CPU must have AVX2 and FMA.
-    #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn matvec_i8(w: &[i8], x: &[f32], out: &mut [f32]) {
-        // SAFETY: this function's features
-        unsafe { rows(w, x, out) }
-    }
 }
 
 /// `e^x` to about 2 ulp, branch-free (Cephes `expf`: `2^n` by the exponent bits times a
@@ -398,16 +459,18 @@ pub fn exp(x: f32) -> f32 {
     const C2: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding it rounds to an integer
     let x = x.clamp(-87.0, 88.0);
-    let t = x * LOG2E + ROUND;
+    let t = x.mul_add(LOG2E, ROUND);
     // the integer n sits in the low mantissa bits of t: no float-to-int cast needed
     let n_bits = t.to_bits().wrapping_sub(ROUND.to_bits()) as i32;
     let n = t - ROUND;
-    let r = x - n * C1 - n * C2;
-    let p = ((((1.987_569_1e-4 * r + 1.398_2e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r
-        + 1.666_666_5e-1)
-        * r
-        + 0.5;
-    let p = p * r * r + r + 1.0;
+    let r = (-n).mul_add(C2, (-n).mul_add(C1, x));
+    let p = 1.987_569_1e-4f32
+        .mul_add(r, 1.398_2e-3)
+        .mul_add(r, 8.333_452e-3)
+        .mul_add(r, 4.166_579_6e-2)
+        .mul_add(r, 1.666_666_5e-1)
+        .mul_add(r, 0.5);
+    let p = (p * r).mul_add(r, r) + 1.0;
     p * f32::from_bits((n_bits.wrapping_add(127) << 23) as u32)
 }
 
@@ -494,46 +557,44 @@ mod tests {
     }
 
     #[test]
-    fn int8_rows_with_power_of_two_scales_give_the_bits_of_their_f32_values() {
-        let (rows, cols) = (7, 37);
+    fn int8_matrices_match_their_f32_values_batched_or_not() {
+        // 21 rows (blocks of 16 in a batch, of 4 in a kernel, single rows) of 77 columns
+        let (rows, cols) = (21, 77);
         let q: Vec<i8> = (0..rows * cols)
             .map(|i| ((i * 37 % 255) as i32 - 127) as i8)
             .collect();
-        let scale: Vec<f32> = (0..rows).map(|r| 2f32.powi(-(r as i32) - 3)).collect();
+        let scale: Vec<f32> = (0..rows).map(|r| 2f32.powi(-(r as i32 % 5) - 3)).collect();
         let m = Matrix::from_i8(rows, cols, q.clone(), scale.clone());
-        let values: Vec<f32> = (0..rows * cols)
-            .map(|i| f32::from(q[i]) * scale[i / cols])
-            .collect();
-        let f = Matrix::from_f32(rows, cols, values);
         assert_eq!(m.bytes(), rows * cols + rows * 4);
-        let x: Vec<f32> = (0..cols).map(|i| (i as f32 * 0.21).sin()).collect();
+        let x: Vec<f32> = (0..cols).map(|i| (i as f32 * 0.21).sin() * 3.0).collect();
         let mut got = vec![0.0; rows];
         m.matvec(&x, &mut got);
+        let max = x.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
         for r in 0..rows {
             let row = &q[r * cols..(r + 1) * cols];
-            let portable = portable::dot_i8(row, &x) * scale[r];
+            let w = row.iter().map(|a| f64::from(*a) * f64::from(scale[r]));
+            let exact: f64 = w.clone().zip(&x).map(|(a, b)| a * f64::from(*b)).sum();
+            // each input within 2^-23 of the largest, then one f32 rounding
+            let bound = 2f64.powi(-23) * max * w.map(f64::abs).sum::<f64>()
+                + f64::from(f32::EPSILON) * exact.abs();
             assert!(
-                (got[r] - portable).abs() <= 1e-6 * portable.abs().max(1.0),
-                "row {r}"
+                (f64::from(got[r]) - exact).abs() <= bound,
+                "row {r}: {} against {exact} (bound {bound})",
+                got[r]
             );
-            let exact: f64 = row
-                .iter()
-                .zip(&x)
-                .map(|(a, b)| f64::from(*a) * f64::from(scale[r]) * f64::from(*b))
-                .sum();
-            assert!((f64::from(got[r]) - exact).abs() < 1e-5 * exact.abs().max(1.0));
         }
-        let mut as_f32 = vec![0.0; rows];
-        f.matvec(&x, &mut as_f32);
-        assert_eq!(
-            got, as_f32,
-            "power-of-two scales: the bits of the f32 matrix"
-        );
-        let xs = [x.clone(), x.clone()].concat();
+        let y: Vec<f32> = x.iter().map(|v| v * -0.5 + 0.1).collect();
+        let xs = [x.clone(), y.clone()].concat();
         let mut batched = vec![0.0; 2 * rows];
         m.matvec_batch(&xs, &mut batched);
-        assert_eq!(&batched[..rows], &got[..]);
+        assert_eq!(&batched[..rows], &got[..], "batched rows are bit-identical");
+        m.matvec(&y, &mut got);
         assert_eq!(&batched[rows..], &got[..]);
+        // an infinite input propagates as in f32 arithmetic
+        let mut inf = x.clone();
+        inf[3] = f32::INFINITY;
+        m.matvec(&inf, &mut got);
+        assert!(got.iter().all(|v| !v.is_finite()));
     }
 
     #[test]

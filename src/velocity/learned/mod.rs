@@ -8,6 +8,7 @@
 //! inputs to the same physical NIG parameters.
 
 mod bundle;
+mod int8;
 mod kernels;
 mod native;
 mod nig;

@@ -10,6 +10,7 @@
 use safetensors::{Dtype, SafeTensors};
 
 use super::bundle::{Architecture, Bundle, ModelError};
+use super::int8::MAX_COLS as MAX_INT8_COLS;
 use super::kernels::{self, Matrix, exp, layer_norm, portable, silu, softplus};
 
 /// LayerNorm epsilon (PyTorch's default, used in training).
@@ -204,6 +205,12 @@ fn matrix(
         Values::F32(v) => Matrix::from_f32(rows, cols, v),
         Values::F16(v) => Matrix::from_f16(rows, cols, v),
         Values::I8(q) => {
+            if cols > MAX_INT8_COLS {
+                return Err(ModelError::invalid(
+                    format!("weights.safetensors: {name}"),
+                    format!("{cols} columns, int8 matrices have at most {MAX_INT8_COLS}"),
+                ));
+            }
             let scale_name = format!("{name}_scale");
             let scale = tensor(st, &scale_name, &[rows])?;
             // a power of two: a positive normal number with an empty mantissa
@@ -368,8 +375,9 @@ impl Mamba {
     }
 
     /// Convolution, SSM and gate for one sample, given its `xz` projection; updates the
-    /// layer's state of this vehicle and writes `y` (`[di]`). Compiled twice (AVX2 and
-    /// portable) from one body with the same IEEE operations, so both give the same bits.
+    /// layer's state of this vehicle and writes `y` (`[di]`). Compiled twice (AVX2 + FMA
+    /// and portable) from one body with the same IEEE operations (fused multiply-adds
+    /// included), so both give the same bits.
     fn mix(
         &self,
         layer: &Layer,
@@ -383,7 +391,7 @@ impl Mamba {
             // SAFETY: the CPU has AVX2 and FMA
             return unsafe { self.mix_avx2(layer, xz, conv, ssm, s) };
         }
-        self.mix_body(layer, xz, conv, ssm, s)
+        self.mix_body::<false>(layer, xz, conv, ssm, s)
     }
 
     #[cfg(target_arch = "x86_64")]
@@ -396,11 +404,13 @@ impl Mamba {
         ssm: &mut [f32],
         s: &mut ScratchOne<'_>,
     ) {
-        self.mix_body(layer, xz, conv, ssm, s)
+        self.mix_body::<true>(layer, xz, conv, ssm, s)
     }
 
+    /// The body of [`Mamba::mix`]; `SIMD`: compiled for AVX2 (so its reductions may use
+    /// AVX2 instructions, in the order of their portable twins).
     #[inline(always)]
-    fn mix_body(
+    fn mix_body<const SIMD: bool>(
         &self,
         layer: &Layer,
         xz: &[f32],
@@ -418,7 +428,9 @@ impl Mamba {
                 acc += w[j] * st[j];
             }
             acc += w[k - 1] * x[c];
-            st.copy_within(1.., 0);
+            for j in 1..k - 1 {
+                st[j - 1] = st[j];
+            }
             st[k - 2] = x[c];
             s.u[c] = acc;
         }
@@ -433,10 +445,9 @@ impl Mamba {
             *dl = softplus(*dl + bias);
         }
         if n == STATE {
-            // the paper's state size as fixed-size rows: the same operations, unrolled
-            scan::<STATE>(layer, ssm, (b, cm), s.delta, s.u, s.y);
+            scan16::<SIMD>(layer, ssm, (b, cm), (s.delta, s.u, s.y));
         } else {
-            scan_any(n, layer, ssm, (b, cm), s.delta, s.u, s.y);
+            scan_any(n, layer, ssm, (b, cm), (s.delta, s.u, s.y));
         }
         for (y, zc) in s.y.iter_mut().zip(z) {
             *y *= silu(*zc);
@@ -568,60 +579,74 @@ impl Mamba {
     }
 }
 
-/// The selective scan for any state size `n` (see [`scan`]).
+/// The selective scan of one sample for any state size `n`: per channel `c`,
+/// `h <- exp(delta A) h + delta u B`, then `y = C . h + D u`.
 fn scan_any(
     n: usize,
     layer: &Layer,
     ssm: &mut [f32],
     (b, cm): (&[f32], &[f32]),
-    delta: &[f32],
-    u: &[f32],
-    y: &mut [f32],
+    (delta, u, y): (&[f32], &[f32], &mut [f32]),
 ) {
     for (c, yc) in y.iter_mut().enumerate().take(ssm.len() / n.max(1)) {
         let (a, h) = (&layer.a[c * n..(c + 1) * n], &mut ssm[c * n..(c + 1) * n]);
-        *yc = scan_channel(h, a, (b, cm), (delta[c], u[c], layer.d_skip[c]));
+        update(h, a, b, delta[c], delta[c] * u[c]);
+        *yc = portable::dot(cm, h) + layer.d_skip[c] * u[c];
     }
 }
 
-/// One channel of the scan: `h <- exp(delta a) h + delta u b`, then `cm . h + d u`.
+/// One channel's state update, `h <- exp(delta a) h + du b`: no reduction, so that it
+/// vectorizes (exp included).
 #[inline(always)]
-fn scan_channel(
-    h: &mut [f32],
-    a: &[f32],
-    (b, cm): (&[f32], &[f32]),
-    (delta, u, d): (f32, f32, f32),
-) -> f32 {
-    let du = delta * u;
-    // no reduction in this loop, so that it vectorizes (exp included)
+fn update(h: &mut [f32], a: &[f32], b: &[f32], delta: f32, du: f32) {
     for j in 0..h.len() {
-        h[j] = exp(delta * a[j]) * h[j] + du * b[j];
+        h[j] = exp(delta * a[j]).mul_add(h[j], du * b[j]);
     }
-    portable::dot(cm, h) + d * u
 }
 
-/// The state size of the paper (and of every bundle so far), which [`scan`] unrolls.
+/// The state size of the paper (and of every bundle so far), which [`scan16`] unrolls.
 const STATE: usize = 16;
 
-/// The selective scan of one sample over all channels for a state size `N` known at
-/// compile time: `h <- exp(delta A) h + delta u B`, `y = C . h + D u`, with the
-/// operations (and so the bits) of the general loop in [`Mamba::mix_body`].
+/// [`scan_any`] for `n = 16`, eight channels at a time: each channel's `C . h` as
+/// eight pair sums `c[i] h[i] + c[i + 8] h[i + 8]`, then the eight channels' pair sums
+/// reduced together ([`kernels::sum_rows8`]), which with AVX2 transposes as it adds
+/// instead of reducing every channel across its own register.
 #[inline(always)]
-fn scan<const N: usize>(
+fn scan16<const SIMD: bool>(
     layer: &Layer,
     ssm: &mut [f32],
     (b, cm): (&[f32], &[f32]),
-    delta: &[f32],
-    u: &[f32],
-    y: &mut [f32],
+    (delta, u, y): (&[f32], &[f32], &mut [f32]),
 ) {
-    let (Ok(b), Ok(cm)) = (<&[f32; N]>::try_from(b), <&[f32; N]>::try_from(cm)) else {
+    const HALF: usize = STATE / 2;
+    let (Ok(b), Ok(cm)) = (<&[f32; STATE]>::try_from(b), <&[f32; STATE]>::try_from(cm)) else {
         return;
     };
-    let (a_rows, _) = layer.a.as_chunks::<N>();
-    let (h_rows, _) = ssm.as_chunks_mut::<N>();
-    for (c, (h, a)) in h_rows.iter_mut().zip(a_rows).enumerate() {
-        y[c] = scan_channel(h, a, (b, cm), (delta[c], u[c], layer.d_skip[c]));
+    let (a_rows, _) = layer.a.as_chunks::<STATE>();
+    let (h_rows, _) = ssm.as_chunks_mut::<STATE>();
+    let channels = y.len().min(h_rows.len()).min(a_rows.len());
+    let mut pairs = [[0.0f32; HALF]; HALF];
+    let mut c0 = 0;
+    while c0 < channels {
+        let block = (channels - c0).min(HALF);
+        for (k, p) in pairs.iter_mut().enumerate().take(block) {
+            let c = c0 + k;
+            let h = &mut h_rows[c];
+            update(h, &a_rows[c], b, delta[c], delta[c] * u[c]);
+            for i in 0..HALF {
+                p[i] = cm[i].mul_add(h[i], cm[i + HALF] * h[i + HALF]);
+            }
+        }
+        let sums = if SIMD {
+            kernels::sum_rows8_simd(&pairs)
+        } else {
+            kernels::sum_rows8(&pairs)
+        };
+        for (k, sum) in sums.iter().enumerate().take(block) {
+            let c = c0 + k;
+            y[c] = layer.d_skip[c].mul_add(u[c], *sum);
+        }
+        c0 += block;
     }
 }
 
@@ -756,7 +781,7 @@ mod tests {
     }
 
     #[test]
-    fn int8_matrices_with_power_of_two_scales_give_the_bits_of_their_f32_values() {
+    fn int8_matrices_compute_their_f32_values_with_power_of_two_scales() {
         let (q, f) = int8_pair(2f32.powi(-9));
         let (q, f) = (
             Mamba::from_bundle(&q).expect("int8"),
@@ -766,7 +791,25 @@ mod tests {
         let rows: Vec<f32> = (0..250 * q.inputs())
             .map(|i| 5.0 + 3.0 * (i as f32 * 0.37).sin())
             .collect();
-        assert_eq!(q.window(&rows), f.window(&rows));
+        let (a, b) = (q.window(&rows), f.window(&rows));
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (x - y).abs() <= 1e-5 * y.abs().max(1.0),
+                "{a:?} against {b:?}"
+            );
+        }
+        let mut state = q.state();
+        let streamed = rows
+            .chunks_exact(q.inputs())
+            .map(|row| q.step(&mut state, row))
+            .last();
+        let streamed = streamed.expect("250 rows");
+        for (x, y) in streamed.iter().zip(&a) {
+            assert!(
+                (x - y).abs() <= 1e-5 * y.abs().max(1.0),
+                "stream {streamed:?}, window {a:?}"
+            );
+        }
         let (bad, _) = int8_pair(0.003);
         let e = Mamba::from_bundle(&bad).expect_err("refused").to_string();
         assert!(
@@ -776,24 +819,48 @@ mod tests {
     }
 
     #[test]
-    fn the_unrolled_scan_gives_the_bits_of_the_general_one() {
+    fn the_blocked_scan_matches_the_general_one_and_its_portable_twin() {
         let m = Mamba::from_bundle(&Bundle::embedded()).expect("weights");
         assert_eq!(m.n, STATE);
         let layer = &m.layers[0];
-        let di = m.di;
+        // a channel count that leaves a partial block of eight
+        let di = m.di - 3;
         let wave =
             |k: usize, f: f32| -> Vec<f32> { (0..k).map(|i| (i as f32 * f).sin()).collect() };
         let (b, cm) = (wave(STATE, 0.7), wave(STATE, 1.3));
         let delta: Vec<f32> = wave(di, 0.11).iter().map(|v| 0.05 + 0.04 * v).collect();
         let u = wave(di, 0.23);
-        let (mut h1, mut h2) = (wave(di * STATE, 0.017), wave(di * STATE, 0.017));
-        let (mut y1, mut y2) = (vec![0.0; di], vec![0.0; di]);
+        let h0 = wave(di * STATE, 0.017);
+        let (mut h1, mut h2, mut h3) = (h0.clone(), h0.clone(), h0);
+        let (mut y1, mut y2, mut y3) = (vec![0.0; di], vec![0.0; di], vec![0.0; di]);
         for _ in 0..3 {
-            scan::<STATE>(layer, &mut h1, (&b, &cm), &delta, &u, &mut y1);
-            scan_any(STATE, layer, &mut h2, (&b, &cm), &delta, &u, &mut y2);
+            scan16::<false>(layer, &mut h1, (&b, &cm), (&delta, &u, &mut y1));
+            scan_any(STATE, layer, &mut h2, (&b, &cm), (&delta, &u, &mut y2));
+            #[cfg(target_arch = "x86_64")]
+            if kernels::simd_available() {
+                // SAFETY: the CPU has AVX2 and FMA
+                unsafe { scan16_avx2(layer, &mut h3, (&b, &cm), (&delta, &u, &mut y3)) };
+            }
         }
-        assert_eq!(h1, h2);
-        assert_eq!(y1, y2);
+        assert_eq!(h1, h2, "the same state update");
+        for (p, q) in y1.iter().zip(&y2) {
+            assert!((p - q).abs() <= 1e-6 * q.abs().max(1.0), "{p} against {q}");
+        }
+        #[cfg(target_arch = "x86_64")]
+        if kernels::simd_available() {
+            assert_eq!((h3, y3), (h1, y1), "AVX2 and portable: the same bits");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn scan16_avx2(
+        layer: &Layer,
+        ssm: &mut [f32],
+        bc: (&[f32], &[f32]),
+        duy: (&[f32], &[f32], &mut [f32]),
+    ) {
+        scan16::<true>(layer, ssm, bc, duy);
     }
 
     #[test]
