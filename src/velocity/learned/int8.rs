@@ -105,9 +105,10 @@ pub fn matvec(q: &[i8], row_sums: &[i32], scale: &[f32], x: &Fixed, out: &mut [f
     // 2^-shift, a normal f64 for any f32 input
     let unit = f64::from_bits(((1023 - x.shift) as u64) << 52);
     for (((o, s), rs), sc) in out.iter_mut().zip(&sums).zip(row_sums).zip(scale) {
-        let total = i64::from(s[0]) + (i64::from(s[1]) << 8) + (i64::from(s[2]) << 16)
-            - (i64::from(*rs) << 23);
-        *o = (total as f64 * unit * f64::from(*sc)) as f32;
+        // integers below 2^53 in magnitude at every step: exact in f64, in any order
+        let total = f64::from(s[0]) + f64::from(s[1]) * 256.0 + f64::from(s[2]) * 65_536.0
+            - f64::from(*rs) * OFFSET as f64;
+        *o = (total * unit * f64::from(*sc)) as f32;
     }
 }
 
