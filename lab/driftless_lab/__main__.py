@@ -58,6 +58,13 @@ def _export(args) -> int:
     return 0
 
 
+def _ort_int8(args) -> int:
+    from .model.ort_int8 import compare
+
+    print(json.dumps(compare(args.bundle, reps=args.reps, keep=args.keep), indent=2))
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m driftless_lab", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -128,6 +135,13 @@ def main(argv=None) -> int:
                                                            "tests/data/drives/sim-s21-001"],
                    help="drives whose OSD give the two parity sequences")
     e.set_defaults(fn=_export)
+
+    o = sub.add_parser("ort-int8", help="ONNX Runtime's dynamic int8 of a bundle's step.onnx, timed against the f32 "
+                                         "graph in one process (the comparison for an int8 bundle)")
+    o.add_argument("bundle", help="bundle folder (a Mamba bundle with step.onnx and parity.json)")
+    o.add_argument("--reps", type=int, default=5, help="timed passes over the parity sequence per graph")
+    o.add_argument("--keep", default=None, help="also write the int8 graph here")
+    o.set_defaults(fn=_ort_int8)
 
     args = p.parse_args(argv)
     return args.fn(args)

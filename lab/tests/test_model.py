@@ -301,3 +301,14 @@ def test_shipped_bundle(name):
     # the weights reproduce the parity numbers
     assert_reproduces_parity(b, mj, 1e-5)
     assert math.isfinite(mj["metrics"]["test"]["window"]["vx"]["mae"])
+
+
+def test_ort_dynamic_int8_of_the_shipped_step_graph():
+    from driftless_lab.model.ort_int8 import compare
+
+    r = compare(ROOT / "models" / "evc-mamba", reps=1)
+    assert r["steps"] == 250
+    assert "MatMulInteger" in r["int8_ops"] and "DynamicQuantizeLinear" in r["int8_ops"]
+    # activations quantized per call: close to the f32 graph, not equal
+    assert 0 < r["max_abs_nig_change"] < 0.5
+    assert r["f32_step_us"] > 0 and r["int8_step_us"] > 0
