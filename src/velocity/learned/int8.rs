@@ -2,17 +2,17 @@
 //!
 //! An input vector is put into 24-bit fixed point with one exponent (a sign and 23
 //! bits: the largest element keeps 23 of an f32's 24 significant bits), and its dot
-//! products with the int8 rows are then taken in integers, which is exact: no rounding until the one
-//! conversion of each row's sum to f32. So every CPU and every code path (VNNI, AVX2,
-//! portable; one row or a batch) gives the same bits, and the int8 weights are read as
-//! they are stored, 32 to a register, with no widening to f32 on the way.
+//! products with the int8 rows are then taken in integers, which is exact: no rounding
+//! until the one conversion of each row's sum to f32. So every CPU and every code path
+//! (VNNI, AVX2, portable; one row or a batch) gives the same bits, and the int8 weights
+//! are read as they are stored, 32 to a register, with no widening to f32 on the way.
 //!
 //! The error against the f32 product of the same weights is that of rounding each input
 //! to within `2^-23` of the largest one: about an ulp of the largest term, the size of
 //! the rounding an f32 dot product makes anyway.
 
-/// Columns an int8 row may have: below this, no 32-bit lane of a sum can overflow
-/// (`255 * 128` per product, at most `cols / 8` products per lane and limb).
+/// Columns an int8 row may have: with at most `255 * 128` per product, a row's sum over
+/// one byte plane (and so every 32-bit lane of it) stays below `2^31`.
 pub const MAX_COLS: usize = 65_536;
 
 /// `2^23`: the offset that makes the fixed-point inputs unsigned (24 bits).
