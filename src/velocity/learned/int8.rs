@@ -7,9 +7,11 @@
 //! (VNNI, AVX2, portable; one row or a batch) gives the same bits, and the int8 weights
 //! are read as they are stored, 32 to a register, with no widening to f32 on the way.
 //!
-//! The error against the f32 product of the same weights is that of rounding each input
-//! to within `2^-23` of the largest one: about an ulp of the largest term, the size of
-//! the rounding an f32 dot product makes anyway.
+//! The error against the f32 product of the same weights comes from rounding each input
+//! to a multiple of `2^-23` times the largest input: at most `2^-23 max|x| sum|w|`. That
+//! is the size of an f32 product's rounding when the inputs are of one magnitude, as
+//! the Mamba blocks' normalized and gated activations are (parity with PyTorch holds
+//! within 1e-4); for inputs of a wide dynamic range the small ones lose their bits.
 
 /// Columns an int8 row may have: with at most `255 * 128` per product, a row's sum over
 /// one byte plane (and so every 32-bit lane of it) stays below `2^31`.
@@ -86,7 +88,7 @@ fn fill(x: &[f32], unit: f64, [lo, mid, hi]: [&mut [u8]; 3]) {
     for (j, v) in x.iter().enumerate() {
         // exact: a power-of-two scaling to below 2^23 in magnitude, then one rounding
         let t = f64::from(*v) * unit + ROUND;
-        // only `2^23 - 1/2` rounds out of range: it is taken down to `2^23 - 1`
+        // only `+-(2^23 - 1/2)` round to `+-2^23`: they are taken to `+-(2^23 - 1)`
         let k = (t.to_bits() as u32 as i32).clamp(1 - OFFSET as i32, OFFSET as i32 - 1);
         let u = (k + OFFSET as i32) as u32;
         lo[j] = u as u8;
@@ -96,10 +98,12 @@ fn fill(x: &[f32], unit: f64, [lo, mid, hi]: [&mut [u8]; 3]) {
 }
 
 /// `out[r] = scale[r] * (q[r] . x)` for int8 rows `q` (`out.len()` of them, each as long
-/// as `x`), with `row_sums[r] = sum(q[r])`: exact integer sums, one rounding per row.
+/// as `x`), with `row_sums[r] = sum(q[r])`: exact integer sums, then one rounding per row
+/// where the scale is a power of two (as bundles have it; two roundings otherwise).
 pub fn matvec(q: &[i8], row_sums: &[i32], scale: &[f32], x: &Fixed, out: &mut [f32]) {
     let n = x.planes.len() / 3;
     let rows = out.len();
+    debug_assert!(row_sums.len() == rows && scale.len() == rows && q.len() >= rows * n);
     let mut sums = vec![[0i32; 3]; rows];
     sums_dispatch(&q[..rows * n], x.planes(), &mut sums);
     // 2^-shift, a normal f64 for any f32 input
@@ -115,6 +119,12 @@ pub fn matvec(q: &[i8], row_sums: &[i32], scale: &[f32], x: &Fixed, out: &mut [f
 /// The per-plane integer sums `[q[r] . lo, q[r] . mid, q[r] . hi]` of every row, on the
 /// fastest path this CPU has; every path gives the same (exact) sums.
 fn sums_dispatch(q: &[i8], planes: [&[u8]; 3], sums: &mut [[i32; 3]]) {
+    // the kernels read every plane as far as the first: the lengths must agree
+    let n = planes[0].len();
+    assert!(
+        planes.iter().all(|p| p.len() == n),
+        "byte planes of unequal length"
+    );
     #[cfg(target_arch = "x86_64")]
     match simd::kind() {
         // SAFETY: each arm runs only where the CPU has its features
@@ -169,12 +179,17 @@ mod simd {
     pub fn kind() -> Kind {
         static KIND: OnceLock<Kind> = OnceLock::new();
         *KIND.get_or_init(|| {
-            if is_x86_feature_detected!("avxvnni") {
+            // every feature each entry point enables (a VM may mask them one by one)
+            let avx2 = is_x86_feature_detected!("avx2");
+            if avx2 && is_x86_feature_detected!("avxvnni") {
                 Kind::AvxVnni
-            } else if is_x86_feature_detected!("avx512vnni") && is_x86_feature_detected!("avx512vl")
+            } else if avx2
+                && is_x86_feature_detected!("avx512f")
+                && is_x86_feature_detected!("avx512vl")
+                && is_x86_feature_detected!("avx512vnni")
             {
                 Kind::Avx512Vnni
-            } else if is_x86_feature_detected!("avx2") {
+            } else if avx2 {
                 Kind::Avx2
             } else {
                 Kind::None
@@ -448,10 +463,53 @@ mod tests {
                 assert_eq!(v, want, "AVX512-VNNI");
             }
         }
-        // the extremes of both operands: no lane overflows
-        let (q, p) = (vec![-128i8; 2 * 4096], vec![255u8; 4096]);
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") {
+            let mut v = vec![[0; 3]; r];
+            // SAFETY: checked above
+            unsafe { simd::sums_avx2(&q, f.planes(), &mut v) };
+            assert_eq!(v, want, "AVX2 without VNNI");
+        }
+        // rows shorter than one register: the tail alone
+        let mut short = vec![[0; 3]; r];
+        let f = Fixed::new(&x[..19]);
+        let q19: Vec<i8> = q
+            .chunks_exact(c)
+            .flat_map(|row| row[..19].to_vec())
+            .collect();
+        sums_dispatch(&q19, f.planes(), &mut short);
+        let mut want = vec![[0; 3]; r];
+        portable_sums(&q19, f.planes(), &mut want);
+        assert_eq!(short, want);
+        // the extremes of both operands at the most columns allowed: no lane overflows
+        let (q, p) = (vec![-128i8; 2 * MAX_COLS], vec![255u8; MAX_COLS]);
         let mut s = vec![[0; 3]; 2];
         sums_dispatch(&q, [&p, &p, &p], &mut s);
-        assert_eq!(s[1], [-128 * 255 * 4096; 3]);
+        assert_eq!(s[1], [-128 * 255 * MAX_COLS as i32; 3]);
+    }
+
+    #[test]
+    fn extreme_magnitudes_keep_their_bits_and_every_fill_agrees() {
+        for x in [
+            vec![f32::MAX, -1e30, 1.0],
+            vec![f32::from_bits(1), -f32::from_bits(7), 0.0],
+            vec![1e-30, -3e-31, 2.5e-30],
+        ] {
+            let f = Fixed::new(&x);
+            let [lo, mid, hi] = f.planes();
+            for (j, v) in x.iter().enumerate() {
+                let u = i64::from(lo[j]) | (i64::from(mid[j]) << 8) | (i64::from(hi[j]) << 16);
+                let back = (u - OFFSET) as f64 * 2f64.powi(-f.shift);
+                assert!(
+                    (back - f64::from(*v)).abs() <= 0.5 * 2f64.powi(-f.shift),
+                    "{x:?}"
+                );
+            }
+            let mut plain = vec![0u8; 3 * x.len()];
+            let (a, rest) = plain.split_at_mut(x.len());
+            let (b, c) = rest.split_at_mut(x.len());
+            fill(&x, 2f64.powi(f.shift), [a, b, c]);
+            assert_eq!(plain, f.planes, "portable and AVX2 fill");
+        }
     }
 }

@@ -60,15 +60,19 @@ impl Matrix {
     /// A `rows x cols` matrix of int8 values with one scale per row, `W[r] = scale[r]
     /// q[r]` (a quarter of the bytes of f32), for at most [`int8::MAX_COLS`] columns.
     /// Its products are exact integer sums over the input in 24-bit fixed point, rounded
-    /// once ([`int8`]): the same bits on every CPU, batched or not.
+    /// once for power-of-two scales ([`int8`]): the same bits on every CPU, batched or
+    /// not.
     pub fn from_i8(rows: usize, cols: usize, q: Vec<i8>, scale: Vec<f32>) -> Matrix {
         debug_assert_eq!(q.len(), rows * cols);
         debug_assert_eq!(scale.len(), rows);
         debug_assert!(cols <= int8::MAX_COLS);
-        let row_sums = q
-            .chunks_exact(cols.max(1))
-            .map(|r| r.iter().map(|v| i32::from(*v)).sum())
-            .collect();
+        let row_sums = if cols == 0 {
+            vec![0; rows]
+        } else {
+            q.chunks_exact(cols)
+                .map(|r| r.iter().map(|v| i32::from(*v)).sum())
+                .collect()
+        };
         Matrix {
             rows,
             cols,
@@ -161,6 +165,7 @@ impl Matrix {
         let Data::I8 { q, scale, row_sums } = &self.data else {
             return;
         };
+        debug_assert_eq!(x.len(), self.cols, "input length");
         let (n, q, scale) = (
             self.cols,
             &q[r0 * self.cols..r1 * self.cols],
@@ -408,7 +413,7 @@ mod simd {
     /// See [`super::sum_rows8_simd`].
     ///
     /// # Safety
-    /// The CPU must have AVX.
+    /// The CPU must have AVX2.
     #[inline]
     #[target_feature(enable = "avx2")]
     pub unsafe fn sum_rows8(p: &[[f32; 8]; 8]) -> [f32; 8] {

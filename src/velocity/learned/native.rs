@@ -377,7 +377,8 @@ impl Mamba {
     /// Convolution, SSM and gate for one sample, given its `xz` projection; updates the
     /// layer's state of this vehicle and writes `y` (`[di]`). Compiled twice (AVX2 + FMA
     /// and portable) from one body with the same IEEE operations (fused multiply-adds
-    /// included), so both give the same bits.
+    /// included), so both give the same bits; on a CPU without FMA the portable body
+    /// calls the library's `fmaf`, slower but exact.
     fn mix(
         &self,
         layer: &Layer,
