@@ -175,7 +175,9 @@ impl Matrix {
             return int8::matvec(q, &row_sums[r0..r1], scale, fixed, out);
         }
         for ((o, row), s) in out.iter_mut().zip(q.chunks_exact(n.max(1))).zip(scale) {
-            *o = portable::dot_i8(row, x) * s;
+            // not a hot path: the row widened, then the f32 sum
+            let row: Vec<f32> = row.iter().map(|v| f32::from(*v)).collect();
+            *o = portable::dot(&row, x) * s;
         }
     }
 }
@@ -237,25 +239,6 @@ pub(super) mod portable {
             ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
         for (x, y) in ra.iter().zip(rb) {
             s += x * y;
-        }
-        s
-    }
-
-    /// [`dot`] with int8 `a` (widened exactly), the same order.
-    #[inline(always)]
-    pub fn dot_i8(a: &[i8], b: &[f32]) -> f32 {
-        let mut acc = [0.0f32; 8];
-        let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
-        let (ra, rb) = (ca.remainder(), cb.remainder());
-        for (x, y) in ca.zip(cb) {
-            for i in 0..8 {
-                acc[i] += f32::from(x[i]) * y[i];
-            }
-        }
-        let mut s =
-            ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
-        for (x, y) in ra.iter().zip(rb) {
-            s += f32::from(*x) * y;
         }
         s
     }
