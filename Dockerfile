@@ -1,11 +1,15 @@
 # driftless: the localization service with its embedded default model.
 #
 #   bash scripts/container     # builds the base, the binary and this image, runs and checks it
+#   DRIFTLESS_FRESH_BASE=1 bash scripts/container   # the same, the kept base image removed first
 #
-# No registry image can be pulled here, so the base is a Debian bookworm minbase made by
-# debootstrap (scripts/container) and imported as localhost/debian-minbase:bookworm. The
-# binary is built on the host (`cargo build --release`: the same Debian, so the same glibc)
-# and the ONNX Runtime library comes from the PyPI wheel (scripts/fetch-onnxruntime).
+# No registry image can be pulled here, so the base is a Debian minbase of the host's release
+# made by debootstrap (scripts/container, from the host's apt mirror) and imported as
+# localhost/debian-minbase:CODENAME; scripts/container passes it as --build-arg BASE (the
+# default below is the bookworm one). The binary is built on the host (`cargo build
+# --release`: the same Debian, so the same glibc) and the ONNX Runtime library comes from
+# the PyPI wheel (scripts/fetch-onnxruntime). The base's / must be 0755 for uid 10001;
+# scripts/container checks the modes on the way to the binary in the built image.
 #
 # Ports: 50051 gRPC (driftless.v1.Localization, grpc.health.v1, reflection),
 #        8080 HTTP (REST, /healthz, /readyz, /metrics, /openapi.json).
