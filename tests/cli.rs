@@ -360,8 +360,8 @@ fn correvit_and_antenna_lever_arms() {
     );
     let w = gyro_z(&plain);
     let (a, b) = (
-        plain.correvit.as_ref().unwrap(),
-        armed.correvit.as_ref().unwrap(),
+        plain.external_velocity.as_ref().unwrap(),
+        armed.external_velocity.as_ref().unwrap(),
     );
     let mut max_dvy: f64 = 0.0;
     for ((p, q), w) in a.iter().zip(b).zip(&w) {
@@ -445,7 +445,7 @@ fn lat_acc_positive_flag() {
     let dir = tempfile::tempdir().unwrap();
     // Default (right): LatAcc_obd -0.675 is negated to ISO 8855.
     let (d, meta, _) = import_ok(&obd(), &dir.path().join("right"), &[]);
-    assert_eq!(d.osd.as_ref().unwrap()[0].lateral_acceleration, 0.675);
+    assert_eq!(d.onboard.as_ref().unwrap()[0].lateral_acceleration, 0.675);
     assert_eq!(
         meta["source"]["conventions"]["LatAcc_obd_positive"],
         "right"
@@ -455,7 +455,7 @@ fn lat_acc_positive_flag() {
         &dir.path().join("right2"),
         &["--lat-acc-positive", "right"],
     );
-    assert_eq!(d.osd.as_ref().unwrap()[0].lateral_acceleration, 0.675);
+    assert_eq!(d.onboard.as_ref().unwrap()[0].lateral_acceleration, 0.675);
 
     // left keeps the sign, which contradicts the sample's physics: the
     // sign check fails the import ...
@@ -477,7 +477,7 @@ fn lat_acc_positive_flag() {
         stderr.contains("imported anyway: --skip-checks"),
         "{stderr}"
     );
-    assert_eq!(d.osd.as_ref().unwrap()[0].lateral_acceleration, -0.675);
+    assert_eq!(d.onboard.as_ref().unwrap()[0].lateral_acceleration, -0.675);
     assert_eq!(meta["source"]["conventions"]["LatAcc_obd_positive"], "left");
 }
 
@@ -585,7 +585,7 @@ fn force_replaces_a_drive_and_a_failed_import_keeps_it() {
     // With --force: the folder is replaced as a whole.
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
     let (d, _, _) = import_ok(&obd(), &out, &["--force"]);
-    assert_eq!(d.present(), vec![driftless::drive::FileKind::Osd]);
+    assert_eq!(d.present(), vec![driftless::drive::FileKind::Onboard]);
     for stale in [
         "imu.csv",
         "gnss.csv",

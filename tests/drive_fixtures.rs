@@ -32,7 +32,7 @@ fn simulated_drives_load_and_look_sane() {
         let drive = Drive::load(&dir).unwrap_or_else(|e| panic!("{name}: {e}"));
         for kind in [
             FileKind::Imu,
-            FileKind::Osd,
+            FileKind::Onboard,
             FileKind::Gnss,
             FileKind::Truth,
         ] {

@@ -93,16 +93,16 @@ fn run_with(dir: &Path, ba_sigma: f64, bw_sigma: f64) -> Run {
             g += 1;
         }
         let tr = &truth[k];
-        let dp = f.x.p - tr.position;
+        let dp = f.nominal().p - tr.position;
         max_pos_err = max_pos_err.max(dp.xy().norm());
         if k % 100 == 0 && s.t > 20.0 {
-            let dv = f.x.v - tr.velocity;
+            let dv = f.nominal().v - tr.velocity;
             // estimate minus truth, like dp and dv: Log(R_trueᵀ R̂)
-            let dth = (tr.orientation.inverse() * f.x.q).scaled_axis();
+            let dth = (tr.orientation.inverse() * f.nominal().q).scaled_axis();
             let e = nalgebra::SVector::<f64, 9>::from_iterator(
                 dp.iter().chain(dv.iter()).chain(dth.iter()).copied(),
             );
-            let pk = f.p.fixed_view::<9, 9>(0, 0).into_owned();
+            let pk = f.pose_covariance();
             let inv = pk.try_inverse().expect("covariance invertible");
             nees.push((e.transpose() * inv * e)[(0, 0)]);
         }

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use driftless::drive::OsdSample;
+use driftless::sensors::OnboardSample;
 use driftless::velocity::VelocitySource;
 use driftless::velocity::learned::{
     Bundle, Engine, Learned, Mamba, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
@@ -229,9 +229,9 @@ fn onnx_runtime_matches_pytorch_for_both_bundles() {
     }
 }
 
-fn osd(row: &[f32], t: f64) -> OsdSample {
+fn osd(row: &[f32], t: f64) -> OnboardSample {
     let v = |i: usize| f64::from(row[i]);
-    OsdSample {
+    OnboardSample {
         t,
         speedometer: v(0),
         steering_wheel_angle: v(1),
@@ -279,7 +279,7 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
         let mut src = Learned::new(bundle.clone(), engine, mode).expect("source");
         let mut last = None;
         for (t, row) in p.inputs[1].iter().enumerate() {
-            let e = src.on_osd(&osd(row, t as f64 * 0.02));
+            let e = src.on_onboard(&osd(row, t as f64 * 0.02));
             assert_eq!(
                 e.is_some(),
                 t == 249,
@@ -299,7 +299,7 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
         // a NaN input is skipped, not fed to the state
         let mut bad = osd(&p.inputs[1][0], 5.0);
         bad.yaw_rate = f64::NAN;
-        assert!(src.on_osd(&bad).is_none());
+        assert!(src.on_onboard(&bad).is_none());
     }
 }
 

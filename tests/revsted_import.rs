@@ -42,8 +42,8 @@ const D2R: f64 = std::f64::consts::PI / 180.0;
 #[test]
 fn obd_sample() {
     let (_dir, d) = import_and_load(&["OBD_Sample.csv"]);
-    assert_eq!(d.present(), vec![FileKind::Osd]);
-    let osd = d.osd.as_ref().unwrap();
+    assert_eq!(d.present(), vec![FileKind::Onboard]);
+    let osd = d.onboard.as_ref().unwrap();
     assert_eq!(osd.len(), 999);
     // 1716990839.85,-0.675,1.909,20.875,54.863,19.950,19.550,19.650,19.450,6.400,...
     let s = osd[0];
@@ -74,7 +74,7 @@ fn adma_sample() {
         vec![
             FileKind::Imu,
             FileKind::Gnss,
-            FileKind::Correvit,
+            FileKind::ExternalVelocity,
             FileKind::Truth
         ]
     );
@@ -126,7 +126,7 @@ fn adma_sample() {
     assert_eq!(origin.alt_ref, None, "ellipsoidal");
 
     // Correvit: ext_vel_x_corrected 12.77, ext_vel_y_corrected 0 (lever arm 0).
-    let c = d.correvit.as_ref().unwrap()[0];
+    let c = d.external_velocity.as_ref().unwrap()[0];
     assert_eq!((c.t, c.velocity.x, c.velocity.y), (t0, 12.77, 0.0));
 
     // Truth: ins_lat/long 48.7841787, 11.4724512, ins_height 372.13 m.
@@ -224,9 +224,9 @@ Correvit_Vel_COG_x,Correvit_Vel_COG_y,gnss_sats_used";
     // 10 m/s to the north-east.
     close(tr.velocity.x, 10.0 / 2f64.sqrt(), 1e-9);
     close(tr.velocity.y, 10.0 / 2f64.sqrt(), 1e-9);
-    let osd = d.osd.as_ref().unwrap()[0];
+    let osd = d.onboard.as_ref().unwrap()[0];
     assert_eq!((osd.speedometer, osd.wheel_speed_fl), (10.0, 10.0));
-    let c = d.correvit.as_ref().unwrap()[0];
+    let c = d.external_velocity.as_ref().unwrap()[0];
     assert_eq!((c.velocity.x, c.velocity.y), (9.9, 0.1));
     let out = tempfile::tempdir().unwrap();
     d.write(out.path()).unwrap();

@@ -9,12 +9,26 @@ use std::process::{Child, Command, Stdio};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use driftless::drive::Drive;
-use driftless::eval::{LearnedOptions, track};
+use driftless::drive::{Drive, DriveMeta};
+use driftless::eval::{LearnedOptions, open_spec, track};
+use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
-use driftless::server::{open_for_drive, wire_batch};
-use driftless::session::{Sample, drive_samples};
+use driftless::server::{open_message, wire_batch};
+use driftless::session::OpenSpec;
+
+/// The open request for a drive's vehicle, as `driftless replay` sends it.
+fn open_for_drive(
+    meta: &DriveMeta,
+    vehicle_id: &str,
+    source: &str,
+    output_rate_hz: f64,
+) -> pb::OpenSession {
+    open_message(&OpenSpec {
+        output_rate_hz,
+        ..open_spec(meta, vehicle_id, source)
+    })
+}
 
 /// A running server, killed on drop.
 struct Server {
@@ -83,7 +97,7 @@ fn rt() -> tokio::runtime::Runtime {
 
 /// Batches of 100 ms of the drive, GNSS left out in `outage`.
 fn batches(drive: &Drive, outage: (f64, f64)) -> Vec<pb::SampleBatch> {
-    let samples = drive_samples(drive);
+    let samples = drive.samples();
     let mut out = Vec::new();
     let mut current = Vec::new();
     let mut end = samples[0].t() + 0.1;
@@ -398,14 +412,14 @@ fn the_rest_flow_end_to_end() {
     assert_eq!(r.status().as_u16(), 201);
     let id = json(&mut r)["session_id"].as_str().expect("id").to_string();
     // 60 s of the drive, 1 s per request
-    let samples = drive_samples(&drive);
+    let samples = drive.samples();
     let mut last = serde_json::Value::Null;
     for second in 0..60 {
         let (a, b) = (second as f64, second as f64 + 1.0);
         let pick = |s: &&Sample| s.t() > a && s.t() <= b;
         let batch = serde_json::json!({
             "imu": samples.iter().filter(pick).filter_map(|s| match s { Sample::Imu(s) => Some(serde_json::json!({"t": s.t, "accel": [s.accel.x, s.accel.y, s.accel.z], "gyro": [s.gyro.x, s.gyro.y, s.gyro.z]})), _ => None }).collect::<Vec<_>>(),
-            "onboard": samples.iter().filter(pick).filter_map(|s| match s { Sample::Osd(o) => Some(serde_json::json!({"t": o.t, "speedometer": o.speedometer, "steering_wheel_angle": o.steering_wheel_angle, "yaw_rate": o.yaw_rate, "lateral_acceleration": o.lateral_acceleration, "brake_pressure": o.brake_pressure, "wheel_speed_fl": o.wheel_speed_fl, "wheel_speed_fr": o.wheel_speed_fr, "wheel_speed_rl": o.wheel_speed_rl, "wheel_speed_rr": o.wheel_speed_rr})), _ => None }).collect::<Vec<_>>(),
+            "onboard": samples.iter().filter(pick).filter_map(|s| match s { Sample::Onboard(o) => Some(serde_json::json!({"t": o.t, "speedometer": o.speedometer, "steering_wheel_angle": o.steering_wheel_angle, "yaw_rate": o.yaw_rate, "lateral_acceleration": o.lateral_acceleration, "brake_pressure": o.brake_pressure, "wheel_speed_fl": o.wheel_speed_fl, "wheel_speed_fr": o.wheel_speed_fr, "wheel_speed_rl": o.wheel_speed_rl, "wheel_speed_rr": o.wheel_speed_rr})), _ => None }).collect::<Vec<_>>(),
             "gnss": samples.iter().filter(pick).filter_map(|s| match s { Sample::Gnss(g) => Some(serde_json::json!({"t": g.t, "position": [g.position.x, g.position.y, g.position.z], "sigma": [g.sigma.x, g.sigma.y, g.sigma.z]})), _ => None }).collect::<Vec<_>>(),
         });
         let mut r = agent

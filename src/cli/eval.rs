@@ -16,8 +16,8 @@ pub struct LearnedArgs {
     #[arg(long, default_value = "models")]
     models: PathBuf,
     /// Backend of evc-mamba (a method NAME@native or NAME@onnx overrides it).
-    #[arg(long, value_enum, default_value_t = BackendArg::Native)]
-    backend: BackendArg,
+    #[arg(long, default_value_t = Backend::Native)]
+    backend: Backend,
     /// Mamba: state carried per sample (stream) or sequence-to-one windows (window).
     #[arg(long, value_enum, default_value_t = ModeArg::Stream)]
     mode: ModeArg,
@@ -34,12 +34,6 @@ pub struct LearnedArgs {
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum BackendArg {
-    Native,
-    Onnx,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum ModeArg {
     Stream,
     Window,
@@ -51,10 +45,7 @@ impl LearnedArgs {
         anyhow::ensure!(self.window_stride > 0, "--window-stride must be at least 1");
         Ok(LearnedOptions {
             models: self.models.clone(),
-            backend: match self.backend {
-                BackendArg::Native => Backend::Native,
-                BackendArg::Onnx => Backend::Onnx,
-            },
+            backend: self.backend,
             mode: match self.mode {
                 ModeArg::Stream => Mode::Stream,
                 ModeArg::Window => Mode::Window {

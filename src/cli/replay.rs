@@ -14,10 +14,12 @@ use tokio::sync::{Mutex, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
 use driftless::drive::Drive;
+use driftless::eval::open_spec;
+use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
-use driftless::server::{open_for_drive, wire_batch};
-use driftless::session::{Sample, drive_samples};
+use driftless::server::{open_message, wire_batch};
+use driftless::session::OpenSpec;
 
 /// Arguments of `driftless replay`.
 #[derive(Debug, Args)]
@@ -139,7 +141,10 @@ async fn vehicle(
         .with_context(|| format!("connecting to {}", args.server))?
         .max_decoding_message_size(64 << 20);
     let (tx, rx) = mpsc::channel(16);
-    let open = open_for_drive(&drive.meta, &id, &args.source, args.output_rate);
+    let open = open_message(&OpenSpec {
+        output_rate_hz: args.output_rate,
+        ..open_spec(&drive.meta, &id, &args.source)
+    });
     tx.send(pb::ClientMessage {
         message: Some(client_message::Message::Open(open)),
     })
@@ -240,7 +245,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.batch_ms > 0.0, "--batch-ms must be > 0");
     anyhow::ensure!(args.speed >= 0.0, "--speed must be >= 0");
     let drive = Drive::load(&args.drive)?;
-    let samples = drive_samples(&drive);
+    let samples = drive.samples();
     let t0 = samples.first().map_or(0.0, Sample::t);
     let outages = parse_outages(&args.outage, t0)?;
     // batches of batch_ms of drive time, GNSS left out in the outages

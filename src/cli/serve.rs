@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use clap::Args;
 
 use driftless::server::{ServeConfig, Server};
+use driftless::velocity::registry::Backend;
 
 /// Arguments of `driftless serve`.
 #[derive(Debug, Args)]
@@ -28,7 +29,7 @@ pub struct ServeArgs {
     models: Option<PathBuf>,
     /// Backend of Mamba models: native or onnx.
     #[arg(long, env = "DRIFTLESS_BACKEND")]
-    backend: Option<String>,
+    backend: Option<Backend>,
     /// ONNX Runtime library (libonnxruntime.so.1.31.1).
     #[arg(long, env = "DRIFTLESS_ONNXRUNTIME")]
     onnxruntime: Option<PathBuf>,

@@ -11,7 +11,7 @@ use nalgebra::{Rotation3, Vector3};
 use serde::Serialize;
 
 use super::Drive;
-use super::inspect::median;
+use super::stats::median;
 
 /// Outcome of one check.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -111,7 +111,7 @@ fn wrap(a: f64) -> f64 {
 }
 
 fn osd_checks(drive: &Drive, out: &mut Vec<Check>) {
-    let Some(osd) = &drive.osd else { return };
+    let Some(osd) = &drive.onboard else { return };
     let moving: Vec<_> = osd
         .iter()
         .filter(|s| s.mean_wheel_speed() > MIN_SPEED_OSD)
@@ -288,16 +288,17 @@ pub fn run(drive: &Drive) -> Vec<Check> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::drive::TruthSample;
     use crate::drive::tests::sample_drive;
-    use crate::drive::{OsdSample, TruthSample};
+    use crate::sensors::OnboardSample;
     use nalgebra::{UnitQuaternion, Vector2};
 
-    fn turning_osd(n: usize, lat_sign: f64) -> Vec<OsdSample> {
+    fn turning_osd(n: usize, lat_sign: f64) -> Vec<OnboardSample> {
         (0..n)
             .map(|i| {
                 let w = 0.3 * (i as f64 * 0.05).sin();
                 let v = 10.0;
-                OsdSample {
+                OnboardSample {
                     t: i as f64 * 0.02,
                     speedometer: v,
                     steering_wheel_angle: 15.0 * w * 2.7 / v,
@@ -327,7 +328,7 @@ mod tests {
     #[test]
     fn osd_signs() {
         let mut d = sample_drive();
-        d.osd = Some(turning_osd(500, 1.0));
+        d.onboard = Some(turning_osd(500, 1.0));
         let c = run(&d);
         assert_eq!(
             status(&c, "osd.lateral_acceleration_sign"),
@@ -335,7 +336,7 @@ mod tests {
         );
         assert_eq!(status(&c, "osd.yaw_rate_sign"), CheckStatus::Pass);
         assert_eq!(status(&c, "osd.steering_sign"), CheckStatus::Pass);
-        d.osd = Some(turning_osd(500, -1.0));
+        d.onboard = Some(turning_osd(500, -1.0));
         assert_eq!(
             status(&run(&d), "osd.lateral_acceleration_sign"),
             CheckStatus::Fail

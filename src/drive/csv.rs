@@ -290,7 +290,8 @@ pub(crate) fn write_file<R: Record>(dir: &Path, records: &[R]) -> Result<(), Dri
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::drive::format::{ImuSample, TruthSample};
+    use crate::drive::format::TruthSample;
+    use crate::sensors::ImuSample;
     use std::fs;
 
     const IMU_HEADER: &str = "t,ax,ay,az,wx,wy,wz";

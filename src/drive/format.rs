@@ -1,9 +1,12 @@
 //! The CSV side of `driftless-drive/1`: which files exist, their columns
-//! and units (the table in `docs/drive-format.md`, kept here once), and the
-//! typed samples they hold.
+//! and units (the table in `docs/drive-format.md`, kept here once), and how the
+//! samples of [`crate::sensors`] map onto their rows. The onboard stream lives in
+//! `osd.csv` and the external velocity in `correvit.csv`, the file names of the format.
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
+
+use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
 
 /// The format string every `drive.json` carries.
 pub const FORMAT: &str = "driftless-drive/1";
@@ -82,12 +85,14 @@ const TRUTH_COLUMNS: &[Column] = &[
 pub enum FileKind {
     /// `imu.csv`
     Imu,
-    /// `osd.csv`
-    Osd,
+    /// `osd.csv`: the onboard stream.
+    #[serde(rename = "osd")]
+    Onboard,
     /// `gnss.csv`
     Gnss,
-    /// `correvit.csv`
-    Correvit,
+    /// `correvit.csv`: the external velocity stream.
+    #[serde(rename = "correvit")]
+    ExternalVelocity,
     /// `truth.csv`
     Truth,
 }
@@ -96,9 +101,9 @@ impl FileKind {
     /// Every kind, in the order of the spec.
     pub const ALL: [FileKind; 5] = [
         FileKind::Imu,
-        FileKind::Osd,
+        FileKind::Onboard,
         FileKind::Gnss,
-        FileKind::Correvit,
+        FileKind::ExternalVelocity,
         FileKind::Truth,
     ];
 
@@ -106,9 +111,9 @@ impl FileKind {
     pub fn stem(self) -> &'static str {
         match self {
             FileKind::Imu => "imu",
-            FileKind::Osd => "osd",
+            FileKind::Onboard => "osd",
             FileKind::Gnss => "gnss",
-            FileKind::Correvit => "correvit",
+            FileKind::ExternalVelocity => "correvit",
             FileKind::Truth => "truth",
         }
     }
@@ -117,9 +122,9 @@ impl FileKind {
     pub fn file_name(self) -> &'static str {
         match self {
             FileKind::Imu => "imu.csv",
-            FileKind::Osd => "osd.csv",
+            FileKind::Onboard => "osd.csv",
             FileKind::Gnss => "gnss.csv",
-            FileKind::Correvit => "correvit.csv",
+            FileKind::ExternalVelocity => "correvit.csv",
             FileKind::Truth => "truth.csv",
         }
     }
@@ -128,9 +133,9 @@ impl FileKind {
     pub fn columns(self) -> &'static [Column] {
         match self {
             FileKind::Imu => IMU_COLUMNS,
-            FileKind::Osd => OSD_COLUMNS,
+            FileKind::Onboard => OSD_COLUMNS,
             FileKind::Gnss => GNSS_COLUMNS,
-            FileKind::Correvit => CORREVIT_COLUMNS,
+            FileKind::ExternalVelocity => CORREVIT_COLUMNS,
             FileKind::Truth => TRUTH_COLUMNS,
         }
     }
@@ -168,17 +173,6 @@ pub trait Record: Sized {
     fn t(&self) -> f64;
 }
 
-/// One IMU reading in the IMU's own sensor frame.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct ImuSample {
-    /// Time (s).
-    pub t: f64,
-    /// Specific force (m/s^2), gravity included: at rest and level `az` is about +9.81.
-    pub accel: Vector3<f64>,
-    /// Angular rate (rad/s).
-    pub gyro: Vector3<f64>,
-}
-
 impl Record for ImuSample {
     const KIND: FileKind = FileKind::Imu;
     fn from_values(v: &[f64]) -> Self {
@@ -198,66 +192,10 @@ impl Record for ImuSample {
     }
 }
 
-/// One sample of the nine onboard (CAN) channels, SI units, ISO 8855 signs.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct OsdSample {
-    /// CAN receive time (s).
-    pub t: f64,
-    /// Dashboard speed (m/s).
-    pub speedometer: f64,
-    /// Steering *wheel* angle (rad), positive to the left.
-    pub steering_wheel_angle: f64,
-    /// ESC yaw rate (rad/s), positive to the left.
-    pub yaw_rate: f64,
-    /// ESC lateral acceleration (m/s^2), positive to the left.
-    pub lateral_acceleration: f64,
-    /// Master cylinder brake pressure, gauge (Pa).
-    pub brake_pressure: f64,
-    /// Front-left wheel speed (m/s).
-    pub wheel_speed_fl: f64,
-    /// Front-right wheel speed (m/s).
-    pub wheel_speed_fr: f64,
-    /// Rear-left wheel speed (m/s).
-    pub wheel_speed_rl: f64,
-    /// Rear-right wheel speed (m/s).
-    pub wheel_speed_rr: f64,
-}
-
-impl OsdSample {
-    /// A sample with all four wheels at `speed` (m/s), for tests of the consumers.
-    #[cfg(test)]
-    pub(crate) fn rolling(
-        speed: f64,
-        steering_wheel_angle: f64,
-        lateral_acceleration: f64,
-    ) -> OsdSample {
-        OsdSample {
-            t: 0.0,
-            speedometer: speed,
-            steering_wheel_angle,
-            yaw_rate: 0.0,
-            lateral_acceleration,
-            brake_pressure: 0.0,
-            wheel_speed_fl: speed,
-            wheel_speed_fr: speed,
-            wheel_speed_rl: speed,
-            wheel_speed_rr: speed,
-        }
-    }
-
-    /// Mean of the four wheel speeds (m/s).
-    pub fn mean_wheel_speed(&self) -> f64 {
-        0.25 * (self.wheel_speed_fl
-            + self.wheel_speed_fr
-            + self.wheel_speed_rl
-            + self.wheel_speed_rr)
-    }
-}
-
-impl Record for OsdSample {
-    const KIND: FileKind = FileKind::Osd;
+impl Record for OnboardSample {
+    const KIND: FileKind = FileKind::Onboard;
     fn from_values(v: &[f64]) -> Self {
-        OsdSample {
+        OnboardSample {
             t: v[0],
             speedometer: v[1],
             steering_wheel_angle: v[2],
@@ -289,17 +227,6 @@ impl Record for OsdSample {
     }
 }
 
-/// One GNSS fix of the antenna.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct GnssSample {
-    /// Time of fix (s).
-    pub t: f64,
-    /// Antenna position, ENU (m).
-    pub position: Vector3<f64>,
-    /// 1-sigma of each position component as reported by the receiver (m).
-    pub sigma: Vector3<f64>,
-}
-
 impl Record for GnssSample {
     const KIND: FileKind = FileKind::Gnss;
     fn from_values(v: &[f64]) -> Self {
@@ -319,19 +246,10 @@ impl Record for GnssSample {
     }
 }
 
-/// One reading of an external optical velocity sensor, already at the CoG.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub struct CorrevitSample {
-    /// Time (s).
-    pub t: f64,
-    /// CoG velocity in the horizontal vehicle frame (m/s).
-    pub velocity: Vector2<f64>,
-}
-
-impl Record for CorrevitSample {
-    const KIND: FileKind = FileKind::Correvit;
+impl Record for ExternalVelocitySample {
+    const KIND: FileKind = FileKind::ExternalVelocity;
     fn from_values(v: &[f64]) -> Self {
-        CorrevitSample {
+        ExternalVelocitySample {
             t: v[0],
             velocity: Vector2::new(v[1], v[2]),
         }
@@ -412,9 +330,9 @@ mod tests {
     #[test]
     fn records_keep_canonical_order() {
         round_trip::<ImuSample>();
-        round_trip::<OsdSample>();
+        round_trip::<OnboardSample>();
         round_trip::<GnssSample>();
-        round_trip::<CorrevitSample>();
+        round_trip::<ExternalVelocitySample>();
         round_trip::<TruthSample>();
     }
 }

@@ -7,6 +7,7 @@ use serde::Serialize;
 
 use super::Drive;
 use super::checks::{self, Check};
+use super::stats::median;
 use super::format::{FileKind, Record};
 use super::meta::{ImuGrade, SourceKind};
 
@@ -113,21 +114,6 @@ pub struct Summary {
     pub checks: Vec<Check>,
 }
 
-/// The median (the mean of the two middle values of an even count);
-/// `None` when empty.
-pub(crate) fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
-}
-
 /// Median-interval rate of a time series (Hz).
 pub fn measured_rate(t: &[f64]) -> Option<f64> {
     median(t.windows(2).map(|w| w[1] - w[0]).collect()).map(|dt| 1.0 / dt)
@@ -217,13 +203,13 @@ impl Summary {
         if let Some(s) = &drive.imu {
             files.push(file_summary(drive, s));
         }
-        if let Some(s) = &drive.osd {
+        if let Some(s) = &drive.onboard {
             files.push(file_summary(drive, s));
         }
         if let Some(s) = &drive.gnss {
             files.push(file_summary(drive, s));
         }
-        if let Some(s) = &drive.correvit {
+        if let Some(s) = &drive.external_velocity {
             files.push(file_summary(drive, s));
         }
         if let Some(s) = &drive.truth {
@@ -243,7 +229,7 @@ impl Summary {
             })
             .collect();
 
-        let standstill = if let Some(osd) = &drive.osd {
+        let standstill = if let Some(osd) = &drive.onboard {
             Some(Standstill {
                 source: "osd.csv wheel speeds",
                 periods: standstill_periods(osd.iter().map(|s| {
@@ -274,7 +260,7 @@ impl Summary {
                 "truth.csv horizontal speed",
             )
         } else {
-            drive.osd.as_ref().and_then(|osd| {
+            drive.onboard.as_ref().and_then(|osd| {
                 range(
                     osd.iter().map(|s| s.mean_wheel_speed()),
                     "m/s",
@@ -282,7 +268,7 @@ impl Summary {
                 )
             })
         };
-        let yaw_rate = if let Some(osd) = &drive.osd {
+        let yaw_rate = if let Some(osd) = &drive.onboard {
             range(osd.iter().map(|s| s.yaw_rate), "rad/s", "osd.csv yaw_rate")
         } else {
             drive.imu.as_ref().and_then(|imu| {
@@ -327,14 +313,6 @@ mod tests {
     use crate::drive::tests::sample_drive;
 
     #[test]
-    fn median_is_the_true_median() {
-        assert_eq!(median(vec![]), None);
-        assert_eq!(median(vec![3.0]), Some(3.0));
-        assert_eq!(median(vec![4.0, 1.0, 3.0]), Some(3.0));
-        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
-    }
-
-    #[test]
     fn standstill_runs() {
         let s = |v: &[(f64, bool)]| standstill_periods(v.iter().copied());
         assert_eq!(s(&[]), vec![]);
@@ -371,7 +349,7 @@ mod tests {
     fn summary_of_sample_drive() {
         let mut d = sample_drive();
         // Stand still for the first 1.5 s.
-        for s in d.osd.as_mut().unwrap().iter_mut().take(16) {
+        for s in d.onboard.as_mut().unwrap().iter_mut().take(16) {
             s.wheel_speed_fl = 0.0;
             s.wheel_speed_fr = 0.01;
             s.wheel_speed_rl = -0.02;

@@ -405,7 +405,7 @@ impl DriveMeta {
         let m = &self.mounts;
         for (key, mount, kind, needs_rpy) in [
             ("imu", &m.imu, FileKind::Imu, true),
-            ("correvit", &m.correvit, FileKind::Correvit, true),
+            ("correvit", &m.correvit, FileKind::ExternalVelocity, true),
             ("gnss_antenna", &m.gnss_antenna, FileKind::Gnss, false),
         ] {
             let key = format!("mounts.{key}");

@@ -1,6 +1,7 @@
 //! Recorded drives (format `driftless-drive/1`, see `docs/drive-format.md`):
 //! the strict reader and exact writer, the inspect summary and the
-//! importers of real data.
+//! importers of real data. An adapter over [`crate::sensors`]: it reads and writes
+//! those samples, and only the CLI and the evaluation use it.
 
 pub mod checks;
 mod csv;
@@ -9,15 +10,18 @@ pub mod format;
 pub mod inspect;
 pub mod meta;
 pub mod revsted;
+pub mod stats;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 pub use error::{DriveError, ValueProblem};
-pub use format::{
-    Column, CorrevitSample, FORMAT, FileKind, GnssSample, ImuSample, OsdSample, Record, TruthSample,
-};
+pub use format::{Column, FORMAT, FileKind, Record, TruthSample};
 pub use meta::{AltRef, DriveMeta, ImuGrade, Mount, Mounts, Origin, Source, SourceKind, Vehicle};
+
+use crate::sensors::{
+    ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample, in_order,
+};
 
 /// The name of the metadata file in a drive folder.
 pub const META_FILE: &str = "drive.json";
@@ -29,12 +33,12 @@ pub struct Drive {
     pub meta: DriveMeta,
     /// `imu.csv`, sensor frame.
     pub imu: Option<Vec<ImuSample>>,
-    /// `osd.csv`, onboard CAN data.
-    pub osd: Option<Vec<OsdSample>>,
+    /// The onboard (CAN) stream, `osd.csv`.
+    pub onboard: Option<Vec<OnboardSample>>,
     /// `gnss.csv`, antenna position ENU.
     pub gnss: Option<Vec<GnssSample>>,
-    /// `correvit.csv`, optical velocity at the CoG.
-    pub correvit: Option<Vec<CorrevitSample>>,
+    /// The external velocity stream, `correvit.csv`: optical velocity at the CoG.
+    pub external_velocity: Option<Vec<ExternalVelocitySample>>,
     /// `truth.csv`, reference state of the CoG.
     pub truth: Option<Vec<TruthSample>>,
 }
@@ -213,21 +217,39 @@ impl Drive {
         meta.validate(&present)?;
         Ok(Drive {
             imu: load_if(dir, &present)?,
-            osd: load_if(dir, &present)?,
+            onboard: load_if(dir, &present)?,
             gnss: load_if(dir, &present)?,
-            correvit: load_if(dir, &present)?,
+            external_velocity: load_if(dir, &present)?,
             truth: load_if(dir, &present)?,
             meta,
         })
+    }
+
+    /// Every sample of the drive's streams, in the order a session applies them
+    /// ([`crate::sensors::in_order`]): what a vehicle would have sent.
+    pub fn samples(&self) -> Vec<Sample> {
+        let mut v: Vec<Sample> = Vec::new();
+        v.extend(self.onboard.iter().flatten().copied().map(Sample::Onboard));
+        v.extend(
+            self.external_velocity
+                .iter()
+                .flatten()
+                .copied()
+                .map(Sample::ExternalVelocity),
+        );
+        v.extend(self.gnss.iter().flatten().copied().map(Sample::Gnss));
+        v.extend(self.imu.iter().flatten().copied().map(Sample::Imu));
+        in_order(&mut v);
+        v
     }
 
     /// The CSV files this drive holds, in spec order.
     pub fn present(&self) -> Vec<FileKind> {
         let has = [
             self.imu.is_some(),
-            self.osd.is_some(),
+            self.onboard.is_some(),
             self.gnss.is_some(),
-            self.correvit.is_some(),
+            self.external_velocity.is_some(),
             self.truth.is_some(),
         ];
         FileKind::ALL
@@ -261,15 +283,15 @@ impl Drive {
                 }
             )*};
         }
-        check_all!(imu, osd, gnss, correvit, truth);
+        check_all!(imu, onboard, gnss, external_velocity, truth);
         let json = self.meta.to_json()?;
         write_atomically(dir, |tmp| {
             let meta_path = tmp.join(META_FILE);
             std::fs::write(&meta_path, json).map_err(io_error(&meta_path))?;
             write_opt(tmp, &self.imu)?;
-            write_opt(tmp, &self.osd)?;
+            write_opt(tmp, &self.onboard)?;
             write_opt(tmp, &self.gnss)?;
-            write_opt(tmp, &self.correvit)?;
+            write_opt(tmp, &self.external_velocity)?;
             write_opt(tmp, &self.truth)
         })
     }
@@ -295,7 +317,7 @@ pub(crate) mod tests {
             })
             .collect();
         let osd = (0..n)
-            .map(|i| OsdSample {
+            .map(|i| OnboardSample {
                 t: t(i) + 0.003,
                 speedometer: 1.0,
                 steering_wheel_angle: 0.1,
@@ -316,7 +338,7 @@ pub(crate) mod tests {
             })
             .collect();
         let correvit = (0..n)
-            .map(|i| CorrevitSample {
+            .map(|i| ExternalVelocitySample {
                 t: t(i),
                 velocity: Vector2::new(1.0, -0.01),
             })
@@ -390,9 +412,9 @@ pub(crate) mod tests {
                 extra: Default::default(),
             },
             imu: Some(imu),
-            osd: Some(osd),
+            onboard: Some(osd),
             gnss: Some(gnss),
-            correvit: Some(correvit),
+            external_velocity: Some(correvit),
             truth: Some(truth),
         }
     }
@@ -469,7 +491,7 @@ pub(crate) mod tests {
     #[test]
     fn only_some_files() {
         let mut d = sample_drive();
-        d.osd = None;
+        d.onboard = None;
         d.truth = None;
         d.meta.rates_hz.retain(|k, _| k != "osd" && k != "truth");
         d.meta
@@ -481,7 +503,7 @@ pub(crate) mod tests {
         let back = Drive::load(dir.path()).unwrap();
         assert_eq!(
             back.present(),
-            vec![FileKind::Imu, FileKind::Gnss, FileKind::Correvit]
+            vec![FileKind::Imu, FileKind::Gnss, FileKind::ExternalVelocity]
         );
     }
 

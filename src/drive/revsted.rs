@@ -37,9 +37,10 @@ pub use reader::{GPS_EPOCH_UNIX_S, gps_time_s};
 
 use super::Drive;
 use super::checks::{self, CheckStatus};
-use super::format::{FORMAT, FileKind, OsdSample, Record};
+use super::format::{FORMAT, FileKind, Record};
 use super::inspect::measured_rate;
 use super::meta::{AltRef, DriveMeta, Mount, Mounts, Origin, Source, SourceKind, Vehicle};
+use crate::sensors::OnboardSample;
 
 /// Concatenates one drive file's pieces from all inputs, in input order.
 fn assemble<T: Record>(
@@ -149,10 +150,10 @@ pub fn import(files: &[PathBuf], opts: &ImportOptions) -> Result<Drive, ImportEr
         if o.correvit_vy_all_zero {
             correvit_vy_zero.push(name.clone());
         }
-        osd_pieces.push((name.as_str(), o.osd));
+        osd_pieces.push((name.as_str(), o.onboard));
         imu_pieces.push((name.as_str(), o.imu));
         gnss_pieces.push((name.as_str(), o.gnss));
-        correvit_pieces.push((name.as_str(), o.correvit));
+        correvit_pieces.push((name.as_str(), o.external_velocity));
         truth_pieces.push((name.as_str(), o.truth));
     }
     let mut omitted = BTreeMap::new();
@@ -193,7 +194,7 @@ pub fn import(files: &[PathBuf], opts: &ImportOptions) -> Result<Drive, ImportEr
     if let Some(osd) = &osd {
         let changes = osd
             .windows(2)
-            .filter(|w| OsdSample { t: 0.0, ..w[0] } != OsdSample { t: 0.0, ..w[1] })
+            .filter(|w| OnboardSample { t: 0.0, ..w[0] } != OnboardSample { t: 0.0, ..w[1] })
             .count();
         let duration = osd[osd.len() - 1].t - osd[0].t;
         notes.push(format!(
@@ -259,13 +260,13 @@ pub fn import(files: &[PathBuf], opts: &ImportOptions) -> Result<Drive, ImportEr
         add(FileKind::Imu, nominal_rate(s));
     }
     if let Some(s) = &osd {
-        add(FileKind::Osd, nominal_rate(s));
+        add(FileKind::Onboard, nominal_rate(s));
     }
     if let Some(s) = &gnss {
         add(FileKind::Gnss, nominal_rate(s));
     }
     if let Some(s) = &correvit {
-        add(FileKind::Correvit, nominal_rate(s));
+        add(FileKind::ExternalVelocity, nominal_rate(s));
     }
     if let Some(s) = &truth {
         add(FileKind::Truth, nominal_rate(s));
@@ -323,9 +324,9 @@ pub fn import(files: &[PathBuf], opts: &ImportOptions) -> Result<Drive, ImportEr
             extra: Map::new(),
         },
         imu,
-        osd,
+        onboard: osd,
         gnss,
-        correvit,
+        external_velocity: correvit,
         truth,
     };
 
@@ -422,8 +423,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = write(dir.path(), "obd.csv", &obd_rows(10));
         let d = import(&[p], &ImportOptions::new("x")).unwrap();
-        assert_eq!(d.present(), vec![FileKind::Osd]);
-        let s = d.osd.as_ref().unwrap()[0];
+        assert_eq!(d.present(), vec![FileKind::Onboard]);
+        let s = d.onboard.as_ref().unwrap()[0];
         assert!((s.speedometer - 5.798_611_111_111_111).abs() < 1e-12);
         assert_eq!(s.lateral_acceleration, 0.675);
         assert!(d.meta.mounts.imu.is_none());
@@ -509,7 +510,7 @@ mod tests {
         let a = write(dir.path(), "a.csv", &obd_rows(5));
         let b = write(dir.path(), "b.csv", &obd_rows_from(200.0, 5));
         let d = import(&[a.clone(), b.clone()], &ImportOptions::new("x")).unwrap();
-        assert_eq!(d.osd.as_ref().unwrap().len(), 10);
+        assert_eq!(d.onboard.as_ref().unwrap().len(), 10);
         let err = import(&[b, a], &ImportOptions::new("x"))
             .unwrap_err()
             .to_string();

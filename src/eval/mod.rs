@@ -1,6 +1,6 @@
 //! The paper's evaluation (section V): velocity accuracy per source (Table I), maximum
 //! horizontal drift in GNSS outages (Table II) and the calibration of sources with a
-//! variance (Fig. 2), run through the same [`Session`] the service uses.
+//! variance (Fig. 2), run through the same [`Session`] and [`Feed`] the service uses.
 
 mod plot;
 
@@ -13,9 +13,11 @@ use nalgebra::Vector2;
 use serde::Serialize;
 use statrs::distribution::{ContinuousCDF, Normal};
 
-use crate::drive::{Drive, DriveError, TruthSample};
+use crate::drive::{Drive, DriveError, DriveMeta, TruthSample};
 use crate::filter::ImuNoise;
-use crate::session::{Sample, Session, SessionConfig, drive_samples};
+use crate::geo::Geodetic;
+use crate::sensors::Sample;
+use crate::session::{BatchError, Feed, FeedLimits, OpenSpec, Pose, Session, SessionConfig};
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
@@ -42,6 +44,14 @@ pub enum EvalError {
     /// A velocity source could not be made.
     #[error(transparent)]
     Source(#[from] SourceError),
+    /// The session's feed refused a drive's samples, as the server would have.
+    #[error("{drive}: {error}")]
+    Rejected {
+        /// The drive.
+        drive: String,
+        /// What the feed said.
+        error: BatchError,
+    },
 }
 
 /// Mean absolute and root-mean-square error (m/s).
@@ -142,6 +152,37 @@ pub struct EvalConfig {
     pub learned: LearnedOptions,
 }
 
+/// The open request for a recorded drive's vehicle: its mounts (absent: at the CoG,
+/// unrotated), geometry, origin and gravity (absent: [`crate::units::G`]). The one
+/// conversion from drive metadata to a session: the evaluation, `driftless replay` and
+/// the server's tests all open sessions with it.
+pub fn open_spec(meta: &DriveMeta, vehicle_id: &str, source: &str) -> OpenSpec {
+    let (imu, antenna) = (meta.mounts.imu.as_ref(), meta.mounts.gnss_antenna.as_ref());
+    let v = &meta.vehicle;
+    OpenSpec {
+        imu_position: imu.map_or([0.0; 3], |m| m.position_m),
+        imu_rpy: imu.and_then(|m| m.rpy_rad).unwrap_or([0.0; 3]),
+        antenna: antenna.map_or([0.0; 3], |m| m.position_m),
+        geometry: Geometry {
+            wheelbase_m: v.wheelbase_m,
+            cog_to_front_axle_m: v.cog_to_front_axle_m,
+            steering_ratio: v.steering_ratio,
+        },
+        origin: meta.origin.as_ref().map(|o| Geodetic {
+            lat_deg: o.lat_deg,
+            lon_deg: o.lon_deg,
+            alt_m: o.alt_m,
+        }),
+        gravity: meta
+            .source
+            .details
+            .get("gravity_mps2")
+            .and_then(|g| g.as_f64())
+            .unwrap_or(crate::units::G),
+        ..OpenSpec::new(vehicle_id, source)
+    }
+}
+
 /// The velocity sources of an evaluation: the registry, with a drive's geometry.
 struct Sources(SourceRegistry);
 
@@ -154,14 +195,26 @@ impl Sources {
         Ok(self.0.prepare(method)?)
     }
 
-    fn make(&self, method: &str, drive: &Drive) -> Result<Box<dyn VelocitySource>, EvalError> {
-        let v = &drive.meta.vehicle;
-        let geometry = Geometry {
-            wheelbase_m: v.wheelbase_m,
-            cog_to_front_axle_m: v.cog_to_front_axle_m,
-            steering_ratio: v.steering_ratio,
+    /// A session for `drive`'s vehicle with `method`, opened as the server opens one,
+    /// with the evaluation's IMU noise and scale-factor prior.
+    fn session(
+        &self,
+        method: &str,
+        drive: &Drive,
+        (noise, velocity_scale_std): (ImuNoise, Option<f64>),
+    ) -> Result<Session, EvalError> {
+        let spec = open_spec(&drive.meta, &drive.meta.name, method);
+        let config = SessionConfig {
+            noise,
+            velocity_scale_std,
+            ..spec.config()
         };
-        self.0.make(method, &geometry).map_err(|e| match e {
+        Ok(Session::new(config, self.source(method, drive)?))
+    }
+
+    fn source(&self, method: &str, drive: &Drive) -> Result<Box<dyn VelocitySource>, EvalError> {
+        let spec = open_spec(&drive.meta, &drive.meta.name, method);
+        self.0.make(method, &spec.geometry).map_err(|e| match e {
             SourceError::Geometry(what) => {
                 EvalError::Missing(format!("{}: vehicle.{what}", drive.meta.name))
             }
@@ -170,67 +223,74 @@ impl Sources {
     }
 }
 
-fn session_config(
+/// Streams a drive's samples into a session through a [`Feed`], as a vehicle sends them:
+/// one batch per IMU sample (with everything stamped up to it), so that a pose comes back
+/// for every IMU sample once the filter runs. GNSS fixes for which `gnss_off` holds are
+/// not sent (an outage). `on_imu` sees each IMU sample's time and the pose after it
+/// (none before the filter is initialised) and says whether to go on.
+fn stream(
+    session: &mut Session,
     drive: &Drive,
-    noise: ImuNoise,
-    velocity_scale_std: Option<f64>,
-) -> Result<SessionConfig, EvalError> {
-    let meta = &drive.meta;
-    let missing = |what: &str| EvalError::Missing(format!("{}: {what}", meta.name));
-    let imu = meta
-        .mounts
-        .imu
-        .as_ref()
-        .ok_or_else(|| missing("mounts.imu"))?;
-    let antenna = meta
-        .mounts
-        .gnss_antenna
-        .as_ref()
-        .ok_or_else(|| missing("mounts.gnss_antenna"))?;
-    let origin = meta.origin.as_ref().ok_or_else(|| missing("origin"))?;
-    let gravity = meta
-        .source
-        .details
-        .get("gravity_mps2")
-        .and_then(|g| g.as_f64())
-        .unwrap_or(9.80665);
-    Ok(SessionConfig {
-        velocity_scale_std,
-        ..SessionConfig::vehicle(
-            imu.position_m,
-            imu.rpy_rad.unwrap_or([0.0; 3]),
-            antenna.position_m,
-            origin.lat_deg.to_radians(),
-            gravity,
-            noise,
-        )
-    })
+    gnss_off: impl Fn(f64) -> bool,
+    mut on_imu: impl FnMut(f64, Option<&Pose>) -> Result<bool, EvalError>,
+) -> Result<(), EvalError> {
+    let limits = FeedLimits::default();
+    let mut feed = Feed::default();
+    let mut batch: Vec<(usize, Sample)> = Vec::new();
+    let send = |feed: &mut Feed, session: &mut Session, batch: &mut Vec<(usize, Sample)>| {
+        feed.check(batch, &limits)
+            .map_err(|e| EvalError::Rejected {
+                drive: drive.meta.name.clone(),
+                error: e,
+            })?;
+        let poses = feed.take(session, batch.drain(..).map(|(_, s)| s), &limits);
+        Ok::<_, EvalError>(poses)
+    };
+    for sample in drive.samples() {
+        if let Sample::Gnss(g) = &sample
+            && gnss_off(g.t)
+        {
+            continue;
+        }
+        let imu = match sample {
+            Sample::Imu(s) => Some(s.t),
+            _ => None,
+        };
+        batch.push((batch.len(), sample));
+        if let Some(t) = imu {
+            // with no reorder window the batch is applied whole: its one pose is the IMU's
+            let poses = send(&mut feed, session, &mut batch)?;
+            if !on_imu(t, poses.first())? {
+                return Ok(());
+            }
+        }
+    }
+    send(&mut feed, session, &mut batch)?;
+    Ok(())
 }
 
 /// The poses of a drive replayed through a session with `method`, one per IMU sample,
-/// GNSS ignored in `[outage.0, outage.1)`: what the server must answer for the same drive.
+/// GNSS left out in `[outage.0, outage.1)`: what the server must answer for the same
+/// drive.
 pub fn track(
     drive: &Drive,
     method: &str,
     learned: &LearnedOptions,
     outage: Option<(f64, f64)>,
-) -> Result<Vec<crate::session::Pose>, EvalError> {
+) -> Result<Vec<Pose>, EvalError> {
     let mut sources = Sources::new(learned.clone());
     sources.prepare(method)?;
-    let mut session = Session::new(
-        session_config(drive, ImuNoise::NAVIGATION, None)?,
-        sources.make(method, drive)?,
-    );
+    let mut session = sources.session(method, drive, (ImuNoise::NAVIGATION, None))?;
     let mut poses = Vec::new();
-    for sample in drive_samples(drive) {
-        if let Sample::Gnss(g) = &sample {
-            session.set_gnss_enabled(outage.is_none_or(|(a, b)| g.t < a || g.t >= b));
-        }
-        sample.apply(&mut session);
-        if let (Sample::Imu(_), Some(p)) = (&sample, session.pose()) {
-            poses.push(p);
-        }
-    }
+    stream(
+        &mut session,
+        drive,
+        |t| outage.is_some_and(|(a, b)| t >= a && t < b),
+        |_, p| {
+            poses.extend(p.copied());
+            Ok(true)
+        },
+    )?;
     Ok(poses)
 }
 
@@ -257,7 +317,7 @@ fn replay(
     sources: &Sources,
     drive: &Drive,
     method: &str,
-    (noise, velocity_scale_std): (ImuNoise, Option<f64>),
+    filter: (ImuNoise, Option<f64>),
     off: f64,
     until: f64,
 ) -> Result<Vec<OutageSample>, EvalError> {
@@ -265,32 +325,26 @@ fn replay(
         .truth
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
-    let mut session = Session::new(
-        session_config(drive, noise, velocity_scale_std)?,
-        sources.make(method, drive)?,
-    );
+    let mut session = sources.session(method, drive, filter)?;
     let mut out = Vec::new();
-    // the order the server applies samples in (session::in_order)
-    for sample in drive_samples(drive) {
-        if let Sample::Gnss(g) = &sample {
-            session.set_gnss_enabled(g.t < off);
-        }
-        let Sample::Imu(s) = sample else {
-            sample.apply(&mut session);
-            continue;
-        };
-        if s.t > until {
-            break;
-        }
-        session.on_imu(&s);
-        if s.t >= off {
-            let pose = session.pose().ok_or_else(|| {
+    stream(
+        &mut session,
+        drive,
+        |t| t >= off,
+        |t, pose| {
+            if t > until {
+                return Ok(false);
+            }
+            if t < off {
+                return Ok(true);
+            }
+            let pose = pose.ok_or_else(|| {
                 EvalError::Missing(format!(
                     "{}: filter not initialised by {off} s",
                     drive.meta.name
                 ))
             })?;
-            let tr = truth_at(truth, s.t).position.xy();
+            let tr = truth_at(truth, pose.t).position.xy();
             let estimate = pose.state.p.xy();
             let e = estimate - tr;
             let mahalanobis2 = pose
@@ -298,14 +352,15 @@ fn replay(
                 .try_inverse()
                 .map_or(f64::INFINITY, |inv| (e.transpose() * inv * e)[(0, 0)]);
             out.push(OutageSample {
-                t: s.t,
+                t: pose.t,
                 estimate,
                 truth: tr,
                 error: e.norm(),
                 mahalanobis2,
             });
-        }
-    }
+            Ok(true)
+        },
+    )?;
     Ok(out)
 }
 
@@ -337,7 +392,7 @@ pub fn replay_drive(
 }
 
 fn standstill_end(drive: &Drive) -> f64 {
-    let osd = drive.osd.as_deref().unwrap_or(&[]);
+    let osd = drive.onboard.as_deref().unwrap_or(&[]);
     osd.iter()
         .find(|s| s.mean_wheel_speed() > 0.0)
         .map_or(0.0, |s| s.t)
@@ -354,7 +409,7 @@ fn velocity_errors(
     let Some(truth) = drive.truth.as_deref() else {
         return Ok(Vec::new());
     };
-    let mut src = sources.make(method, drive)?;
+    let mut src = sources.source(method, drive)?;
     let mut out = Vec::new();
     let mut push = |e: crate::velocity::VelocityEstimate| {
         let tr = truth_at(truth, e.t);
@@ -364,13 +419,13 @@ fn velocity_errors(
         };
         out.push((e.v - reference, e.var.map(f64::sqrt)));
     };
-    for s in drive.osd.as_deref().unwrap_or(&[]) {
-        if let Some(e) = src.on_osd(s) {
+    for s in drive.onboard.as_deref().unwrap_or(&[]) {
+        if let Some(e) = src.on_onboard(s) {
             push(e);
         }
     }
-    for s in drive.correvit.as_deref().unwrap_or(&[]) {
-        if let Some(e) = src.on_external(s) {
+    for s in drive.external_velocity.as_deref().unwrap_or(&[]) {
+        if let Some(e) = src.on_external_velocity(s) {
             push(e);
         }
     }

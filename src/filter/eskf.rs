@@ -1,6 +1,6 @@
 //! The filter: propagation on IMU samples, updates with gating and the reset.
 
-use nalgebra::{Matrix3, SMatrix, Vector3};
+use nalgebra::{Matrix2, Matrix3, SMatrix, Vector3};
 
 use super::gating::{Gate, Rejections};
 use super::measurement::{self, Linearized, Measurement};
@@ -127,12 +127,14 @@ pub struct EskfState {
 }
 
 /// The error-state EKF: 15 navigation states and the velocity source's scale factor.
+///
+/// It keeps its state to itself: callers read the estimate and its covariance through
+/// the accessors and change them only through predictions, updates and the operations
+/// below, so that the covariance stays symmetric and positive definite.
 #[derive(Debug, Clone)]
 pub struct Eskf {
-    /// Nominal state.
-    pub x: Nominal,
-    /// Error-state covariance.
-    pub p: Cov,
+    x: Nominal,
+    p: Cov,
     noise: ImuNoise,
     /// Random walk of the velocity-source scale factor (1/√s).
     scale_walk: f64,
@@ -178,11 +180,51 @@ impl Eskf {
         Vector3::new(0.0, OMEGA * lat_rad.cos(), OMEGA * lat_rad.sin())
     }
 
-    /// Rejections so far, by reason and kind.
+    /// The nominal state.
+    pub fn nominal(&self) -> &Nominal {
+        &self.x
+    }
+
+    /// The whole error-state covariance.
+    pub fn covariance(&self) -> &Cov {
+        &self.p
+    }
+
+    /// The horizontal position covariance (m², ENU x and y).
+    pub fn horizontal_position_covariance(&self) -> Matrix2<f64> {
+        self.p.fixed_view::<2, 2>(I::P, I::P).into_owned()
+    }
+
+    /// The covariance of `[δp, δv, δθ]`: position, velocity, attitude.
+    pub fn pose_covariance(&self) -> SMatrix<f64, 9, 9> {
+        self.p.fixed_view::<9, 9>(I::P, I::P).into_owned()
+    }
+
+    /// The covariance of the 15 navigation states (without the scale factor).
+    pub fn navigation_covariance(&self) -> SMatrix<f64, { I::NAVIGATION }, { I::NAVIGATION }> {
+        self.p
+            .fixed_view::<{ I::NAVIGATION }, { I::NAVIGATION }>(I::P, I::P)
+            .into_owned()
+    }
+
+    /// The standard deviation of the velocity scale factor (1).
+    pub fn scale_std(&self) -> f64 {
+        self.p[(I::SCALE, I::SCALE)].max(0.0).sqrt()
+    }
+
+    /// Adds `position` (m²) and `velocity` (m²/s²) to the variance of each position and
+    /// velocity axis: the filter admits it is less sure of where it is than it thought.
+    pub fn inflate_position_velocity(&mut self, position: f64, velocity: f64) {
+        for k in 0..3 {
+            self.p[(I::P + k, I::P + k)] += position;
+            self.p[(I::V + k, I::V + k)] += velocity;
+        }
+    }
+
     /// What a session snapshot keeps: the state, the covariance (column-major), the
     /// rejection counters. Noise, gravity, Earth rate and gate come from the session's
     /// configuration.
-    pub fn state(&self) -> EskfState {
+    pub fn save(&self) -> EskfState {
         let name = |m: &std::collections::BTreeMap<&'static str, u64>| {
             m.iter().map(|(k, v)| (k.to_string(), *v)).collect()
         };
@@ -194,8 +236,8 @@ impl Eskf {
         }
     }
 
-    /// Restores [`Eskf::state`]; the covariance must be 15x15 and finite.
-    pub fn set_state(&mut self, s: &EskfState) -> Result<(), String> {
+    /// Restores [`Eskf::save`]'s output; the covariance must be 16x16 and finite.
+    pub fn load(&mut self, s: &EskfState) -> Result<(), String> {
         if s.p.len() != N * N || s.p.iter().any(|v| !v.is_finite()) {
             return Err(format!(
                 "covariance: {} values, expected {} finite",
@@ -227,6 +269,7 @@ impl Eskf {
         Ok(())
     }
 
+    /// Rejections so far, by reason and kind.
     pub fn rejections(&self) -> &Rejections {
         &self.rejections
     }

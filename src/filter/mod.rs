@@ -1,4 +1,5 @@
-//! The 15-state error-state EKF: IMU mechanization, velocity / GNSS /
+//! The error-state EKF: 15 navigation error states (position, velocity, attitude, IMU
+//! biases) and the velocity source's scale factor; IMU mechanization, velocity / GNSS /
 //! zero-velocity updates (paper section III-C; Solà, "Quaternion kinematics for
 //! the error-state Kalman filter", with the local error `R = R̂ Exp(δθ)`).
 //!
@@ -17,4 +18,4 @@ pub use eskf::{Eskf, EskfState, ImuNoise, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use measurement::Measurement;
 pub use mount::ImuMount;
-pub use state::{Cov, ErrorIndex, ErrorVec, N, Nominal};
+pub use state::{Cov, ErrorIndex, ErrorVec, N, Nominal, Prior};

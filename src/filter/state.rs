@@ -32,6 +32,44 @@ impl ErrorIndex {
     pub const NAVIGATION: usize = 15;
 }
 
+/// The variances of the error state when a filter starts, per block and axis (the
+/// covariance is diagonal then): what an initialisation knows and how well.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prior {
+    /// Position, ENU (m²).
+    pub position: Vector3<f64>,
+    /// Velocity, ENU (m²/s²).
+    pub velocity: Vector3<f64>,
+    /// Attitude about the body axes (rad²): roll, pitch, yaw.
+    pub attitude: Vector3<f64>,
+    /// Accelerometer bias ((m/s²)²).
+    pub accel_bias: Vector3<f64>,
+    /// Gyro bias ((rad/s)²).
+    pub gyro_bias: Vector3<f64>,
+    /// The velocity source's scale factor (1); 0 holds it fixed.
+    pub scale: f64,
+}
+
+impl Prior {
+    /// The diagonal error-state covariance.
+    pub fn covariance(&self) -> Cov {
+        let mut p = Cov::zeros();
+        for (block, var) in [
+            (ErrorIndex::P, &self.position),
+            (ErrorIndex::V, &self.velocity),
+            (ErrorIndex::THETA, &self.attitude),
+            (ErrorIndex::BA, &self.accel_bias),
+            (ErrorIndex::BW, &self.gyro_bias),
+        ] {
+            for k in 0..3 {
+                p[(block + k, block + k)] = var[k];
+            }
+        }
+        p[(ErrorIndex::SCALE, ErrorIndex::SCALE)] = self.scale;
+        p
+    }
+}
+
 /// The nominal state: CoG position and velocity in ENU, body-to-ENU attitude, IMU biases.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Nominal {

@@ -3,9 +3,10 @@
 
 use nalgebra::{Vector2, Vector3};
 
-use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
 use crate::geo::Geodetic;
-use crate::session::{ManagerError, OpenSpec, PoseReport, Sample, SessionInfo};
+use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo};
+use crate::units;
 use crate::velocity::VelocityFrame;
 use crate::velocity::registry::Geometry;
 
@@ -49,7 +50,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
             alt_m: g.alt_m,
         }),
         gravity: if o.gravity_mps2 == 0.0 {
-            9.80665
+            units::G
         } else {
             o.gravity_mps2
         },
@@ -76,7 +77,7 @@ pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError
     for (i, s) in b.onboard.iter().enumerate() {
         out.push((
             i,
-            Sample::Osd(OsdSample {
+            Sample::Onboard(OnboardSample {
                 t: s.t,
                 speedometer: s.speedometer,
                 steering_wheel_angle: s.steering_wheel_angle,
@@ -103,7 +104,7 @@ pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError
     for (i, s) in b.external_velocity.iter().enumerate() {
         out.push((
             i,
-            Sample::External(CorrevitSample {
+            Sample::ExternalVelocity(ExternalVelocitySample {
                 t: s.t,
                 velocity: Vector2::new(s.vx, s.vy),
             }),
@@ -129,7 +130,7 @@ pub fn batch(samples: &[Sample]) -> pb::SampleBatch {
                 accel: v(&s.accel),
                 gyro: v(&s.gyro),
             }),
-            Sample::Osd(s) => b.onboard.push(pb::OnboardSample {
+            Sample::Onboard(s) => b.onboard.push(pb::OnboardSample {
                 t: s.t,
                 speedometer: s.speedometer,
                 steering_wheel_angle: s.steering_wheel_angle,
@@ -146,7 +147,7 @@ pub fn batch(samples: &[Sample]) -> pb::SampleBatch {
                 position: v(&s.position),
                 sigma: v(&s.sigma),
             }),
-            Sample::External(s) => b.external_velocity.push(pb::ExternalVelocitySample {
+            Sample::ExternalVelocity(s) => b.external_velocity.push(pb::ExternalVelocitySample {
                 t: s.t,
                 vx: s.velocity.x,
                 vy: s.velocity.y,
@@ -229,13 +230,9 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
     }
 }
 
-/// The open request for a recorded drive's vehicle (mounts, geometry, origin, gravity).
-pub fn open_for_drive(
-    meta: &crate::drive::DriveMeta,
-    vehicle_id: &str,
-    source: &str,
-    output_rate_hz: f64,
-) -> pb::OpenSession {
+/// An open request onto the wire (the replay client): the inverse of [`open_spec`]
+/// (the antenna's rotation is not part of a session).
+pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
     let v3 = |a: [f64; 3]| {
         Some(pb::Vector3 {
             x: a[0],
@@ -243,33 +240,31 @@ pub fn open_for_drive(
             z: a[2],
         })
     };
-    let mount = |m: Option<&crate::drive::Mount>| pb::Mount {
-        position_m: v3(m.map_or([0.0; 3], |m| m.position_m)),
-        rpy_rad: v3(m.and_then(|m| m.rpy_rad).unwrap_or([0.0; 3])),
-    };
+    let g = &spec.geometry;
     pb::OpenSession {
-        vehicle_id: vehicle_id.into(),
-        velocity_source: source.into(),
-        model: String::new(),
-        imu: Some(mount(meta.mounts.imu.as_ref())),
-        gnss_antenna: Some(mount(meta.mounts.gnss_antenna.as_ref())),
-        vehicle: Some(pb::VehicleGeometry {
-            wheelbase_m: meta.vehicle.wheelbase_m,
-            cog_to_front_axle_m: meta.vehicle.cog_to_front_axle_m,
-            steering_ratio: meta.vehicle.steering_ratio.unwrap_or(0.0),
+        vehicle_id: spec.vehicle_id.clone(),
+        velocity_source: spec.source.clone(),
+        model: spec.model.clone(),
+        imu: Some(pb::Mount {
+            position_m: v3(spec.imu_position),
+            rpy_rad: v3(spec.imu_rpy),
         }),
-        origin: meta.origin.as_ref().map(|o| pb::Origin {
+        gnss_antenna: Some(pb::Mount {
+            position_m: v3(spec.antenna),
+            rpy_rad: v3([0.0; 3]),
+        }),
+        vehicle: Some(pb::VehicleGeometry {
+            wheelbase_m: g.wheelbase_m,
+            cog_to_front_axle_m: g.cog_to_front_axle_m,
+            steering_ratio: g.steering_ratio.unwrap_or(0.0),
+        }),
+        origin: spec.origin.map(|o| pb::Origin {
             lat_deg: o.lat_deg,
             lon_deg: o.lon_deg,
             alt_m: o.alt_m,
         }),
-        output_rate_hz,
-        gravity_mps2: meta
-            .source
-            .details
-            .get("gravity_mps2")
-            .and_then(|g| g.as_f64())
-            .unwrap_or(0.0),
-        snapshot: Vec::new(),
+        output_rate_hz: spec.output_rate_hz,
+        gravity_mps2: spec.gravity,
+        snapshot: spec.snapshot.clone(),
     }
 }

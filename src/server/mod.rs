@@ -22,7 +22,7 @@ use crate::session::{FeedLimits, ManagerLimits, SessionManager};
 use crate::velocity::learned::Mode;
 use crate::velocity::registry::{Backend, LearnedOptions, SourceRegistry};
 
-pub use convert::{batch as wire_batch, open_for_drive};
+pub use convert::{batch as wire_batch, open_message};
 pub use grpc::Localization;
 pub use rest::pose_json;
 
@@ -51,7 +51,7 @@ pub struct ServeConfig {
     /// Folder of model bundles by name (the embedded default model needs none).
     pub models: PathBuf,
     /// Backend of Mamba models: `native` or `onnx`.
-    pub backend: String,
+    pub backend: Backend,
     /// ONNX Runtime library, if not in the default places.
     pub onnxruntime: Option<PathBuf>,
     /// Learned sources in stream mode: onboard samples between two velocity updates.
@@ -90,7 +90,7 @@ impl Default for ServeConfig {
             http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
             default_source: "evc-mamba".into(),
             models: PathBuf::from("models"),
-            backend: "native".into(),
+            backend: Backend::Native,
             onnxruntime: None,
             learned_update_every: crate::velocity::registry::STREAM_EVERY,
             max_sessions: 1000,
@@ -150,9 +150,6 @@ impl ServeConfig {
         if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
             return bad("shutdown_grace_s", "must be >= 0");
         }
-        if !matches!(self.backend.as_str(), "native" | "onnx") {
-            return bad("backend", "native or onnx");
-        }
         if self.http2_stream_window_bytes < 65_535
             || self.http2_connection_window_bytes < self.http2_stream_window_bytes
         {
@@ -167,11 +164,7 @@ impl ServeConfig {
     fn registry(&self) -> SourceRegistry {
         SourceRegistry::new(LearnedOptions {
             models: self.models.clone(),
-            backend: if self.backend == "onnx" {
-                Backend::Onnx
-            } else {
-                Backend::Native
-            },
+            backend: self.backend,
             mode: Mode::Stream,
             window_stride: 5,
             stream_every: self.learned_update_every,

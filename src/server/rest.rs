@@ -14,9 +14,10 @@ use nalgebra::{Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
 use crate::geo::Geodetic;
-use crate::session::{ManagerError, OpenSpec, PoseReport, Sample, SessionInfo, SessionManager};
+use crate::sensors::Sample;
+use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, SessionManager};
 use crate::velocity::registry::{Geometry, SourceError};
 
 /// What the handlers share.
@@ -195,7 +196,7 @@ impl BatchJson {
         v.extend(self.onboard.into_iter().enumerate().map(|(i, s)| {
             (
                 i,
-                Sample::Osd(OsdSample {
+                Sample::Onboard(OnboardSample {
                     t: s.t,
                     speedometer: s.speedometer,
                     steering_wheel_angle: s.steering_wheel_angle,
@@ -226,7 +227,7 @@ impl BatchJson {
                 .map(|(i, s)| {
                     (
                         i,
-                        Sample::External(CorrevitSample {
+                        Sample::ExternalVelocity(ExternalVelocitySample {
                             t: s.t,
                             velocity: Vector2::new(s.vx, s.vy),
                         }),
@@ -304,7 +305,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
             lon_deg: g.lon_deg,
             alt_m: g.alt_m,
         }),
-        gravity: o.gravity_mps2.unwrap_or(9.80665),
+        gravity: o.gravity_mps2.unwrap_or(crate::units::G),
         output_rate_hz: o.output_rate_hz,
         snapshot: Vec::new(),
     };

@@ -1,145 +1,12 @@
 //! Feeding a session from a stream of batches: validation (a batch is applied whole or
-//! not at all), the one order in which samples are applied (also the order of
-//! `driftless eval`), a bounded reorder window, and the poses a batch yields.
+//! not at all), the one order in which samples are applied
+//! ([`crate::sensors::in_order`]), a bounded reorder window, and the poses a batch
+//! yields. The server and `driftless eval` both feed sessions through it.
 
 use serde::{Deserialize, Serialize};
 
-use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
-
 use super::{Pose, Session};
-
-/// One sample of any stream.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-pub enum Sample {
-    /// Onboard (CAN) channels.
-    Osd(OsdSample),
-    /// External velocity sensor.
-    External(CorrevitSample),
-    /// GNSS antenna fix.
-    Gnss(GnssSample),
-    /// IMU interval mean: the filter advances on these.
-    Imu(ImuSample),
-}
-
-impl Sample {
-    /// Its timestamp (s).
-    pub fn t(&self) -> f64 {
-        match self {
-            Sample::Osd(s) => s.t,
-            Sample::External(s) => s.t,
-            Sample::Gnss(s) => s.t,
-            Sample::Imu(s) => s.t,
-        }
-    }
-
-    /// Rank at equal time: everything stamped at or before an IMU sample is applied
-    /// before it, onboard first (its velocity), then external, then GNSS.
-    fn rank(&self) -> u8 {
-        match self {
-            Sample::Osd(_) => 0,
-            Sample::External(_) => 1,
-            Sample::Gnss(_) => 2,
-            Sample::Imu(_) => 3,
-        }
-    }
-
-    /// The application order key.
-    pub fn key(&self) -> (f64, u8) {
-        (self.t(), self.rank())
-    }
-
-    /// The stream's name, for messages.
-    pub fn stream(&self) -> &'static str {
-        match self {
-            Sample::Osd(_) => "onboard",
-            Sample::External(_) => "external_velocity",
-            Sample::Gnss(_) => "gnss",
-            Sample::Imu(_) => "imu",
-        }
-    }
-
-    /// The first non-finite or impossible field, as `(field, reason)`.
-    fn problem(&self) -> Option<(&'static str, &'static str)> {
-        const NOT_FINITE: &str = "not a finite number";
-        let t = self.t();
-        if !t.is_finite() {
-            return Some(("t", NOT_FINITE));
-        }
-        let bad = |fields: &[(&'static str, f64)]| {
-            fields
-                .iter()
-                .find(|(_, v)| !v.is_finite())
-                .map(|(f, _)| (*f, NOT_FINITE))
-        };
-        match self {
-            Sample::Imu(s) => bad(&[
-                ("accel.x", s.accel.x),
-                ("accel.y", s.accel.y),
-                ("accel.z", s.accel.z),
-                ("gyro.x", s.gyro.x),
-                ("gyro.y", s.gyro.y),
-                ("gyro.z", s.gyro.z),
-            ]),
-            Sample::Osd(s) => bad(&[
-                ("speedometer", s.speedometer),
-                ("steering_wheel_angle", s.steering_wheel_angle),
-                ("yaw_rate", s.yaw_rate),
-                ("lateral_acceleration", s.lateral_acceleration),
-                ("brake_pressure", s.brake_pressure),
-                ("wheel_speed_fl", s.wheel_speed_fl),
-                ("wheel_speed_fr", s.wheel_speed_fr),
-                ("wheel_speed_rl", s.wheel_speed_rl),
-                ("wheel_speed_rr", s.wheel_speed_rr),
-            ]),
-            Sample::External(s) => bad(&[("vx", s.velocity.x), ("vy", s.velocity.y)]),
-            Sample::Gnss(s) => bad(&[
-                ("position.x", s.position.x),
-                ("position.y", s.position.y),
-                ("position.z", s.position.z),
-                ("sigma.x", s.sigma.x),
-                ("sigma.y", s.sigma.y),
-                ("sigma.z", s.sigma.z),
-            ])
-            .or_else(|| (s.sigma.iter().any(|v| *v <= 0.0)).then_some(("sigma", "must be > 0"))),
-        }
-    }
-
-    /// Applies it to a session.
-    pub fn apply(&self, session: &mut Session) {
-        match self {
-            Sample::Osd(s) => session.on_osd(s),
-            Sample::External(s) => session.on_external(s),
-            Sample::Gnss(s) => session.on_gnss(s),
-            Sample::Imu(s) => session.on_imu(s),
-        }
-    }
-}
-
-/// Every sample of a recorded drive, in the application order.
-pub fn drive_samples(drive: &crate::drive::Drive) -> Vec<Sample> {
-    let mut v: Vec<Sample> = Vec::new();
-    v.extend(drive.osd.iter().flatten().copied().map(Sample::Osd));
-    v.extend(
-        drive
-            .correvit
-            .iter()
-            .flatten()
-            .copied()
-            .map(Sample::External),
-    );
-    v.extend(drive.gnss.iter().flatten().copied().map(Sample::Gnss));
-    v.extend(drive.imu.iter().flatten().copied().map(Sample::Imu));
-    in_order(&mut v);
-    v
-}
-
-/// Sorts samples into the application order (stable: equal keys keep their order).
-pub fn in_order(samples: &mut [Sample]) {
-    samples.sort_by(|a, b| {
-        let (ka, kb) = (a.key(), b.key());
-        ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
-    });
-}
+use crate::sensors::{Sample, in_order};
 
 /// Why a batch was refused; the session is unchanged.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -247,13 +114,13 @@ impl Feed {
     pub fn take(
         &mut self,
         session: &mut Session,
-        batch: Vec<Sample>,
+        batch: impl IntoIterator<Item = Sample>,
         limits: &FeedLimits,
     ) -> Vec<Pose> {
-        for s in &batch {
+        for s in batch {
             self.newest = Some(self.newest.map_or(s.t(), |n| n.max(s.t())));
+            self.pending.push(s);
         }
-        self.pending.extend(batch);
         in_order(&mut self.pending);
         let Some(newest) = self.newest else {
             return Vec::new();
@@ -263,7 +130,7 @@ impl Feed {
         let mut poses = Vec::new();
         let mut applied_imu = false;
         for s in self.pending.drain(..ready) {
-            s.apply(session);
+            session.apply(&s);
             self.last_applied = Some(s.key());
             if let Sample::Imu(imu) = s {
                 applied_imu = true;
@@ -305,6 +172,7 @@ mod tests {
 
     use super::*;
     use crate::filter::ImuNoise;
+    use crate::sensors::{GnssSample, ImuSample, OnboardSample};
     use crate::session::SessionConfig;
     use crate::velocity::NoCorrection;
 
@@ -317,9 +185,9 @@ mod tests {
     }
 
     fn osd(t: f64) -> Sample {
-        Sample::Osd(OsdSample {
+        Sample::Onboard(OnboardSample {
             t,
-            ..OsdSample::default()
+            ..OnboardSample::default()
         })
     }
 
@@ -402,13 +270,5 @@ mod tests {
             .check(&indexed(vec![gnss]), &limits)
             .expect_err("zero sigma");
         assert_eq!(e.field, "samples.gnss[0].sigma");
-    }
-
-    #[test]
-    fn the_application_order_puts_onboard_external_gnss_before_imu_at_one_time() {
-        let mut v = vec![imu(2.0), osd(2.0), imu(1.0), osd(1.5)];
-        in_order(&mut v);
-        let keys: Vec<(f64, u8)> = v.iter().map(Sample::key).collect();
-        assert_eq!(keys, vec![(1.0, 3), (1.5, 0), (2.0, 0), (2.0, 3)]);
     }
 }

@@ -3,8 +3,8 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::drive::{GnssSample, OsdSample};
-use crate::filter::{Cov, ErrorIndex as I, Eskf, Nominal};
+use crate::filter::{Eskf, Nominal, Prior};
+use crate::sensors::{GnssSample, OnboardSample};
 
 /// Speed over ground (m/s) from which the GNSS course is trusted as the heading.
 const MIN_SPEED: f64 = 3.0;
@@ -13,7 +13,7 @@ const MAX_YAW_RATE: f64 = 0.02;
 /// Longitudinal acceleration (m/s²) below which the 1 s GNSS velocity is the current one.
 const MAX_ACCEL: f64 = 0.5;
 
-/// Collects what initialisation needs; yields the first state and covariance.
+/// Collects what initialisation needs; yields the first state and its prior.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Initializer {
     antenna: Vector3<f64>,
@@ -41,7 +41,7 @@ impl Initializer {
         }
     }
 
-    pub(crate) fn on_osd(&mut self, s: &OsdSample) {
+    pub(crate) fn on_onboard(&mut self, s: &OnboardSample) {
         self.standstill = s.mean_wheel_speed() == 0.0;
     }
 
@@ -68,7 +68,7 @@ impl Initializer {
         _t: f64,
         accel: &Vector3<f64>,
         gyro: &Vector3<f64>,
-    ) -> Option<(Nominal, Cov)> {
+    ) -> Option<(Nominal, Prior)> {
         if self.standstill {
             self.sum_f += accel;
             self.sum_w += gyro;
@@ -99,33 +99,27 @@ impl Initializer {
             b_w,
             s: 0.0,
         };
-        let mut p = Cov::zeros();
-        let bw_var = if gyro_mean.is_some() { 1e-11 } else { 1e-8 };
-        for (block, var) in [
-            (I::P, 0.05f64.powi(2)),
-            (I::V, 0.5f64.powi(2)),
-            (I::THETA, 2e-3f64.powi(2)),
-            (I::BA, 2e-3f64.powi(2)),
-            (I::BW, bw_var),
-        ] {
-            for k in 0..3 {
-                p[(block + k, block + k)] = var;
-            }
-        }
-        p[(I::THETA + 2, I::THETA + 2)] = 0.03f64.powi(2); // heading from the GNSS course
-        // the wheel-speed prior; the session puts its source's in its place
-        p[(I::SCALE, I::SCALE)] = crate::velocity::WHEEL_SCALE_STD.powi(2);
-        Some((x, p))
+        let prior = Prior {
+            position: Vector3::repeat(0.05f64.powi(2)),
+            velocity: Vector3::repeat(0.5f64.powi(2)),
+            // heading from the GNSS course
+            attitude: Vector3::new(2e-3f64.powi(2), 2e-3f64.powi(2), 0.03f64.powi(2)),
+            accel_bias: Vector3::repeat(2e-3f64.powi(2)),
+            gyro_bias: Vector3::repeat(if gyro_mean.is_some() { 1e-11 } else { 1e-8 }),
+            // the wheel-speed prior; the session puts its source's in its place
+            scale: crate::velocity::WHEEL_SCALE_STD.powi(2),
+        };
+        Some((x, prior))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::drive::OsdSample;
+    use crate::sensors::OnboardSample;
 
-    fn osd(speed: f64) -> OsdSample {
-        OsdSample::rolling(speed, 0.0, 0.0)
+    fn osd(speed: f64) -> OnboardSample {
+        OnboardSample::rolling(speed, 0.0, 0.0)
     }
 
     #[test]
@@ -139,11 +133,11 @@ mod tests {
         let q = UnitQuaternion::from_euler_angles(0.0, pitch, heading);
         let f = tilt.inverse() * Vector3::new(0.0, 0.0, 9.81);
         let w = Vector3::new(1e-4, 0.0, 0.0) + q.inverse() * Eskf::earth_rate_enu(lat);
-        init.on_osd(&osd(0.0));
+        init.on_onboard(&osd(0.0));
         for _ in 0..100 {
             assert!(init.on_imu(0.0, &f, &w).is_none());
         }
-        init.on_osd(&osd(5.0));
+        init.on_onboard(&osd(5.0));
         let dir = Vector3::new(heading.cos(), heading.sin(), 0.0);
         for k in 0..20 {
             let t = f64::from(k) * 0.1;
@@ -153,9 +147,10 @@ mod tests {
                 sigma: Vector3::repeat(0.01),
             });
         }
-        let (x, p) = init
+        let (x, prior) = init
             .on_imu(2.0, &f, &Vector3::zeros())
             .expect("initialised");
+        let p = prior.covariance();
         let (r, pch, y) = x.q.euler_angles();
         assert!(r.abs() < 1e-9 && (pch - pitch).abs() < 1e-9 && (y - heading).abs() < 1e-9);
         assert!((x.b_w - Vector3::new(1e-4, 0.0, 0.0)).norm() < 1e-9);
@@ -166,7 +161,7 @@ mod tests {
     #[test]
     fn waits_while_turning_or_accelerating() {
         let mut init = Initializer::new(Vector3::zeros(), 0.8);
-        init.on_osd(&osd(5.0));
+        init.on_onboard(&osd(5.0));
         for k in 0..20 {
             let t = f64::from(k) * 0.1;
             init.on_gnss(&GnssSample {

@@ -1,47 +1,19 @@
 //! Many vehicles: one [`Managed`] session per vehicle, each behind its own lock (a
 //! vehicle's trouble stays its own), a bound on their number, idle eviction.
+//! What opens a session is in [`OpenSpec`], what it answers in [`PoseReport`], its
+//! snapshot format in [`super::snapshot`].
 
 use std::collections::{BTreeMap, HashMap};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use nalgebra::SMatrix;
-
-use crate::filter::{ErrorIndex as I, ImuNoise};
-use crate::geo::{EnuFrame, Geodetic};
-use crate::velocity::VelocityEstimate;
-use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
-
-use super::{BatchError, Feed, FeedLimits, Pose, Sample, Session, SessionConfig};
-
-/// What opens a session.
-#[derive(Debug, Clone)]
-pub struct OpenSpec {
-    /// The vehicle; one live session per vehicle (a second open resumes it).
-    pub vehicle_id: String,
-    /// Velocity source name; empty: the manager's default.
-    pub source: String,
-    /// Bundle folder name under the models folder for a learned source; empty: the
-    /// source's own (`evc-mamba`, `transformer`).
-    pub model: String,
-    /// IMU position (m, vehicle frame from the CoG) and mounting rotation (rad).
-    pub imu_position: [f64; 3],
-    /// See `imu_position`.
-    pub imu_rpy: [f64; 3],
-    /// GNSS antenna lever arm (m).
-    pub antenna: [f64; 3],
-    /// Vehicle geometry (for the kinematic source).
-    pub geometry: Geometry,
-    /// ENU origin, if known: WGS84 output and the Earth rate.
-    pub origin: Option<Geodetic>,
-    /// Gravity magnitude (m/s²).
-    pub gravity: f64,
-    /// Poses per second in answers; 0: one per batch.
-    pub output_rate_hz: f64,
-    /// A snapshot to continue from (empty: start fresh).
-    pub snapshot: Vec<u8>,
-}
+use super::{
+    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, metrics, report, snapshot,
+};
+use crate::geo::EnuFrame;
+use crate::sensors::Sample;
+use crate::velocity::registry::{SourceError, SourceRegistry};
 
 /// Errors of the manager (the transports map them to status codes).
 #[derive(Debug, thiserror::Error)]
@@ -79,53 +51,6 @@ pub struct SessionInfo {
     pub source: String,
     /// True when an open found the vehicle's session alive.
     pub resumed: bool,
-}
-
-/// Health of a session's filter.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Health {
-    /// Not initialised yet (standstill and GNSS course needed).
-    Uninitialised,
-    /// Running.
-    Ok,
-    /// GNSS refused too often; the covariance was reopened at least once.
-    Recovering,
-}
-
-impl Health {
-    /// The wire name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Health::Uninitialised => "uninitialised",
-            Health::Ok => "ok",
-            Health::Recovering => "recovering",
-        }
-    }
-}
-
-/// Everything a pose answer carries.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PoseReport {
-    /// The pose (time, nominal state, horizontal covariance).
-    pub pose: Pose,
-    /// WGS84 position, when the session has an origin.
-    pub geodetic: Option<Geodetic>,
-    /// Covariance of `[p, v, dtheta]`, 9x9 row-major.
-    pub covariance: Vec<f64>,
-    /// The last virtual velocity.
-    pub velocity: Option<VelocityEstimate>,
-    /// Seconds since the last GNSS fix (None: never).
-    pub since_gnss: Option<f64>,
-    /// Dead reckoning: no GNSS for more than 1 s.
-    pub dead_reckoning: bool,
-    /// Filter health.
-    pub health: Health,
-    /// Rejections by reason: refused batches and gated or refused filter updates.
-    pub rejected: BTreeMap<String, u64>,
-    /// Source name.
-    pub source: String,
-    /// Standard deviation of the velocity scale factor (`pose.state.s`).
-    pub velocity_scale_std: f64,
 }
 
 /// One vehicle's session and its feed.
@@ -166,7 +91,7 @@ impl Managed {
                 self.last_gnss = Some(self.last_gnss.map_or(g.t, |t| t.max(g.t)));
             }
         }
-        let batch = samples.into_iter().map(|(_, s)| s).collect();
+        let batch = samples.into_iter().map(|(_, s)| s);
         let poses = self.feed.take(&mut self.session, batch, &self.limits);
         Ok(poses.into_iter().map(|p| self.report(p)).collect())
     }
@@ -180,37 +105,21 @@ impl Managed {
     /// held-back samples, counters. [`SessionManager::open`] with these bytes continues
     /// it, on this server or another.
     pub fn snapshot(&self) -> Vec<u8> {
-        let doc = serde_json::json!({
-            "format": SNAPSHOT_FORMAT,
-            "vehicle_id": self.info.vehicle_id,
-            "session": self.session.snapshot(),
-            "feed": self.feed,
-            "last_gnss": self.last_gnss,
-            "rejected": self.rejected,
-        });
-        serde_json::to_vec(&doc).unwrap_or_default()
+        snapshot::encode(
+            &self.info.vehicle_id,
+            &self.session,
+            &self.feed,
+            self.last_gnss,
+            &self.rejected,
+        )
     }
 
     fn restore(&mut self, bytes: &[u8]) -> Result<(), ManagerError> {
-        #[derive(serde::Deserialize)]
-        struct Doc {
-            format: String,
-            session: super::SessionSnapshot,
-            feed: Feed,
-            last_gnss: Option<f64>,
-            rejected: BTreeMap<String, u64>,
-        }
         let bad = |reason: String| ManagerError::Invalid {
             field: "snapshot".into(),
             reason,
         };
-        let doc: Doc = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
-        if doc.format != SNAPSHOT_FORMAT {
-            return Err(bad(format!(
-                "format {:?}, expected {SNAPSHOT_FORMAT}",
-                doc.format
-            )));
-        }
+        let doc = snapshot::decode(bytes).map_err(bad)?;
         self.session.restore(&doc.session).map_err(bad)?;
         self.feed = doc.feed;
         self.last_gnss = doc.last_gnss;
@@ -220,11 +129,10 @@ impl Managed {
 
     /// The 15x15 covariance of the navigation error state, row-major.
     pub fn covariance15(&self) -> Option<Vec<f64>> {
-        let f = self.session.filter()?;
-        let n = I::NAVIGATION;
+        let p = self.session.filter()?.navigation_covariance();
         Some(
-            (0..n)
-                .flat_map(|r| (0..n).map(move |c| f.p[(r, c)]))
+            (0..p.nrows())
+                .flat_map(|r| (0..p.ncols()).map(move |c| p[(r, c)]))
                 .collect(),
         )
     }
@@ -238,59 +146,15 @@ impl Managed {
     }
 
     fn report(&self, pose: Pose) -> PoseReport {
-        let mut rejected = self.rejected.clone();
-        let mut health = Health::Uninitialised;
-        let mut covariance = Vec::new();
-        let mut velocity_scale_std = 0.0;
-        if let Some(f) = self.session.filter() {
-            velocity_scale_std = f.p[(I::SCALE, I::SCALE)].max(0.0).sqrt();
-            health = if self.session.recoveries() > 0 {
-                Health::Recovering
-            } else {
-                Health::Ok
-            };
-            let idx = [
-                I::P,
-                I::P + 1,
-                I::P + 2,
-                I::V,
-                I::V + 1,
-                I::V + 2,
-                I::THETA,
-                I::THETA + 1,
-                I::THETA + 2,
-            ];
-            let p9 = SMatrix::<f64, 9, 9>::from_fn(|r, c| f.p[(idx[r], idx[c])]);
-            covariance = (0..9)
-                .flat_map(|r| (0..9).map(move |c| p9[(r, c)]))
-                .collect();
-            for (kind, n) in &f.rejections().gated {
-                *rejected.entry(format!("gated_{kind}")).or_default() += n;
-            }
-            for (kind, n) in &f.rejections().not_positive_definite {
-                *rejected
-                    .entry(format!("not_positive_definite_{kind}"))
-                    .or_default() += n;
-            }
-        }
-        let since_gnss = self.last_gnss.map(|t| pose.t - t);
-        PoseReport {
-            geodetic: self.frame.as_ref().map(|f| f.to_geodetic(&pose.state.p)),
-            covariance,
-            velocity: self.session.last_velocity().copied(),
-            dead_reckoning: since_gnss.is_none_or(|s| s > 1.0),
-            since_gnss,
-            health,
-            rejected,
-            source: self.info.source.clone(),
-            velocity_scale_std,
-            pose,
-        }
+        let cx = report::Context {
+            frame: self.frame.as_ref(),
+            last_gnss: self.last_gnss,
+            rejected: &self.rejected,
+            source: &self.info.source,
+        };
+        PoseReport::new(pose, &self.session, &cx)
     }
 }
-
-/// The snapshot format.
-pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/1";
 
 /// Limits of the manager.
 #[derive(Debug, Clone, Copy)]
@@ -331,15 +195,10 @@ fn build(
     registry: &SourceRegistry,
     source: &str,
 ) -> Result<Session, ManagerError> {
-    let config = SessionConfig::vehicle(
-        spec.imu_position,
-        spec.imu_rpy,
-        spec.antenna,
-        spec.origin.map_or(0.0, |o| o.lat_deg.to_radians()),
-        spec.gravity,
-        ImuNoise::NAVIGATION,
-    );
-    Ok(Session::new(config, registry.make(source, &spec.geometry)?))
+    Ok(Session::new(
+        spec.config(),
+        registry.make(source, &spec.geometry)?,
+    ))
 }
 
 /// Locks a session; a session whose lock was poisoned by a panic is still readable
@@ -370,55 +229,9 @@ impl SessionManager {
         &self.limits
     }
 
-    fn check(spec: &OpenSpec) -> Result<(), ManagerError> {
-        let invalid = |field: &str, reason: &str| ManagerError::Invalid {
-            field: field.into(),
-            reason: reason.into(),
-        };
-        if spec.vehicle_id.is_empty() || spec.vehicle_id.len() > 128 {
-            return Err(invalid("vehicle_id", "must be 1 to 128 characters"));
-        }
-        let finite = |field: &str, v: &[f64]| {
-            if v.iter().all(|x| x.is_finite()) {
-                Ok(())
-            } else {
-                Err(invalid(field, "not a finite number"))
-            }
-        };
-        finite("imu.position_m", &spec.imu_position)?;
-        finite("imu.rpy_rad", &spec.imu_rpy)?;
-        finite("gnss_antenna.position_m", &spec.antenna)?;
-        if spec
-            .imu_position
-            .iter()
-            .chain(&spec.antenna)
-            .any(|v| v.abs() > 20.0)
-        {
-            return Err(invalid(
-                "imu.position_m",
-                "a lever arm beyond 20 m is not a car",
-            ));
-        }
-        if !(spec.gravity > 9.0 && spec.gravity < 10.5) {
-            return Err(invalid("gravity_mps2", "must be within 9.0 .. 10.5 m/s^2"));
-        }
-        if !(spec.output_rate_hz.is_finite() && (0.0..=1000.0).contains(&spec.output_rate_hz)) {
-            return Err(invalid("output_rate_hz", "must be within 0 .. 1000"));
-        }
-        if let Some(o) = spec.origin
-            && !(o.lat_deg.abs() <= 90.0 && o.lon_deg.abs() <= 180.0 && o.alt_m.is_finite())
-        {
-            return Err(invalid(
-                "origin",
-                "latitude within ±90°, longitude within ±180°",
-            ));
-        }
-        Ok(())
-    }
-
     /// Opens a session for a vehicle, or resumes the vehicle's live one.
     pub fn open(&self, mut spec: OpenSpec) -> Result<SessionInfo, ManagerError> {
-        Self::check(&spec)?;
+        spec.validate()?;
         if spec.source.is_empty() {
             spec.source = self.default_source.clone();
         }
@@ -478,7 +291,7 @@ impl SessionManager {
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
         sessions.insert(id, Arc::new(Mutex::new(managed)));
-        metrics::gauge!("driftless_sessions").set(sessions.len() as f64);
+        metrics::sessions(sessions.len());
         Ok(info)
     }
 
@@ -514,12 +327,7 @@ impl SessionManager {
         let started = Instant::now();
         let n = samples.len();
         let out = self.with(id, |m| m.push(samples))?;
-        metrics::histogram!("driftless_batch_seconds").record(started.elapsed().as_secs_f64());
-        match &out {
-            Ok(_) => metrics::counter!("driftless_samples_total").increment(n as u64),
-            Err(e) => metrics::counter!("driftless_rejected_batches_total", "reason" => e.kind)
-                .increment(1),
-        }
+        metrics::batch(n, started.elapsed(), out.as_ref().map(|_| ()));
         Ok(out?)
     }
 
@@ -542,7 +350,7 @@ impl SessionManager {
         if vehicles.get(&info.vehicle_id) == Some(&info.session_id) {
             vehicles.remove(&info.vehicle_id);
         }
-        metrics::gauge!("driftless_sessions").set(self.lock_sessions().len() as f64);
+        metrics::sessions(self.lock_sessions().len());
         Ok(info)
     }
 

@@ -1,24 +1,30 @@
 //! One vehicle: its filter, its velocity source, its initialisation; fed sample by
-//! sample in time order. The same code runs in `driftless eval` (and, later, the server
-//! and `driftless replay`), so offline and served numbers are the same numbers.
+//! sample in time order through its [`Feed`]. The same code runs in the server, in
+//! `driftless eval` and in `driftless replay`, so offline and served numbers are the
+//! same numbers.
 
 mod feed;
 mod init;
 mod manager;
+mod metrics;
+mod report;
+mod snapshot;
+mod spec;
 
 use nalgebra::{Matrix2, Matrix3, Vector3};
 
-use crate::drive::{CorrevitSample, GnssSample, ImuSample, OsdSample};
 use crate::filter::{
-    Cov, ErrorIndex as I, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal, UpdateOutcome,
+    Cov, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal, Prior, UpdateOutcome,
 };
+use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
-pub use feed::{BatchError, Feed, FeedLimits, Sample, drive_samples, in_order};
+pub use feed::{BatchError, Feed, FeedLimits};
 pub use init::Initializer;
-pub use manager::{
-    Health, Managed, ManagerError, ManagerLimits, OpenSpec, PoseReport, SessionInfo, SessionManager,
-};
+pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
+pub use report::{Health, PoseReport};
+pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot};
+pub use spec::OpenSpec;
 
 /// What a session needs to know about its vehicle and sensors.
 #[derive(Debug, Clone)]
@@ -53,8 +59,8 @@ impl SessionConfig {
     /// A vehicle's configuration with the filter's standard settings: IMU noise
     /// `noise`, a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
     /// a 99.99 % innovation gate, the source's prior on its scale factor and a 3e-5/√s
-    /// walk. The server and `driftless eval` both build sessions
-    /// with it, so that their poses agree.
+    /// walk. Sessions are built with it through [`OpenSpec::config`], in the server and
+    /// in `driftless eval` alike, so that their poses agree.
     pub fn vehicle(
         imu_position: [f64; 3],
         imu_rpy: [f64; 3],
@@ -94,23 +100,6 @@ pub struct Pose {
     pub position_cov: Matrix2<f64>,
 }
 
-/// Everything of a session that changes as it runs, for a snapshot; with the same
-/// configuration and source it continues exactly where it was taken.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
-pub struct SessionSnapshot {
-    init: Initializer,
-    mount_previous: Option<(f64, Vector3<f64>)>,
-    filter: Option<crate::filter::EskfState>,
-    last_imu: Option<f64>,
-    gnss_enabled: bool,
-    standstill: bool,
-    last_velocity: Option<VelocityEstimate>,
-    gnss_gated_run: u32,
-    recoveries: u32,
-    source: String,
-    source_state: serde_json::Value,
-}
-
 /// One vehicle's estimator.
 pub struct Session {
     config: SessionConfig,
@@ -119,7 +108,6 @@ pub struct Session {
     init: Initializer,
     filter: Option<Eskf>,
     last_imu: Option<f64>,
-    gnss_enabled: bool,
     standstill: bool,
     last_velocity: Option<VelocityEstimate>,
     gnss_gated_run: u32,
@@ -141,7 +129,6 @@ impl Session {
             init,
             filter: None,
             last_imu: None,
-            gnss_enabled: true,
             standstill: false,
             last_velocity: None,
             gnss_gated_run: 0,
@@ -149,60 +136,9 @@ impl Session {
         }
     }
 
-    /// The session's changing state.
-    pub fn snapshot(&self) -> SessionSnapshot {
-        SessionSnapshot {
-            init: self.init.clone(),
-            mount_previous: self.mount.previous(),
-            filter: self.filter.as_ref().map(Eskf::state),
-            last_imu: self.last_imu,
-            gnss_enabled: self.gnss_enabled,
-            standstill: self.standstill,
-            last_velocity: self.last_velocity,
-            gnss_gated_run: self.gnss_gated_run,
-            recoveries: self.recoveries,
-            source: self.source.name().to_string(),
-            source_state: self.source.save(),
-        }
-    }
-
-    /// Continues from a snapshot of a session with the same configuration and source.
-    pub fn restore(&mut self, s: &SessionSnapshot) -> Result<(), String> {
-        if s.source != self.source.name() {
-            return Err(format!(
-                "the snapshot is of a {} session, this one runs {}",
-                s.source,
-                self.source.name()
-            ));
-        }
-        self.source.load(&s.source_state)?;
-        self.filter = match &s.filter {
-            Some(st) => {
-                let mut f = self.start(st.x, Cov::zeros());
-                f.set_state(st)?;
-                Some(f)
-            }
-            None => None,
-        };
-        self.init = s.init.clone();
-        self.mount.set_previous(s.mount_previous);
-        self.last_imu = s.last_imu;
-        self.gnss_enabled = s.gnss_enabled;
-        self.standstill = s.standstill;
-        self.last_velocity = s.last_velocity;
-        self.gnss_gated_run = s.gnss_gated_run;
-        self.recoveries = s.recoveries;
-        Ok(())
-    }
-
     /// The velocity source's name.
     pub fn method(&self) -> &'static str {
         self.source.name()
-    }
-
-    /// Use GNSS fixes (true) or ignore them, as in an outage (false).
-    pub fn set_gnss_enabled(&mut self, enabled: bool) {
-        self.gnss_enabled = enabled;
     }
 
     /// The filter, once initialised.
@@ -225,9 +161,19 @@ impl Session {
         let f = self.filter.as_ref()?;
         Some(Pose {
             t: self.last_imu.unwrap_or(0.0),
-            state: f.x,
-            position_cov: f.p.fixed_view::<2, 2>(I::P, I::P).into_owned(),
+            state: *f.nominal(),
+            position_cov: f.horizontal_position_covariance(),
         })
+    }
+
+    /// One sample of any stream; samples must come in [`crate::sensors::in_order`].
+    pub fn apply(&mut self, sample: &Sample) {
+        match sample {
+            Sample::Onboard(s) => self.on_onboard(s),
+            Sample::ExternalVelocity(s) => self.on_external_velocity(s),
+            Sample::Gnss(s) => self.on_gnss(s),
+            Sample::Imu(s) => self.on_imu(s),
+        }
     }
 
     /// One IMU sample (sensor frame, interval mean).
@@ -245,8 +191,8 @@ impl Session {
                 }
             }
             (None, _) => {
-                if let Some((x, p)) = self.init.on_imu(s.t, &accel, &gyro) {
-                    self.filter = Some(self.start(x, p));
+                if let Some((x, prior)) = self.init.on_imu(s.t, &accel, &gyro) {
+                    self.filter = Some(self.start(x, prior));
                 }
             }
             _ => {}
@@ -254,26 +200,23 @@ impl Session {
     }
 
     /// One onboard sample: standstill detection and the velocity source.
-    pub fn on_osd(&mut self, s: &OsdSample) {
+    pub fn on_onboard(&mut self, s: &OnboardSample) {
         self.standstill = s.mean_wheel_speed() == 0.0;
-        self.init.on_osd(s);
-        if let Some(e) = self.source.on_osd(s) {
+        self.init.on_onboard(s);
+        if let Some(e) = self.source.on_onboard(s) {
             self.apply_velocity(e);
         }
     }
 
     /// One external velocity reading (used by sources built on it).
-    pub fn on_external(&mut self, s: &CorrevitSample) {
-        if let Some(e) = self.source.on_external(s) {
+    pub fn on_external_velocity(&mut self, s: &ExternalVelocitySample) {
+        if let Some(e) = self.source.on_external_velocity(s) {
             self.apply_velocity(e);
         }
     }
 
-    /// One GNSS fix (ignored while GNSS is disabled).
+    /// One GNSS fix of the antenna.
     pub fn on_gnss(&mut self, s: &GnssSample) {
-        if !self.gnss_enabled {
-            return;
-        }
         self.init.on_gnss(s);
         if let Some(f) = &mut self.filter {
             let cov = Matrix3::from_diagonal(&s.sigma.component_mul(&s.sigma));
@@ -289,9 +232,7 @@ impl Session {
             if self.gnss_gated_run >= GNSS_LOCKOUT {
                 // A filter that refuses every fix is overconfident, not right: open up
                 // position and velocity and take the fix (GNSS outranks dead reckoning).
-                for i in I::P..I::V + 3 {
-                    f.p[(i, i)] += if i < I::V { 1.0 } else { 0.25 };
-                }
+                f.inflate_position_velocity(1.0, 0.25);
                 f.update(&m);
                 self.gnss_gated_run = 0;
                 self.recoveries += 1;
@@ -321,11 +262,16 @@ impl Session {
         });
     }
 
-    /// A filter from the initializer's navigation state and covariance, with the scale
-    /// factor's prior.
-    fn start(&self, x: Nominal, mut p: Cov) -> Eskf {
+    /// A filter from the initializer's navigation state and prior, with the scale
+    /// factor's prior put in.
+    fn start(&self, x: Nominal, mut prior: Prior) -> Eskf {
         let std = (self.config.velocity_scale_std).unwrap_or_else(|| self.source.scale_std());
-        p[(I::SCALE, I::SCALE)] = std.powi(2);
+        prior.scale = std.powi(2);
+        self.filter_at(x, prior.covariance())
+    }
+
+    /// A filter with this session's noise, gravity, Earth rate, gate and scale walk.
+    fn filter_at(&self, x: Nominal, p: Cov) -> Eskf {
         Eskf::new(
             x,
             p,

@@ -4,7 +4,7 @@
 use nalgebra::Vector2;
 
 use super::{VelocityEstimate, VelocityFrame, VelocitySource};
-use crate::drive::{CorrevitSample, OsdSample};
+use crate::sensors::{ExternalVelocitySample, OnboardSample};
 
 /// Passes the sensor's CoG velocity (horizontal frame) through with a variance of
 /// `(rel * |v| + abs)²` per axis: about 0.1 % of speed and a few mm/s for a Correvit.
@@ -30,7 +30,7 @@ impl VelocitySource for External {
         "correvit"
     }
 
-    fn on_osd(&mut self, _sample: &OsdSample) -> Option<VelocityEstimate> {
+    fn on_onboard(&mut self, _sample: &OnboardSample) -> Option<VelocityEstimate> {
         None
     }
 
@@ -39,7 +39,7 @@ impl VelocitySource for External {
         self.rel
     }
 
-    fn on_external(&mut self, s: &CorrevitSample) -> Option<VelocityEstimate> {
+    fn on_external_velocity(&mut self, s: &ExternalVelocitySample) -> Option<VelocityEstimate> {
         let sigma = self.rel * s.velocity.norm() + self.abs;
         Some(VelocityEstimate {
             t: s.t,
@@ -59,13 +59,13 @@ mod tests {
     fn passes_the_reading_through_with_a_speed_dependent_variance() {
         let mut e = External::default();
         let slow = e
-            .on_external(&CorrevitSample {
+            .on_external_velocity(&ExternalVelocitySample {
                 t: 1.0,
                 velocity: Vector2::new(1.0, 0.0),
             })
             .expect("estimate");
         let fast = e
-            .on_external(&CorrevitSample {
+            .on_external_velocity(&ExternalVelocitySample {
                 t: 2.0,
                 velocity: Vector2::new(30.0, 0.5),
             })

@@ -12,7 +12,7 @@
 use nalgebra::Vector2;
 
 use super::{VelocityEstimate, VelocityFrame, VelocitySource};
-use crate::drive::OsdSample;
+use crate::sensors::OnboardSample;
 
 /// Geometry and the variance model of the kinematic baseline.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -66,7 +66,7 @@ impl VelocitySource for Kinematic {
         "kinematic"
     }
 
-    fn on_osd(&mut self, s: &OsdSample) -> Option<VelocityEstimate> {
+    fn on_onboard(&mut self, s: &OnboardSample) -> Option<VelocityEstimate> {
         let p = &self.params;
         let delta = s.steering_wheel_angle / p.steering_ratio;
         let front = 0.5 * (s.wheel_speed_fl + s.wheel_speed_fr) * delta.cos();
@@ -89,14 +89,14 @@ impl VelocitySource for Kinematic {
 mod tests {
     use super::*;
 
-    fn sample(speed: f64, steering_wheel_angle: f64, lat: f64) -> OsdSample {
-        OsdSample::rolling(speed, steering_wheel_angle, lat)
+    fn sample(speed: f64, steering_wheel_angle: f64, lat: f64) -> OnboardSample {
+        OnboardSample::rolling(speed, steering_wheel_angle, lat)
     }
 
     #[test]
     fn straight_ahead_is_the_wheel_speed() {
         let mut k = Kinematic::new(KinematicParams::new(2.6, 1.2, 15.0));
-        let e = k.on_osd(&sample(10.0, 0.0, 0.0)).expect("estimate");
+        let e = k.on_onboard(&sample(10.0, 0.0, 0.0)).expect("estimate");
         assert!((e.v - Vector2::new(10.0, 0.0)).norm() < 1e-12);
         assert_eq!(e.frame, VelocityFrame::Body);
     }
@@ -106,13 +106,13 @@ mod tests {
         let p = KinematicParams::new(2.6, 1.2, 15.0);
         let mut k = Kinematic::new(p);
         let sw = 15.0 * 0.1; // 0.1 rad at the road wheels
-        let e = k.on_osd(&sample(5.0, sw, 1.0)).expect("estimate");
+        let e = k.on_onboard(&sample(5.0, sw, 1.0)).expect("estimate");
         let vx = 0.5 * (5.0 * 0.1f64.cos() + 5.0);
         assert!((e.v.x - vx).abs() < 1e-12);
         assert!((e.v.y - vx * 0.1f64.tan() * 1.4 / 2.6).abs() < 1e-12);
         assert!(e.v.y > 0.0);
         // more lateral acceleration, more lateral variance
-        let hard = k.on_osd(&sample(5.0, sw, 8.0)).expect("estimate");
+        let hard = k.on_onboard(&sample(5.0, sw, 8.0)).expect("estimate");
         assert!(hard.var.y > e.var.y);
     }
 }

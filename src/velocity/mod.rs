@@ -12,7 +12,7 @@ pub mod registry;
 
 use nalgebra::Vector2;
 
-use crate::drive::{CorrevitSample, OsdSample};
+use crate::sensors::{ExternalVelocitySample, OnboardSample};
 
 pub use external::External;
 pub use kinematic::{Kinematic, KinematicParams};
@@ -60,9 +60,12 @@ pub trait VelocitySource: Send {
     /// The method's name in reports (`none`, `kinematic`, `correvit`, ...).
     fn name(&self) -> &'static str;
     /// One onboard sample; an estimate if the source makes one from it.
-    fn on_osd(&mut self, sample: &OsdSample) -> Option<VelocityEstimate>;
+    fn on_onboard(&mut self, sample: &OnboardSample) -> Option<VelocityEstimate>;
     /// One external velocity reading; only sources built on such a sensor use it.
-    fn on_external(&mut self, _sample: &CorrevitSample) -> Option<VelocityEstimate> {
+    fn on_external_velocity(
+        &mut self,
+        _sample: &ExternalVelocitySample,
+    ) -> Option<VelocityEstimate> {
         None
     }
     /// Prior standard deviation of the scale factor of this source's `v_x` (1), which

@@ -1,7 +1,7 @@
 //! No correction: pure dead reckoning.
 
 use super::{VelocityEstimate, VelocitySource};
-use crate::drive::OsdSample;
+use crate::sensors::OnboardSample;
 
 /// Never gives a velocity: the filter dead-reckons on the IMU alone.
 #[derive(Debug, Clone, Copy, Default)]
@@ -12,7 +12,7 @@ impl VelocitySource for NoCorrection {
         "none"
     }
 
-    fn on_osd(&mut self, _sample: &OsdSample) -> Option<VelocityEstimate> {
+    fn on_onboard(&mut self, _sample: &OnboardSample) -> Option<VelocityEstimate> {
         None
     }
 }

@@ -35,12 +35,40 @@ pub enum SourceError {
 pub const STREAM_EVERY: usize = 5;
 
 /// Which backend runs a learned model.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// The pure-Rust Mamba (Mamba bundles only).
     Native,
     /// ONNX Runtime (`step.onnx` in stream mode, `window.onnx` in window mode).
     Onnx,
+}
+
+impl Backend {
+    /// Its name in configuration, flags and `NAME@backend` methods.
+    pub fn name(self) -> &'static str {
+        match self {
+            Backend::Native => "native",
+            Backend::Onnx => "onnx",
+        }
+    }
+}
+
+impl std::fmt::Display for Backend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Backend {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Backend, String> {
+        [Backend::Native, Backend::Onnx]
+            .into_iter()
+            .find(|b| b.name() == s)
+            .ok_or_else(|| format!("unknown backend {s:?}: native or onnx"))
+    }
 }
 
 /// Where learned models come from and how they run.
@@ -76,7 +104,7 @@ impl Default for LearnedOptions {
 }
 
 /// What the kinematic source needs of the vehicle.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Default)]
 pub struct Geometry {
     /// Wheelbase (m).
     pub wheelbase_m: f64,
@@ -114,9 +142,12 @@ impl SourceRegistry {
     fn parse(&self, method: &str) -> Result<(String, String, Backend), SourceError> {
         let (rest, backend) = match method.split_once('@') {
             None => (method, self.options.backend),
-            Some((rest, "native")) => (rest, Backend::Native),
-            Some((rest, "onnx")) => (rest, Backend::Onnx),
-            Some(_) => return Err(SourceError::Unknown(method.into())),
+            Some((rest, backend)) => (
+                rest,
+                backend
+                    .parse()
+                    .map_err(|_| SourceError::Unknown(method.into()))?,
+            ),
         };
         let (name, bundle) = rest.split_once(':').unwrap_or((rest, rest));
         // a bundle is a folder name under the models folder, never a path

@@ -11,8 +11,9 @@ use super::error::{ImportError, TimeColumn};
 use super::options::{ImportOptions, LateralSign, YawConvention};
 use crate::drive::ValueProblem;
 use crate::drive::csv::{Next, Rows, parse_value};
-use crate::drive::format::{CorrevitSample, GnssSample, ImuSample, OsdSample, Record, TruthSample};
+use crate::drive::format::{Record, TruthSample};
 use crate::geo::{EnuFrame, Geodetic};
+use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
 use crate::units::{deg_to_rad, g_to_mps2, kmh_to_mps, kpa_to_pa};
 
 /// Unix time of the GPS epoch, 1980-01-06T00:00:00Z (s).
@@ -205,16 +206,16 @@ struct OsdConv {
 }
 
 impl Convert for OsdConv {
-    type Sample = OsdSample;
+    type Sample = OnboardSample;
     fn convert(
         &mut self,
         r: &Row,
         t: f64,
         _: &mut Context,
-    ) -> Result<Step<OsdSample>, ImportError> {
+    ) -> Result<Step<OnboardSample>, ImportError> {
         Ok(Step::from_cells(
             r.cells(self.cols)?,
-            |[speedo, steer, yaw, lat, brake, fl, fr, rl, rr]| OsdSample {
+            |[speedo, steer, yaw, lat, brake, fl, fr, rl, rr]| OnboardSample {
                 t,
                 speedometer: kmh_to_mps(speedo),
                 steering_wheel_angle: deg_to_rad(steer),
@@ -342,14 +343,14 @@ struct CorrevitConv {
 }
 
 impl Convert for CorrevitConv {
-    type Sample = CorrevitSample;
+    type Sample = ExternalVelocitySample;
     fn convert(
         &mut self,
         r: &Row,
         t: f64,
         _: &mut Context,
-    ) -> Result<Step<CorrevitSample>, ImportError> {
-        let sample = |velocity| CorrevitSample { t, velocity };
+    ) -> Result<Step<ExternalVelocitySample>, ImportError> {
+        let sample = |velocity| ExternalVelocitySample { t, velocity };
         Ok(match self.cols {
             CorrevitCols::Cog(cols) => {
                 Step::from_cells(r.cells(cols)?, |[x, y]| sample(Vector2::new(x, y)))
@@ -533,10 +534,10 @@ impl<C: Convert> Builder<C> {
 pub(super) struct FileOutput {
     pub name: String,
     pub layout: Layout,
-    pub osd: Produced<OsdSample>,
+    pub onboard: Produced<OnboardSample>,
     pub imu: Produced<ImuSample>,
     pub gnss: Produced<GnssSample>,
-    pub correvit: Produced<CorrevitSample>,
+    pub external_velocity: Produced<ExternalVelocitySample>,
     pub truth: Produced<TruthSample>,
     /// The Correvit velocity came from the sensor's point and its raw
     /// lateral component is exactly 0 in every row.
@@ -595,10 +596,10 @@ impl TimeCols {
 
 /// The five drive files' builders for one input file.
 struct Builders {
-    osd: Builder<OsdConv>,
+    onboard: Builder<OsdConv>,
     imu: Builder<ImuConv>,
     gnss: Builder<GnssConv>,
-    correvit: Builder<CorrevitConv>,
+    external_velocity: Builder<CorrevitConv>,
     truth: Builder<TruthConv>,
 }
 
@@ -778,20 +779,20 @@ impl Builders {
             ));
         }
         Builders {
-            osd: Builder::new(file, osd, time),
+            onboard: Builder::new(file, osd, time),
             imu: Builder::new(file, imu, time),
             gnss: Builder::new(file, gnss, gnss_time),
-            correvit: Builder::new(file, correvit, time),
+            external_velocity: Builder::new(file, correvit, time),
             truth: Builder::new(file, truth, time),
         }
     }
 
     fn push(&mut self, r: &Row, t: f64, ctx: &mut Context) -> Result<(), ImportError> {
-        self.osd.push(r, t, ctx)?;
+        self.onboard.push(r, t, ctx)?;
         self.imu.push(r, t, ctx)?;
         // GNSS before truth: a fix on the first row becomes the ENU origin.
         self.gnss.push(r, t, ctx)?;
-        self.correvit.push(r, t, ctx)?;
+        self.external_velocity.push(r, t, ctx)?;
         self.truth.push(r, t, ctx)
     }
 }
@@ -943,16 +944,16 @@ pub(super) fn read_input(path: &Path, ctx: &mut Context) -> Result<FileOutput, I
         heights
     });
     let correvit_vy_all_zero = builders
-        .correvit
+        .external_velocity
         .conv()
         .is_some_and(|c| matches!(c.cols, CorrevitCols::Poi(_)) && c.vy_all_zero);
     Ok(FileOutput {
         name: name.clone(),
         layout: header.layout,
-        osd: builders.osd.finish(),
+        onboard: builders.onboard.finish(),
         imu: builders.imu.finish(),
         gnss: builders.gnss.finish(),
-        correvit: builders.correvit.finish(),
+        external_velocity: builders.external_velocity.finish(),
         truth: builders.truth.finish(),
         correvit_vy_all_zero,
         heights,

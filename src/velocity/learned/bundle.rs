@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::drive::OsdSample;
+use crate::sensors::OnboardSample;
 use crate::velocity::VelocityFrame;
 
 /// Errors of loading or running a model.
@@ -174,7 +174,7 @@ impl ModelMeta {
         if m == 0 {
             return Err(bad("inputs.channels", "empty".into()));
         }
-        let probe = OsdSample::default();
+        let probe = OnboardSample::default();
         for c in &self.inputs.channels {
             if osd_channel(&probe, c).is_none() {
                 return Err(bad(
@@ -228,7 +228,7 @@ impl ModelMeta {
 }
 
 /// One onboard channel of a sample by its column name (SI units).
-pub fn osd_channel(s: &OsdSample, name: &str) -> Option<f64> {
+pub fn osd_channel(s: &OnboardSample, name: &str) -> Option<f64> {
     Some(match name {
         "speedometer" => s.speedometer,
         "steering_wheel_angle" => s.steering_wheel_angle,
@@ -329,7 +329,7 @@ impl Bundle {
     }
 
     /// The inputs of a sample in the bundle's channel order, as the graphs take them (f32).
-    pub fn inputs(&self, s: &OsdSample) -> Vec<f32> {
+    pub fn inputs(&self, s: &OnboardSample) -> Vec<f32> {
         self.meta
             .inputs
             .channels

@@ -7,7 +7,7 @@ use super::bundle::{Architecture, Bundle, ModelError};
 use super::native::{Mamba, MambaState};
 use super::nig::Nig;
 use super::onnx::{OnnxRuntime, OnnxStep, OnnxWindow};
-use crate::drive::OsdSample;
+use crate::sensors::OnboardSample;
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
 /// How the model sees the stream.
@@ -28,13 +28,10 @@ pub enum Mode {
 pub enum Engine {
     /// The pure-Rust Mamba.
     Native(Arc<Mamba>),
-    /// `step.onnx` (stream) or `window.onnx` (window) in ONNX Runtime.
-    Onnx {
-        /// Set in stream mode.
-        step: Option<OnnxStep>,
-        /// Set in window mode.
-        window: Option<OnnxWindow>,
-    },
+    /// `step.onnx` in ONNX Runtime: stream mode.
+    OnnxStep(OnnxStep),
+    /// `window.onnx` in ONNX Runtime: window mode.
+    OnnxWindow(OnnxWindow),
 }
 
 impl Engine {
@@ -46,14 +43,8 @@ impl Engine {
     /// An ONNX Runtime engine for `mode`.
     pub fn onnx(bundle: &Bundle, mode: Mode, runtime: &OnnxRuntime) -> Result<Engine, ModelError> {
         Ok(match mode {
-            Mode::Stream => Engine::Onnx {
-                step: Some(OnnxStep::new(bundle, runtime)?),
-                window: None,
-            },
-            Mode::Window { .. } => Engine::Onnx {
-                step: None,
-                window: Some(OnnxWindow::new(bundle, runtime)?),
-            },
+            Mode::Stream => Engine::OnnxStep(OnnxStep::new(bundle, runtime)?),
+            Mode::Window { .. } => Engine::OnnxWindow(OnnxWindow::new(bundle, runtime)?),
         })
     }
 }
@@ -99,13 +90,8 @@ impl Learned {
                 ));
             }
             (Engine::Native(m), _) => m.state(),
-            (Engine::Onnx { step: Some(s), .. }, Mode::Stream) => s.state(),
-            (
-                Engine::Onnx {
-                    window: Some(_), ..
-                },
-                Mode::Window { .. },
-            ) => MambaState {
+            (Engine::OnnxStep(s), Mode::Stream) => s.state(),
+            (Engine::OnnxWindow(_), Mode::Window { .. }) => MambaState {
                 conv: Vec::new(),
                 ssm: Vec::new(),
             },
@@ -165,9 +151,7 @@ impl Learned {
     fn infer(&mut self, input: &[f32]) -> Result<Option<[f32; 8]>, ModelError> {
         match (self.mode, &mut self.engine) {
             (Mode::Stream, Engine::Native(m)) => Ok(Some(m.step(&mut self.state, input))),
-            (Mode::Stream, Engine::Onnx { step: Some(s), .. }) => {
-                s.step(&mut self.state, input).map(Some)
-            }
+            (Mode::Stream, Engine::OnnxStep(s)) => s.step(&mut self.state, input).map(Some),
             (Mode::Window { stride }, engine) => {
                 if self.rows.len() == self.window {
                     self.rows.pop_front();
@@ -181,13 +165,12 @@ impl Learned {
                 let flat: Vec<f32> = self.rows.iter().flatten().copied().collect();
                 match engine {
                     Engine::Native(m) => Ok(Some(m.window(&flat))),
-                    Engine::Onnx {
-                        window: Some(w), ..
-                    } => Ok(w.run(&flat)?.first().copied()),
-                    Engine::Onnx { .. } => Err(ModelError::invalid("mode", "no window engine")),
+                    Engine::OnnxWindow(w) => Ok(w.run(&flat)?.first().copied()),
+                    // `Learned::new` pairs engines and modes
+                    Engine::OnnxStep(_) => Err(ModelError::invalid("mode", "no window engine")),
                 }
             }
-            (Mode::Stream, Engine::Onnx { .. }) => {
+            (Mode::Stream, Engine::OnnxWindow(_)) => {
                 Err(ModelError::invalid("mode", "no step engine"))
             }
         }
@@ -199,7 +182,7 @@ impl VelocitySource for Learned {
         self.name
     }
 
-    fn on_osd(&mut self, s: &OsdSample) -> Option<VelocityEstimate> {
+    fn on_onboard(&mut self, s: &OnboardSample) -> Option<VelocityEstimate> {
         let input = self.bundle.inputs(s);
         if input.iter().any(|v| !v.is_finite()) {
             return None;

@@ -1,0 +1,239 @@
+//! The samples every part of driftless speaks: IMU, onboard (CAN), GNSS and external
+//! velocity readings, and the one order in which a session applies them.
+//!
+//! These are the estimator's own types (as PX4's `imuSample`/`gnssSample` are EKF2's):
+//! the filter, the velocity sources, the session and the transports use them; recorded
+//! drives (`crate::drive`) read and write them. Units are SI, frames as documented on
+//! each field; nothing here does I/O. Each stream has one name, the same in code, in
+//! `proto/driftless/v1` and in the REST API: `imu`, `onboard`, `gnss`,
+//! `external_velocity` ([`Sample::stream`]).
+
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// One IMU reading in the IMU's own sensor frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ImuSample {
+    /// Time (s).
+    pub t: f64,
+    /// Specific force (m/s^2), gravity included: at rest and level `az` is about +9.81.
+    pub accel: Vector3<f64>,
+    /// Angular rate (rad/s).
+    pub gyro: Vector3<f64>,
+}
+
+/// One sample of the nine onboard (CAN) channels, SI units, ISO 8855 signs.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct OnboardSample {
+    /// CAN receive time (s).
+    pub t: f64,
+    /// Dashboard speed (m/s).
+    pub speedometer: f64,
+    /// Steering *wheel* angle (rad), positive to the left.
+    pub steering_wheel_angle: f64,
+    /// ESC yaw rate (rad/s), positive to the left.
+    pub yaw_rate: f64,
+    /// ESC lateral acceleration (m/s^2), positive to the left.
+    pub lateral_acceleration: f64,
+    /// Master cylinder brake pressure, gauge (Pa).
+    pub brake_pressure: f64,
+    /// Front-left wheel speed (m/s).
+    pub wheel_speed_fl: f64,
+    /// Front-right wheel speed (m/s).
+    pub wheel_speed_fr: f64,
+    /// Rear-left wheel speed (m/s).
+    pub wheel_speed_rl: f64,
+    /// Rear-right wheel speed (m/s).
+    pub wheel_speed_rr: f64,
+}
+
+impl OnboardSample {
+    /// A sample with all four wheels at `speed` (m/s), for tests of the consumers.
+    #[cfg(test)]
+    pub(crate) fn rolling(
+        speed: f64,
+        steering_wheel_angle: f64,
+        lateral_acceleration: f64,
+    ) -> OnboardSample {
+        OnboardSample {
+            t: 0.0,
+            speedometer: speed,
+            steering_wheel_angle,
+            yaw_rate: 0.0,
+            lateral_acceleration,
+            brake_pressure: 0.0,
+            wheel_speed_fl: speed,
+            wheel_speed_fr: speed,
+            wheel_speed_rl: speed,
+            wheel_speed_rr: speed,
+        }
+    }
+
+    /// Mean of the four wheel speeds (m/s).
+    pub fn mean_wheel_speed(&self) -> f64 {
+        0.25 * (self.wheel_speed_fl
+            + self.wheel_speed_fr
+            + self.wheel_speed_rl
+            + self.wheel_speed_rr)
+    }
+}
+
+/// One GNSS fix of the antenna.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GnssSample {
+    /// Time of fix (s).
+    pub t: f64,
+    /// Antenna position, ENU (m).
+    pub position: Vector3<f64>,
+    /// 1-sigma of each position component as reported by the receiver (m).
+    pub sigma: Vector3<f64>,
+}
+
+/// One reading of an external optical velocity sensor, already at the CoG.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExternalVelocitySample {
+    /// Time (s).
+    pub t: f64,
+    /// CoG velocity in the horizontal vehicle frame (m/s).
+    pub velocity: Vector2<f64>,
+}
+
+/// One sample of any stream.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+// serialized under the stream names; the aliases read snapshots of servers that named
+// the variants `Osd` and `External`
+#[serde(rename_all = "snake_case")]
+pub enum Sample {
+    /// Onboard (CAN) channels.
+    #[serde(alias = "Osd")]
+    Onboard(OnboardSample),
+    /// External velocity sensor (a Correvit-class optical sensor).
+    #[serde(alias = "External")]
+    ExternalVelocity(ExternalVelocitySample),
+    /// GNSS antenna fix.
+    #[serde(alias = "Gnss")]
+    Gnss(GnssSample),
+    /// IMU interval mean: the filter advances on these.
+    #[serde(alias = "Imu")]
+    Imu(ImuSample),
+}
+
+impl Sample {
+    /// Its timestamp (s).
+    pub fn t(&self) -> f64 {
+        match self {
+            Sample::Onboard(s) => s.t,
+            Sample::ExternalVelocity(s) => s.t,
+            Sample::Gnss(s) => s.t,
+            Sample::Imu(s) => s.t,
+        }
+    }
+
+    /// Rank at equal time: everything stamped at or before an IMU sample is applied
+    /// before it, onboard first (its velocity), then external, then GNSS.
+    fn rank(&self) -> u8 {
+        match self {
+            Sample::Onboard(_) => 0,
+            Sample::ExternalVelocity(_) => 1,
+            Sample::Gnss(_) => 2,
+            Sample::Imu(_) => 3,
+        }
+    }
+
+    /// The application order key.
+    pub fn key(&self) -> (f64, u8) {
+        (self.t(), self.rank())
+    }
+
+    /// The stream's name, for messages.
+    pub fn stream(&self) -> &'static str {
+        match self {
+            Sample::Onboard(_) => "onboard",
+            Sample::ExternalVelocity(_) => "external_velocity",
+            Sample::Gnss(_) => "gnss",
+            Sample::Imu(_) => "imu",
+        }
+    }
+
+    /// The first non-finite or impossible field, as `(field, reason)`.
+    pub fn problem(&self) -> Option<(&'static str, &'static str)> {
+        const NOT_FINITE: &str = "not a finite number";
+        let t = self.t();
+        if !t.is_finite() {
+            return Some(("t", NOT_FINITE));
+        }
+        let bad = |fields: &[(&'static str, f64)]| {
+            fields
+                .iter()
+                .find(|(_, v)| !v.is_finite())
+                .map(|(f, _)| (*f, NOT_FINITE))
+        };
+        match self {
+            Sample::Imu(s) => bad(&[
+                ("accel.x", s.accel.x),
+                ("accel.y", s.accel.y),
+                ("accel.z", s.accel.z),
+                ("gyro.x", s.gyro.x),
+                ("gyro.y", s.gyro.y),
+                ("gyro.z", s.gyro.z),
+            ]),
+            Sample::Onboard(s) => bad(&[
+                ("speedometer", s.speedometer),
+                ("steering_wheel_angle", s.steering_wheel_angle),
+                ("yaw_rate", s.yaw_rate),
+                ("lateral_acceleration", s.lateral_acceleration),
+                ("brake_pressure", s.brake_pressure),
+                ("wheel_speed_fl", s.wheel_speed_fl),
+                ("wheel_speed_fr", s.wheel_speed_fr),
+                ("wheel_speed_rl", s.wheel_speed_rl),
+                ("wheel_speed_rr", s.wheel_speed_rr),
+            ]),
+            Sample::ExternalVelocity(s) => bad(&[("vx", s.velocity.x), ("vy", s.velocity.y)]),
+            Sample::Gnss(s) => bad(&[
+                ("position.x", s.position.x),
+                ("position.y", s.position.y),
+                ("position.z", s.position.z),
+                ("sigma.x", s.sigma.x),
+                ("sigma.y", s.sigma.y),
+                ("sigma.z", s.sigma.z),
+            ])
+            .or_else(|| (s.sigma.iter().any(|v| *v <= 0.0)).then_some(("sigma", "must be > 0"))),
+        }
+    }
+}
+
+/// Sorts samples into the application order (stable: equal keys keep their order).
+pub fn in_order(samples: &mut [Sample]) {
+    samples.sort_by(|a, b| {
+        let (ka, kb) = (a.key(), b.key());
+        ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn imu(t: f64) -> Sample {
+        Sample::Imu(ImuSample {
+            t,
+            accel: Vector3::new(0.0, 0.0, 9.81),
+            gyro: Vector3::zeros(),
+        })
+    }
+
+    fn osd(t: f64) -> Sample {
+        Sample::Onboard(OnboardSample {
+            t,
+            ..OnboardSample::default()
+        })
+    }
+
+    #[test]
+    fn the_application_order_puts_onboard_external_gnss_before_imu_at_one_time() {
+        let mut v = vec![imu(2.0), osd(2.0), imu(1.0), osd(1.5)];
+        in_order(&mut v);
+        let keys: Vec<(f64, u8)> = v.iter().map(Sample::key).collect();
+        assert_eq!(keys, vec![(1.0, 3), (1.5, 0), (2.0, 0), (2.0, 3)]);
+    }
+}

@@ -1,0 +1,150 @@
+//! What opens a session: the vehicle (mounts, geometry, origin, gravity), the velocity
+//! source and the output, checked once, and the one conversion into the session's
+//! configuration that the server and the evaluation share.
+
+use crate::filter::ImuNoise;
+use crate::geo::Geodetic;
+use crate::units;
+use crate::velocity::registry::Geometry;
+
+use super::{ManagerError, SessionConfig};
+
+/// What opens a session.
+#[derive(Debug, Clone)]
+pub struct OpenSpec {
+    /// The vehicle; one live session per vehicle (a second open resumes it).
+    pub vehicle_id: String,
+    /// Velocity source name; empty: the manager's default.
+    pub source: String,
+    /// Bundle folder name under the models folder for a learned source; empty: the
+    /// source's own (`evc-mamba`, `transformer`).
+    pub model: String,
+    /// IMU position (m, vehicle frame from the CoG); absent from a request: at the CoG.
+    pub imu_position: [f64; 3],
+    /// IMU mounting rotation (rad, roll pitch yaw); absent: aligned with the vehicle.
+    pub imu_rpy: [f64; 3],
+    /// GNSS antenna lever arm (m, vehicle frame from the CoG); absent: at the CoG.
+    pub antenna: [f64; 3],
+    /// Vehicle geometry (for the kinematic source).
+    pub geometry: Geometry,
+    /// ENU origin, if known: WGS84 output and the latitude of the Earth rate. Without
+    /// one the Earth rate is taken at the equator (latitude 0).
+    pub origin: Option<Geodetic>,
+    /// Gravity magnitude (m/s²); [`units::G`] unless the vehicle says otherwise.
+    pub gravity: f64,
+    /// Poses per second in answers; 0: one per batch.
+    pub output_rate_hz: f64,
+    /// A snapshot to continue from (empty: start fresh).
+    pub snapshot: Vec<u8>,
+}
+
+impl OpenSpec {
+    /// A vehicle at the defaults: IMU and antenna at the CoG, unrotated, no geometry, no
+    /// origin, standard gravity, one pose per batch.
+    pub fn new(vehicle_id: &str, source: &str) -> OpenSpec {
+        OpenSpec {
+            vehicle_id: vehicle_id.into(),
+            source: source.into(),
+            model: String::new(),
+            imu_position: [0.0; 3],
+            imu_rpy: [0.0; 3],
+            antenna: [0.0; 3],
+            geometry: Geometry::default(),
+            origin: None,
+            gravity: units::G,
+            output_rate_hz: 0.0,
+            snapshot: Vec::new(),
+        }
+    }
+
+    /// The session's configuration for this vehicle, with the filter's standard settings
+    /// ([`SessionConfig::vehicle`]) and a navigation-grade IMU.
+    pub fn config(&self) -> SessionConfig {
+        SessionConfig::vehicle(
+            self.imu_position,
+            self.imu_rpy,
+            self.antenna,
+            self.origin.map_or(0.0, |o| o.lat_deg.to_radians()),
+            self.gravity,
+            ImuNoise::NAVIGATION,
+        )
+    }
+
+    /// Checks every field a client controls; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), ManagerError> {
+        let invalid = |field: &str, reason: &str| ManagerError::Invalid {
+            field: field.into(),
+            reason: reason.into(),
+        };
+        if self.vehicle_id.is_empty() || self.vehicle_id.len() > 128 {
+            return Err(invalid("vehicle_id", "must be 1 to 128 characters"));
+        }
+        let finite = |field: &str, v: &[f64]| {
+            if v.iter().all(|x| x.is_finite()) {
+                Ok(())
+            } else {
+                Err(invalid(field, "not a finite number"))
+            }
+        };
+        finite("imu.position_m", &self.imu_position)?;
+        finite("imu.rpy_rad", &self.imu_rpy)?;
+        finite("gnss_antenna.position_m", &self.antenna)?;
+        if self
+            .imu_position
+            .iter()
+            .chain(&self.antenna)
+            .any(|v| v.abs() > 20.0)
+        {
+            return Err(invalid(
+                "imu.position_m",
+                "a lever arm beyond 20 m is not a car",
+            ));
+        }
+        if !(self.gravity > 9.0 && self.gravity < 10.5) {
+            return Err(invalid("gravity_mps2", "must be within 9.0 .. 10.5 m/s^2"));
+        }
+        if !(self.output_rate_hz.is_finite() && (0.0..=1000.0).contains(&self.output_rate_hz)) {
+            return Err(invalid("output_rate_hz", "must be within 0 .. 1000"));
+        }
+        if let Some(o) = self.origin
+            && !(o.lat_deg.abs() <= 90.0 && o.lon_deg.abs() <= 180.0 && o.alt_m.is_finite())
+        {
+            return Err(invalid(
+                "origin",
+                "latitude within ±90°, longitude within ±180°",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_defaults_pass_and_each_bad_field_is_named() {
+        let ok = OpenSpec::new("car-1", "none");
+        ok.validate().expect("defaults are valid");
+        let field = |spec: OpenSpec| match spec.validate() {
+            Err(ManagerError::Invalid { field, .. }) => field,
+            other => panic!("expected an invalid field, got {other:?}"),
+        };
+        let mut s = ok.clone();
+        s.vehicle_id = String::new();
+        assert_eq!(field(s), "vehicle_id");
+        let mut s = ok.clone();
+        s.imu_rpy[1] = f64::NAN;
+        assert_eq!(field(s), "imu.rpy_rad");
+        let mut s = ok.clone();
+        s.gravity = 0.0;
+        assert_eq!(field(s), "gravity_mps2");
+        let mut s = ok.clone();
+        s.origin = Some(Geodetic {
+            lat_deg: 91.0,
+            lon_deg: 0.0,
+            alt_m: 0.0,
+        });
+        assert_eq!(field(s), "origin");
+    }
+}
