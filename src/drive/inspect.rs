@@ -7,9 +7,9 @@ use serde::Serialize;
 
 use super::Drive;
 use super::checks::{self, Check};
-use super::stats::median;
 use super::format::{FileKind, Record};
 use super::meta::{ImuGrade, SourceKind};
+use super::stats::median;
 
 /// Wheel speeds below this count as standing still (m/s).
 pub const STANDSTILL_SPEED_MPS: f64 = 0.05;
