@@ -59,7 +59,7 @@ fn rust_files(path: &Path, out: &mut Vec<std::path::PathBuf>) {
         for p in entries {
             rust_files(&p, out);
         }
-    } else if path.extension().is_some_and(|e| e == "rs") {
+    } else if path.is_file() && path.extension().is_some_and(|e| e == "rs") {
         out.push(path.to_path_buf());
     }
 }
