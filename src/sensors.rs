@@ -236,4 +236,28 @@ mod tests {
         let keys: Vec<(f64, u8)> = v.iter().map(Sample::key).collect();
         assert_eq!(keys, vec![(1.0, 3), (1.5, 0), (2.0, 0), (2.0, 3)]);
     }
+
+    #[test]
+    fn samples_serialize_under_the_stream_names_and_read_the_old_ones() {
+        let s = osd(1.5);
+        let json = serde_json::to_value(s).expect("serialize");
+        assert!(json.get("onboard").is_some(), "{json}");
+        assert_eq!(
+            Sample::Onboard(OnboardSample::default()).stream(),
+            "onboard"
+        );
+        let old = serde_json::json!({"Osd": json["onboard"].clone()});
+        assert_eq!(serde_json::from_value::<Sample>(old).expect("old name"), s);
+        let ext = Sample::ExternalVelocity(ExternalVelocitySample {
+            t: 2.0,
+            velocity: Vector2::new(10.0, 0.1),
+        });
+        let json = serde_json::to_value(ext).expect("serialize");
+        assert_eq!(ext.stream(), "external_velocity");
+        let old = serde_json::json!({"External": json["external_velocity"].clone()});
+        assert_eq!(
+            serde_json::from_value::<Sample>(old).expect("old name"),
+            ext
+        );
+    }
 }

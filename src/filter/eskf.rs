@@ -23,7 +23,7 @@ pub struct ImuNoise {
 impl ImuNoise {
     /// Navigation grade (ADMA-class FOG), the class figures of the simulator's preset.
     pub const NAVIGATION: ImuNoise = ImuNoise {
-        accel_white: 30e-6 * 9.80665,
+        accel_white: 30e-6 * crate::units::G,
         gyro_white: 0.01 * std::f64::consts::PI / 180.0 / 60.0,
         accel_bias_walk: 2e-6,
         gyro_bias_walk: 2e-8,
