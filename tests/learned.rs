@@ -127,11 +127,10 @@ fn native_parity(dir: &Path) {
                 &format!("native step {t}, sequence {s}"),
             );
         }
-        assert_close(
-            &last,
-            &window,
-            1e-5,
-            &format!("native stream against native window, sequence {s}"),
+        // the window batches the same steps' projections: row by row the same operations
+        assert_eq!(
+            last, window,
+            "native stream against native window, sequence {s}"
         );
     }
 }
@@ -295,7 +294,11 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
         let parts = e.parts.expect("aleatoric and epistemic");
         let alea = f64::from(want[6]) / (f64::from(want[4]) - 1.0);
         assert!((parts.aleatoric.x - alea).abs() < 1e-4 * alea.max(1.0));
-        assert!((e.var - parts.aleatoric - parts.epistemic).norm() < 1e-12);
+        // the total is their f64 sum: one rounding, and two more in this check
+        for k in 0..2 {
+            let (a, p) = (parts.aleatoric[k], parts.epistemic[k]);
+            assert!((e.var[k] - a - p).abs() <= 2.0 * f64::EPSILON * (a.abs() + p.abs()));
+        }
         // a NaN input is skipped, not fed to the state
         let mut bad = osd(&p.inputs[1][0], 5.0);
         bad.yaw_rate = f64::NAN;

@@ -433,7 +433,15 @@ mod tests {
                 scale[row],
                 &x.iter().map(|v| f64::from(*v)).collect::<Vec<_>>(),
             );
-            assert!((f64::from(out[row]) - f32_values).abs() < 1e-6 * f32_values.abs().max(1.0));
+            // the fixed point holds each input within 2^-23 max|x|, then one rounding
+            let max = x.iter().fold(0.0f64, |m, v| m.max(f64::from(v.abs())));
+            let weights: f64 = q[row * c..(row + 1) * c]
+                .iter()
+                .map(|w| (f64::from(*w) * f64::from(scale[row])).abs())
+                .sum();
+            let bound =
+                2f64.powi(-23) * max * weights + f64::from(f32::EPSILON) / 2.0 * f32_values.abs();
+            assert!((f64::from(out[row]) - f32_values).abs() <= bound);
         }
     }
 

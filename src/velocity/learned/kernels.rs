@@ -517,7 +517,11 @@ mod tests {
             let rel = ((exp(x) as f64) - (x as f64).exp()).abs() / (x as f64).exp();
             worst = worst.max(rel);
         }
-        assert!(worst < 5e-7, "relative error {worst}");
+        // the documented accuracy, 2 ulp: a relative error of at most 2 * 2^-23
+        assert!(
+            worst <= 2.0 * f64::from(f32::EPSILON),
+            "relative error {worst}"
+        );
         assert_eq!(exp(-1000.0), exp(-87.0), "clamped, not a denormal or NaN");
     }
 
@@ -530,10 +534,19 @@ mod tests {
             .zip(&b)
             .map(|(x, y)| f64::from(*x) * f64::from(*y))
             .sum();
+        // a 37-term f32 dot product in any order, with or without FMA, lies within
+        // gamma_37 sum |a_i b_i| of the exact one (Higham, section 3.1)
+        let u = f64::from(f32::EPSILON) / 2.0;
+        let gamma = 37.0 * u / (1.0 - 37.0 * u);
+        let bound = gamma
+            * a.iter()
+                .zip(&b)
+                .map(|(x, y)| (f64::from(*x) * f64::from(*y)).abs())
+                .sum::<f64>();
         let mut one = [0.0];
         Matrix::from_f32(1, 37, a.clone()).matvec(&b, &mut one);
-        assert!((f64::from(one[0]) - plain).abs() < 1e-5);
-        assert!((f64::from(portable::dot(&a, &b)) - plain).abs() < 1e-5);
+        assert!((f64::from(one[0]) - plain).abs() <= bound);
+        assert!((f64::from(portable::dot(&a, &b)) - plain).abs() <= bound);
         let w: Vec<f32> = (0..3 * 37).map(|i| (i as f32 * 0.05).sin()).collect();
         let w = Matrix::from_f32(3, 37, w);
         let mut single = [0.0; 3];
@@ -614,11 +627,18 @@ mod tests {
 
     #[test]
     fn activations_match_their_definitions() {
+        // silu = x / (1 + e^-x): exp within 2 ulp (2 * 2^-23 relative), then an addition
+        // (whose relative error is at most exp's plus u) and a division, u = 2^-24 each
+        let u = f64::from(f32::EPSILON) / 2.0;
+        let silu_rel = (4.0 * u + 2.0 * u) * (1.0 + 1e-6);
         for k in -4000..=4000 {
             let x = k as f32 * 0.01;
             let xs = f64::from(x);
+            let want = xs / (1.0 + (-xs).exp());
             assert!(
-                (f64::from(silu(x)) - xs / (1.0 + (-xs).exp())).abs() < 1e-6 * xs.abs().max(1.0)
+                (f64::from(silu(x)) - want).abs() <= silu_rel * want.abs(),
+                "silu({x}): {} against {want}",
+                silu(x)
             );
             let sp = xs.exp().ln_1p();
             assert!(

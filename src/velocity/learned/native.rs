@@ -805,12 +805,8 @@ mod tests {
             .map(|row| q.step(&mut state, row))
             .last();
         let streamed = streamed.expect("250 rows");
-        for (x, y) in streamed.iter().zip(&a) {
-            assert!(
-                (x - y).abs() <= 1e-5 * y.abs().max(1.0),
-                "stream {streamed:?}, window {a:?}"
-            );
-        }
+        // the window batches the same steps' projections, row by row the same operations
+        assert_eq!(streamed, a, "stream and window: the same bits");
         let (bad, _) = int8_pair(0.003);
         let e = Mamba::from_bundle(&bad).expect_err("refused").to_string();
         assert!(
@@ -844,8 +840,22 @@ mod tests {
             }
         }
         assert_eq!(h1, h2, "the same state update");
-        for (p, q) in y1.iter().zip(&y2) {
-            assert!((p - q).abs() <= 1e-6 * q.abs().max(1.0), "{p} against {q}");
+        // y = C . h + D u, 17 products summed in another order: each within
+        // gamma_17 sum |terms| of the exact sum (Higham, section 3.1), so twice that apart
+        let roundoff = f64::from(f32::EPSILON) / 2.0;
+        let gamma = 17.0 * roundoff / (1.0 - 17.0 * roundoff);
+        for (c, (p, q)) in y1.iter().zip(&y2).enumerate() {
+            let h = &h2[c * STATE..(c + 1) * STATE];
+            let terms: f64 = cm
+                .iter()
+                .zip(h)
+                .map(|(a, b)| (f64::from(*a) * f64::from(*b)).abs())
+                .sum::<f64>()
+                + (f64::from(layer.d_skip[c]) * f64::from(u[c])).abs();
+            assert!(
+                f64::from((p - q).abs()) <= 2.0 * gamma * terms,
+                "channel {c}: {p} against {q}"
+            );
         }
         #[cfg(target_arch = "x86_64")]
         if kernels::simd_available() {
