@@ -210,11 +210,13 @@ pub fn in_order(samples: &mut [Sample]) {
     });
 }
 
+/// Samples for the tests of the consumers.
 #[cfg(test)]
-mod tests {
+pub(crate) mod samples {
     use super::*;
 
-    fn imu(t: f64) -> Sample {
+    /// An IMU at rest and level at `t`.
+    pub fn imu(t: f64) -> Sample {
         Sample::Imu(ImuSample {
             t,
             accel: Vector3::new(0.0, 0.0, 9.81),
@@ -222,12 +224,20 @@ mod tests {
         })
     }
 
-    fn osd(t: f64) -> Sample {
+    /// A standing car's onboard sample at `t`.
+    pub fn osd(t: f64) -> Sample {
         Sample::Onboard(OnboardSample {
             t,
             ..OnboardSample::default()
         })
     }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use super::samples::{imu, osd};
 
     #[test]
     fn the_application_order_puts_onboard_external_gnss_before_imu_at_one_time() {

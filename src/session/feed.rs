@@ -172,24 +172,10 @@ mod tests {
 
     use super::*;
     use crate::filter::ImuNoise;
-    use crate::sensors::{GnssSample, ImuSample, OnboardSample};
+    use crate::sensors::GnssSample;
+    use crate::sensors::samples::{imu, osd};
     use crate::session::SessionConfig;
     use crate::velocity::NoCorrection;
-
-    fn imu(t: f64) -> Sample {
-        Sample::Imu(ImuSample {
-            t,
-            accel: Vector3::new(0.0, 0.0, 9.81),
-            gyro: Vector3::zeros(),
-        })
-    }
-
-    fn osd(t: f64) -> Sample {
-        Sample::Onboard(OnboardSample {
-            t,
-            ..OnboardSample::default()
-        })
-    }
 
     fn session() -> Session {
         let config = SessionConfig::vehicle(
