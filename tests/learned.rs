@@ -11,9 +11,6 @@ use driftless::velocity::learned::{
     Bundle, Engine, Learned, Mamba, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
 };
 
-/// PyTorch against the backends.
-const PARITY: f32 = 1e-4;
-
 fn bundle_dir(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("models")
@@ -36,55 +33,98 @@ fn parity_bundles(shipped: &[&str]) -> Vec<PathBuf> {
     dirs
 }
 
+/// A bundle's `parity.json` (`docs/model-bundle.md`): inputs, PyTorch's fp32 outputs on
+/// the exporting machine, the float64 references and, per output element, the bound on
+/// how far any fp32 evaluation of the model may lie from its reference (derived from the
+/// arithmetic by `python -m driftless_lab parity`; tight at `step_checkpoints`).
 struct Parity {
     /// `[seq][t][channel]`
     inputs: Vec<Vec<Vec<f32>>>,
-    /// `[seq][8]`
+    /// `[seq][8]`, PyTorch fp32
     window: Vec<Vec<f32>>,
-    /// `[seq][t][8]`, Mamba only
-    step: Option<Vec<Vec<Vec<f32>>>>,
+    /// `[seq][8]`
+    window_ref: Vec<Vec<f64>>,
+    /// `[seq][8]`
+    window_bound: Vec<Vec<f64>>,
+    /// Mamba only: `[seq][t][8]` PyTorch fp32, references and bounds
+    step: Option<Steps>,
+}
+
+struct Steps {
+    nig: Vec<Vec<Vec<f32>>>,
+    reference: Vec<Vec<Vec<f64>>>,
+    bound: Vec<Vec<Vec<f64>>>,
+    /// `[seq][flat]` of the final `ssm` and `conv` states: references and bounds
+    ssm: (Vec<Vec<f64>>, Vec<Vec<f64>>),
+    conv: (Vec<Vec<f64>>, Vec<Vec<f64>>),
 }
 
 fn parity(name: &str) -> Parity {
     parity_in(&bundle_dir(name))
 }
 
+fn numbers(v: &serde_json::Value) -> Vec<f64> {
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
+}
+
+fn rows(v: &serde_json::Value) -> Vec<Vec<f64>> {
+    v.as_array().expect("array").iter().map(numbers).collect()
+}
+
+fn nested(v: &serde_json::Value) -> Vec<Vec<Vec<f64>>> {
+    v.as_array().expect("array").iter().map(rows).collect()
+}
+
+fn f32s(v: Vec<Vec<f64>>) -> Vec<Vec<f32>> {
+    v.into_iter()
+        .map(|r| r.into_iter().map(|x| x as f32).collect())
+        .collect()
+}
+
 fn parity_in(dir: &Path) -> Parity {
     let text = std::fs::read_to_string(dir.join("parity.json")).expect("parity.json");
     let v: serde_json::Value = serde_json::from_str(&text).expect("parse parity.json");
-    let conv = |v: &serde_json::Value| -> Vec<f32> {
-        v.as_array()
-            .expect("array")
-            .iter()
-            .map(|x| x.as_f64().expect("number") as f32)
-            .collect()
+    let field = |name: &str| {
+        v.get(name).unwrap_or_else(|| {
+            panic!(
+                "{}/parity.json has no {name}: python -m driftless_lab parity {} adds the bounds",
+                dir.display(),
+                dir.display()
+            )
+        })
     };
-    let nested = |v: &serde_json::Value| -> Vec<Vec<Vec<f32>>> {
-        v.as_array()
-            .expect("array")
-            .iter()
-            .map(|s| s.as_array().expect("array").iter().map(conv).collect())
-            .collect()
-    };
+    let step = v.get("step_nig").map(|nig| {
+        let (state_ref, state_bound) = (field("state_ref"), field("state_bound"));
+        Steps {
+            nig: nested(nig).into_iter().map(f32s).collect(),
+            reference: nested(field("step_ref")),
+            bound: nested(field("step_bound")),
+            ssm: (rows(&state_ref["ssm"]), rows(&state_bound["ssm"])),
+            conv: (rows(&state_ref["conv"]), rows(&state_bound["conv"])),
+        }
+    });
     Parity {
-        inputs: nested(&v["inputs"]),
-        window: v["window_nig"]
-            .as_array()
-            .expect("window_nig")
-            .iter()
-            .map(conv)
-            .collect(),
-        step: v.get("step_nig").map(nested),
+        inputs: nested(field("inputs")).into_iter().map(f32s).collect(),
+        window: f32s(rows(field("window_nig"))),
+        window_ref: rows(field("window_ref")),
+        window_bound: rows(field("window_bound")),
+        step,
     }
 }
 
-fn assert_close(got: &[f32], want: &[f32], tol: f32, what: &str) {
-    assert_eq!(got.len(), want.len(), "{what}");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+/// Every element of `got` within its bound of the reference.
+fn assert_within(got: &[f32], reference: &[f64], bound: &[f64], what: &str) {
+    assert_eq!(got.len(), reference.len(), "{what}");
+    assert_eq!(bound.len(), reference.len(), "{what}");
+    for (i, ((g, r), b)) in got.iter().zip(reference).zip(bound).enumerate() {
+        let d = (f64::from(*g) - r).abs();
         assert!(
-            (g - w).abs() <= tol,
-            "{what}[{i}]: {g} against {w} (|diff| {} > {tol})",
-            (g - w).abs()
+            d <= *b,
+            "{what}[{i}]: {g} against the reference {r} (|diff| {d:e} > bound {b:e})"
         );
     }
 }
@@ -110,28 +150,80 @@ fn native_parity(dir: &Path) {
     for (s, seq) in p.inputs.iter().enumerate() {
         let flat: Vec<f32> = seq.iter().flatten().copied().collect();
         let window = mamba.window(&flat);
-        assert_close(
+        assert_within(
             &window,
-            &p.window[s],
-            PARITY,
+            &p.window_ref[s],
+            &p.window_bound[s],
             &format!("native window, sequence {s}"),
+        );
+        // PyTorch's fp32 outputs, from the machine that exported the bundle, fit too: the
+        // bundle and the bounds are of one model
+        assert_within(
+            &p.window[s],
+            &p.window_ref[s],
+            &p.window_bound[s],
+            &format!("pytorch window, sequence {s}"),
         );
         let mut state = mamba.state();
         let mut last = [0.0; 8];
         for (t, row) in seq.iter().enumerate() {
+            assert_within(
+                &steps.nig[s][t],
+                &steps.reference[s][t],
+                &steps.bound[s][t],
+                &format!("pytorch step {t}, sequence {s}"),
+            );
             last = mamba.step(&mut state, row);
-            assert_close(
+            assert_within(
                 &last,
-                &steps[s][t],
-                PARITY,
+                &steps.reference[s][t],
+                &steps.bound[s][t],
                 &format!("native step {t}, sequence {s}"),
             );
         }
+        assert_within(
+            &state.ssm,
+            &steps.ssm.0[s],
+            &steps.ssm.1[s],
+            "native ssm state",
+        );
+        assert_within(
+            &state.conv,
+            &steps.conv.0[s],
+            &steps.conv.1[s],
+            "native conv state",
+        );
         // the window batches the same steps' projections: row by row the same operations
         assert_eq!(
             last, window,
             "native stream against native window, sequence {s}"
         );
+    }
+}
+
+#[test]
+fn a_stale_state_falls_outside_the_bounds() {
+    // a step that loses its state update (the state of step 63 not kept) shows at the
+    // next checkpoint, step 64, far outside the bound of some output
+    let dir = bundle_dir("evc-mamba");
+    let bundle = Bundle::load(&dir).expect("bundle");
+    let mamba = Mamba::from_bundle(&bundle).expect("weights");
+    let p = parity_in(&dir);
+    let steps = p.step.as_ref().expect("steps");
+    for (s, seq) in p.inputs.iter().enumerate() {
+        let mut state = mamba.state();
+        for row in &seq[..63] {
+            mamba.step(&mut state, row);
+        }
+        mamba.step(&mut state.clone(), &seq[63]);
+        let got = mamba.step(&mut state, &seq[64]);
+        let worst = got
+            .iter()
+            .zip(&steps.reference[s][64])
+            .zip(&steps.bound[s][64])
+            .map(|((g, r), b)| (f64::from(*g) - r).abs() / b)
+            .fold(0.0, f64::max);
+        assert!(worst > 3.0, "sequence {s}: only {worst:.2} times the bound");
     }
 }
 
@@ -196,33 +288,40 @@ fn onnx_runtime_matches_pytorch_for_both_bundles() {
         let mut window = OnnxWindow::new(&bundle, rt).expect("window.onnx");
         let flat: Vec<f32> = p.inputs.iter().flatten().flatten().copied().collect();
         let out = window.run(&flat).expect("batch of windows");
-        for (s, want) in p.window.iter().enumerate() {
-            assert_close(
+        for s in 0..p.window.len() {
+            assert_within(
                 &out[s],
-                want,
-                PARITY,
+                &p.window_ref[s],
+                &p.window_bound[s],
                 &format!("{name}: onnx window, sequence {s}"),
             );
         }
         if let Some(steps) = &p.step {
             let mut step = OnnxStep::new(&bundle, rt).expect("step.onnx");
-            let mamba = Mamba::from_bundle(&bundle).expect("weights");
             for (s, seq) in p.inputs.iter().enumerate() {
                 let mut state = step.state();
-                let mut native = mamba.state();
                 for (t, row) in seq.iter().enumerate() {
                     let got = step.step(&mut state, row).expect("step");
-                    assert_close(
+                    assert_within(
                         &got,
-                        &steps[s][t],
-                        PARITY,
-                        &format!("onnx step {t}, sequence {s}"),
+                        &steps.reference[s][t],
+                        &steps.bound[s][t],
+                        &format!("{name}: onnx step {t}, sequence {s}"),
                     );
-                    mamba.step(&mut native, row);
                 }
                 // the ONNX state layout is the native one
-                assert_close(&state.ssm, &native.ssm, 1e-4, "ssm state");
-                assert_close(&state.conv, &native.conv, 1e-4, "conv state");
+                assert_within(
+                    &state.ssm,
+                    &steps.ssm.0[s],
+                    &steps.ssm.1[s],
+                    "onnx ssm state",
+                );
+                assert_within(
+                    &state.conv,
+                    &steps.conv.0[s],
+                    &steps.conv.1[s],
+                    "onnx conv state",
+                );
             }
         }
     }
@@ -287,13 +386,23 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
             last = e.or(last);
         }
         let e = last.expect("estimate");
-        let want = &steps[1][249];
+        // [gamma_x, gamma_y, nu_x, nu_y, alpha_x, alpha_y, beta_x, beta_y] at the last step
+        let (r, b) = (&steps.reference[1][249], &steps.bound[1][249]);
         assert!(
-            (e.v.x - f64::from(want[0])).abs() < 1e-4 && (e.v.y - f64::from(want[1])).abs() < 1e-4
+            (e.v.x - r[0]).abs() <= b[0] && (e.v.y - r[1]).abs() <= b[1],
+            "{mode:?}: {:?} against {r:?} (bounds {b:?})",
+            e.v
         );
+        // beta / (alpha - 1) with beta and alpha within their bounds, then a few f64
+        // roundings
         let parts = e.parts.expect("aleatoric and epistemic");
-        let alea = f64::from(want[6]) / (f64::from(want[4]) - 1.0);
-        assert!((parts.aleatoric.x - alea).abs() < 1e-4 * alea.max(1.0));
+        let alea = r[6] / (r[4] - 1.0);
+        let bound = (b[6] + alea * b[4]) / (r[4] - 1.0 - b[4]) + 4.0 * f64::EPSILON * alea;
+        assert!(
+            (parts.aleatoric.x - alea).abs() <= bound,
+            "{mode:?}: aleatoric {} against {alea} (bound {bound:e})",
+            parts.aleatoric.x
+        );
         // the total is their f64 sum: one rounding, and two more in this check
         for k in 0..2 {
             let (a, p) = (parts.aleatoric[k], parts.epistemic[k]);

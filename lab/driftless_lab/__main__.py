@@ -58,6 +58,14 @@ def _export(args) -> int:
     return 0
 
 
+def _parity(args) -> int:
+    from .model.export import update_parity
+
+    for b in args.bundles:
+        print(json.dumps(update_parity(b)))
+    return 0
+
+
 def _ort_int8(args) -> int:
     from .model.ort_int8 import compare
 
@@ -135,6 +143,11 @@ def main(argv=None) -> int:
                                                            "tests/data/drives/sim-s21-001"],
                    help="drives whose OSD give the two parity sequences")
     e.set_defaults(fn=_export)
+
+    q = sub.add_parser("parity", help="recompute the derived fields of bundles' parity.json (float64 reference, "
+                                      "fp32 bounds), keeping inputs, window_nig, step_nig; fails if those lie outside")
+    q.add_argument("bundles", nargs="+", help="bundle folders")
+    q.set_defaults(fn=_parity)
 
     o = sub.add_parser("ort-int8", help="ONNX Runtime's dynamic int8 of a bundle's step.onnx, timed against the f32 "
                                          "graph in one process (the comparison for an int8 bundle)")

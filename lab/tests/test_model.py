@@ -28,7 +28,7 @@ from driftless_lab.model.scan import _scan_fast, _scan_plain, scan_sequential, s
 from driftless_lab.model.train import build_model, set_statistics, train
 from driftless_lab.model.transformer import TransformerVS
 
-import fp_bounds as fb
+from driftless_lab.model import fp_bounds as fb
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURES = ROOT / "tests" / "data" / "drives"
@@ -80,10 +80,11 @@ def _onnx_outputs(folder: Path, seqs: np.ndarray):
     return win, np.stack(outs, axis=1), (cs, ss)
 
 
-def _bounds(model, x):
-    """The float64 reference of `model` on x [B, L, 9] and its fp32 bounds (fp_bounds)."""
+def _bounds(model, x, fixed=()):
+    """The float64 reference of `model` on x [B, L, 9] and its fp32 bounds (fp_bounds); `fixed`: an int8
+    bundle's fixed-point matrices."""
     if isinstance(model, EVCMamba):
-        return fb.MambaBounds(model, x)
+        return fb.MambaBounds(model, x, fixed=fixed)
     return fb.TransformerBounds(model, x)
 
 
@@ -390,18 +391,62 @@ def assert_reproduces_parity(bundle, mj):
     """The bundle's weights (any precision), loaded into PyTorch, reproduce its parity.json: this machine's
     PyTorch and the exporting machine's (the json) both within the fp32 bound of the float64 reference.
     Returns the bounds."""
-    m = build_model(mj["architecture"], mj["hyper"])
-    m.load_state_dict(ex.read_weights(bundle / "weights.safetensors"))
-    m.eval()
+    m, _ = ex.load_bundle(bundle)
     par = json.loads((bundle / "parity.json").read_text())
     x = torch.tensor(par["inputs"], dtype=torch.float32)
-    ref = _bounds(m, x)
+    ref = _bounds(m, x, ex.fixed_point_matrices(mj))
     with torch.no_grad():
         ref.check_window(m(x), f"{bundle.name}: torch window")
     ref.check_window(par["window_nig"], f"{bundle.name}: parity.json window_nig")
     if "step_nig" in par:
         ref.check(par["step_nig"], f"{bundle.name}: parity.json step_nig")
     return ref
+
+
+def assert_stored_bounds(bundle, mj, ref):
+    """parity.json's derived fields (docs/model-bundle.md): their shapes; the stored references equal to
+    this machine's (`ref`, within the float64 bound); parity.json's own outputs, this machine's PyTorch
+    (fp32) and ONNX Runtime outputs within the stored bounds of the stored references."""
+    par = json.loads((bundle / "parity.json").read_text())
+    x = torch.tensor(par["inputs"], dtype=torch.float32)
+    B, L = x.shape[:2]
+    mamba = mj["architecture"] == "evc-mamba"
+    stored = lambda v, b: fb.Ref(torch.tensor(v, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+    win = stored(par["window_ref"], par["window_bound"])
+    assert win.shape == (B, 8) and win.e.shape == (B, 8) and torch.all(win.e > 0)
+    f64 = 2 * fb.U64 / fb.U32  # two float64 evaluations: twice the float64 bound apart
+    fb.assert_within(ref.tight.v[:, -1] if mamba else ref.tight.v, win, f"{bundle.name}: stored window_ref", f64)
+    ex.check_parity_bounds(par, bundle.name)
+    model, _ = ex.load_bundle(bundle)
+    with torch.no_grad():
+        fb.assert_within(model(x), win, f"{bundle.name}: torch window, stored bound")
+    onnx_win, onnx_steps, states = _onnx_outputs(bundle, x.numpy())
+    fb.assert_within(onnx_win, win, f"{bundle.name}: onnx window, stored bound")
+    if not mamba:
+        assert not any(k in par for k in ("step_ref", "step_bound", "state_ref", "state_bound"))
+        return
+    hy = mj["hyper"]
+    steps = stored(par["step_ref"], par["step_bound"])
+    assert steps.shape == (B, L, 8) and steps.e.shape == (B, L, 8) and torch.all(steps.e > 0)
+    assert par["step_checkpoints"] == ref.steps and par["step_checkpoints"][-1] == L - 1
+    fb.assert_within(ref.nig.v, steps, f"{bundle.name}: stored step_ref", f64)
+    assert torch.all(steps.e[:, ref.steps] <= ref.tight.e * (1 + 1e-3)), "step_bound at the checkpoints: the tight one"
+    with torch.no_grad():
+        fb.assert_within(ex.step_sequence(model, x), steps, f"{bundle.name}: torch step, stored bound")
+    fb.assert_within(onnx_steps, steps, f"{bundle.name}: onnx step, stored bound")
+    n = {"ssm": hy["d_state"], "conv": hy["d_conv"] - 1}
+    for k, got, mine in (("conv", states[0], ref.conv), ("ssm", states[1], ref.ssm)):
+        st = stored(par["state_ref"][k], par["state_bound"][k])
+        assert st.shape == (B, hy["n_layers"] * hy["d_inner"] * n[k]) == st.e.shape
+        # flat per sequence as the step graph's [layers, batch, di, n] with batch 1
+        flat = lambda t: torch.as_tensor(np.asarray(t)).double().transpose(0, 1).reshape(B, -1)
+        fb.assert_within(flat(mine.v), st, f"{bundle.name}: stored {k} state_ref", f64)
+        fb.assert_within(flat(got), st, f"{bundle.name}: onnx {k} state after {L} steps, stored bound")
+    # the first sequence alone (batch 1) through the step graph: its states flattened are the stored row
+    one = _onnx_outputs(bundle, x[:1].numpy())[2]
+    for k, t in zip(("conv", "ssm"), one):
+        fb.assert_within(np.asarray(t).reshape(1, -1), stored(par["state_ref"][k][:1], par["state_bound"][k][:1]),
+                         f"{bundle.name}: onnx {k} state, batch 1, flattened")
 
 
 def assert_onnx_matches(bundle, ref, seqs):
@@ -434,7 +479,7 @@ def test_train_and_export_end_to_end(tmp_path):
     par = json.loads((out / "parity.json").read_text())
     assert np.array(par["inputs"]).shape == (2, 250, 9) and np.array(par["step_nig"]).shape == (2, 250, 8)
     seqs = np.asarray(par["inputs"], np.float32)
-    assert_onnx_matches(out, assert_reproduces_parity(out, mj), seqs)
+    assert_stored_bounds(out, mj, assert_reproduces_parity(out, mj))
 
     # f16 matrices: stored as F16, the graphs hold the same values in f32, parity from the rounded model
     from safetensors import safe_open
@@ -469,6 +514,10 @@ def test_train_and_export_end_to_end(tmp_path):
     mant, _ = torch.frexp(scale)
     assert torch.all(mant == 0.5), "power-of-two scales"
     assert_onnx_matches(out8, assert_reproduces_parity(out8, mj8), seqs)
+    # the stored bounds of an int8 bundle include the native fixed-point rounding: wider than fp32's
+    ref8 = _bounds(ex.load_bundle(out8)[0], torch.from_numpy(seqs))
+    wb8 = np.asarray(json.loads((out8 / "parity.json").read_text())["window_bound"])
+    assert np.all(wb8 >= ref8.tight.e[:, -1].numpy()) and np.any(wb8 > 1.01 * ref8.tight.e[:, -1].numpy())
     par8 = json.loads((out8 / "parity.json").read_text())
     r = fb.excess(par8["window_nig"], unrounded.tight[:, -1])
     print(f"parity: int8 parity.json against the unrounded model (a real error): {r:.3g} times the bound")
@@ -498,8 +547,9 @@ def test_shipped_bundle(name):
         assert (b / f).is_file(), f
         total += (b / f).stat().st_size
     assert total < 2 * 1024 * 1024
-    # the weights reproduce the parity numbers (written by PyTorch on another CPU)
-    assert_reproduces_parity(b, mj)
+    # the weights reproduce the parity numbers (written by PyTorch on another CPU), and the stored
+    # references and bounds are this machine's; PyTorch and ONNX Runtime within them
+    assert_stored_bounds(b, mj, assert_reproduces_parity(b, mj))
     assert math.isfinite(mj["metrics"]["test"]["window"]["vx"]["mae"])
 
 

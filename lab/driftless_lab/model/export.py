@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -114,14 +115,118 @@ def parity_sequences(drives, window=WINDOW) -> np.ndarray:
     return np.stack(seqs).astype(np.float32)
 
 
-def write_parity(model, path: Path, seqs: np.ndarray, streaming: bool):
+BOUND_DIGITS = 4
+DERIVED = ("window_ref", "window_bound", "step_ref", "step_bound", "step_checkpoints", "state_ref", "state_bound")
+
+
+def _round_up(a) -> list:
+    """Bounds as nested lists, each rounded UP to BOUND_DIGITS significant digits (still rigorous)."""
+    from decimal import ROUND_CEILING, Decimal
+
+    def up(v: float) -> float:
+        if v <= 0 or not math.isfinite(v):
+            return v
+        d = Decimal(v)  # exact
+        q = d.quantize(Decimal(1).scaleb(d.adjusted() - BOUND_DIGITS + 1), rounding=ROUND_CEILING)
+        r = float(q)  # the nearest double to q >= v is >= v
+        assert r >= v
+        return r
+
+    a = np.asarray(a, np.float64)
+    return np.vectorize(up, otypes=[np.float64])(a).tolist() if a.size else a.tolist()
+
+
+def parity_bounds(model, seqs: np.ndarray, streaming: bool, fixed=()) -> dict:
+    """The derived parity fields (docs/model-bundle.md) for raw seqs [B, L, 9]: the float64 reference
+    and the bound on |any fp32 evaluation - reference| (fp_bounds) of the window output, and for Mamba
+    of every step (the smaller of the tight and the forward bound) and of the states after the last
+    step (forward bound), flattened per sequence as the step graph's [layers, 1, di, N | K-1].
+    `fixed`: the int8 matrices (the native backend's fixed-point rounding included)."""
+    from . import fp_bounds as fb
+
+    x = np.asarray(seqs, np.float32).astype(np.float64)
+    B = x.shape[0]
+    if not streaming:
+        ref = fb.TransformerBounds(model, x)
+        return {"window_ref": ref.tight.v.tolist(), "window_bound": _round_up(ref.tight.e)}
+    ref = fb.MambaBounds(model, x, fixed=fixed)
+    step_bound = ref.nig.e.clone()
+    step_bound[:, ref.steps] = torch.minimum(step_bound[:, ref.steps], ref.tight.e)
+    flat = lambda t: t.transpose(0, 1).reshape(B, -1)  # [layers, B, di, n] -> [B, layers * di * n]
+    return {"window_ref": ref.tight.v[:, -1].tolist(), "window_bound": _round_up(ref.tight.e[:, -1]),
+            "step_ref": ref.nig.v.tolist(), "step_bound": _round_up(step_bound), "step_checkpoints": ref.steps,
+            "state_ref": {"ssm": flat(ref.ssm.v).tolist(), "conv": flat(ref.conv.v).tolist()},
+            "state_bound": {"ssm": _round_up(flat(ref.ssm.e)), "conv": _round_up(flat(ref.conv.e))}}
+
+
+def check_parity_bounds(par: dict, what: str):
+    """Raises ValueError unless parity.json's `window_nig` (and `step_nig`) lie within its bounds of its
+    reference: the bundle and the model code (or the bound's formulas) disagree."""
+    pairs = [("window_nig", "window_ref", "window_bound")]
+    if "step_nig" in par:
+        pairs.append(("step_nig", "step_ref", "step_bound"))
+    for got, ref, bound in pairs:
+        g, r, b = (np.asarray(par[k], np.float64) for k in (got, ref, bound))
+        if not (g.shape == r.shape == b.shape):
+            raise ValueError(f"{what}: {got} {g.shape}, {ref} {r.shape}, {bound} {b.shape}")
+        dev = np.abs(g - r)
+        if not np.all(dev <= b):
+            i = np.unravel_index(int(np.argmax(dev - b)), dev.shape)
+            raise ValueError(f"{what}: {got} outside the derived bound of {ref} at {tuple(int(j) for j in i)}: "
+                             f"|diff| {dev[i]:.3g} > bound {b[i]:.3g} (got {g[i]!r}, reference {r[i]!r}); "
+                             f"the bundle and the model code disagree")
+
+
+def write_parity(model, path: Path, seqs: np.ndarray, streaming: bool, fixed=()):
     x = torch.from_numpy(seqs)
     with torch.no_grad():
         win = model(x).numpy().astype(np.float64)
     par = {"inputs": seqs.astype(np.float64).tolist(), "window_nig": win.tolist()}
     if streaming:
         par["step_nig"] = step_sequence(model, x).numpy().astype(np.float64).tolist()
+    par.update(parity_bounds(model, seqs, streaming, fixed))
+    check_parity_bounds(par, str(path))
     path.write_text(json.dumps(par) + "\n")
+
+
+def load_bundle(bundle):
+    """A bundle's model.json and its weights in the PyTorch model (eval mode): (model, model.json)."""
+    bundle = Path(bundle)
+    mj = json.loads((bundle / "model.json").read_text())
+    model = build_model(mj["architecture"], mj["hyper"])
+    model.load_state_dict(read_weights(bundle / mj.get("files", {}).get("weights", "weights.safetensors")))
+    model.eval()
+    return model, mj
+
+
+def fixed_point_matrices(mj: dict) -> list[str]:
+    """The matrices the native backend multiplies in fixed point: model.json `weights.int8_tensors`."""
+    return list(mj.get("weights", {}).get("int8_tensors", []))
+
+
+def update_parity(bundle) -> dict:
+    """Recomputes the derived fields of an existing bundle's parity.json from its weights, keeping
+    `inputs`, `window_nig`, `step_nig` (the exporting machine's PyTorch outputs) as they are, checks
+    that those lie within the new bounds (ValueError if not) and writes parity.json back."""
+    bundle = Path(bundle)
+    model, mj = load_bundle(bundle)
+    path = bundle / "parity.json"
+    par = json.loads(path.read_text())
+    streaming = mj["architecture"] == "evc-mamba"
+    seqs = np.asarray(par["inputs"], np.float32)
+    if not np.array_equal(seqs.astype(np.float64), np.asarray(par["inputs"], np.float64)):
+        raise ValueError(f"{path}: inputs are not float32 values")
+    for k in DERIVED:
+        par.pop(k, None)
+    par.update(parity_bounds(model, seqs, streaming, fixed_point_matrices(mj)))
+    check_parity_bounds(par, str(path))
+    path.write_text(json.dumps(par) + "\n")
+    wb = np.asarray(par["window_bound"])
+    out = {"bundle": str(bundle), "bytes": path.stat().st_size, "max_window_bound": wb.max(0).tolist()}
+    if streaming:
+        out["max_step_bound"] = np.asarray(par["step_bound"]).max((0, 1)).tolist()
+        out["max_state_bound"] = {k: float(np.max(v)) for k, v in par["state_bound"].items()}
+    return out
 
 
 def calibration_plot(cal: dict, path: Path, title: str):
@@ -237,7 +342,7 @@ def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") 
         export_step_onnx(model, out / "step.onnx")
     elif (out / "step.onnx").exists():
         (out / "step.onnx").unlink()
-    write_parity(model, out / "parity.json", seqs, streaming=is_mamba)
+    write_parity(model, out / "parity.json", seqs, streaming=is_mamba, fixed=sorted(quantized))
     onnx_check = check_onnx(model, out, seqs)
     metrics = record.get("metrics", {})
     cal = metrics.get("test", {}).get("calibration")

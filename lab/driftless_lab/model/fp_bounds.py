@@ -39,7 +39,7 @@ particular order of a sum, blocking, thread split, FMA contraction, or which of 
 LayerNorm / softmax / softplus formulas a library uses.
 
 `mamba` and `transformer` write the two models in either arithmetic; `MambaBounds` and
-`TransformerBounds` are what the tests use: the float64 reference, the Forward bound at every step
+`TransformerBounds` are what the tests and parity.json (`export.parity_bounds`) use: the float64 reference, the Forward bound at every step
 and the Adjoint bound at checkpoint steps (always the last one, window mode). The bounds are linear in
 u: times U64 / U32 they bound a float64 evaluation, which is how they check that these formulas are
 the models' (`model.double()` within that of the reference), so a change to a model that is not
@@ -261,16 +261,20 @@ class Arith:
         return self.out(v, gamma(k, self.u) * (self._d(a).abs() * self._d(b).abs()).sum(-1),
                         lambda: (self.E(a) * self._d(b).abs() + self._d(a).abs() * self.E(b)).sum(-1))
 
-    def linear(self, x, w, b=None):
-        """x @ w.T + b, the weights exact (fp32, f16 or int8 * 2^k values): K products and the bias."""
+    def linear(self, x, w, b=None, fixed_point=False):
+        """x @ w.T + b, the weights exact (fp32, f16 or int8 * 2^k values): K products and the bias.
+        `fixed_point`: also as the native backend's int8 matrices (x in 24-bit fixed point, one
+        exponent per vector, exact integer sums): 2 u max|x| sum|w_row| more (2^-23 in fp32)."""
         w = torch.as_tensor(w, dtype=F64)
         v = self.V(x) @ w.T
         mag = self._d(x).abs() @ w.abs().T
         if b is not None:
             b = torch.as_tensor(b, dtype=F64)
             v, mag = v + b, mag + b.abs()
-        return self.out(v, gamma(w.shape[1] + (b is not None), self.u) * mag,
-                        lambda: self.E(x) @ w.abs().T)
+        local = gamma(w.shape[1] + (b is not None), self.u) * mag
+        if fixed_point:
+            local = local + 2 * self.u * self._d(x).abs().amax(-1, keepdim=True) * w.abs().sum(1)
+        return self.out(v, local, lambda: self.E(x) @ w.abs().T)
 
     def matmul(self, a, b):
         v = self.V(a) @ self.V(b)
@@ -454,11 +458,12 @@ def student_t_logpdf(r: Arith, x, df, loc, scale):
     return r.sub(r.sub(r.sub(lp, t2), t3), r.log(scale))
 
 
-def mamba(model, osd, r: Arith):
+def mamba(model, osd, r: Arith, fixed=()):
     """EVC-Mamba on raw osd [B, L, 9] from zero state: (NIG after every step [B, L, 8], the last conv
     state [layers, B, di, k-1], the last ssm state [layers, B, di, N]). One computation bounds window
     mode (the last step) and step mode alike: the same operations, the reductions and the scan in
-    other orders, which the local bounds allow."""
+    other orders, which the local bounds allow. `fixed`: names of the matrices the native backend
+    multiplies in fixed point (an int8 bundle's `int8_tensors`), their rounding added."""
     p = _params(model)
     hy = model.hyper
     di, N, K, R = hy["d_inner"], hy["d_state"], hy["d_conv"], hy["dt_rank"]
@@ -468,7 +473,7 @@ def mamba(model, osd, r: Arith):
     convs, ssms = [], []
     for k in range(hy["n_layers"]):
         q = f"layers.{k}.mixer."
-        xz = r.linear(h, p[q + "in_proj.weight"])
+        xz = r.linear(h, p[q + "in_proj.weight"], fixed_point=q + "in_proj.weight" in fixed)
         xs, z = xz[..., :di], xz[..., di:]
         # the causal depthwise convolution: K taps over time and the bias, any order
         padded = cat([torch.zeros(B, K - 1, di, dtype=F64), xs], 1)
@@ -483,7 +488,8 @@ def mamba(model, osd, r: Arith):
         hs = r.scan(a, r.mul(delta, xc).unsqueeze(-1), Bm.unsqueeze(2))
         y = r.dot(hs, Cm.unsqueeze(2))
         y = r.mul(r.add(y, r.mul(xc, p[q + "D"])), r.silu(z))
-        h = r.layer_norm(r.add(h, r.linear(y, p[q + "out_proj.weight"])),
+        out = r.linear(y, p[q + "out_proj.weight"], fixed_point=q + "out_proj.weight" in fixed)
+        h = r.layer_norm(r.add(h, out),
                          p[f"layers.{k}.norm.weight"], p[f"layers.{k}.norm.bias"], 1e-5)
         convs.append(padded[:, L:].transpose(1, 2))
         ssms.append(hs[:, -1])
@@ -565,18 +571,18 @@ class MambaBounds:
     """EVC-Mamba on osd [B, L, 9] from zero state: the float64 reference at every step with the Forward
     bound (`nig` [B, L, 8], `conv`, `ssm` the last states), and the Adjoint bound at `steps` (`tight`
     [B, len(steps), 8]; each from the prefix it depends on). Checks on construction that the model in
-    float64 is within the float64 bound of this reference."""
+    float64 is within the float64 bound of this reference. `fixed`: as `mamba` (int8 bundles)."""
 
-    def __init__(self, model, osd, steps=None):
+    def __init__(self, model, osd, steps=None, fixed=()):
         x = torch.as_tensor(np.asarray(osd), dtype=F64)
         B, L = x.shape[0], x.shape[1]
-        nig, conv, ssm = mamba(model, x, Forward())
+        nig, conv, ssm = mamba(model, x, Forward(), fixed)
         self.nig, self.conv, self.ssm = reference(Forward(), nig), Ref(conv.v, conv.e), Ref(ssm.v, ssm.e)
         self.steps = checkpoints(L) if steps is None else sorted(set(steps) | {L - 1})  # L - 1: window mode
         tight = []
         for t in self.steps:
             r = Adjoint(B)
-            out = mamba(model, x[:, :t + 1], r)[0][:, t]
+            out = mamba(model, x[:, :t + 1], r, fixed)[0][:, t]
             tight.append(r.bound(out))
         self.tight = Ref(self.nig.v[:, self.steps], torch.stack(tight, 1))
         import copy
