@@ -288,9 +288,14 @@ fn onnx_runtime_matches_pytorch_for_both_bundles() {
         let mut window = OnnxWindow::new(&bundle, rt).expect("window.onnx");
         let flat: Vec<f32> = p.inputs.iter().flatten().flatten().copied().collect();
         let out = window.run(&flat).expect("batch of windows");
-        for s in 0..p.window.len() {
+        assert_eq!(
+            out.len(),
+            p.window_ref.len(),
+            "{name}: one output per window"
+        );
+        for (s, got) in out.iter().enumerate() {
             assert_within(
-                &out[s],
+                got,
                 &p.window_ref[s],
                 &p.window_bound[s],
                 &format!("{name}: onnx window, sequence {s}"),
