@@ -8,7 +8,7 @@ use std::sync::Arc;
 use driftless::sensors::OnboardSample;
 use driftless::velocity::VelocitySource;
 use driftless::velocity::learned::{
-    Bundle, Engine, Learned, Mamba, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
+    Bundle, Engine, Learned, Mamba, MambaState, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
 };
 
 fn bundle_dir(name: &str) -> PathBuf {
@@ -57,6 +57,25 @@ struct Steps {
     /// `[seq][flat]` of the final `ssm` and `conv` states: references and bounds
     ssm: (Vec<Vec<f64>>, Vec<Vec<f64>>),
     conv: (Vec<Vec<f64>>, Vec<Vec<f64>>),
+}
+
+impl Steps {
+    /// The state after sequence `s`'s last step within its bounds of the reference.
+    fn assert_final_state(&self, s: usize, state: &MambaState, who: &str) {
+        let (ssm, conv) = (&self.ssm, &self.conv);
+        assert_within(
+            &state.ssm,
+            &ssm.0[s],
+            &ssm.1[s],
+            &format!("{who} ssm state"),
+        );
+        assert_within(
+            &state.conv,
+            &conv.0[s],
+            &conv.1[s],
+            &format!("{who} conv state"),
+        );
+    }
 }
 
 fn parity(name: &str) -> Parity {
@@ -181,18 +200,7 @@ fn native_parity(dir: &Path) {
                 &format!("native step {t}, sequence {s}"),
             );
         }
-        assert_within(
-            &state.ssm,
-            &steps.ssm.0[s],
-            &steps.ssm.1[s],
-            "native ssm state",
-        );
-        assert_within(
-            &state.conv,
-            &steps.conv.0[s],
-            &steps.conv.1[s],
-            "native conv state",
-        );
+        steps.assert_final_state(s, &state, "native");
         // the window batches the same steps' projections: row by row the same operations
         assert_eq!(
             last, window,
@@ -315,18 +323,7 @@ fn onnx_runtime_matches_pytorch_for_both_bundles() {
                     );
                 }
                 // the ONNX state layout is the native one
-                assert_within(
-                    &state.ssm,
-                    &steps.ssm.0[s],
-                    &steps.ssm.1[s],
-                    "onnx ssm state",
-                );
-                assert_within(
-                    &state.conv,
-                    &steps.conv.0[s],
-                    &steps.conv.1[s],
-                    "onnx conv state",
-                );
+                steps.assert_final_state(s, &state, &format!("{name}: onnx"));
             }
         }
     }
