@@ -105,6 +105,16 @@ impl EnuFrame {
         self.ecef_to_enu * (g.to_ecef() - self.origin_ecef)
     }
 
+    /// The rotation from ECEF axes to this frame's east, north, up.
+    pub fn ecef_to_enu(&self) -> Matrix3<f64> {
+        self.ecef_to_enu
+    }
+
+    /// ENU coordinates (m) of an ECEF position (m).
+    pub fn ecef_to_enu_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.ecef_to_enu * (p - self.origin_ecef)
+    }
+
     /// Geodetic position of an ENU point.
     pub fn to_geodetic(&self, enu: &Vector3<f64>) -> Geodetic {
         Geodetic::from_ecef(&(self.origin_ecef + self.ecef_to_enu.transpose() * enu))

@@ -10,6 +10,7 @@
 
 #![warn(missing_docs)]
 
+pub mod calibration;
 pub mod drive;
 pub mod eval;
 pub mod filter;

@@ -8,22 +8,30 @@ use std::path::Path;
 const ALLOWED: &[(&str, &[&str])] = &[
     ("sensors", &[]),
     ("units", &[]),
+    ("calibration", &["sensors", "units"]),
     ("geo", &["units"]),
     ("filter", &["units", "geo"]),
     ("velocity", &["sensors", "units", "geo"]),
     (
         "session",
-        &["sensors", "filter", "velocity", "units", "geo"],
+        &["sensors", "calibration", "filter", "velocity", "units", "geo"],
     ),
     (
         "server",
         &["sensors", "session", "filter", "velocity", "units", "geo"],
     ),
-    ("drive", &["sensors", "units", "geo"]),
+    ("drive", &["sensors", "calibration", "units", "geo"]),
     (
         "eval",
         &[
-            "sensors", "session", "filter", "velocity", "drive", "units", "geo",
+            "sensors",
+            "calibration",
+            "session",
+            "filter",
+            "velocity",
+            "drive",
+            "units",
+            "geo",
         ],
     ),
 ];

@@ -8,6 +8,7 @@ use clap::{Args, Subcommand};
 
 use driftless::drive::checks::CheckStatus;
 use driftless::drive::inspect::{Span, Summary};
+use driftless::drive::comma2k19;
 use driftless::drive::revsted::{self, ImportOptions, LateralSign, VehicleOptions, YawConvention};
 use driftless::drive::{Drive, ImuGrade};
 
@@ -33,6 +34,56 @@ pub enum ImportSource {
     /// ReV-StED CSV files: the merged layout (or subsets such as OBD_Sample.csv)
     /// and the ADMA ROS-bag export (see docs/revsted.md).
     Revsted(Box<RevstedArgs>),
+    /// A comma2k19 segment folder (NumPy arrays) with the car's DBC (see
+    /// docs/real-drives.md).
+    Comma2k19(Box<Comma2k19Args>),
+}
+
+#[derive(Debug, Args)]
+pub struct Comma2k19Args {
+    /// The segment folder (holding processed_log/ and global_pose/).
+    segment: PathBuf,
+    /// The DBC: a file, or the folder of a known car's DBC files (opendbc's
+    /// `CM_ "IMPORT ..."` includes are followed).
+    #[arg(long)]
+    dbc: PathBuf,
+    /// Output drive folder (created; must be empty unless --force).
+    #[arg(long)]
+    out: PathBuf,
+    /// Drive name [default: the output folder's name].
+    #[arg(long)]
+    name: Option<String>,
+    /// Replace an existing --out folder as a whole (only once the new drive is written).
+    #[arg(long)]
+    force: bool,
+    /// 1-sigma of a fix, horizontal and vertical (m) [default: the u-blox M8's datasheet
+    /// figure, 2.12,3.2].
+    #[arg(long, value_name = "H,V", value_parser = parse_vec2)]
+    gnss_sigma: Option<[f64; 2]>,
+    /// Pascal per count of the brake-pressure signal (without it the channel is 0).
+    #[arg(long, value_name = "PA", value_parser = parse_positive)]
+    brake_pa_per_count: Option<f64>,
+    /// Wheelbase (m) [default: the car's published figure].
+    #[arg(long, value_name = "M", value_parser = parse_positive)]
+    wheelbase: Option<f64>,
+    /// Track (m) [default: the car's published figure].
+    #[arg(long, value_name = "M", value_parser = parse_positive)]
+    track: Option<f64>,
+    /// Steering-wheel to road-wheel ratio [default: the car's published figure].
+    #[arg(long, value_parser = parse_positive)]
+    steering_ratio: Option<f64>,
+    /// Import even when a sign-convention check fails (the failure is recorded).
+    #[arg(long)]
+    skip_checks: bool,
+}
+
+/// Parses `h,v` (two numbers > 0).
+fn parse_vec2(s: &str) -> Result<[f64; 2], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let [a, b] = parts.as_slice() else {
+        return Err(format!("expected two numbers h,v, found {s:?}"));
+    };
+    Ok([parse_positive(a)?, parse_positive(b)?])
 }
 
 /// Parses `x,y,z` (metres).
@@ -132,7 +183,73 @@ pub fn run(command: DriveCommand) -> anyhow::Result<()> {
         DriveCommand::Import {
             source: ImportSource::Revsted(args),
         } => import_revsted(*args),
+        DriveCommand::Import {
+            source: ImportSource::Comma2k19(args),
+        } => import_comma2k19(*args),
     }
+}
+
+/// Refuses a non-empty `out` unless `force`; the drive name: `name` or the folder's.
+fn output(out: &Path, force: bool, name: Option<String>) -> anyhow::Result<String> {
+    if out.exists() {
+        let non_empty = std::fs::read_dir(out)
+            .with_context(|| format!("cannot read {}", out.display()))?
+            .next()
+            .is_some();
+        if non_empty && !force {
+            bail!("{} is not empty (use --force to overwrite)", out.display());
+        }
+    }
+    Ok(match name {
+        Some(n) => n,
+        None => out
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("drive")
+            .to_owned(),
+    })
+}
+
+fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
+    let name = output(&a.out, a.force, a.name)?;
+    let mut opts = comma2k19::ImportOptions::new(name, &a.dbc);
+    if let Some(s) = a.gnss_sigma {
+        opts.gnss_sigma_m = s;
+    }
+    opts.brake_pa_per_count = a.brake_pa_per_count;
+    opts.wheelbase_m = a.wheelbase;
+    opts.track_m = a.track;
+    opts.steering_ratio = a.steering_ratio;
+    opts.skip_checks = a.skip_checks;
+    let (drive, found) = comma2k19::import(&a.segment, &opts).context("comma2k19 import failed")?;
+    drive
+        .write(&a.out)
+        .with_context(|| format!("cannot write the drive to {}", a.out.display()))?;
+    let m = &found.mount;
+    println!(
+        "wrote {}: {}",
+        a.out.display(),
+        drive
+            .present()
+            .iter()
+            .map(|k| k.file_name())
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    println!(
+        "IMU mount roll {:.2} pitch {:.2} yaw {:.2} deg (1-sigma {:.2} {:.2} {:.2}); onboard delay {}; GNSS logged {:.0} ms after its epoch",
+        m.rpy[0].to_degrees(),
+        m.rpy[1].to_degrees(),
+        m.rpy[2].to_degrees(),
+        m.sigma[0].to_degrees(),
+        m.sigma[1].to_degrees(),
+        m.sigma[2].to_degrees(),
+        found
+            .onboard_delay_s
+            .map_or("not observable".to_owned(), |d| format!("{:.0} ms", d * 1e3)),
+        found.gnss_latency_s * 1e3
+    );
+    Ok(())
 }
 
 fn inspect(dir: &Path, json: bool) -> anyhow::Result<()> {

@@ -179,8 +179,10 @@ pub enum ImuGrade {
     Navigation,
     /// Tactical grade (about 1 to 10 deg/h).
     Tactical,
-    /// Automotive / consumer MEMS.
+    /// Automotive MEMS (an ESC or airbag-class inertial sensor).
     Mems,
+    /// Consumer MEMS: a phone's IMU.
+    Consumer,
     /// Not known.
     Unknown,
 }
@@ -192,6 +194,7 @@ impl ImuGrade {
             ImuGrade::Navigation => "navigation",
             ImuGrade::Tactical => "tactical",
             ImuGrade::Mems => "mems",
+            ImuGrade::Consumer => "consumer",
             ImuGrade::Unknown => "unknown",
         }
     }
@@ -210,11 +213,12 @@ impl FromStr for ImuGrade {
             ImuGrade::Navigation,
             ImuGrade::Tactical,
             ImuGrade::Mems,
+            ImuGrade::Consumer,
             ImuGrade::Unknown,
         ]
         .into_iter()
         .find(|g| g.as_str() == s)
-        .ok_or_else(|| format!("unknown IMU grade {s:?} (navigation, tactical, mems, unknown)"))
+        .ok_or_else(|| format!("unknown IMU grade {s:?} (navigation, tactical, mems, consumer, unknown)"))
     }
 }
 
