@@ -14,7 +14,14 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("velocity", &["sensors", "units", "geo"]),
     (
         "session",
-        &["sensors", "calibration", "filter", "velocity", "units", "geo"],
+        &[
+            "sensors",
+            "calibration",
+            "filter",
+            "velocity",
+            "units",
+            "geo",
+        ],
     ),
     (
         "server",

@@ -166,7 +166,7 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
     let outage = (70.0, 100.0);
     for source in ["kinematic", "evc-mamba"] {
         let offline =
-            track(&drive, source, &LearnedOptions::default(), Some(outage)).expect("offline track");
+            track(&drive, source, &LearnedOptions::default(), f64::NEG_INFINITY, Some(outage)).expect("offline track");
         // 1000 Hz asks for a pose at every IMU sample
         let open = open_for_drive(&drive.meta, &format!("grpc-{source}"), source, 1000.0);
         let answers = rt().block_on(stream(&server.grpc, open, batches(&drive, outage)));
@@ -415,7 +415,9 @@ fn the_rest_flow_end_to_end() {
     let samples = drive.samples();
     let mut last = serde_json::Value::Null;
     for second in 0..60 {
-        let (a, b) = (second as f64, second as f64 + 1.0);
+        // every sample, the first batch with those stamped at 0 s
+        let a = if second == 0 { f64::NEG_INFINITY } else { second as f64 };
+        let b = second as f64 + 1.0;
         let pick = |s: &&Sample| s.t() > a && s.t() <= b;
         let batch = serde_json::json!({
             "imu": samples.iter().filter(pick).filter_map(|s| match s { Sample::Imu(s) => Some(serde_json::json!({"t": s.t, "accel": [s.accel.x, s.accel.y, s.accel.z], "gyro": [s.gyro.x, s.gyro.y, s.gyro.z]})), _ => None }).collect::<Vec<_>>(),
@@ -436,7 +438,7 @@ fn the_rest_flow_end_to_end() {
             .is_some_and(|p| p.len() == 3),
         "{last}"
     );
-    let offline = track(&drive, "kinematic", &LearnedOptions::default(), None).expect("offline");
+    let offline = track(&drive, "kinematic", &LearnedOptions::default(), f64::NEG_INFINITY, None).expect("offline");
     let t = pose["t"].as_f64().expect("t");
     let o = offline
         .iter()
@@ -618,7 +620,7 @@ fn a_snapshot_continues_a_session_exactly_on_another_session() {
     let server = start(&[]);
     let drive = fixture("sim-s21-000");
     let all = batches(&drive, (0.0, 0.0));
-    let offline = track(&drive, "evc-mamba", &LearnedOptions::default(), None).expect("offline");
+    let offline = track(&drive, "evc-mamba", &LearnedOptions::default(), f64::NEG_INFINITY, None).expect("offline");
     rt().block_on(async {
         let mut client = LocalizationClient::connect(server.grpc.clone())
             .await

@@ -52,7 +52,11 @@ impl DelayEstimator {
             return;
         }
         self.gyro.push_back((t, yaw_rate));
-        while self.gyro.front().is_some_and(|(t0, _)| t - t0 > HISTORY + MAX_DELAY) {
+        while self
+            .gyro
+            .front()
+            .is_some_and(|(t0, _)| t - t0 > HISTORY + MAX_DELAY)
+        {
             self.gyro.pop_front();
         }
     }

@@ -79,6 +79,11 @@ impl MountEstimator {
         MountEstimator::default()
     }
 
+    /// Windows collected so far.
+    pub fn windows(&self) -> u32 {
+        self.windows
+    }
+
     /// The vertical (up) axis in the sensor frame as sensed so far, if any.
     fn up(&self, fallback: &Vector3<f64>) -> Vector3<f64> {
         let s = Vector3::from(self.sum_fs);
@@ -94,7 +99,11 @@ impl MountEstimator {
     /// One GNSS fix's height (m, up) at `t`: the road's grade per window.
     pub fn on_gnss(&mut self, t: f64, up: f64) {
         self.heights.push_back((t, up));
-        while self.heights.front().is_some_and(|(t0, _)| t - t0 > 4.0 * WINDOW) {
+        while self
+            .heights
+            .front()
+            .is_some_and(|(t0, _)| t - t0 > 4.0 * WINDOW)
+        {
             self.heights.pop_front();
         }
     }
@@ -158,7 +167,9 @@ impl MountEstimator {
             (0.0, 0.0)
         } else {
             // on a grade the accelerometer senses g sin(grade) along the car as well
-            let grade = self.climb(t0, s.t).map_or(0.0, |c| (c / mean_v).clamp(-0.3, 0.3));
+            let grade = self
+                .climb(t0, s.t)
+                .map_or(0.0, |c| (c / mean_v).clamp(-0.3, 0.3));
             ((v - v0) / dt + f_s.norm() * grade, mean_v * yaw_rate)
         };
         let az2 = f_s.norm_squared() - ax * ax - ay * ay;
@@ -273,11 +284,7 @@ mod tests {
     #[test]
     fn finds_a_phone_mount_from_the_drive() {
         // close to forward-right-down, a few degrees off
-        let mount = Rotation3::from_euler_angles(
-            std::f64::consts::PI + 0.03,
-            -0.05,
-            0.08,
-        );
+        let mount = Rotation3::from_euler_angles(std::f64::consts::PI + 0.03, -0.05, 0.08);
         let (imu, osd) = drive(&mount);
         let mut est = MountEstimator::new();
         est.run(&imu, &osd, &[]);

@@ -8,7 +8,6 @@ use clap::{Args, Subcommand};
 
 use driftless::drive::Drive;
 use driftless::eval::replay_drive;
-use driftless::filter::ImuNoise;
 
 use super::eval::split_dirs;
 
@@ -72,7 +71,7 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         let started = Instant::now();
         let mut samples = 0;
         for d in &drives {
-            samples += replay_drive(d, method, ImuNoise::NAVIGATION, &learned, args.gnss_off)?;
+            samples += replay_drive(d, method, &learned, args.gnss_off)?;
         }
         let s = started.elapsed().as_secs_f64();
         println!(

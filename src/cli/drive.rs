@@ -7,8 +7,8 @@ use anyhow::{Context, bail};
 use clap::{Args, Subcommand};
 
 use driftless::drive::checks::CheckStatus;
-use driftless::drive::inspect::{Span, Summary};
 use driftless::drive::comma2k19;
+use driftless::drive::inspect::{Span, Summary};
 use driftless::drive::revsted::{self, ImportOptions, LateralSign, VehicleOptions, YawConvention};
 use driftless::drive::{Drive, ImuGrade};
 
@@ -56,8 +56,8 @@ pub struct Comma2k19Args {
     /// Replace an existing --out folder as a whole (only once the new drive is written).
     #[arg(long)]
     force: bool,
-    /// 1-sigma of a fix, horizontal and vertical (m) [default: the u-blox M8's datasheet
-    /// figure, 2.12,3.2].
+    /// 1-sigma of a fix, horizontal and vertical (m) [default: the fixes' own scatter
+    /// about their local track].
     #[arg(long, value_name = "H,V", value_parser = parse_vec2)]
     gnss_sigma: Option<[f64; 2]>,
     /// Pascal per count of the brake-pressure signal (without it the channel is 0).
@@ -213,9 +213,7 @@ fn output(out: &Path, force: bool, name: Option<String>) -> anyhow::Result<Strin
 fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
     let name = output(&a.out, a.force, a.name)?;
     let mut opts = comma2k19::ImportOptions::new(name, &a.dbc);
-    if let Some(s) = a.gnss_sigma {
-        opts.gnss_sigma_m = s;
-    }
+    opts.gnss_sigma_m = a.gnss_sigma;
     opts.brake_pa_per_count = a.brake_pa_per_count;
     opts.wheelbase_m = a.wheelbase;
     opts.track_m = a.track;
@@ -246,7 +244,10 @@ fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
         m.sigma[2].to_degrees(),
         found
             .onboard_delay_s
-            .map_or("not observable".to_owned(), |d| format!("{:.0} ms", d * 1e3)),
+            .map_or("not observable".to_owned(), |d| format!(
+                "{:.0} ms",
+                d * 1e3
+            )),
         found.gnss_latency_s * 1e3
     );
     Ok(())

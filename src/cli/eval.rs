@@ -6,7 +6,6 @@ use anyhow::Context;
 use clap::Args;
 
 use driftless::eval::{Backend, EvalConfig, LearnedOptions, evaluate, tune_noise, write_report};
-use driftless::filter::ImuNoise;
 use driftless::velocity::learned::Mode;
 
 /// Where learned models come from and how they run (`evc-mamba`, `transformer`).
@@ -81,6 +80,11 @@ pub struct EvalArgs {
     /// Seconds of GNSS after the standstill (and between windows) before an outage.
     #[arg(long, default_value_t = 60.0)]
     converge: f64,
+    /// Start every session this many seconds into its drive (in motion); the outage
+    /// windows are planned from there, and the same windows from sessions started at
+    /// the drive's beginning are reported beside them (`drift_from_start`).
+    #[arg(long, default_value_t = 0.0, value_parser = non_negative)]
+    skip: f64,
     /// Factor on the filter's accelerometer white noise (from `driftless tune`).
     #[arg(long, default_value_t = 1.0)]
     accel_noise_scale: f64,
@@ -170,7 +174,8 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         outages: args.outages,
         scenarios: args.scenarios,
         converge: args.converge,
-        noise: ImuNoise::NAVIGATION,
+        noise_scale: [1.0, 1.0],
+        skip: 0.0,
         velocity_scale_std: None,
         learned: LearnedOptions::default(),
     };
@@ -207,11 +212,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         outages: args.outages,
         scenarios: args.scenarios,
         converge: args.converge,
-        noise: ImuNoise {
-            accel_white: ImuNoise::NAVIGATION.accel_white * args.accel_noise_scale,
-            gyro_white: ImuNoise::NAVIGATION.gyro_white * args.gyro_noise_scale,
-            ..ImuNoise::NAVIGATION
-        },
+        noise_scale: [args.accel_noise_scale, args.gyro_noise_scale],
+        skip: args.skip,
         velocity_scale_std: args.velocity_scale_std,
         learned: args.learned.options()?,
     };

@@ -102,11 +102,9 @@ impl Database {
             .get(message)
             .ok_or_else(|| DbcError::Missing(format!("the DBC has no message {message}")))?;
         let m = &self.messages[&id];
-        let s = m
-            .signals
-            .iter()
-            .find(|s| s.name == signal)
-            .ok_or_else(|| DbcError::Missing(format!("message {message} has no signal {signal}")))?;
+        let s = m.signals.iter().find(|s| s.name == signal).ok_or_else(|| {
+            DbcError::Missing(format!("message {message} has no signal {signal}"))
+        })?;
         Ok((id, s))
     }
 
@@ -124,7 +122,10 @@ impl Database {
 /// The raw (unscaled) value of `signal` in a frame's payload, or `None` when the
 /// signal does not fit in the payload.
 pub fn raw(signal: &Signal, data: &[u8; 8]) -> Option<i64> {
-    let (start, size) = (usize::try_from(signal.start_bit).ok()?, signal.size as usize);
+    let (start, size) = (
+        usize::try_from(signal.start_bit).ok()?,
+        signal.size as usize,
+    );
     if size == 0 || size > 64 {
         return None;
     }

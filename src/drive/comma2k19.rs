@@ -63,8 +63,9 @@ pub struct ImportOptions {
     /// The DBC: a file, or a folder holding one of the DBC files of a known car.
     pub dbc: PathBuf,
     /// 1-sigma of a fix (m): horizontal, vertical. The live u-blox messages of the data
-    /// set carry no accuracy; the default is the M8's datasheet figure.
-    pub gnss_sigma_m: [f64; 2],
+    /// set carry no accuracy; `None`: the fixes' own scatter about their local track
+    /// ([`fix_scatter`]).
+    pub gnss_sigma_m: Option<[f64; 2]>,
     /// Pascal per count of the brake-pressure signal, if known; without it the channel
     /// is written as 0 (the DBC gives it no physical scale).
     pub brake_pa_per_count: Option<f64>,
@@ -78,9 +79,54 @@ pub struct ImportOptions {
     pub skip_checks: bool,
 }
 
-/// u-blox NEO-M8 datasheet (UBX-15031086): horizontal accuracy 2.5 m CEP (GPS and
-/// GLONASS), i.e. sigma = 2.5 / 1.1774 per axis; vertical taken as 1.5 times that.
-pub const UBLOX_M8_SIGMA_M: [f64; 2] = [2.12, 3.2];
+/// The smallest per-fix sigma the importer gives (m): below it the scatter is the
+/// receiver's smoothing and the messages' rounding, not its accuracy.
+pub const MIN_FIX_SIGMA_M: f64 = 0.1;
+
+/// The fixes' scatter (m, horizontal per axis and vertical): the RMS residual of each
+/// fix about a quadratic through its neighbours within one second (itself left out),
+/// scaled for the fit's own variance. It measures the fix-to-fix noise a filter takes
+/// the fixes to have; the receiver's slowly varying error (of the order of its
+/// datasheet's 2.5 m CEP for a u-blox M8) is common to neighbouring fixes and not in it.
+pub fn fix_scatter(fixes: &[GnssSample]) -> Option<[f64; 2]> {
+    let mut sq = [0.0f64; 3];
+    let mut n = 0usize;
+    for (i, f) in fixes.iter().enumerate() {
+        let near: Vec<&GnssSample> = fixes
+            .iter()
+            .enumerate()
+            .filter(|(j, g)| *j != i && (g.t - f.t).abs() <= 1.0)
+            .map(|(_, g)| g)
+            .collect();
+        if near.len() < 6 {
+            continue;
+        }
+        // least squares p = a + b dt + c dt² per axis, predicted at dt = 0
+        let mut m = nalgebra::Matrix3::<f64>::zeros();
+        let mut rhs = nalgebra::Matrix3::<f64>::zeros();
+        for g in &near {
+            let dt = g.t - f.t;
+            let phi = Vector3::new(1.0, dt, dt * dt);
+            m += phi * phi.transpose();
+            rhs += phi * g.position.transpose();
+        }
+        let Some(inv) = m.try_inverse() else { continue };
+        let coef = inv * rhs; // rows: a, b, c; columns: x, y, z
+        // the prediction's own variance, in units of the noise: e0ᵀ M⁻¹ e0
+        let own = inv[(0, 0)];
+        for k in 0..3 {
+            sq[k] += (f.position[k] - coef[(0, k)]).powi(2) / (1.0 + own);
+        }
+        n += 1;
+    }
+    if n < 10 {
+        return None;
+    }
+    let nf = n as f64;
+    let h = ((sq[0] + sq[1]) / (2.0 * nf)).sqrt();
+    let v = (sq[2] / nf).sqrt();
+    Some([h.max(MIN_FIX_SIGMA_M), v.max(MIN_FIX_SIGMA_M)])
+}
 
 impl ImportOptions {
     /// Defaults for a drive called `name` with the DBC at `dbc`.
@@ -88,7 +134,7 @@ impl ImportOptions {
         ImportOptions {
             name: name.into(),
             dbc: dbc.into(),
-            gnss_sigma_m: UBLOX_M8_SIGMA_M,
+            gnss_sigma_m: None,
             brake_pa_per_count: None,
             wheelbase_m: None,
             track_m: None,
@@ -400,7 +446,9 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
     let gt = npy::f64_rows(&imu_dir.join("gyro/t"), 0)?;
     let gv = npy::f64_rows(&imu_dir.join("gyro/value"), 3)?;
     if at.len() * 3 != av.len() || gt.len() * 3 != gv.len() || at.is_empty() {
-        return Err(ImportError::Invalid("IMU: t and value differ in length".into()));
+        return Err(ImportError::Invalid(
+            "IMU: t and value differ in length".into(),
+        ));
     }
     let gyro_at = |t: f64| -> Option<Vector3<f64>> {
         let i = gt.partition_point(|x| *x < t);
@@ -432,11 +480,8 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
     // onboard channels through the DBC
     let can = RawCan::load(segment)?;
     let get = |c: &Channel| decode(&db, &can, c.message, c.signals);
-    let wheels: Vec<Vec<(f64, f64)>> = car
-        .wheel_speeds
-        .iter()
-        .map(get)
-        .collect::<Result<_, _>>()?;
+    let wheels: Vec<Vec<(f64, f64)>> =
+        car.wheel_speeds.iter().map(get).collect::<Result<_, _>>()?;
     let rows = &wheels[0];
     if rows.is_empty() || wheels.iter().any(|w| w.len() != rows.len()) {
         return Err(ImportError::Invalid(
@@ -505,7 +550,6 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
         alt_m: g_v[4],
     };
     let frame = EnuFrame::new(first);
-    let (h, v) = (opts.gnss_sigma_m[0], opts.gnss_sigma_m[1]);
     let mut gnss: Vec<GnssSample> = Vec::with_capacity(g_t.len());
     let mut latency = Vec::new();
     for (i, &logged) in g_t.iter().enumerate() {
@@ -528,8 +572,19 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
         gnss.push(GnssSample {
             t: epoch - t0,
             position: frame.to_enu(&g),
-            sigma: Vector3::new(h, h, v),
+            sigma: Vector3::zeros(),
         });
+    }
+    let [h, v] = match opts.gnss_sigma_m {
+        Some(s) => s,
+        None => fix_scatter(&gnss).ok_or_else(|| {
+            ImportError::Invalid(
+                "GNSS: too few fixes to measure their scatter (--gnss-sigma sets it)".into(),
+            )
+        })?,
+    };
+    for g in &mut gnss {
+        g.sigma = Vector3::new(h, h, v);
     }
     let gnss_latency_s = latency.iter().sum::<f64>() / latency.len().max(1) as f64;
     if !(0.0..2.0).contains(&gnss_latency_s) {
@@ -613,11 +668,16 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
     details.insert("car".into(), json!(car.car));
     details.insert(
         "dbc".into(),
-        json!(db
-            .files
-            .iter()
-            .map(|f| f.file_name().and_then(|n| n.to_str()).unwrap_or("").to_owned())
-            .collect::<Vec<_>>()),
+        json!(
+            db.files
+                .iter()
+                .map(|f| f
+                    .file_name()
+                    .and_then(|n| n.to_str())
+                    .unwrap_or("")
+                    .to_owned())
+                .collect::<Vec<_>>()
+        ),
     );
     details.insert("time_origin_boot_s".into(), json!(t0));
     details.insert(
@@ -643,7 +703,11 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
     );
     details.insert(
         "gnss_sigma_m".into(),
-        json!({"horizontal": h, "vertical": v, "from": if opts.gnss_sigma_m == UBLOX_M8_SIGMA_M { "u-blox M8 datasheet, 2.5 m CEP" } else { "--gnss-sigma" }}),
+        json!({
+            "horizontal": (h * 1e4).round() / 1e4,
+            "vertical": (v * 1e4).round() / 1e4,
+            "from": if opts.gnss_sigma_m.is_some() { "--gnss-sigma" } else { "the fixes' scatter about a local quadratic (fix-to-fix noise; the receiver's slowly varying error, 2.5 m CEP on the u-blox M8 datasheet, is not in it)" },
+        }),
     );
     let mut notes = vec![
         "truth.csv is comma's reference pose of the camera (its fusion of this IMU and raw GNSS of the same drive): a good reference, not an independent one; its position is the camera's, the service's the antenna's (lever arms unknown, taken as zero)".to_owned(),
@@ -727,7 +791,8 @@ fn reference(
             q[4 * i + 3],
         ));
         // sensor (= device, forward-right-down) to ENU, then the mount back out
-        let vehicle = ecef_to_enu * qd.to_rotation_matrix().into_inner() * mount.inverse().into_inner();
+        let vehicle =
+            ecef_to_enu * qd.to_rotation_matrix().into_inner() * mount.inverse().into_inner();
         let rot = Rotation3::from_matrix(&vehicle);
         let orientation = UnitQuaternion::from_rotation_matrix(&rot);
         let vh = orientation.inverse() * vel;

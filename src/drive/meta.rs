@@ -218,7 +218,9 @@ impl FromStr for ImuGrade {
         ]
         .into_iter()
         .find(|g| g.as_str() == s)
-        .ok_or_else(|| format!("unknown IMU grade {s:?} (navigation, tactical, mems, consumer, unknown)"))
+        .ok_or_else(|| {
+            format!("unknown IMU grade {s:?} (navigation, tactical, mems, consumer, unknown)")
+        })
     }
 }
 

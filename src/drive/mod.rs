@@ -634,8 +634,8 @@ pub(crate) mod tests {
                 "`vehicle`: invalid type",
             ),
             (
-                |v| v["imu_grade"] = json!("consumer"),
-                "`imu_grade`: unknown variant `consumer`",
+                |v| v["imu_grade"] = json!("phone"),
+                "`imu_grade`: unknown variant `phone`",
             ),
             (
                 |v| v["source"]["kind"] = json!("recorded"),

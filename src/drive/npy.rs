@@ -55,7 +55,9 @@ pub fn f64_rows(path: &Path, cols: usize) -> Result<Vec<f64>, NpyError> {
     }
     // column-major: element (i, k) is at k n + i
     let n = v.len() / cols;
-    Ok((0..n * cols).map(|j| v[(j % cols) * n + j / cols]).collect())
+    Ok((0..n * cols)
+        .map(|j| v[(j % cols) * n + j / cols])
+        .collect())
 }
 
 fn shape_text(cols: usize) -> String {
@@ -71,7 +73,10 @@ pub fn i64s(path: &Path) -> Result<Vec<i64>, NpyError> {
     let (bytes, name) = open(path)?;
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&name, e.to_string()))?;
     if npy.shape().len() != 1 {
-        return Err(bad(&name, format!("shape {:?}, expected (n,)", npy.shape())));
+        return Err(bad(
+            &name,
+            format!("shape {:?}, expected (n,)", npy.shape()),
+        ));
     }
     npy.into_vec()
         .map_err(|e| bad(&name, format!("not int64: {e}")))
@@ -83,7 +88,10 @@ pub fn byte_strings<const W: usize>(path: &Path) -> Result<Vec<[u8; W]>, NpyErro
     let (bytes, name) = open(path)?;
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&name, e.to_string()))?;
     if npy.shape().len() != 1 {
-        return Err(bad(&name, format!("shape {:?}, expected (n,)", npy.shape())));
+        return Err(bad(
+            &name,
+            format!("shape {:?}, expected (n,)", npy.shape()),
+        ));
     }
     let v: Vec<Vec<u8>> = npy
         .into_vec()
@@ -92,7 +100,10 @@ pub fn byte_strings<const W: usize>(path: &Path) -> Result<Vec<[u8; W]>, NpyErro
         .enumerate()
         .map(|(i, s)| {
             if s.len() > W {
-                return Err(bad(&name, format!("row {i}: {} bytes, at most {W}", s.len())));
+                return Err(bad(
+                    &name,
+                    format!("row {i}: {} bytes, at most {W}", s.len()),
+                ));
             }
             let mut out = [0u8; W];
             out[..s.len()].copy_from_slice(&s);

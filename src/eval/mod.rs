@@ -13,11 +13,11 @@ use nalgebra::Vector2;
 use serde::Serialize;
 use statrs::distribution::{ContinuousCDF, Normal};
 
-use crate::drive::{Drive, DriveError, DriveMeta, TruthSample};
-use crate::filter::ImuNoise;
+use crate::drive::{Drive, DriveError, DriveMeta, ImuGrade as ImuGradeOfDrive, TruthSample};
+use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
-use crate::session::{BatchError, Feed, FeedLimits, OpenSpec, Pose, Session, SessionConfig};
+use crate::session::{BatchError, Feed, FeedLimits, OpenSpec, Pose, Session};
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
@@ -76,6 +76,17 @@ pub struct DriftStats {
     pub containment_2sigma: f64,
 }
 
+/// The horizontal error while GNSS is there.
+#[derive(Debug, Clone, Serialize)]
+pub struct Tracking {
+    /// Root mean square (m).
+    pub rms_m: f64,
+    /// Maximum (m).
+    pub max_m: f64,
+    /// Poses (one per IMU sample).
+    pub n: usize,
+}
+
 /// Calibration of a source's variance.
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
@@ -96,6 +107,15 @@ pub struct Report {
     pub drift: BTreeMap<String, BTreeMap<String, DriftStats>>,
     /// `calibration.<method>.<vx|vy>`.
     pub calibration: BTreeMap<String, BTreeMap<String, Calibration>>,
+    /// `tracking.<method>`: the horizontal error while GNSS is there, from each session's
+    /// initialisation to its outage.
+    pub tracking: BTreeMap<String, Tracking>,
+    /// With a skip: `drift_from_start.<method>.<seconds>`, the same windows with the
+    /// sessions started at the drive's beginning (`containment_2sigma` not computed).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub drift_from_start: BTreeMap<String, BTreeMap<String, DriftStats>>,
+    /// Seconds into each drive the sessions started.
+    pub skip_s: f64,
     /// `drift_curve.<method>.<seconds>`: the mean horizontal error over the windows at
     /// each whole second into the outage, `[s, m]`.
     pub drift_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
@@ -142,10 +162,14 @@ pub struct EvalConfig {
     pub outages: Vec<f64>,
     /// Windows per duration, over all drives.
     pub scenarios: usize,
-    /// Seconds of GNSS before each outage (after the standstill).
+    /// Seconds of GNSS before each outage (after the standstill, or after the skip).
     pub converge: f64,
-    /// The filter's IMU noise.
-    pub noise: ImuNoise,
+    /// Factors on the IMU grade's accelerometer and gyro white noise.
+    pub noise_scale: [f64; 2],
+    /// Every session starts this many seconds into its drive (in motion, for most
+    /// drives); the outage windows are planned from there. With a skip the drift of the
+    /// same windows from sessions started at the beginning is reported beside it.
+    pub skip: f64,
     /// Prior of the velocity scale-factor state (`None`: each source's own; 0: off).
     pub velocity_scale_std: Option<f64>,
     /// The learned models.
@@ -160,6 +184,7 @@ pub fn open_spec(meta: &DriveMeta, vehicle_id: &str, source: &str) -> OpenSpec {
     let (imu, antenna) = (meta.mounts.imu.as_ref(), meta.mounts.gnss_antenna.as_ref());
     let v = &meta.vehicle;
     OpenSpec {
+        imu_grade: grade(meta.imu_grade),
         imu_position: imu.map_or([0.0; 3], |m| m.position_m),
         imu_rpy: imu.and_then(|m| m.rpy_rad).unwrap_or([0.0; 3]),
         antenna: antenna.map_or([0.0; 3], |m| m.position_m),
@@ -183,6 +208,35 @@ pub fn open_spec(meta: &DriveMeta, vehicle_id: &str, source: &str) -> OpenSpec {
     }
 }
 
+/// The filter's grade for a drive's `imu_grade`: an unknown IMU is filtered as the
+/// noisiest class, so that the filter is never more confident than the sensor.
+pub fn grade(g: ImuGradeOfDrive) -> ImuGrade {
+    match g {
+        ImuGradeOfDrive::Navigation => ImuGrade::Navigation,
+        ImuGradeOfDrive::Tactical => ImuGrade::Tactical,
+        ImuGradeOfDrive::Mems => ImuGrade::Automotive,
+        ImuGradeOfDrive::Consumer | ImuGradeOfDrive::Unknown => ImuGrade::Consumer,
+    }
+}
+
+/// What an evaluation sets on every session's filter.
+#[derive(Debug, Clone, Copy)]
+pub struct FilterSettings {
+    /// Factors on the grade's accelerometer and gyro white noise.
+    pub noise_scale: [f64; 2],
+    /// Prior of the velocity scale factor (`None`: the source's own).
+    pub velocity_scale_std: Option<f64>,
+}
+
+impl Default for FilterSettings {
+    fn default() -> Self {
+        FilterSettings {
+            noise_scale: [1.0, 1.0],
+            velocity_scale_std: None,
+        }
+    }
+}
+
 /// The velocity sources of an evaluation: the registry, with a drive's geometry.
 struct Sources(SourceRegistry);
 
@@ -196,19 +250,18 @@ impl Sources {
     }
 
     /// A session for `drive`'s vehicle with `method`, opened as the server opens one,
-    /// with the evaluation's IMU noise and scale-factor prior.
+    /// with the evaluation's factors on the grade's white noise and scale-factor prior.
     fn session(
         &self,
         method: &str,
         drive: &Drive,
-        (noise, velocity_scale_std): (ImuNoise, Option<f64>),
+        filter: &FilterSettings,
     ) -> Result<Session, EvalError> {
         let spec = open_spec(&drive.meta, &drive.meta.name, method);
-        let config = SessionConfig {
-            noise,
-            velocity_scale_std,
-            ..spec.config()
-        };
+        let mut config = spec.config();
+        config.noise.accel_white *= filter.noise_scale[0];
+        config.noise.gyro_white *= filter.noise_scale[1];
+        config.velocity_scale_std = filter.velocity_scale_std;
         Ok(Session::new(config, self.source(method, drive)?))
     }
 
@@ -226,11 +279,13 @@ impl Sources {
 /// Streams a drive's samples into a session through a [`Feed`], as a vehicle sends them:
 /// one batch per IMU sample (with everything stamped up to it), so that a pose comes back
 /// for every IMU sample once the filter runs. GNSS fixes for which `gnss_off` holds are
-/// not sent (an outage). `on_imu` sees each IMU sample's time and the pose after it
-/// (none before the filter is initialised) and says whether to go on.
+/// not sent (an outage), nor anything stamped before `from`: the vehicle joins then.
+/// `on_imu` sees each IMU sample's time and the pose after it (none before the filter is
+/// initialised) and says whether to go on.
 fn stream(
     session: &mut Session,
     drive: &Drive,
+    from: f64,
     gnss_off: impl Fn(f64) -> bool,
     mut on_imu: impl FnMut(f64, Option<&Pose>) -> Result<bool, EvalError>,
 ) -> Result<(), EvalError> {
@@ -247,6 +302,9 @@ fn stream(
         Ok::<_, EvalError>(poses)
     };
     for sample in drive.samples() {
+        if sample.t() < from {
+            continue;
+        }
         if let Sample::Gnss(g) = &sample
             && gnss_off(g.t)
         {
@@ -270,21 +328,23 @@ fn stream(
 }
 
 /// The poses of a drive replayed through a session with `method`, one per IMU sample,
-/// GNSS left out in `[outage.0, outage.1)`: what the server must answer for the same
-/// drive.
+/// from `from` (drive time) on, GNSS left out in `[outage.0, outage.1)`: what the server
+/// must answer for the same drive.
 pub fn track(
     drive: &Drive,
     method: &str,
     learned: &LearnedOptions,
+    from: f64,
     outage: Option<(f64, f64)>,
 ) -> Result<Vec<Pose>, EvalError> {
     let mut sources = Sources::new(learned.clone());
     sources.prepare(method)?;
-    let mut session = sources.session(method, drive, (ImuNoise::NAVIGATION, None))?;
+    let mut session = sources.session(method, drive, &FilterSettings::default())?;
     let mut poses = Vec::new();
     stream(
         &mut session,
         drive,
+        from,
         |t| outage.is_some_and(|(a, b)| t >= a && t < b),
         |_, p| {
             poses.extend(p.copied());
@@ -311,31 +371,58 @@ struct OutageSample {
     mahalanobis2: f64,
 }
 
-/// Replays a drive through a session until `until`, with GNSS off in `[off, until]`.
-/// Returns every IMU sample from `off` on.
+/// The truth's horizontal position at `t`, linear between its samples (a 20 Hz
+/// reference at highway speed moves a metre between two).
+fn truth_position_at(truth: &[TruthSample], t: f64) -> Vector2<f64> {
+    let i = truth.partition_point(|s| s.t < t);
+    if i == 0 || i >= truth.len() {
+        return truth_at(truth, t).position.xy();
+    }
+    let (a, b) = (&truth[i - 1], &truth[i]);
+    let w = (t - a.t) / (b.t - a.t);
+    (a.position + (b.position - a.position) * w).xy()
+}
+
+/// One replay of a drive: every IMU sample of its outage, and the horizontal errors while
+/// GNSS was there (from initialisation to the outage).
+struct Run {
+    outage: Vec<OutageSample>,
+    tracking: Vec<f64>,
+}
+
+/// Replays a drive through a session from `from` until `until`, with GNSS off in
+/// `[off, until]`.
 fn replay(
     sources: &Sources,
     drive: &Drive,
     method: &str,
-    filter: (ImuNoise, Option<f64>),
-    off: f64,
-    until: f64,
-) -> Result<Vec<OutageSample>, EvalError> {
+    filter: &FilterSettings,
+    from: f64,
+    (off, until): (f64, f64),
+) -> Result<Run, EvalError> {
     let truth = drive
         .truth
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
     let mut session = sources.session(method, drive, filter)?;
-    let mut out = Vec::new();
+    let mut run = Run {
+        outage: Vec::new(),
+        tracking: Vec::new(),
+    };
     stream(
         &mut session,
         drive,
+        from,
         |t| t >= off,
         |t, pose| {
             if t > until {
                 return Ok(false);
             }
             if t < off {
+                if let Some(p) = pose {
+                    let e = p.state.p.xy() - truth_position_at(truth, p.t);
+                    run.tracking.push(e.norm());
+                }
                 return Ok(true);
             }
             let pose = pose.ok_or_else(|| {
@@ -344,14 +431,14 @@ fn replay(
                     drive.meta.name
                 ))
             })?;
-            let tr = truth_at(truth, pose.t).position.xy();
+            let tr = truth_position_at(truth, pose.t);
             let estimate = pose.state.p.xy();
             let e = estimate - tr;
             let mahalanobis2 = pose
                 .position_cov
                 .try_inverse()
                 .map_or(f64::INFINITY, |inv| (e.transpose() * inv * e)[(0, 0)]);
-            out.push(OutageSample {
+            run.outage.push(OutageSample {
                 t: pose.t,
                 estimate,
                 truth: tr,
@@ -361,7 +448,7 @@ fn replay(
             Ok(true)
         },
     )?;
-    Ok(out)
+    Ok(run)
 }
 
 /// Replays a whole drive through a session with `method`, GNSS off from `gnss_off` on
@@ -370,7 +457,6 @@ fn replay(
 pub fn replay_drive(
     drive: &Drive,
     method: &str,
-    noise: ImuNoise,
     learned: &LearnedOptions,
     gnss_off: f64,
 ) -> Result<usize, EvalError> {
@@ -384,11 +470,11 @@ pub fn replay_drive(
         &sources,
         drive,
         method,
-        (noise, None),
-        gnss_off,
-        f64::INFINITY,
+        &FilterSettings::default(),
+        f64::NEG_INFINITY,
+        (gnss_off, f64::INFINITY),
     )?;
-    Ok(applied + run.len())
+    Ok(applied + run.outage.len())
 }
 
 fn standstill_end(drive: &Drive) -> f64 {
@@ -477,15 +563,25 @@ fn calibration(err: &[f64], sigma: &[f64]) -> Calibration {
 
 /// The outage windows: per duration, up to `scenarios` non-overlapping windows over the
 /// drives in order, each after `converge` seconds of GNSS (from the end of the first
-/// standstill, or from the end of the previous window). `(drive, start, duration)`.
+/// standstill or the skip, whichever is later, or from the end of the previous window).
+/// `(drive, start, duration)`.
+/// A window may end this long after the drive's last IMU sample (s): its outage then
+/// lasts to the drive's end (a 60 s recording holds a 40 s outage from 20 s).
+const END_SLACK: f64 = 1.0;
+
+/// The time of the first sample of a drive.
+fn first_time(d: &Drive) -> f64 {
+    d.samples().first().map_or(0.0, Sample::t)
+}
+
 fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)> {
     let mut plan = Vec::new();
     for &duration in &config.outages {
         let mut n = 0;
         'drives: for (i, d) in drives.iter().enumerate() {
             let end = d.imu.as_deref().and_then(|s| s.last()).map_or(0.0, |s| s.t);
-            let mut start = standstill_end(d) + config.converge;
-            while start + duration <= end {
+            let mut start = standstill_end(d).max(first_time(d) + config.skip) + config.converge;
+            while start + duration <= end + END_SLACK {
                 if n >= config.scenarios {
                     break 'drives;
                 }
@@ -504,7 +600,10 @@ pub fn evaluate(
     config: &EvalConfig,
     mut progress: impl FnMut(&str),
 ) -> Result<Report, EvalError> {
-    let mut report = Report::default();
+    let mut report = Report {
+        skip_s: config.skip,
+        ..Report::default()
+    };
     let loaded: Vec<Drive> = drives
         .iter()
         .map(|d| Drive::load(d))
@@ -558,10 +657,17 @@ pub fn evaluate(
         }
         // Table II
         let mut per_duration = BTreeMap::new();
+        let mut per_duration_from_start = BTreeMap::new();
         let mut curves = BTreeMap::new();
+        let mut tracking = Vec::new();
+        let filter = FilterSettings {
+            noise_scale: config.noise_scale,
+            velocity_scale_std: config.velocity_scale_std,
+        };
         for &duration in &config.outages {
             let key = format!("{duration:.0}");
             let mut maxima = Vec::new();
+            let mut maxima_from_start = Vec::new();
             let (mut inside, mut total) = (0usize, 0usize);
             let mut sums: Vec<(f64, usize)> = Vec::new();
             for (window, &(drive, _, _)) in plan.iter().zip(&plan_index) {
@@ -570,15 +676,24 @@ pub fn evaluate(
                 }
                 done += 1;
                 let d = &loaded[drive];
-                let run = replay(
-                    &sources,
-                    d,
-                    method,
-                    (config.noise, config.velocity_scale_std),
-                    window.start,
-                    window.start + duration,
-                )?;
+                let span = (window.start, window.start + duration);
+                let from = first_time(d) + config.skip;
+                let Run {
+                    outage: run,
+                    tracking: tracked,
+                } = replay(&sources, d, method, &filter, from, span)?;
+                tracking.extend(tracked);
                 let worst = run.iter().map(|r| r.error).fold(0.0, f64::max);
+                if config.skip > 0.0 {
+                    let from_start = replay(&sources, d, method, &filter, f64::NEG_INFINITY, span)?;
+                    maxima_from_start.push(
+                        from_start
+                            .outage
+                            .iter()
+                            .map(|r| r.error)
+                            .fold(0.0, f64::max),
+                    );
+                }
                 progress(&format!(
                     "[{done}/{total_runs}] {method}: {} outage {duration:.0} s from {:.0} s: max drift {worst:.2} m",
                     d.meta.name, window.start
@@ -609,6 +724,18 @@ pub fn evaluate(
                     );
                 }
             }
+            if config.skip > 0.0 {
+                let (mean, std) = mean_std(&maxima_from_start);
+                per_duration_from_start.insert(
+                    key.clone(),
+                    DriftStats {
+                        mean,
+                        std,
+                        n: maxima_from_start.len(),
+                        containment_2sigma: f64::NAN,
+                    },
+                );
+            }
             let (mean, std) = mean_std(&maxima);
             curves.insert(
                 key.clone(),
@@ -634,6 +761,22 @@ pub fn evaluate(
         }
         report.drift_curve.insert(method.clone(), curves);
         report.drift.insert(method.clone(), per_duration);
+        if config.skip > 0.0 {
+            report
+                .drift_from_start
+                .insert(method.clone(), per_duration_from_start);
+        }
+        if !tracking.is_empty() {
+            let n = tracking.len() as f64;
+            report.tracking.insert(
+                method.clone(),
+                Tracking {
+                    rms_m: (tracking.iter().map(|e| e * e).sum::<f64>() / n).sqrt(),
+                    max_m: tracking.iter().copied().fold(0.0, f64::max),
+                    n: tracking.len(),
+                },
+            );
+        }
     }
     Ok(report)
 }
@@ -753,8 +896,7 @@ pub fn tune_noise(
         for &g in gyro_scales {
             let mut config = base.clone();
             config.methods = vec!["none".into()];
-            config.noise.accel_white *= a;
-            config.noise.gyro_white *= g;
+            config.noise_scale = [base.noise_scale[0] * a, base.noise_scale[1] * g];
             let report = evaluate(drives, &config, |_| {})?;
             let per = report
                 .drift

@@ -142,6 +142,8 @@ pub struct Eskf {
     earth_rate: Vector3<f64>,
     gate: Gate,
     rejections: Rejections,
+    /// Measured noise beyond `noise` (densities² per body axis): accelerometer, gyro.
+    vibration: (Vector3<f64>, Vector3<f64>),
 }
 
 impl Eskf {
@@ -164,7 +166,20 @@ impl Eskf {
             earth_rate,
             gate,
             rejections: Rejections::default(),
+            vibration: (Vector3::zeros(), Vector3::zeros()),
         }
+    }
+
+    /// The white noise the IMU shows in the vehicle (densities per body axis, m/s²/√Hz
+    /// and rad/s/√Hz): where it exceeds the grade's figures, the excess is process
+    /// noise too. A car's vibration raises a phone's accelerometer noise far above its
+    /// datasheet's figure at rest (`docs/real-drives.md`).
+    pub fn set_measured_noise(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>) {
+        let excess = |m: &Vector3<f64>, base: f64| m.map(|d| (d * d - base * base).max(0.0));
+        self.vibration = (
+            excess(accel, self.noise.accel_white),
+            excess(gyro, self.noise.gyro_white),
+        );
     }
 
     /// The velocity-source scale factor drifts as a random walk of `density` (1/√s)
@@ -219,6 +234,39 @@ impl Eskf {
             self.p[(I::P + k, I::P + k)] += position;
             self.p[(I::V + k, I::V + k)] += velocity;
         }
+    }
+
+    /// Puts position and velocity where an outside source (a run of GNSS fixes) says
+    /// they are, with the given variances per axis, and forgets how they were correlated
+    /// with the rest of the state: the reset of PX4's EKF2 after its GNSS fusion
+    /// timeout. Attitude, biases and scale keep their estimates and variances.
+    pub fn reset_position_velocity(
+        &mut self,
+        p: Vector3<f64>,
+        v: Vector3<f64>,
+        var_p: Vector3<f64>,
+        var_v: Vector3<f64>,
+    ) {
+        self.x.p = p;
+        self.x.v = v;
+        for k in 0..6 {
+            for j in 0..N {
+                self.p[(I::P + k, j)] = 0.0;
+                self.p[(j, I::P + k)] = 0.0;
+            }
+        }
+        for k in 0..3 {
+            self.p[(I::P + k, I::P + k)] = var_p[k].max(1e-6);
+            self.p[(I::V + k, I::V + k)] = var_v[k].max(1e-6);
+        }
+    }
+
+    /// The rate of change of the body-frame velocity (m/s²) at the current state for an
+    /// IMU reading at the CoG in the vehicle frame: `f - b_a + Rᵀ g - (ω - b_w) × v_b`.
+    pub fn body_acceleration(&self, accel: &Vector3<f64>, gyro: &Vector3<f64>) -> Vector3<f64> {
+        let rt = self.x.q.inverse();
+        let v_b = rt * self.x.v;
+        (accel - self.x.b_a) + rt * self.gravity - (gyro - self.x.b_w).cross(&v_b)
     }
 
     /// What a session snapshot keeps: the state, the covariance (column-major), the
@@ -362,6 +410,20 @@ impl Eskf {
             }
         }
         q[(I::SCALE, I::SCALE)] = self.scale_walk * self.scale_walk * dt;
+        // the measured excess: body-axis accelerometer noise rotated into ENU, gyro noise
+        // on the body-frame attitude error
+        let (a, g) = &self.vibration;
+        if a.iter().chain(g.iter()).any(|v| *v > 0.0) {
+            let r = self.x.q.to_rotation_matrix().into_inner();
+            let qv = r * Matrix3::from_diagonal(a) * r.transpose() * dt;
+            let qv = 0.5 * (qv + qv.transpose());
+            for i in 0..3 {
+                for j in 0..3 {
+                    q[(I::V + i, I::V + j)] += qv[(i, j)];
+                }
+                q[(I::THETA + i, I::THETA + i)] += g[i] * dt;
+            }
+        }
         q
     }
 
@@ -369,12 +431,10 @@ impl Eskf {
     pub fn predict(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>, dt: f64) {
         let f = self.transition_blocks(&self.x, accel, gyro, dt);
         self.x = self.propagate_nominal(&self.x, accel, gyro, dt);
-        // F P Fᵀ of a symmetric P is symmetric by construction; Q is diagonal
+        // F P Fᵀ of a symmetric P is symmetric by construction, and so is Q
         self.p = f.propagate(&self.p);
         let q = self.process_noise(dt);
-        for i in 0..N {
-            self.p[(i, i)] += q[(i, i)];
-        }
+        self.p += q;
     }
 
     /// Apply a measurement: gate, Joseph-form update, positive-definiteness guard, injection, reset.

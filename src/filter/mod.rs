@@ -9,6 +9,7 @@
 
 mod eskf;
 pub mod gating;
+mod grade;
 pub mod measurement;
 pub mod mount;
 pub mod so3;
@@ -16,6 +17,7 @@ pub mod state;
 
 pub use eskf::{Eskf, EskfState, ImuNoise, UpdateOutcome};
 pub use gating::{Gate, Rejections};
+pub use grade::{GradeSpec, ImuGrade};
 pub use measurement::Measurement;
 pub use mount::ImuMount;
 pub use state::{Cov, ErrorIndex, ErrorVec, N, Nominal, Prior};

@@ -3,9 +3,10 @@
 
 use nalgebra::{Vector2, Vector3};
 
+use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, Start};
 use crate::units;
 use crate::velocity::VelocityFrame;
 use crate::velocity::registry::Geometry;
@@ -28,6 +29,17 @@ fn arr(v: Option<&pb::Vector3>) -> [f64; 3] {
     v.map_or([0.0; 3], |v| [v.x, v.y, v.z])
 }
 
+/// The IMU grade of an open request: empty means navigation.
+pub fn grade(name: &str) -> Result<ImuGrade, ManagerError> {
+    if name.is_empty() {
+        return Ok(ImuGrade::Navigation);
+    }
+    name.parse().map_err(|reason| ManagerError::Invalid {
+        field: "imu_grade".into(),
+        reason,
+    })
+}
+
 /// An open request into what the manager needs (absent mounts: at the CoG, unrotated).
 pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
     let imu = o.imu.as_ref();
@@ -38,6 +50,8 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
         model: o.model.clone(),
         imu_position: arr(imu.and_then(|m| m.position_m.as_ref())),
         imu_rpy: arr(imu.and_then(|m| m.rpy_rad.as_ref())),
+        mount_auto: imu.is_some_and(|m| m.auto),
+        imu_grade: grade(&o.imu_grade)?,
         antenna: arr(o.gnss_antenna.as_ref().and_then(|m| m.position_m.as_ref())),
         geometry: Geometry {
             wheelbase_m: vehicle.wheelbase_m,
@@ -226,6 +240,14 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
             source: r.source.clone(),
             velocity_scale: r.pose.state.s,
             velocity_scale_std: r.velocity_scale_std,
+            gnss_resets: r.gnss_resets,
+            onboard_delay_s: r.onboard_delay.unwrap_or(0.0),
+            onboard_delay_known: r.onboard_delay.is_some(),
+            imu_mount_estimated: r.imu_mount.is_some(),
+            imu_rpy_rad: r.imu_mount.and_then(|(a, _)| v3(&Vector3::from(a))),
+            imu_rpy_sigma_rad: r.imu_mount.and_then(|(_, s)| v3(&Vector3::from(s))),
+            imu_grade: r.imu_grade.name().into(),
+            start: r.start.map_or("", Start::name).into(),
         }),
     }
 }
@@ -248,11 +270,14 @@ pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
         imu: Some(pb::Mount {
             position_m: v3(spec.imu_position),
             rpy_rad: v3(spec.imu_rpy),
+            auto: spec.mount_auto,
         }),
         gnss_antenna: Some(pb::Mount {
             position_m: v3(spec.antenna),
             rpy_rad: v3([0.0; 3]),
+            auto: false,
         }),
+        imu_grade: spec.imu_grade.name().into(),
         vehicle: Some(pb::VehicleGeometry {
             wheelbase_m: g.wheelbase_m,
             cog_to_front_axle_m: g.cog_to_front_axle_m,

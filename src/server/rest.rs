@@ -17,7 +17,7 @@ use serde_json::{Value, json};
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, SessionManager};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, SessionManager, Start};
 use crate::velocity::registry::{Geometry, SourceError};
 
 /// What the handlers share.
@@ -84,6 +84,9 @@ struct MountJson {
     position_m: [f64; 3],
     #[serde(default)]
     rpy_rad: [f64; 3],
+    /// `mount: auto` (IMU only): the session estimates the rotation; `rpy_rad` is ignored.
+    #[serde(default)]
+    auto: bool,
 }
 
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
@@ -125,6 +128,9 @@ struct OpenJson {
     output_rate_hz: f64,
     #[serde(default)]
     gravity_mps2: Option<f64>,
+    /// navigation (default), tactical, automotive, consumer.
+    #[serde(default)]
+    imu_grade: String,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -278,6 +284,11 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "source": r.source,
             "velocity_scale": x.s,
             "velocity_scale_std": r.velocity_scale_std,
+            "gnss_resets": r.gnss_resets,
+            "onboard_delay_s": r.onboard_delay,
+            "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),
+            "imu_grade": r.imu_grade.name(),
+            "start": r.start.map(Start::name),
         },
     })
 }
@@ -294,6 +305,8 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         model: o.model,
         imu_position: o.imu.position_m,
         imu_rpy: o.imu.rpy_rad,
+        mount_auto: o.imu.auto,
+        imu_grade: crate::server::convert::grade(&o.imu_grade)?,
         antenna: o.gnss_antenna.position_m,
         geometry: Geometry {
             wheelbase_m: o.vehicle.wheelbase_m,

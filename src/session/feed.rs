@@ -171,7 +171,7 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
-    use crate::filter::ImuNoise;
+    use crate::filter::ImuGrade;
     use crate::sensors::GnssSample;
     use crate::sensors::samples::{imu, osd};
     use crate::session::SessionConfig;
@@ -184,7 +184,7 @@ mod tests {
             [0.0; 3],
             0.8,
             9.81,
-            ImuNoise::NAVIGATION,
+            ImuGrade::Navigation,
         );
         Session::new(config, Box::new(NoCorrection))
     }

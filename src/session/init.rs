@@ -1,131 +1,293 @@
-//! Initialisation: roll and pitch from gravity and the gyro bias from the standstill
-//! means, heading, position and velocity from GNSS once the car drives straight.
+//! Initialisation, at standstill or in motion.
+//!
+//! * Heading, position and velocity come from GNSS once the car drives straight and
+//!   steady: the course over the last second or more of fixes, the newest fix.
+//! * Roll and pitch come from gravity: at standstill the mean specific force; in motion
+//!   the recent mean with the vehicle's own acceleration taken out (the wheel-speed
+//!   derivative along the car, speed times yaw rate across it).
+//! * The gyro bias is the standstill mean (less the Earth's rotation) when the car stood;
+//!   in motion it is left to the filter under the IMU grade's prior.
+//!
+//! Every variance of the prior follows from what was measured: the fixes' own sigma, the
+//! length of the course, the grade's bias figures.
+
+use std::collections::VecDeque;
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use crate::filter::{Eskf, Nominal, Prior};
+use crate::filter::{Eskf, GradeSpec, Nominal, Prior};
 use crate::sensors::{GnssSample, OnboardSample};
 
 /// Speed over ground (m/s) from which the GNSS course is trusted as the heading.
 const MIN_SPEED: f64 = 3.0;
-/// Yaw rate (rad/s) below which the course is taken as the current heading.
-const MAX_YAW_RATE: f64 = 0.02;
-/// Longitudinal acceleration (m/s²) below which the 1 s GNSS velocity is the current one.
-const MAX_ACCEL: f64 = 0.5;
+/// Yaw rate (rad/s) up to which the course, turned on by half its span's yaw, is taken
+/// as the current heading.
+const MAX_YAW_RATE: f64 = 0.05;
+/// Longitudinal acceleration (m/s²) up to which the course velocity, carried on by half
+/// its span's speed change, is taken as the current one.
+const MAX_ACCEL: f64 = 1.5;
+/// How well the course's correction for the span's turning and speed change holds (the
+/// yaw rate and acceleration change within it), as a fraction of the correction.
+const CORRECTION_SIGMA: f64 = 0.3;
+/// Seconds of fixes a course spans at least.
+const COURSE_SPAN: f64 = 1.0;
+/// Seconds of IMU and wheel speeds the in-motion levelling averages.
+const LEVEL_SPAN: f64 = 0.5;
+/// How well the vehicle's own acceleration is known when it is taken out (m/s² per axis):
+/// the wheel-speed derivative over half a second and the lateral term.
+const OWN_ACCEL_SIGMA: f64 = 0.1;
+/// Heading allowance for the car's slip angle and the course's curvature (rad).
+const SLIP_SIGMA: f64 = 0.02;
+
+/// How the session started, for its status.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Start {
+    /// Levelled and gyro bias measured at standstill.
+    Standstill,
+    /// Levelled on the move, gyro bias from the grade's prior.
+    InMotion,
+}
+
+impl Start {
+    /// The wire name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Start::Standstill => "standstill",
+            Start::InMotion => "in_motion",
+        }
+    }
+}
+
+/// A course: heading, the newest antenna fix, the mean velocity, heading sigma.
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+struct Course {
+    heading: f64,
+    fix: GnssSample,
+    velocity: Vector3<f64>,
+    heading_sigma: f64,
+    velocity_sigma: f64,
+    span: f64,
+}
 
 /// Collects what initialisation needs; yields the first state and its prior.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct Initializer {
     antenna: Vector3<f64>,
     earth: Vector3<f64>,
+    #[serde(default = "default_grade")]
+    grade: (f64, f64, f64),
     standstill: bool,
     sum_f: Vector3<f64>,
     sum_w: Vector3<f64>,
     n: u32,
     fixes: Vec<GnssSample>,
-    course: Option<(f64, Vector3<f64>, Vector3<f64>)>, // heading, antenna position, velocity
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    course_fit: Option<Course>,
+    #[serde(default)]
+    recent: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
+    #[serde(default)]
+    speeds: VecDeque<(f64, f64)>,
+}
+
+/// Navigation-grade figures for snapshots that predate the grades.
+fn default_grade() -> (f64, f64, f64) {
+    let g = crate::filter::ImuGrade::Navigation.spec();
+    (g.accel_bias, g.gyro_bias, g.noise.gyro_white)
 }
 
 impl Initializer {
-    /// For an antenna at `antenna` (vehicle frame) at latitude `latitude` (rad).
-    pub fn new(antenna: Vector3<f64>, latitude: f64) -> Initializer {
+    /// For an antenna at `antenna` (vehicle frame) at latitude `latitude` (rad), with an
+    /// IMU of `grade`.
+    pub fn new(antenna: Vector3<f64>, latitude: f64, grade: &GradeSpec) -> Initializer {
         Initializer {
             antenna,
             earth: Eskf::earth_rate_enu(latitude),
+            grade: (grade.accel_bias, grade.gyro_bias, grade.noise.gyro_white),
             standstill: false,
             sum_f: Vector3::zeros(),
             sum_w: Vector3::zeros(),
             n: 0,
             fixes: Vec::new(),
-            course: None,
+            course_fit: None,
+            recent: VecDeque::new(),
+            speeds: VecDeque::new(),
         }
     }
 
     pub(crate) fn on_onboard(&mut self, s: &OnboardSample) {
-        self.standstill = s.mean_wheel_speed() == 0.0;
+        let v = s.mean_wheel_speed();
+        self.standstill = v == 0.0;
+        self.speeds.push_back((s.t, v));
+        while self
+            .speeds
+            .front()
+            .is_some_and(|(t, _)| s.t - t > 2.0 * LEVEL_SPAN)
+        {
+            self.speeds.pop_front();
+        }
     }
 
     pub(crate) fn on_gnss(&mut self, s: &GnssSample) {
         self.fixes.push(*s);
-        // a course over the last second
-        let Some(first) = self.fixes.iter().rev().find(|f| s.t - f.t >= 1.0) else {
+        let keep = s.t - 2.0 * COURSE_SPAN;
+        self.fixes.retain(|f| f.t >= keep);
+        // a course over at least a second of fixes
+        let Some(first) = self.fixes.iter().find(|f| s.t - f.t >= COURSE_SPAN) else {
             return;
         };
+        let dt = s.t - first.t;
         let d = s.position - first.position;
-        let v = d / (s.t - first.t);
-        if v.xy().norm() >= MIN_SPEED {
-            self.course = Some((v.y.atan2(v.x), s.position, v));
-        } else {
-            self.course = None;
+        let v = d / dt;
+        if v.xy().norm() < MIN_SPEED {
+            self.course_fit = None;
+            return;
         }
-        let keep = s.t - 2.0;
-        self.fixes.retain(|f| f.t >= keep);
+        // two independent fixes of sigma s: the difference has sigma s sqrt(2)
+        let sigma = s.sigma.xy().norm().max(first.sigma.xy().norm());
+        self.course_fit = Some(Course {
+            heading: v.y.atan2(v.x),
+            fix: *s,
+            velocity: v,
+            heading_sigma: sigma / d.xy().norm(),
+            velocity_sigma: sigma / dt,
+            span: dt,
+        });
+    }
+
+    /// The wheel-speed derivative and mean speed over the last `LEVEL_SPAN`.
+    fn speed_change(&self, t: f64) -> Option<(f64, f64)> {
+        let (t1, v1) = *self.speeds.back()?;
+        let &(t0, v0) = self.speeds.iter().find(|(ts, _)| t - ts <= LEVEL_SPAN)?;
+        if t1 - t0 < 0.5 * LEVEL_SPAN {
+            return None;
+        }
+        Some(((v1 - v0) / (t1 - t0), 0.5 * (v0 + v1)))
     }
 
     /// One IMU sample at the CoG, vehicle frame. Returns the initial state when ready.
     pub(crate) fn on_imu(
         &mut self,
-        _t: f64,
+        t: f64,
         accel: &Vector3<f64>,
         gyro: &Vector3<f64>,
-    ) -> Option<(Nominal, Prior)> {
+    ) -> Option<(Nominal, Prior, Start)> {
         if self.standstill {
             self.sum_f += accel;
             self.sum_w += gyro;
             self.n += 1;
             return None;
         }
-        let (heading, antenna_pos, velocity) = self.course?;
-        // straight and steady: the GNSS course is the heading, its 1 s velocity the velocity
-        if gyro.z.abs() > MAX_YAW_RATE || accel.x.abs() > MAX_ACCEL {
+        self.recent.push_back((t, *accel, *gyro));
+        while self
+            .recent
+            .front()
+            .is_some_and(|(ts, _, _)| t - ts > LEVEL_SPAN)
+        {
+            self.recent.pop_front();
+        }
+        let c = self.course_fit?;
+        // not turning or speeding up much: the course, carried on, is the heading and
+        // the velocity
+        // without wheel speeds, the course's own speed taken as steady
+        let (dv, speed) = self
+            .speed_change(t)
+            .unwrap_or((0.0, c.velocity.xy().norm()));
+        let yaw_rate =
+            self.recent.iter().map(|(_, _, w)| w.z).sum::<f64>() / self.recent.len() as f64;
+        if yaw_rate.abs() > MAX_YAW_RATE || dv.abs() > MAX_ACCEL {
             return None;
         }
-        let (roll, pitch, gyro_mean) = if self.n > 0 {
-            let f = self.sum_f / f64::from(self.n);
-            let roll = f.y.atan2(f.z);
-            let pitch = (-f.x).atan2((f.y * f.y + f.z * f.z).sqrt());
-            (roll, pitch, Some(self.sum_w / f64::from(self.n)))
+        let (accel_bias, gyro_bias, gyro_white) = self.grade;
+        let g = 9.81;
+        let (f, start) = if self.n > 0 {
+            (self.sum_f / f64::from(self.n), Start::Standstill)
         } else {
-            (0.0, 0.0, None)
+            if self.recent.len() < 3 {
+                return None;
+            }
+            let n = self.recent.len() as f64;
+            let f: Vector3<f64> = self.recent.iter().map(|(_, f, _)| f).sum::<Vector3<f64>>() / n;
+            // gravity is what is left of the specific force without the car's own acceleration
+            (f - Vector3::new(dv, speed * yaw_rate, 0.0), Start::InMotion)
         };
+        let roll = f.y.atan2(f.z);
+        let pitch = (-f.x).atan2((f.y * f.y + f.z * f.z).sqrt());
+        // the course is the mean over its span: the car has turned and sped up since
+        let half = 0.5 * c.span;
+        let heading = c.heading + yaw_rate * half;
         let q = UnitQuaternion::from_euler_angles(roll, pitch, heading);
-        // at standstill the gyro senses its bias and the Earth's rotation
-        let b_w = gyro_mean.map_or_else(Vector3::zeros, |w| w - q.inverse() * self.earth);
+        let (b_w, gyro_bias_var, tilt_var) = match start {
+            Start::Standstill => {
+                let n = f64::from(self.n);
+                let w = self.sum_w / n;
+                // the mean of n samples at the IMU rate (about 100 Hz): white noise over
+                // n/100 s, and what stays of the bias's change (0.65 deg/h)
+                let measured = gyro_white * gyro_white / (n / 100.0) + 1e-11;
+                (
+                    w - q.inverse() * self.earth,
+                    measured,
+                    (accel_bias / g).powi(2) + 4e-6,
+                )
+            }
+            Start::InMotion => (
+                Vector3::zeros(),
+                gyro_bias * gyro_bias,
+                (accel_bias / g).powi(2) + (OWN_ACCEL_SIGMA / g).powi(2),
+            ),
+        };
+        let fix_var = c.fix.sigma.component_mul(&c.fix.sigma);
+        let v = c.velocity.xy().norm() + dv * half;
         let x = Nominal {
-            p: antenna_pos - q * self.antenna,
-            v: Vector3::new(velocity.x, velocity.y, 0.0),
+            p: c.fix.position - q * self.antenna,
+            v: Vector3::new(v * heading.cos(), v * heading.sin(), 0.0),
             q,
             b_a: Vector3::zeros(),
             b_w,
             s: 0.0,
         };
+        let v_var =
+            c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
         let prior = Prior {
-            position: Vector3::repeat(0.05f64.powi(2)),
-            velocity: Vector3::repeat(0.5f64.powi(2)),
-            // heading from the GNSS course
-            attitude: Vector3::new(2e-3f64.powi(2), 2e-3f64.powi(2), 0.03f64.powi(2)),
-            accel_bias: Vector3::repeat(2e-3f64.powi(2)),
-            gyro_bias: Vector3::repeat(if gyro_mean.is_some() { 1e-11 } else { 1e-8 }),
+            position: fix_var,
+            velocity: Vector3::new(v_var, v_var, 0.1f64.powi(2)),
+            attitude: Vector3::new(
+                tilt_var,
+                tilt_var,
+                c.heading_sigma.powi(2)
+                    + SLIP_SIGMA.powi(2)
+                    + (CORRECTION_SIGMA * yaw_rate * half).powi(2),
+            ),
+            accel_bias: Vector3::repeat(accel_bias * accel_bias),
+            gyro_bias: Vector3::repeat(gyro_bias_var),
             // the wheel-speed prior; the session puts its source's in its place
             scale: crate::velocity::WHEEL_SCALE_STD.powi(2),
         };
-        Some((x, prior))
+        Some((x, prior, start))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::filter::ImuGrade;
     use crate::sensors::OnboardSample;
 
-    fn osd(speed: f64) -> OnboardSample {
-        OnboardSample::rolling(speed, 0.0, 0.0)
+    fn osd(t: f64, speed: f64) -> OnboardSample {
+        OnboardSample {
+            t,
+            ..OnboardSample::rolling(speed, 0.0, 0.0)
+        }
+    }
+
+    fn nav() -> GradeSpec {
+        ImuGrade::Navigation.spec()
     }
 
     #[test]
     fn levels_from_standstill_and_heads_along_the_gnss_course() {
         let lat = 48.0f64.to_radians();
-        let mut init = Initializer::new(Vector3::new(0.0, 0.0, 1.0), lat);
+        let mut init = Initializer::new(Vector3::new(0.0, 0.0, 1.0), lat, &nav());
         // standing, pitched 2 deg nose up (ISO: negative pitch), gyro bias 1e-4 on x
         let pitch: f64 = -2.0f64.to_radians();
         let tilt = UnitQuaternion::from_euler_angles(0.0, pitch, 0.0);
@@ -133,11 +295,11 @@ mod tests {
         let q = UnitQuaternion::from_euler_angles(0.0, pitch, heading);
         let f = tilt.inverse() * Vector3::new(0.0, 0.0, 9.81);
         let w = Vector3::new(1e-4, 0.0, 0.0) + q.inverse() * Eskf::earth_rate_enu(lat);
-        init.on_onboard(&osd(0.0));
+        init.on_onboard(&osd(0.0, 0.0));
         for _ in 0..100 {
             assert!(init.on_imu(0.0, &f, &w).is_none());
         }
-        init.on_onboard(&osd(5.0));
+        init.on_onboard(&osd(0.1, 5.0));
         let dir = Vector3::new(heading.cos(), heading.sin(), 0.0);
         for k in 0..20 {
             let t = f64::from(k) * 0.1;
@@ -147,21 +309,71 @@ mod tests {
                 sigma: Vector3::repeat(0.01),
             });
         }
-        let (x, prior) = init
+        let (x, prior, start) = init
             .on_imu(2.0, &f, &Vector3::zeros())
             .expect("initialised");
+        assert_eq!(start, Start::Standstill);
         let p = prior.covariance();
         let (r, pch, y) = x.q.euler_angles();
         assert!(r.abs() < 1e-9 && (pch - pitch).abs() < 1e-9 && (y - heading).abs() < 1e-9);
         assert!((x.b_w - Vector3::new(1e-4, 0.0, 0.0)).norm() < 1e-9);
-        assert!((x.v.xy().norm() - 5.0).abs() < 1e-9);
+        assert!((x.v.xy().norm() - 5.0).abs() < 1e-9, "{}", x.v);
         assert!(p.cholesky().is_some());
+        // the position prior is the fix's own sigma
+        assert!((prior.position.x - 1e-4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn levels_in_motion_without_the_cars_own_acceleration() {
+        let grade = ImuGrade::Consumer.spec();
+        let mut init = Initializer::new(Vector3::zeros(), 0.6, &grade);
+        let (roll, pitch, heading) = (0.02f64, -0.03f64, 1.2f64);
+        let tilt = UnitQuaternion::from_euler_angles(roll, pitch, 0.0);
+        // accelerating at 0.3 m/s² from 15 m/s, turning at 0.01 rad/s
+        let (a, r) = (0.3, 0.01);
+        let mut out = None;
+        let mut position = Vector3::zeros();
+        let mut yaw = heading;
+        for k in 0..300 {
+            let t = f64::from(k) * 0.01;
+            let v = 15.0 + a * t;
+            if k > 0 {
+                yaw += r * 0.01;
+                position += Vector3::new(yaw.cos(), yaw.sin(), 0.0) * v * 0.01;
+            }
+            if k % 2 == 0 {
+                init.on_onboard(&osd(t, v));
+            }
+            if k % 10 == 0 {
+                init.on_gnss(&GnssSample {
+                    t,
+                    position,
+                    sigma: Vector3::repeat(0.5),
+                });
+            }
+            let f = Vector3::new(a, v * r, 0.0) + tilt.inverse() * Vector3::new(0.0, 0.0, 9.81);
+            if let Some(x) = init.on_imu(t, &f, &Vector3::new(0.0, 0.0, r)) {
+                out = Some((x, yaw));
+                break;
+            }
+        }
+        let ((x, prior, start), heading) = out.expect("initialised in motion");
+        assert_eq!(start, Start::InMotion);
+        let (r0, p0, y0) = x.q.euler_angles();
+        // the levelling error is the lateral term's (the speed changes within the window)
+        assert!((r0 - roll).abs() < 2e-3, "roll {r0} vs {roll}");
+        assert!((p0 - pitch).abs() < 2e-3, "pitch {p0} vs {pitch}");
+        // the course of the last fixes, turned on by half their span's yaw
+        assert!((y0 - heading).abs() < 1e-3, "heading {y0} vs {heading}");
+        assert_eq!(x.b_w, Vector3::zeros());
+        // the gyro bias is the grade's prior, the position the fix's sigma
+        assert!((prior.gyro_bias.z - grade.gyro_bias.powi(2)).abs() < 1e-15);
+        assert!((prior.position.x - 0.25).abs() < 1e-12);
     }
 
     #[test]
     fn waits_while_turning_or_accelerating() {
-        let mut init = Initializer::new(Vector3::zeros(), 0.8);
-        init.on_onboard(&osd(5.0));
+        let mut init = Initializer::new(Vector3::zeros(), 0.8, &nav());
         for k in 0..20 {
             let t = f64::from(k) * 0.1;
             init.on_gnss(&GnssSample {
@@ -171,11 +383,25 @@ mod tests {
             });
         }
         let g = Vector3::new(0.0, 0.0, 9.81);
-        assert!(init.on_imu(2.0, &g, &Vector3::new(0.0, 0.0, 0.3)).is_none());
-        assert!(
-            init.on_imu(2.0, &(g + Vector3::new(2.0, 0.0, 0.0)), &Vector3::zeros())
-                .is_none()
-        );
-        assert!(init.on_imu(2.0, &g, &Vector3::zeros()).is_some());
+        // turning
+        for k in 0..50 {
+            let t = 2.0 + f64::from(k) * 0.01;
+            init.on_onboard(&osd(t, 5.0));
+            assert!(init.on_imu(t, &g, &Vector3::new(0.0, 0.0, 0.3)).is_none());
+        }
+        // speeding up at 2 m/s²
+        for k in 0..50 {
+            let t = 2.5 + f64::from(k) * 0.01;
+            init.on_onboard(&osd(t, 5.0 + 2.0 * (t - 2.5)));
+            assert!(init.on_imu(t, &g, &Vector3::zeros()).is_none());
+        }
+        // steady
+        let mut started = false;
+        for k in 0..60 {
+            let t = 3.0 + f64::from(k) * 0.01;
+            init.on_onboard(&osd(t, 6.0));
+            started |= init.on_imu(t, &g, &Vector3::zeros()).is_some();
+        }
+        assert!(started);
     }
 }

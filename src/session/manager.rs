@@ -61,7 +61,6 @@ pub struct Managed {
     feed: Feed,
     limits: FeedLimits,
     frame: Option<EnuFrame>,
-    last_gnss: Option<f64>,
     rejected: BTreeMap<String, u64>,
     last_seen: Instant,
 }
@@ -86,11 +85,6 @@ impl Managed {
             *self.rejected.entry(e.kind.to_string()).or_default() += 1;
             return Err(e);
         }
-        for (_, s) in &samples {
-            if let Sample::Gnss(g) = s {
-                self.last_gnss = Some(self.last_gnss.map_or(g.t, |t| t.max(g.t)));
-            }
-        }
         let batch = samples.into_iter().map(|(_, s)| s);
         let poses = self.feed.take(&mut self.session, batch, &self.limits);
         Ok(poses.into_iter().map(|p| self.report(p)).collect())
@@ -109,7 +103,6 @@ impl Managed {
             &self.info.vehicle_id,
             &self.session,
             &self.feed,
-            self.last_gnss,
             &self.rejected,
         )
     }
@@ -122,7 +115,6 @@ impl Managed {
         let doc = snapshot::decode(bytes).map_err(bad)?;
         self.session.restore(&doc.session).map_err(bad)?;
         self.feed = doc.feed;
-        self.last_gnss = doc.last_gnss;
         self.rejected = doc.rejected;
         Ok(())
     }
@@ -141,14 +133,12 @@ impl Managed {
     pub fn reset(&mut self, registry: &SourceRegistry) -> Result<(), ManagerError> {
         self.session = build(&self.spec, registry, &self.info.source)?;
         self.feed.clear();
-        self.last_gnss = None;
         Ok(())
     }
 
     fn report(&self, pose: Pose) -> PoseReport {
         let cx = report::Context {
             frame: self.frame.as_ref(),
-            last_gnss: self.last_gnss,
             rejected: &self.rejected,
             source: &self.info.source,
         };
@@ -280,7 +270,6 @@ impl SessionManager {
             session,
             feed: Feed::default(),
             limits,
-            last_gnss: None,
             rejected: BTreeMap::new(),
             last_seen: Instant::now(),
         };

@@ -3,7 +3,9 @@
 //! `driftless eval` and in `driftless replay`, so offline and served numbers are the
 //! same numbers.
 
+mod calibrate;
 mod feed;
+mod gnss;
 mod init;
 mod manager;
 mod metrics;
@@ -14,13 +16,15 @@ mod spec;
 use nalgebra::{Matrix2, Matrix3, Vector3};
 
 use crate::filter::{
-    Cov, Eskf, Gate, ImuMount, ImuNoise, Measurement, Nominal, Prior, UpdateOutcome,
+    Cov, Eskf, Gate, ImuGrade, ImuMount, ImuNoise, Measurement, Nominal, Prior, UpdateOutcome,
 };
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
+pub use calibrate::Calibration;
 pub use feed::{BatchError, Feed, FeedLimits};
-pub use init::Initializer;
+pub use gnss::{GnssMonitor, HEALTHY_AFTER, RESET_AFTER};
+pub use init::{Initializer, Start};
 pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
 pub use report::{Health, PoseReport};
 pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot};
@@ -33,6 +37,11 @@ pub struct SessionConfig {
     pub imu_position: [f64; 3],
     /// See `imu_position`.
     pub imu_rpy: [f64; 3],
+    /// Estimate the mounting rotation from the data instead (`mount: auto`); `imu_rpy`
+    /// is then ignored.
+    pub mount_auto: bool,
+    /// The IMU's class: its bias priors (and, through `noise`, its process noise).
+    pub grade: ImuGrade,
     /// GNSS antenna lever arm (m, vehicle frame from the CoG).
     pub antenna: Vector3<f64>,
     /// Latitude of the ENU origin (rad), for the Earth rate.
@@ -56,8 +65,8 @@ pub struct SessionConfig {
 }
 
 impl SessionConfig {
-    /// A vehicle's configuration with the filter's standard settings: IMU noise
-    /// `noise`, a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
+    /// A vehicle's configuration with the filter's standard settings: an IMU of `grade`
+    /// (its noise and bias priors), a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
     /// a 99.99 % innovation gate, the source's prior on its scale factor and a 3e-5/√s
     /// walk. Sessions are built with it through [`OpenSpec::config`], in the server and
     /// in `driftless eval` alike, so that their poses agree.
@@ -67,15 +76,17 @@ impl SessionConfig {
         antenna: [f64; 3],
         latitude: f64,
         gravity: f64,
-        noise: ImuNoise,
+        grade: ImuGrade,
     ) -> SessionConfig {
         SessionConfig {
             imu_position,
             imu_rpy,
+            mount_auto: false,
+            grade,
+            noise: grade.spec().noise,
             antenna: Vector3::from(antenna),
             latitude,
             gravity,
-            noise,
             vz_var: 0.05 * 0.05,
             zupt_var: 1e-6,
             gate: 0.9999,
@@ -107,32 +118,36 @@ pub struct Session {
     source: Box<dyn VelocitySource>,
     init: Initializer,
     filter: Option<Eskf>,
+    start: Option<Start>,
     last_imu: Option<f64>,
+    /// The last IMU reading at the CoG (vehicle frame): the delay compensation's
+    /// acceleration.
+    last_reading: Option<(Vector3<f64>, Vector3<f64>)>,
     standstill: bool,
     last_velocity: Option<VelocityEstimate>,
-    gnss_gated_run: u32,
-    recoveries: u32,
+    gnss: GnssMonitor,
+    calibration: Calibration,
 }
 
-/// Consecutive gated GNSS fixes after which the filter is taken to have lost itself.
-const GNSS_LOCKOUT: u32 = 10;
-
 impl Session {
-    /// A session that will initialise itself from standstill and GNSS.
+    /// A session that will initialise itself from GNSS, at standstill or in motion.
     pub fn new(config: SessionConfig, source: Box<dyn VelocitySource>) -> Session {
         let mount = ImuMount::new(config.imu_position, config.imu_rpy);
-        let init = Initializer::new(config.antenna, config.latitude);
+        let init = Initializer::new(config.antenna, config.latitude, &config.grade.spec());
+        let calibration = Calibration::new(config.mount_auto);
         Session {
             config,
             mount,
             source,
             init,
             filter: None,
+            start: None,
             last_imu: None,
+            last_reading: None,
             standstill: false,
             last_velocity: None,
-            gnss_gated_run: 0,
-            recoveries: 0,
+            gnss: GnssMonitor::default(),
+            calibration,
         }
     }
 
@@ -146,9 +161,29 @@ impl Session {
         self.filter.as_ref()
     }
 
-    /// How often the filter had to be reopened after refusing GNSS fixes in a row.
+    /// How often the filter was reset to GNSS after refusing consistent fixes.
     pub fn recoveries(&self) -> u32 {
-        self.recoveries
+        self.gnss.resets()
+    }
+
+    /// The GNSS record: last accepted fix, resets, recovery.
+    pub fn gnss(&self) -> &GnssMonitor {
+        &self.gnss
+    }
+
+    /// What the session estimated about its sensors (mount, onboard delay).
+    pub fn calibration(&self) -> &Calibration {
+        &self.calibration
+    }
+
+    /// How the filter was started, once it was.
+    pub fn start(&self) -> Option<Start> {
+        self.start
+    }
+
+    /// The IMU grade the session filters with.
+    pub fn grade(&self) -> ImuGrade {
+        self.config.grade
     }
 
     /// The last velocity the source gave.
@@ -178,11 +213,20 @@ impl Session {
 
     /// One IMU sample (sensor frame, interval mean).
     pub fn on_imu(&mut self, s: &ImuSample) {
+        self.calibration.on_imu(s);
         let (accel, gyro) = self.mount.to_cog(s.t, &s.accel, &s.gyro);
         let dt = self.last_imu.map(|t0| s.t - t0);
         self.last_imu = Some(s.t);
+        self.last_reading = Some((accel, gyro));
+        if self.calibration.waiting_for_mount() {
+            return; // nothing is known in the vehicle frame yet
+        }
+        self.calibration.on_vehicle_imu(s.t, &accel, &gyro);
         match (&mut self.filter, dt) {
             (Some(f), Some(dt)) if dt > 0.0 => {
+                if let Some((a, g)) = self.calibration.noise() {
+                    f.set_measured_noise(&a, &g);
+                }
                 f.predict(&accel, &gyro, dt);
                 if self.standstill {
                     f.update(&Measurement::ZeroVelocity {
@@ -191,61 +235,81 @@ impl Session {
                 }
             }
             (None, _) => {
-                if let Some((x, prior)) = self.init.on_imu(s.t, &accel, &gyro) {
-                    self.filter = Some(self.start(x, prior));
+                if let Some((x, prior, start)) = self.init.on_imu(s.t, &accel, &gyro) {
+                    self.filter = Some(self.open_filter(x, prior));
+                    self.start = Some(start);
                 }
             }
             _ => {}
         }
     }
 
-    /// One onboard sample: standstill detection and the velocity source.
+    /// One onboard sample: standstill detection, calibration and the velocity source.
     pub fn on_onboard(&mut self, s: &OnboardSample) {
         self.standstill = s.mean_wheel_speed() == 0.0;
+        if let Some(fit) = self.calibration.on_onboard(s) {
+            // the estimate moved on: the filter follows it (changes shrink as it converges)
+            let previous = self.mount.previous();
+            self.mount = ImuMount::new(self.config.imu_position, fit.rpy);
+            self.mount.set_previous(previous);
+        }
         self.init.on_onboard(s);
         if let Some(e) = self.source.on_onboard(s) {
-            self.apply_velocity(e);
+            let delayed = self.source.delayed_with_onboard();
+            self.apply_velocity(e, delayed);
         }
     }
 
     /// One external velocity reading (used by sources built on it).
     pub fn on_external_velocity(&mut self, s: &ExternalVelocitySample) {
         if let Some(e) = self.source.on_external_velocity(s) {
-            self.apply_velocity(e);
+            self.apply_velocity(e, false);
         }
     }
 
     /// One GNSS fix of the antenna.
     pub fn on_gnss(&mut self, s: &GnssSample) {
+        self.calibration.on_gnss(s.t, s.position.z);
         self.init.on_gnss(s);
-        if let Some(f) = &mut self.filter {
-            let cov = Matrix3::from_diagonal(&s.sigma.component_mul(&s.sigma));
-            let m = Measurement::Gnss {
-                z: s.position,
-                cov,
-                lever: self.config.antenna,
-            };
-            match f.update(&m) {
-                UpdateOutcome::Gated { .. } => self.gnss_gated_run += 1,
-                _ => self.gnss_gated_run = 0,
-            }
-            if self.gnss_gated_run >= GNSS_LOCKOUT {
-                // A filter that refuses every fix is overconfident, not right: open up
-                // position and velocity and take the fix (GNSS outranks dead reckoning).
-                f.inflate_position_velocity(1.0, 0.25);
-                f.update(&m);
-                self.gnss_gated_run = 0;
-                self.recoveries += 1;
+        let Some(f) = &mut self.filter else { return };
+        let cov = Matrix3::from_diagonal(&s.sigma.component_mul(&s.sigma));
+        let m = Measurement::Gnss {
+            z: s.position,
+            cov,
+            lever: self.config.antenna,
+        };
+        match f.update(&m) {
+            UpdateOutcome::Applied { .. } => self.gnss.accepted(s.t),
+            UpdateOutcome::Gated { .. } | UpdateOutcome::NotPositiveDefinite => {
+                if let Some(r) = self.gnss.refused(s) {
+                    // the fixes agree with each other and not with the filter: GNSS
+                    // outranks dead reckoning
+                    let lever = f.nominal().q * self.config.antenna;
+                    f.reset_position_velocity(
+                        r.position - lever,
+                        r.velocity,
+                        r.position_var,
+                        r.velocity_var,
+                    );
+                }
             }
         }
     }
 
-    fn apply_velocity(&mut self, e: VelocityEstimate) {
+    /// A velocity of the source; `delayed`: of the car the onboard channels' delay ago.
+    fn apply_velocity(&mut self, mut e: VelocityEstimate, delayed: bool) {
         self.last_velocity = Some(e);
         if self.standstill {
             return; // the zero-velocity update already holds the filter
         }
         let Some(f) = &mut self.filter else { return };
+        // the onboard channels describe the car `delay` ago: carry the velocity forward
+        // by the acceleration the IMU senses now (first order)
+        if let (true, Some(d), Some((accel, gyro))) =
+            (delayed, self.calibration.onboard_delay(), self.last_reading)
+        {
+            e.v += f.body_acceleration(&accel, &gyro).xy() * d;
+        }
         let cov = Matrix2::from_diagonal(&e.var);
         let vz_var = self.config.vz_var;
         f.update(&match e.frame {
@@ -264,7 +328,7 @@ impl Session {
 
     /// A filter from the initializer's navigation state and prior, with the scale
     /// factor's prior put in.
-    fn start(&self, x: Nominal, mut prior: Prior) -> Eskf {
+    fn open_filter(&self, x: Nominal, mut prior: Prior) -> Eskf {
         let std = (self.config.velocity_scale_std).unwrap_or_else(|| self.source.scale_std());
         prior.scale = std.powi(2);
         self.filter_at(x, prior.covariance())

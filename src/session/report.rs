@@ -2,7 +2,8 @@
 
 use std::collections::BTreeMap;
 
-use super::{Pose, Session};
+use super::{Pose, Session, Start};
+use crate::filter::ImuGrade;
 use crate::geo::{EnuFrame, Geodetic};
 use crate::velocity::VelocityEstimate;
 
@@ -13,7 +14,8 @@ pub enum Health {
     Uninitialised,
     /// Running.
     Ok,
-    /// GNSS refused too often; the covariance was reopened at least once.
+    /// The filter was reset to GNSS after refusing consistent fixes and has not taken
+    /// enough fixes in a row since to be trusted again.
     Recovering,
 }
 
@@ -39,10 +41,21 @@ pub struct PoseReport {
     pub covariance: Vec<f64>,
     /// The last virtual velocity.
     pub velocity: Option<VelocityEstimate>,
-    /// Seconds since the last GNSS fix (None: never).
+    /// Seconds since the last GNSS fix the filter accepted (None: never).
     pub since_gnss: Option<f64>,
-    /// Dead reckoning: no GNSS for more than 1 s.
+    /// Dead reckoning: no fix accepted for more than 1 s.
     pub dead_reckoning: bool,
+    /// Resets of position and velocity to GNSS after refused, consistent fixes.
+    pub gnss_resets: u32,
+    /// The onboard channels' delay behind the IMU (s) the session compensates, once
+    /// estimated.
+    pub onboard_delay: Option<f64>,
+    /// The estimated IMU mount (`mount: auto`): roll, pitch, yaw and their 1-sigma (rad).
+    pub imu_mount: Option<([f64; 3], [f64; 3])>,
+    /// The IMU grade the session filters with.
+    pub imu_grade: ImuGrade,
+    /// How the filter started (None: not yet).
+    pub start: Option<Start>,
     /// Filter health.
     pub health: Health,
     /// Rejections by reason: refused batches and gated or refused filter updates.
@@ -53,11 +66,10 @@ pub struct PoseReport {
     pub velocity_scale_std: f64,
 }
 
-/// What a report needs beside the session: the session's frame, the time of its newest
-/// GNSS fix, the batches it refused and its source's name.
+/// What a report needs beside the session: the session's frame, the batches it refused
+/// and its source's name.
 pub(super) struct Context<'a> {
     pub frame: Option<&'a EnuFrame>,
-    pub last_gnss: Option<f64>,
     pub rejected: &'a BTreeMap<String, u64>,
     pub source: &'a str,
 }
@@ -71,7 +83,7 @@ impl PoseReport {
         let mut velocity_scale_std = 0.0;
         if let Some(f) = session.filter() {
             velocity_scale_std = f.scale_std();
-            health = if session.recoveries() > 0 {
+            health = if session.gnss().recovering() {
                 Health::Recovering
             } else {
                 Health::Ok
@@ -89,13 +101,18 @@ impl PoseReport {
                     .or_default() += n;
             }
         }
-        let since_gnss = cx.last_gnss.map(|t| pose.t - t);
+        let since_gnss = session.gnss().last_accepted().map(|t| pose.t - t);
         PoseReport {
             geodetic: cx.frame.map(|f| f.to_geodetic(&pose.state.p)),
             covariance,
             velocity: session.last_velocity().copied(),
             dead_reckoning: since_gnss.is_none_or(|s| s > 1.0),
             since_gnss,
+            gnss_resets: session.gnss().resets(),
+            onboard_delay: session.calibration().onboard_delay(),
+            imu_mount: session.calibration().mount().map(|m| (m.rpy, m.sigma)),
+            imu_grade: session.grade(),
+            start: session.start(),
             health,
             rejected,
             source: cx.source.to_string(),

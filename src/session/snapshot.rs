@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use nalgebra::Vector3;
 use serde::Deserialize;
 
-use super::{Feed, Initializer, Session};
-use crate::filter::{Cov, Eskf};
+use super::{Calibration, Feed, GnssMonitor, Initializer, Session, Start};
+use crate::filter::{Cov, Eskf, ImuMount};
 use crate::velocity::VelocityEstimate;
 
 /// The snapshot format.
@@ -23,8 +23,14 @@ pub struct SessionSnapshot {
     last_imu: Option<f64>,
     standstill: bool,
     last_velocity: Option<VelocityEstimate>,
-    gnss_gated_run: u32,
-    recoveries: u32,
+    #[serde(default)]
+    gnss: GnssMonitor,
+    #[serde(default)]
+    calibration: Calibration,
+    #[serde(default)]
+    start: Option<Start>,
+    #[serde(default)]
+    last_reading: Option<(Vector3<f64>, Vector3<f64>)>,
     source: String,
     source_state: serde_json::Value,
 }
@@ -39,8 +45,10 @@ impl Session {
             last_imu: self.last_imu,
             standstill: self.standstill,
             last_velocity: self.last_velocity,
-            gnss_gated_run: self.gnss_gated_run,
-            recoveries: self.recoveries,
+            gnss: self.gnss.clone(),
+            calibration: self.calibration.clone(),
+            start: self.start,
+            last_reading: self.last_reading,
             source: self.source.name().to_string(),
             source_state: self.source.save(),
         }
@@ -65,12 +73,17 @@ impl Session {
             None => None,
         };
         self.init = s.init.clone();
+        self.calibration = s.calibration.clone();
+        if let Some(fit) = self.calibration.mount() {
+            self.mount = ImuMount::new(self.config.imu_position, fit.rpy);
+        }
         self.mount.set_previous(s.mount_previous);
         self.last_imu = s.last_imu;
         self.standstill = s.standstill;
         self.last_velocity = s.last_velocity;
-        self.gnss_gated_run = s.gnss_gated_run;
-        self.recoveries = s.recoveries;
+        self.gnss = s.gnss.clone();
+        self.start = s.start;
+        self.last_reading = s.last_reading;
         Ok(())
     }
 }
@@ -82,7 +95,6 @@ pub(super) struct Document {
     format: String,
     pub(super) session: SessionSnapshot,
     pub(super) feed: Feed,
-    pub(super) last_gnss: Option<f64>,
     pub(super) rejected: BTreeMap<String, u64>,
 }
 
@@ -91,7 +103,6 @@ pub(super) fn encode(
     vehicle_id: &str,
     session: &Session,
     feed: &Feed,
-    last_gnss: Option<f64>,
     rejected: &BTreeMap<String, u64>,
 ) -> Vec<u8> {
     let doc = serde_json::json!({
@@ -99,7 +110,6 @@ pub(super) fn encode(
         "vehicle_id": vehicle_id,
         "session": session.snapshot(),
         "feed": feed,
-        "last_gnss": last_gnss,
         "rejected": rejected,
     });
     serde_json::to_vec(&doc).unwrap_or_default()

@@ -2,7 +2,7 @@
 //! source and the output, checked once, and the one conversion into the session's
 //! configuration that the server and the evaluation share.
 
-use crate::filter::ImuNoise;
+use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::units;
 use crate::velocity::registry::Geometry;
@@ -23,6 +23,11 @@ pub struct OpenSpec {
     pub imu_position: [f64; 3],
     /// IMU mounting rotation (rad, roll pitch yaw); absent: aligned with the vehicle.
     pub imu_rpy: [f64; 3],
+    /// `mount: auto`: the session estimates the IMU's rotation from the data (and starts
+    /// the filter once it knows it); `imu_rpy` is ignored.
+    pub mount_auto: bool,
+    /// The IMU's class; absent: navigation grade.
+    pub imu_grade: ImuGrade,
     /// GNSS antenna lever arm (m, vehicle frame from the CoG); absent: at the CoG.
     pub antenna: [f64; 3],
     /// Vehicle geometry (for the kinematic source).
@@ -48,6 +53,8 @@ impl OpenSpec {
             model: String::new(),
             imu_position: [0.0; 3],
             imu_rpy: [0.0; 3],
+            mount_auto: false,
+            imu_grade: ImuGrade::Navigation,
             antenna: [0.0; 3],
             geometry: Geometry::default(),
             origin: None,
@@ -58,16 +65,19 @@ impl OpenSpec {
     }
 
     /// The session's configuration for this vehicle, with the filter's standard settings
-    /// ([`SessionConfig::vehicle`]) and a navigation-grade IMU.
+    /// ([`SessionConfig::vehicle`]) and the IMU grade's noise.
     pub fn config(&self) -> SessionConfig {
-        SessionConfig::vehicle(
-            self.imu_position,
-            self.imu_rpy,
-            self.antenna,
-            self.origin.map_or(0.0, |o| o.lat_deg.to_radians()),
-            self.gravity,
-            ImuNoise::NAVIGATION,
-        )
+        SessionConfig {
+            mount_auto: self.mount_auto,
+            ..SessionConfig::vehicle(
+                self.imu_position,
+                self.imu_rpy,
+                self.antenna,
+                self.origin.map_or(0.0, |o| o.lat_deg.to_radians()),
+                self.gravity,
+                self.imu_grade,
+            )
+        }
     }
 
     /// Checks every field a client controls; the error names the first bad one.

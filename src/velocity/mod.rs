@@ -75,6 +75,13 @@ pub trait VelocitySource: Send {
     fn scale_std(&self) -> f64 {
         WHEEL_SCALE_STD
     }
+    /// True when the estimates from onboard samples are of the car at the samples'
+    /// (delayed) receive time, so that the session carries them forward by the onboard
+    /// channels' delay. A learned source was trained on receive-time targets and has
+    /// learned the delays of its training data: it answers false.
+    fn delayed_with_onboard(&self) -> bool {
+        true
+    }
     /// Forget any state (a new drive or a session reset).
     fn reset(&mut self) {}
     /// The source's state for a session snapshot (stateless sources: null).

@@ -227,6 +227,10 @@ impl VelocitySource for Learned {
         }
     }
 
+    fn delayed_with_onboard(&self) -> bool {
+        false
+    }
+
     fn save(&self) -> serde_json::Value {
         serde_json::json!({
             "conv": self.state.conv,
