@@ -279,11 +279,7 @@ fn name_vehicle_and_grade_flags_reach_drive_json() {
     let (o, _, stderr) = import_cmd(&obd(), &dir.path().join("bad"), &["--wheelbase", "0"]);
     assert!(!o.status.success());
     assert!(stderr.contains("--wheelbase"), "{stderr}");
-    let (o, _, stderr) = import_cmd(
-        &obd(),
-        &dir.path().join("bad"),
-        &["--imu-grade", "phone"],
-    );
+    let (o, _, stderr) = import_cmd(&obd(), &dir.path().join("bad"), &["--imu-grade", "phone"]);
     assert!(!o.status.success());
     assert!(stderr.contains("unknown IMU grade"), "{stderr}");
 }

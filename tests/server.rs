@@ -165,8 +165,14 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
     let drive = fixture("sim-s21-000");
     let outage = (70.0, 100.0);
     for source in ["kinematic", "evc-mamba"] {
-        let offline =
-            track(&drive, source, &LearnedOptions::default(), f64::NEG_INFINITY, Some(outage)).expect("offline track");
+        let offline = track(
+            &drive,
+            source,
+            &LearnedOptions::default(),
+            f64::NEG_INFINITY,
+            Some(outage),
+        )
+        .expect("offline track");
         // 1000 Hz asks for a pose at every IMU sample
         let open = open_for_drive(&drive.meta, &format!("grpc-{source}"), source, 1000.0);
         let answers = rt().block_on(stream(&server.grpc, open, batches(&drive, outage)));
@@ -416,7 +422,11 @@ fn the_rest_flow_end_to_end() {
     let mut last = serde_json::Value::Null;
     for second in 0..60 {
         // every sample, the first batch with those stamped at 0 s
-        let a = if second == 0 { f64::NEG_INFINITY } else { second as f64 };
+        let a = if second == 0 {
+            f64::NEG_INFINITY
+        } else {
+            second as f64
+        };
         let b = second as f64 + 1.0;
         let pick = |s: &&Sample| s.t() > a && s.t() <= b;
         let batch = serde_json::json!({
@@ -438,7 +448,14 @@ fn the_rest_flow_end_to_end() {
             .is_some_and(|p| p.len() == 3),
         "{last}"
     );
-    let offline = track(&drive, "kinematic", &LearnedOptions::default(), f64::NEG_INFINITY, None).expect("offline");
+    let offline = track(
+        &drive,
+        "kinematic",
+        &LearnedOptions::default(),
+        f64::NEG_INFINITY,
+        None,
+    )
+    .expect("offline");
     let t = pose["t"].as_f64().expect("t");
     let o = offline
         .iter()
@@ -620,7 +637,14 @@ fn a_snapshot_continues_a_session_exactly_on_another_session() {
     let server = start(&[]);
     let drive = fixture("sim-s21-000");
     let all = batches(&drive, (0.0, 0.0));
-    let offline = track(&drive, "evc-mamba", &LearnedOptions::default(), f64::NEG_INFINITY, None).expect("offline");
+    let offline = track(
+        &drive,
+        "evc-mamba",
+        &LearnedOptions::default(),
+        f64::NEG_INFINITY,
+        None,
+    )
+    .expect("offline");
     rt().block_on(async {
         let mut client = LocalizationClient::connect(server.grpc.clone())
             .await
@@ -816,4 +840,56 @@ fn open_session_picks_the_model_bundle_by_name() {
         let e = client.create_session(open).await.expect_err("a path");
         assert_eq!(e.code(), tonic::Code::InvalidArgument);
     });
+}
+
+/// `driftless replay` of the real Toyota minute against the server, as a user would run
+/// it: the targets of `tests/real_drive.rs` hold through gRPC as well.
+#[test]
+fn the_real_drive_through_replay_meets_its_targets() {
+    let server = start(&[]);
+    let dir = tempfile::tempdir().expect("tmp");
+    let drive = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/comma2k19/rav4-2018-08-02-seg40"
+    );
+    let replay = |source: &str, outage: &str| -> serde_json::Value {
+        let json = dir
+            .path()
+            .join(format!("{source}-{outage}.json").replace(':', "_"));
+        let o = Command::new(env!("CARGO_BIN_EXE_driftless"))
+            .args(["replay", "--server", &server.grpc, "--drive", drive])
+            .args(["--source", source, "--speed", "0", "--outage", outage])
+            .arg("--json")
+            .arg(&json)
+            .output()
+            .expect("run driftless replay");
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("report")).expect("json")
+    };
+    for outage in ["15:30", "20:40"] {
+        let mut worst = std::collections::BTreeMap::new();
+        for source in ["none", "kinematic", "evc-mamba"] {
+            let r = replay(source, outage);
+            assert_eq!(r["rejected_batches"], 0, "{r}");
+            let tracking = (r["tracking_rms_m"].as_f64(), r["tracking_max_m"].as_f64());
+            assert!(
+                matches!(tracking, (Some(rms), Some(max)) if rms < 1.5 && max < 5.0),
+                "{source} with GNSS: {tracking:?}"
+            );
+            let m = r["outages"][0]["max_error_max_m"]
+                .as_f64()
+                .expect("max error");
+            eprintln!("replay {source}, outage {outage}: {m:.2} m");
+            worst.insert(source, m);
+        }
+        let (none, kin, learned) = (worst["none"], worst["kinematic"], worst["evc-mamba"]);
+        assert!(
+            kin <= 5.0 && kin <= none / 5.0,
+            "{outage}: kinematic {kin} vs none {none}"
+        );
+        assert!(
+            learned <= none && learned <= 2.0 * kin,
+            "{outage}: evc-mamba {learned}"
+        );
+    }
 }

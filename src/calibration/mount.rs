@@ -3,11 +3,18 @@
 //! Over short windows the vehicle's own specific force is known from the onboard data:
 //! longitudinally the wheel-speed derivative, laterally speed times yaw rate, vertically
 //! what is left of gravity (ISO 8855: z up, `+g` at rest). The IMU measures the same
-//! vector in its own frame. The rotation that best maps one onto the other over all
-//! windows is Wahba's problem, solved in closed form by the SVD (Kabsch / Markley).
-//! Gravity fixes roll and pitch at once; yaw needs horizontal acceleration (starting,
-//! braking, turning), so the estimate reports its own standard deviation per axis from
-//! the fit's residuals and the excitation seen so far.
+//! vector in its own frame. Two steps find the rotation between them:
+//! * **tilt** (roll and pitch): Wahba's problem, solved in closed form by the SVD
+//!   (Kabsch / Markley), over the windows where the car barely accelerates, so that
+//!   gravity dominates. In turns a banked road and the body's roll scale the lateral
+//!   specific force by tens of percent; over a drive with more turns one way than the
+//!   other that would tilt the estimate by a degree;
+//! * **yaw**: the angle between the levelled horizontal specific force and the car's own
+//!   horizontal acceleration (a 2-D Procrustes fit) over the windows without much lateral
+//!   acceleration: the same bank, roll and tyre slip bias the lateral term in turns by
+//!   more than its excitation is worth. Yaw needs longitudinal excitation (starting,
+//!   braking): the estimate reports its standard deviation per axis from the fit's
+//!   residuals and the excitation seen so far.
 //!
 //! The yaw rate comes from the gyro itself, projected on the sensed vertical, so that a
 //! vehicle without a CAN yaw rate calibrates too. A road's grade puts `g sin(grade)` on
@@ -30,6 +37,8 @@ const MIN_SPEED: f64 = 1.0;
 /// Windows with more than this yaw rate (rad/s) are skipped: the IMU's lever arm and
 /// the tyres' slip make the lateral term less certain than the rest.
 const MAX_YAW_RATE: f64 = 0.5;
+/// Horizontal acceleration (m/s²) below which a window levels the tilt.
+const LEVEL_ACCEL: f64 = 0.3;
 
 /// An estimate of the mount.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -60,15 +69,19 @@ struct Window {
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct MountEstimator {
     window: Window,
-    /// `Σ f_v f_sᵀ`, row-major.
+    /// Low-dynamics windows: `Σ f_v f_sᵀ` (row-major), `Σ |f_v|² + |f_s|²`, their number.
     b: [f64; 9],
-    /// `Σ |f_v|² + |f_s|²`, for the residual.
     sum_sq: f64,
-    /// `Σ f_v f_vᵀ` of the horizontal part: the yaw's information.
-    horizontal: [f64; 4],
+    level_windows: u32,
+    /// Every window: `Σ e f_sᵀ` of the horizontal expectation `e` (2x3, row-major),
+    /// `Σ |e|²`, `Σ |f_s|²` and `Σ f_s f_sᵀ` (3x3), for the yaw and its residual.
+    bh: [f64; 6],
+    sum_e2: f64,
+    fs_outer: [f64; 9],
     /// `Σ f_s`: the sensed vertical, for the yaw rate.
     sum_fs: [f64; 3],
     windows: u32,
+    yaw_windows: u32,
     /// Recent GNSS heights `(t, up)`, for the grade.
     heights: std::collections::VecDeque<(f64, f64)>,
 }
@@ -177,19 +190,33 @@ impl MountEstimator {
             return;
         }
         let f_v = Vector3::new(ax, ay, az2.sqrt());
-        let m = f_v * f_s.transpose();
-        for (k, b) in self.b.iter_mut().enumerate() {
-            *b += m[(k / 3, k % 3)];
+        if ax.hypot(ay) < LEVEL_ACCEL {
+            let m = f_v * f_s.transpose();
+            for (k, b) in self.b.iter_mut().enumerate() {
+                *b += m[(k / 3, k % 3)];
+            }
+            self.sum_sq += f_v.norm_squared() + f_s.norm_squared();
+            self.level_windows += 1;
         }
-        self.sum_sq += f_v.norm_squared() + f_s.norm_squared();
-        self.horizontal[0] += ax * ax;
-        self.horizontal[1] += ax * ay;
-        self.horizontal[2] += ax * ay;
-        self.horizontal[3] += ay * ay;
         for k in 0..3 {
             self.sum_fs[k] += f_s[k];
         }
         self.windows += 1;
+        if ay.abs() > LEVEL_ACCEL {
+            // in turns the lateral term is the least certain: a banked road, the body's
+            // roll and the tyres' slip scale and shift it; yaw comes from the rest
+            return;
+        }
+        self.yaw_windows += 1;
+        let e = [ax, ay];
+        for (k, b) in self.bh.iter_mut().enumerate() {
+            *b += e[k / 3] * f_s[k % 3];
+        }
+        self.sum_e2 += ax * ax + ay * ay;
+        let o = f_s * f_s.transpose();
+        for (k, b) in self.fs_outer.iter_mut().enumerate() {
+            *b += o[(k / 3, k % 3)];
+        }
     }
 
     /// Feeds a whole drive in time order (the heights `(t, up)` of its fixes may be
@@ -214,31 +241,48 @@ impl MountEstimator {
         }
     }
 
-    /// The best rotation so far and its uncertainty; `None` before three windows.
+    /// The best rotation so far and its uncertainty; `None` before three windows in
+    /// which the car barely accelerated.
     pub fn estimate(&self) -> Option<MountEstimate> {
-        if self.windows < 3 {
+        if self.level_windows < 3 {
             return None;
         }
+        // tilt: Kabsch over the low-dynamics windows
         let b = Matrix3::from_row_slice(&self.b);
         let svd = b.svd(true, true);
         let (u, v_t) = (svd.u?, svd.v_t?);
         let d = (u * v_t).determinant().signum();
-        let r = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t;
-        let rotation = Rotation3::from_matrix_unchecked(r);
+        let r1 = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t;
         // Σ |f_v - R f_s|² = Σ |f_v|² + |f_s|² - 2 tr(Rᵀ B)
-        let rss = (self.sum_sq - 2.0 * (r.transpose() * b).trace()).max(0.0);
-        let dof = (3.0 * f64::from(self.windows) - 3.0).max(1.0);
-        let var = rss / dof; // per axis and window
+        let rss = (self.sum_sq - 2.0 * (r1.transpose() * b).trace()).max(0.0);
+        let n1 = f64::from(self.level_windows);
+        let var1 = rss / (3.0 * n1 - 3.0).max(1.0);
         let g2 = (Vector3::from(self.sum_fs) / f64::from(self.windows)).norm_squared();
-        let n = f64::from(self.windows);
-        // tilt: every window's gravity; yaw: the horizontal excitation
-        let tilt = (var / (n * g2.max(1e-9))).sqrt();
-        let h = self.horizontal[0] + self.horizontal[3];
-        let yaw = if h > 0.0 {
-            (var / h).sqrt()
+        let tilt = (var1 / (n1 * g2.max(1e-9))).sqrt();
+        // yaw: the levelled horizontal specific force f' = R1 f_s against e, over every
+        // window; M = Σ e f'ᵀ = (Σ e f_sᵀ) R1ᵀ
+        let bh = nalgebra::Matrix2x3::from_row_slice(&self.bh);
+        let m = bh * r1.transpose();
+        let cross = m[(1, 0)] - m[(0, 1)];
+        let dot = m[(0, 0)] + m[(1, 1)];
+        let psi = cross.atan2(dot);
+        let rz = Rotation3::from_axis_angle(&Vector3::z_axis(), psi);
+        let r = rz.into_inner() * r1;
+        // residual of the horizontal fit: Σ |e - P R f_s|² = Σ|e|² - 2 tr(P R Σ f_s eᵀ) + Σ |P R f_s|²
+        let p = nalgebra::Matrix2x3::new(1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+        let pr = p * r;
+        let fo = Matrix3::from_row_slice(&self.fs_outer);
+        let h_rss = (self.sum_e2 - 2.0 * (pr * bh.transpose()).trace()
+            + (pr * fo * pr.transpose()).trace())
+        .max(0.0);
+        let n = f64::from(self.yaw_windows);
+        let var_h = h_rss / (2.0 * n - 1.0).max(1.0);
+        let yaw = if self.sum_e2 > 0.0 {
+            (var_h / self.sum_e2).sqrt()
         } else {
             f64::INFINITY
         };
+        let rotation = Rotation3::from_matrix_unchecked(r);
         let (roll, pitch, yaw_angle) = rotation.euler_angles();
         Some(MountEstimate {
             rotation,

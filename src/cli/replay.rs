@@ -14,7 +14,7 @@ use tokio::sync::{Mutex, mpsc};
 use tokio_stream::wrappers::ReceiverStream;
 
 use driftless::drive::Drive;
-use driftless::eval::open_spec;
+use driftless::eval::{open_spec, truth_position_at};
 use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
@@ -45,6 +45,10 @@ pub struct ReplayArgs {
     /// Stream only the first this many seconds of the drive.
     #[arg(long)]
     seconds: Option<f64>,
+    /// Start streaming this many seconds into the drive (the vehicle joins in motion);
+    /// outage starts stay in seconds from the drive's beginning.
+    #[arg(long, default_value_t = 0.0)]
+    from: f64,
     /// Drive time per batch (ms).
     #[arg(long, default_value_t = 100.0)]
     batch_ms: f64,
@@ -66,6 +70,9 @@ struct VehicleResult {
     outage_max_error_m: Vec<f64>,
     /// Horizontal RMS error over all poses (m).
     rms_error_m: f64,
+    /// Horizontal RMS and maximum error of the poses outside the outages (m).
+    tracking_rms_m: f64,
+    tracking_max_m: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -79,6 +86,9 @@ struct Report {
     latency_ms: Percentiles,
     outages: Vec<OutageReport>,
     rms_error_m: f64,
+    /// Horizontal error while GNSS was sent (m): RMS over every vehicle's poses, maximum.
+    tracking_rms_m: f64,
+    tracking_max_m: f64,
     wall_s: f64,
 }
 
@@ -170,6 +180,7 @@ async fn vehicle(
                 ..Default::default()
             };
             let mut sq = 0.0;
+            let (mut track_sq, mut track_n) = (0.0, 0usize);
             while let Some(msg) = answers.message().await? {
                 let at = sent.lock().await.pop_front();
                 if let Some(at) = at {
@@ -182,16 +193,23 @@ async fn vehicle(
                             let Some(pos) = pose.position_enu else {
                                 continue;
                             };
-                            let i = truth
-                                .partition_point(|s| s.t < pose.t)
-                                .min(truth.len().saturating_sub(1));
-                            let Some(tr) = truth.get(i) else { continue };
-                            let e = (pos.x - tr.position.x).hypot(pos.y - tr.position.y);
+                            if truth.is_empty() {
+                                continue;
+                            }
+                            let tr = truth_position_at(truth, pose.t);
+                            let e = (pos.x - tr.x).hypot(pos.y - tr.y);
                             sq += e * e;
+                            let mut in_outage = false;
                             for (k, (a, b)) in outages.iter().enumerate() {
                                 if pose.t >= *a && pose.t <= *b {
+                                    in_outage = true;
                                     r.outage_max_error_m[k] = r.outage_max_error_m[k].max(e);
                                 }
+                            }
+                            if !in_outage {
+                                track_sq += e * e;
+                                track_n += 1;
+                                r.tracking_max_m = r.tracking_max_m.max(e);
                             }
                         }
                     }
@@ -208,6 +226,7 @@ async fn vehicle(
                 }
             }
             r.rms_error_m = (sq / r.poses.max(1) as f64).sqrt();
+            r.tracking_rms_m = (track_sq / track_n.max(1) as f64).sqrt();
             anyhow::Ok(r)
         })
     };
@@ -251,12 +270,20 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     // batches of batch_ms of drive time, GNSS left out in the outages
     let width = args.batch_ms / 1e3;
     let mut batches: Vec<(f64, pb::SampleBatch)> = Vec::new();
+    anyhow::ensure!(
+        args.from.is_finite() && args.from >= 0.0,
+        "--from must be >= 0"
+    );
     let mut current: Vec<Sample> = Vec::new();
-    let mut end = t0 + width;
+    let first = t0 + args.from;
+    let mut end = first + width;
     let stop = args.seconds.map_or(f64::INFINITY, |s| t0 + s);
     for s in samples {
         if s.t() > stop {
             break;
+        }
+        if s.t() < first {
+            continue;
         }
         if let Sample::Gnss(g) = &s
             && outages.iter().any(|(a, b)| g.t >= *a && g.t < *b)
@@ -335,10 +362,17 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         rms_error_m: (results.iter().map(|r| r.rms_error_m.powi(2)).sum::<f64>()
             / results.len() as f64)
             .sqrt(),
+        tracking_rms_m: (results
+            .iter()
+            .map(|r| r.tracking_rms_m.powi(2))
+            .sum::<f64>()
+            / results.len() as f64)
+            .sqrt(),
+        tracking_max_m: results.iter().map(|r| r.tracking_max_m).fold(0.0, f64::max),
         wall_s: started.elapsed().as_secs_f64(),
     };
     println!(
-        "{} vehicle(s), {} poses, {} rejected batches in {:.1} s; pose latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; RMS horizontal error {:.2} m",
+        "{} vehicle(s), {} poses, {} rejected batches in {:.1} s; pose latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; RMS horizontal error {:.2} m, with GNSS {:.2} m RMS and {:.2} m max",
         report.vehicles,
         report.poses,
         report.rejected_batches,
@@ -347,7 +381,9 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         report.latency_ms.p90,
         report.latency_ms.p99,
         report.latency_ms.max,
-        report.rms_error_m
+        report.rms_error_m,
+        report.tracking_rms_m,
+        report.tracking_max_m
     );
     for o in &report.outages {
         println!(

@@ -24,6 +24,12 @@ pub struct ServeArgs {
     /// Velocity source of sessions that name none (default evc-mamba, the embedded model).
     #[arg(long, env = "DRIFTLESS_DEFAULT_SOURCE")]
     default_source: Option<String>,
+    /// IMU grade of sessions that name none: navigation, tactical, automotive, consumer.
+    #[arg(long, env = "DRIFTLESS_DEFAULT_IMU_GRADE")]
+    default_imu_grade: Option<driftless::filter::ImuGrade>,
+    /// Sessions that send no IMU mount estimate it from the data (mount: auto).
+    #[arg(long, env = "DRIFTLESS_DEFAULT_IMU_MOUNT_AUTO")]
+    default_imu_mount_auto: Option<bool>,
     /// Folder of model bundles by name.
     #[arg(long, env = "DRIFTLESS_MODELS")]
     models: Option<PathBuf>,
@@ -64,6 +70,7 @@ impl ServeArgs {
             )*};
         }
         over!(grpc => grpc_addr, http => http_addr, default_source => default_source, models => models,
+              default_imu_grade => default_imu_grade, default_imu_mount_auto => default_imu_mount_auto,
               backend => backend, max_sessions => max_sessions, idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {

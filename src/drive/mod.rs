@@ -3,7 +3,7 @@
 //! importers of real data. An adapter over [`crate::sensors`]: it reads and writes
 //! those samples, and only the CLI and the evaluation use it.
 
-mod can;
+pub mod can;
 pub mod checks;
 pub mod comma2k19;
 mod csv;
@@ -11,7 +11,7 @@ pub mod error;
 pub mod format;
 pub mod inspect;
 pub mod meta;
-mod npy;
+pub mod npy;
 pub mod revsted;
 pub mod stats;
 

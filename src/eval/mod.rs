@@ -184,7 +184,8 @@ pub fn open_spec(meta: &DriveMeta, vehicle_id: &str, source: &str) -> OpenSpec {
     let (imu, antenna) = (meta.mounts.imu.as_ref(), meta.mounts.gnss_antenna.as_ref());
     let v = &meta.vehicle;
     OpenSpec {
-        imu_grade: grade(meta.imu_grade),
+        imu_grade: Some(grade(meta.imu_grade)),
+        mount_auto: Some(false),
         imu_position: imu.map_or([0.0; 3], |m| m.position_m),
         imu_rpy: imu.and_then(|m| m.rpy_rad).unwrap_or([0.0; 3]),
         antenna: antenna.map_or([0.0; 3], |m| m.position_m),
@@ -373,7 +374,7 @@ struct OutageSample {
 
 /// The truth's horizontal position at `t`, linear between its samples (a 20 Hz
 /// reference at highway speed moves a metre between two).
-fn truth_position_at(truth: &[TruthSample], t: f64) -> Vector2<f64> {
+pub fn truth_position_at(truth: &[TruthSample], t: f64) -> Vector2<f64> {
     let i = truth.partition_point(|s| s.t < t);
     if i == 0 || i >= truth.len() {
         return truth_at(truth, t).position.xy();
@@ -563,7 +564,8 @@ fn calibration(err: &[f64], sigma: &[f64]) -> Calibration {
 
 /// The outage windows: per duration, up to `scenarios` non-overlapping windows over the
 /// drives in order, each after `converge` seconds of GNSS (from the end of the first
-/// standstill or the skip, whichever is later, or from the end of the previous window).
+/// standstill, the skip or the first fix after it, whichever is latest, or from the end
+/// of the previous window).
 /// `(drive, start, duration)`.
 /// A window may end this long after the drive's last IMU sample (s): its outage then
 /// lasts to the drive's end (a 60 s recording holds a 40 s outage from 20 s).
@@ -580,7 +582,14 @@ fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)>
         let mut n = 0;
         'drives: for (i, d) in drives.iter().enumerate() {
             let end = d.imu.as_deref().and_then(|s| s.last()).map_or(0.0, |s| s.t);
-            let mut start = standstill_end(d).max(first_time(d) + config.skip) + config.converge;
+            let joined = first_time(d) + config.skip;
+            // the session needs GNSS to start: converge counts from its first fix
+            let fix = d
+                .gnss
+                .as_deref()
+                .and_then(|g| g.iter().find(|f| f.t >= joined))
+                .map_or(f64::INFINITY, |f| f.t);
+            let mut start = standstill_end(d).max(joined).max(fix) + config.converge;
             while start + duration <= end + END_SLACK {
                 if n >= config.scenarios {
                     break 'drives;

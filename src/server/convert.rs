@@ -29,15 +29,17 @@ fn arr(v: Option<&pb::Vector3>) -> [f64; 3] {
     v.map_or([0.0; 3], |v| [v.x, v.y, v.z])
 }
 
-/// The IMU grade of an open request: empty means navigation.
-pub fn grade(name: &str) -> Result<ImuGrade, ManagerError> {
+/// The IMU grade of an open request: empty means the server's default.
+pub fn grade(name: &str) -> Result<Option<ImuGrade>, ManagerError> {
     if name.is_empty() {
-        return Ok(ImuGrade::Navigation);
+        return Ok(None);
     }
-    name.parse().map_err(|reason| ManagerError::Invalid {
-        field: "imu_grade".into(),
-        reason,
-    })
+    name.parse()
+        .map(Some)
+        .map_err(|reason| ManagerError::Invalid {
+            field: "imu_grade".into(),
+            reason,
+        })
 }
 
 /// An open request into what the manager needs (absent mounts: at the CoG, unrotated).
@@ -50,7 +52,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
         model: o.model.clone(),
         imu_position: arr(imu.and_then(|m| m.position_m.as_ref())),
         imu_rpy: arr(imu.and_then(|m| m.rpy_rad.as_ref())),
-        mount_auto: imu.is_some_and(|m| m.auto),
+        mount_auto: imu.map(|m| m.auto),
         imu_grade: grade(&o.imu_grade)?,
         antenna: arr(o.gnss_antenna.as_ref().and_then(|m| m.position_m.as_ref())),
         geometry: Geometry {
@@ -270,14 +272,14 @@ pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
         imu: Some(pb::Mount {
             position_m: v3(spec.imu_position),
             rpy_rad: v3(spec.imu_rpy),
-            auto: spec.mount_auto,
+            auto: spec.mount_auto.unwrap_or(false),
         }),
         gnss_antenna: Some(pb::Mount {
             position_m: v3(spec.antenna),
             rpy_rad: v3([0.0; 3]),
             auto: false,
         }),
-        imu_grade: spec.imu_grade.name().into(),
+        imu_grade: spec.imu_grade.map_or("", ImuGrade::name).into(),
         vehicle: Some(pb::VehicleGeometry {
             wheelbase_m: g.wheelbase_m,
             cog_to_front_axle_m: g.cog_to_front_axle_m,

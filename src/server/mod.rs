@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
 
-use crate::session::{FeedLimits, ManagerLimits, SessionManager};
+use crate::session::{FeedLimits, ManagerLimits, SessionDefaults, SessionManager};
 use crate::velocity::learned::Mode;
 use crate::velocity::registry::{Backend, LearnedOptions, SourceRegistry};
 
@@ -48,6 +48,11 @@ pub struct ServeConfig {
     pub http_addr: SocketAddr,
     /// Velocity source of sessions that name none.
     pub default_source: String,
+    /// IMU grade of sessions that name none: navigation, tactical, automotive, consumer.
+    pub default_imu_grade: crate::filter::ImuGrade,
+    /// For sessions that send no IMU mount: estimate it from the data (`true`, `mount:
+    /// auto`) or take the IMU as aligned with the vehicle (`false`).
+    pub default_imu_mount_auto: bool,
     /// Folder of model bundles by name (the embedded default model needs none).
     pub models: PathBuf,
     /// Backend of Mamba models: `native` or `onnx`.
@@ -89,6 +94,8 @@ impl Default for ServeConfig {
             grpc_addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
             http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
             default_source: "evc-mamba".into(),
+            default_imu_grade: crate::filter::ImuGrade::Navigation,
+            default_imu_mount_auto: false,
             models: PathBuf::from("models"),
             backend: Backend::Native,
             onnxruntime: None,
@@ -198,6 +205,10 @@ impl Server {
                 max_pending: config.max_pending_samples,
                 max_batch: config.max_batch_samples,
                 output_rate_hz: 0.0,
+            },
+            defaults: SessionDefaults {
+                imu_grade: config.default_imu_grade,
+                imu_mount_auto: config.default_imu_mount_auto,
             },
         };
         let manager = Arc::new(SessionManager::new(

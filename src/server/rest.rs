@@ -117,7 +117,7 @@ struct OpenJson {
     #[serde(default)]
     model: String,
     #[serde(default)]
-    imu: MountJson,
+    imu: Option<MountJson>,
     #[serde(default)]
     gnss_antenna: MountJson,
     #[serde(default)]
@@ -303,9 +303,9 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         vehicle_id: o.vehicle_id,
         source: o.velocity_source,
         model: o.model,
-        imu_position: o.imu.position_m,
-        imu_rpy: o.imu.rpy_rad,
-        mount_auto: o.imu.auto,
+        imu_position: o.imu.as_ref().map_or([0.0; 3], |m| m.position_m),
+        imu_rpy: o.imu.as_ref().map_or([0.0; 3], |m| m.rpy_rad),
+        mount_auto: o.imu.as_ref().map(|m| m.auto),
         imu_grade: crate::server::convert::grade(&o.imu_grade)?,
         antenna: o.gnss_antenna.position_m,
         geometry: Geometry {

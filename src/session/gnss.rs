@@ -2,12 +2,16 @@
 //! it refuses fixes that agree with each other.
 //!
 //! A filter that has walked away from the fixes gates them all out and never comes back:
-//! its covariance says it cannot be that wrong. As PX4's EKF2 does after its GNSS fusion
-//! timeout, a run of refused fixes that lasts [`RESET_AFTER`] seconds and fits a straight
-//! constant-velocity track within the fixes' own sigma puts position and velocity back
-//! on that track. The status counts from the last *accepted* fix, so a vehicle sees dead
-//! reckoning for what it is, and health is `recovering` from a reset until the filter
-//! takes [`HEALTHY_AFTER`] fixes in a row again.
+//! its covariance says it cannot be that wrong. Two steps bring it back:
+//! * after [`INFLATE_AFTER`] refused fixes in a row the filter admits it is less sure of
+//!   where it is (position and velocity variances opened up) and the fix is offered again;
+//! * as PX4's EKF2 does after its GNSS fusion timeout, a run of refused fixes that lasts
+//!   [`RESET_AFTER`] seconds and fits a smooth (constant-acceleration) track within the
+//!   fixes' own sigma puts position and velocity back on that track.
+//!
+//! The status counts from the last *accepted* fix, so a vehicle sees dead reckoning for
+//! what it is, and health is `recovering` from either step until the filter takes
+//! [`HEALTHY_AFTER`] fixes in a row again.
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
@@ -16,13 +20,26 @@ use crate::sensors::GnssSample;
 
 /// Seconds of refused fixes after which a consistent run resets the filter.
 pub const RESET_AFTER: f64 = 3.0;
+/// Refused fixes in a row after which the filter's position and velocity are opened up.
+pub const INFLATE_AFTER: usize = 10;
 /// Fixes in a row the filter must accept after a reset to be healthy again.
 pub const HEALTHY_AFTER: u32 = 10;
 /// Normalised residual (per axis, of the fixes about their straight track) below which
 /// the refused fixes agree with each other.
 const CONSISTENT: f64 = 3.0;
 
-/// What the monitor tells the session to do with the filter.
+/// What the monitor tells the session to do with the filter after a refused fix.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Recovery {
+    /// Nothing yet.
+    Wait,
+    /// Open up position and velocity and offer the fix again.
+    Inflate,
+    /// Put position and velocity on the refused fixes' track.
+    Reset(Reset),
+}
+
+/// Where the refused fixes say the vehicle is.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reset {
     /// Antenna position at the newest fix (ENU, m).
@@ -42,6 +59,8 @@ pub struct GnssMonitor {
     last_accepted: Option<f64>,
     accepted_run: u32,
     resets: u32,
+    #[serde(default)]
+    inflations: u32,
 }
 
 impl GnssMonitor {
@@ -52,24 +71,31 @@ impl GnssMonitor {
         self.accepted_run = self.accepted_run.saturating_add(1);
     }
 
-    /// The filter refused `fix`; a reset when the run of refusals calls for one.
-    pub fn refused(&mut self, fix: &GnssSample) -> Option<Reset> {
+    /// The filter refused `fix`: what to do about it.
+    pub fn refused(&mut self, fix: &GnssSample) -> Recovery {
         self.refused.push(*fix);
         self.accepted_run = 0;
-        let first = self.refused.first()?.t;
-        if fix.t - first < RESET_AFTER {
-            return None;
-        }
-        let reset = track(&self.refused);
-        if reset.is_some() {
-            self.resets += 1;
-            self.refused.clear();
-            self.last_accepted = Some(fix.t);
-        } else {
+        let first = self.refused.first().map_or(fix.t, |f| f.t);
+        if fix.t - first >= RESET_AFTER {
+            if let Some(reset) = track(&self.refused) {
+                self.resets += 1;
+                self.refused.clear();
+                self.last_accepted = Some(fix.t);
+                return Recovery::Reset(reset);
+            }
             // they disagree among themselves: keep the newest RESET_AFTER seconds
             self.refused.retain(|f| fix.t - f.t < RESET_AFTER);
         }
-        reset
+        if self.refused.len() % INFLATE_AFTER == 0 {
+            self.inflations += 1;
+            return Recovery::Inflate;
+        }
+        Recovery::Wait
+    }
+
+    /// Times the filter was opened up after refusing fixes in a row.
+    pub fn inflations(&self) -> u32 {
+        self.inflations
     }
 
     /// Time of the last fix the filter took (or reset to).
@@ -82,48 +108,52 @@ impl GnssMonitor {
         self.resets
     }
 
-    /// True between a reset and the [`HEALTHY_AFTER`]th fix accepted after it.
+    /// True from a reset or an opening-up until the [`HEALTHY_AFTER`]th fix accepted
+    /// after it.
     pub fn recovering(&self) -> bool {
-        self.resets > 0 && self.accepted_run < HEALTHY_AFTER
+        (self.resets > 0 || self.inflations > 0) && self.accepted_run < HEALTHY_AFTER
     }
 }
 
-/// The least-squares straight track through `fixes`, if they lie on it within their sigma.
+/// The least-squares constant-acceleration track through `fixes`, if they lie on it
+/// within their sigma: position and velocity at the newest fix.
 fn track(fixes: &[GnssSample]) -> Option<Reset> {
     let n = fixes.len();
-    if n < 3 {
-        return None;
-    }
-    let nf = n as f64;
-    let t_mean = fixes.iter().map(|f| f.t).sum::<f64>() / nf;
-    let p_mean = fixes.iter().map(|f| f.position).sum::<Vector3<f64>>() / nf;
-    let stt: f64 = fixes.iter().map(|f| (f.t - t_mean).powi(2)).sum();
-    if stt <= 0.0 {
-        return None;
-    }
-    let v = fixes
-        .iter()
-        .map(|f| (f.position - p_mean) * (f.t - t_mean))
-        .sum::<Vector3<f64>>()
-        / stt;
-    let mut chi = 0.0;
-    for f in fixes {
-        let r = f.position - (p_mean + v * (f.t - t_mean));
-        let s = f.sigma.map(|x| x.max(1e-3));
-        chi += r.component_div(&s).norm_squared();
-    }
-    // mean squared normalised residual per axis (3 (n - 2) degrees of freedom)
-    let rms = (chi / (3.0 * (nf - 2.0))).sqrt();
-    if !(rms <= CONSISTENT) {
+    if n < 5 {
         return None;
     }
     let newest = fixes[n - 1];
+    // p(t) = a + b dt + c dt², dt from the newest fix
+    let mut m = nalgebra::Matrix3::<f64>::zeros();
+    let mut rhs = nalgebra::Matrix3::<f64>::zeros();
+    for f in fixes {
+        let dt = f.t - newest.t;
+        let phi = Vector3::new(1.0, dt, dt * dt);
+        m += phi * phi.transpose();
+        rhs += phi * f.position.transpose();
+    }
+    let inv = m.try_inverse()?;
+    let coef = inv * rhs; // rows a, b, c; columns x, y, z
+    let mut chi = 0.0;
+    for f in fixes {
+        let dt = f.t - newest.t;
+        let phi = Vector3::new(1.0, dt, dt * dt);
+        let r = f.position - (coef.transpose() * phi);
+        let s = f.sigma.map(|x| x.max(1e-3));
+        chi += r.component_div(&s).norm_squared();
+    }
+    // mean squared normalised residual per axis (3 (n - 3) degrees of freedom)
+    let rms = (chi / (3.0 * (n as f64 - 3.0))).sqrt();
+    if !(rms <= CONSISTENT) {
+        return None;
+    }
     let var = newest.sigma.component_mul(&newest.sigma);
     Some(Reset {
-        position: newest.position,
-        velocity: v,
-        position_var: var,
-        velocity_var: var / stt,
+        position: Vector3::new(coef[(0, 0)], coef[(0, 1)], coef[(0, 2)]),
+        velocity: Vector3::new(coef[(1, 0)], coef[(1, 1)], coef[(1, 2)]),
+        // the fit's own variances at dt = 0, in units of the fixes' variance
+        position_var: var * inv[(0, 0)].max(1.0 / n as f64),
+        velocity_var: var * inv[(1, 1)],
     })
 }
 
@@ -144,18 +174,29 @@ mod tests {
         let mut m = GnssMonitor::default();
         m.accepted(0.0);
         let mut reset = None;
+        let mut inflations = 0;
         for k in 1..=40 {
             let t = f64::from(k) * 0.1;
-            let r = m.refused(&fix(t, 10.0 * t));
-            if r.is_some() {
-                assert!(reset.is_none(), "one reset");
-                reset = r.map(|r| (t, r));
+            // accelerating at 1 m/s²
+            match m.refused(&fix(t, 10.0 * t + 0.5 * t * t)) {
+                Recovery::Reset(r) => {
+                    assert!(reset.is_none(), "one reset");
+                    reset = Some((t, r));
+                }
+                Recovery::Inflate => inflations += 1,
+                Recovery::Wait => {}
             }
         }
+        // opened up after 10, 20 and 30 refusals, then reset
+        assert_eq!(inflations, 3);
         let (t, r) = reset.expect("a reset");
         // the run spans RESET_AFTER seconds: 0.1 .. 3.1 s
         assert!((t - 3.1).abs() < 1e-9);
-        assert!((r.velocity.x - 10.0).abs() < 1e-9 && (r.position.x - 31.0).abs() < 1e-9);
+        assert!((r.velocity.x - 13.1).abs() < 1e-9, "{r:?}");
+        assert!(
+            (r.position.x - (31.0 + 0.5 * 3.1 * 3.1)).abs() < 1e-9,
+            "{r:?}"
+        );
         assert_eq!(m.last_accepted(), Some(t));
         assert!(m.recovering());
         for k in 0..HEALTHY_AFTER {
@@ -172,7 +213,7 @@ mod tests {
             let t = f64::from(k) * 0.1;
             // jumping 20 m back and forth: multipath, not a track
             let x = if k % 2 == 0 { 20.0 } else { 0.0 };
-            assert!(m.refused(&fix(t, x)).is_none());
+            assert!(!matches!(m.refused(&fix(t, x)), Recovery::Reset(_)));
         }
         assert_eq!(m.resets(), 0);
         assert_eq!(m.last_accepted(), None);

@@ -9,7 +9,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use super::{
-    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, metrics, report, snapshot,
+    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults, metrics,
+    report, snapshot,
 };
 use crate::geo::EnuFrame;
 use crate::sensors::Sample;
@@ -155,6 +156,8 @@ pub struct ManagerLimits {
     pub idle_timeout: Duration,
     /// Per-session feed limits (the output rate comes from each open).
     pub feed: FeedLimits,
+    /// What a session assumes when its open request does not say.
+    pub defaults: SessionDefaults,
 }
 
 impl Default for ManagerLimits {
@@ -163,6 +166,7 @@ impl Default for ManagerLimits {
             max_sessions: 1000,
             idle_timeout: Duration::from_secs(300),
             feed: FeedLimits::default(),
+            defaults: SessionDefaults::default(),
         }
     }
 }
@@ -220,7 +224,8 @@ impl SessionManager {
     }
 
     /// Opens a session for a vehicle, or resumes the vehicle's live one.
-    pub fn open(&self, mut spec: OpenSpec) -> Result<SessionInfo, ManagerError> {
+    pub fn open(&self, spec: OpenSpec) -> Result<SessionInfo, ManagerError> {
+        let mut spec = spec.with_defaults(&self.limits.defaults);
         spec.validate()?;
         if spec.source.is_empty() {
             spec.source = self.default_source.clone();

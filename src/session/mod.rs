@@ -23,12 +23,12 @@ use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
 pub use calibrate::Calibration;
 pub use feed::{BatchError, Feed, FeedLimits};
-pub use gnss::{GnssMonitor, HEALTHY_AFTER, RESET_AFTER};
+pub use gnss::{GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
 pub use init::{Initializer, Start};
 pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
 pub use report::{Health, PoseReport};
 pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot};
-pub use spec::OpenSpec;
+pub use spec::{OpenSpec, SessionDefaults};
 
 /// What a session needs to know about its vehicle and sensors.
 #[derive(Debug, Clone)]
@@ -281,16 +281,27 @@ impl Session {
         match f.update(&m) {
             UpdateOutcome::Applied { .. } => self.gnss.accepted(s.t),
             UpdateOutcome::Gated { .. } | UpdateOutcome::NotPositiveDefinite => {
-                if let Some(r) = self.gnss.refused(s) {
-                    // the fixes agree with each other and not with the filter: GNSS
-                    // outranks dead reckoning
-                    let lever = f.nominal().q * self.config.antenna;
-                    f.reset_position_velocity(
-                        r.position - lever,
-                        r.velocity,
-                        r.position_var,
-                        r.velocity_var,
-                    );
+                match self.gnss.refused(s) {
+                    Recovery::Wait => {}
+                    Recovery::Inflate => {
+                        // refused in a row: the filter is less sure than it says; offer
+                        // the fix again
+                        f.inflate_position_velocity(1.0, 0.25);
+                        if let UpdateOutcome::Applied { .. } = f.update(&m) {
+                            self.gnss.accepted(s.t);
+                        }
+                    }
+                    Recovery::Reset(r) => {
+                        // the fixes agree with each other and not with the filter: GNSS
+                        // outranks dead reckoning
+                        let lever = f.nominal().q * self.config.antenna;
+                        f.reset_position_velocity(
+                            r.position - lever,
+                            r.velocity,
+                            r.position_var,
+                            r.velocity_var,
+                        );
+                    }
                 }
             }
         }

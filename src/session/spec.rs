@@ -24,10 +24,10 @@ pub struct OpenSpec {
     /// IMU mounting rotation (rad, roll pitch yaw); absent: aligned with the vehicle.
     pub imu_rpy: [f64; 3],
     /// `mount: auto`: the session estimates the IMU's rotation from the data (and starts
-    /// the filter once it knows it); `imu_rpy` is ignored.
-    pub mount_auto: bool,
-    /// The IMU's class; absent: navigation grade.
-    pub imu_grade: ImuGrade,
+    /// the filter once it knows it); `imu_rpy` is ignored. Absent: the server's default.
+    pub mount_auto: Option<bool>,
+    /// The IMU's class; absent: the server's default.
+    pub imu_grade: Option<ImuGrade>,
     /// GNSS antenna lever arm (m, vehicle frame from the CoG); absent: at the CoG.
     pub antenna: [f64; 3],
     /// Vehicle geometry (for the kinematic source).
@@ -43,7 +43,23 @@ pub struct OpenSpec {
     pub snapshot: Vec<u8>,
 }
 
+/// What a server assumes of a vehicle whose open request does not say.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SessionDefaults {
+    /// The IMU grade.
+    pub imu_grade: ImuGrade,
+    /// Estimate the IMU's mount (`auto`) instead of taking it as aligned.
+    pub imu_mount_auto: bool,
+}
+
 impl OpenSpec {
+    /// This request with what it leaves open taken from `defaults`.
+    pub fn with_defaults(mut self, defaults: &SessionDefaults) -> OpenSpec {
+        self.imu_grade.get_or_insert(defaults.imu_grade);
+        self.mount_auto.get_or_insert(defaults.imu_mount_auto);
+        self
+    }
+
     /// A vehicle at the defaults: IMU and antenna at the CoG, unrotated, no geometry, no
     /// origin, standard gravity, one pose per batch.
     pub fn new(vehicle_id: &str, source: &str) -> OpenSpec {
@@ -53,8 +69,8 @@ impl OpenSpec {
             model: String::new(),
             imu_position: [0.0; 3],
             imu_rpy: [0.0; 3],
-            mount_auto: false,
-            imu_grade: ImuGrade::Navigation,
+            mount_auto: None,
+            imu_grade: None,
             antenna: [0.0; 3],
             geometry: Geometry::default(),
             origin: None,
@@ -68,14 +84,14 @@ impl OpenSpec {
     /// ([`SessionConfig::vehicle`]) and the IMU grade's noise.
     pub fn config(&self) -> SessionConfig {
         SessionConfig {
-            mount_auto: self.mount_auto,
+            mount_auto: self.mount_auto.unwrap_or(false),
             ..SessionConfig::vehicle(
                 self.imu_position,
                 self.imu_rpy,
                 self.antenna,
                 self.origin.map_or(0.0, |o| o.lat_deg.to_radians()),
                 self.gravity,
-                self.imu_grade,
+                self.imu_grade.unwrap_or_default(),
             )
         }
     }
