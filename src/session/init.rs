@@ -32,7 +32,7 @@ const CORRECTION_SIGMA: f64 = 0.3;
 /// Seconds of fixes a course spans at least.
 const COURSE_SPAN: f64 = 1.0;
 /// Seconds of IMU and wheel speeds the in-motion levelling averages.
-const LEVEL_SPAN: f64 = 0.5;
+const LEVEL_SPAN: f64 = 1.0;
 /// How well the vehicle's own acceleration is known when it is taken out (m/s² per axis):
 /// the wheel-speed derivative over half a second and the lateral term.
 const OWN_ACCEL_SIGMA: f64 = 0.1;
@@ -165,6 +165,27 @@ impl Initializer {
         Some(((v1 - v0) / (t1 - t0), 0.5 * (v0 + v1)))
     }
 
+    /// Gravity in the vehicle frame of the newest sample, from the recent specific force
+    /// without the car's own acceleration: each sample turned into the newest one's frame
+    /// by the gyro (the car pitches through a dip and rolls in a turn while the span
+    /// lasts), less `ω × v` of the body and the speed's change, `(dv, v r, -v q)`.
+    fn levelled_gravity(&self, dv: f64, speed: f64) -> Vector3<f64> {
+        let mut sum = Vector3::zeros();
+        // rotation from each sample's frame to the newest, integrated backwards
+        let mut theta = Vector3::zeros();
+        let mut later: Option<(f64, Vector3<f64>)> = None;
+        for &(t, f, w) in self.recent.iter().rev() {
+            if let Some((t1, w1)) = later {
+                theta += 0.5 * (w + w1) * (t1 - t);
+            }
+            later = Some((t, w));
+            let own = Vector3::new(dv, speed * w.z, -speed * w.y);
+            let g = f - own;
+            sum += g - theta.cross(&g);
+        }
+        sum / self.recent.len() as f64
+    }
+
     /// One IMU sample at the CoG, vehicle frame. Returns the initial state when ready.
     pub(crate) fn on_imu(
         &mut self,
@@ -206,10 +227,7 @@ impl Initializer {
             if self.recent.len() < 3 {
                 return None;
             }
-            let n = self.recent.len() as f64;
-            let f: Vector3<f64> = self.recent.iter().map(|(_, f, _)| f).sum::<Vector3<f64>>() / n;
-            // gravity is what is left of the specific force without the car's own acceleration
-            (f - Vector3::new(dv, speed * yaw_rate, 0.0), Start::InMotion)
+            (self.levelled_gravity(dv, speed), Start::InMotion)
         };
         let roll = f.y.atan2(f.z);
         let pitch = (-f.x).atan2((f.y * f.y + f.z * f.z).sqrt());
