@@ -289,3 +289,54 @@ fn a_missing_model_or_runtime_is_a_clear_error() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("evc-mamba@tpu"));
 }
+
+/// `--skip S`: every session joins S seconds into its drive (in motion), the windows are
+/// planned from there, and the report carries the same windows from sessions started at
+/// the drive's beginning, and the error while GNSS was there.
+#[test]
+fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("eval.json");
+    let out = eval_fixtures(&[
+        "--methods",
+        "none,kinematic",
+        "--outages",
+        "30",
+        "--scenarios",
+        "2",
+        "--converge",
+        "20",
+        "--skip",
+        "30",
+        "--json",
+        json.to_str().expect("utf-8 path"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
+    assert_eq!(r["skip_s"], 30.0);
+    for w in r["windows"].as_array().expect("windows") {
+        // the drives start at 0 s: 30 s of skip, then 20 s of GNSS
+        assert!(w["start"].as_f64().expect("start") >= 50.0, "{w}");
+    }
+    for m in ["none", "kinematic"] {
+        let skip = r["drift"][m]["30"]["mean"].as_f64().expect("drift");
+        let start = r["drift_from_start"][m]["30"]["mean"]
+            .as_f64()
+            .expect("from start");
+        assert!(skip > 0.0 && start > 0.0, "{m}: {skip} {start}");
+        let t = &r["tracking"][m];
+        assert!(t["rms_m"].as_f64().expect("rms") < 0.5, "{m}: {t}");
+        assert!(t["n"].as_u64().expect("n") > 1000, "{m}: {t}");
+    }
+    // in motion from 30 s, the kinematic source still bounds the drift
+    let kin = r["drift"]["kinematic"]["30"]["mean"]
+        .as_f64()
+        .expect("drift");
+    let none = r["drift"]["none"]["30"]["mean"].as_f64().expect("drift");
+    assert!(kin < none, "kinematic {kin} vs none {none}");
+}

@@ -892,4 +892,116 @@ fn the_real_drive_through_replay_meets_its_targets() {
             "{outage}: evc-mamba {learned}"
         );
     }
+    // --from: the vehicle joins 10 s into the drive and is localized from there
+    let json = dir.path().join("from.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_driftless"))
+        .args(["replay", "--server", &server.grpc, "--drive", drive])
+        .args([
+            "--source",
+            "kinematic",
+            "--speed",
+            "0",
+            "--from",
+            "10",
+            "--outage",
+            "25:30",
+        ])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("run driftless replay");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).expect("report")).expect("json");
+    // 50 s at 10 poses per second, less the few seconds before the filter starts (a
+    // course over a second of fixes, a second of levelling, straight and steady)
+    let poses = r["poses"].as_u64().expect("poses");
+    assert!((440..=500).contains(&poses), "{poses} poses");
+    let m = r["outages"][0]["max_error_max_m"]
+        .as_f64()
+        .expect("max error");
+    assert!(m <= 5.0, "joined at 10 s: {m} m in the outage");
+}
+
+/// The IMU grade and `mount: auto` from an open request (or the server's defaults) reach
+/// the session, and its status says what it estimated; a bad grade is refused by name.
+#[test]
+fn imu_grade_and_mount_auto_reach_the_status() {
+    let server = start(&["--default-imu-grade", "automotive"]);
+    let drive = fixture("sim-s21-000");
+    let mut open = open_for_drive(&drive.meta, "auto-mount", "kinematic", 0.0);
+    open.imu_grade = "phone".into();
+    let e = rt()
+        .block_on(async {
+            let mut client = LocalizationClient::connect(server.grpc.clone())
+                .await
+                .expect("connect");
+            client.create_session(open.clone()).await
+        })
+        .expect_err("an unknown grade");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument);
+    assert!(e.message().contains("imu_grade"), "{}", e.message());
+
+    // mount: auto over gRPC, the grade left to the server's default
+    open.imu_grade = String::new();
+    let imu = open.imu.as_mut().expect("imu");
+    imu.auto = true;
+    imu.rpy_rad = None;
+    let answers = rt().block_on(stream(&server.grpc, open, batches(&drive, (0.0, 0.0))));
+    let status = answers
+        .iter()
+        .rev()
+        .find_map(|a| match a {
+            server_message::Message::Poses(p) => p.poses.last().and_then(|p| p.status.clone()),
+            _ => None,
+        })
+        .expect("a status");
+    assert_eq!(status.imu_grade, "automotive");
+    // the mount is known once the car has driven off: the filter starts in motion
+    assert_eq!(status.start, "in_motion");
+    assert_eq!(status.gnss_resets, 0);
+    assert!(status.imu_mount_estimated);
+    let rpy = status.imu_rpy_rad.expect("the estimated mount");
+    let truth = drive
+        .meta
+        .mounts
+        .imu
+        .as_ref()
+        .and_then(|m| m.rpy_rad)
+        .expect("mount");
+    for (k, (e, t)) in [rpy.x, rpy.y, rpy.z].iter().zip(truth).enumerate() {
+        assert!((e - t).abs() < 0.3f64.to_radians(), "axis {k}: {e} vs {t}");
+    }
+    assert!(
+        status.onboard_delay_known && status.onboard_delay_s > 0.0,
+        "{status:?}"
+    );
+    assert!(
+        status.since_gnss_s >= 0.0 && status.since_gnss_s < 0.2,
+        "{status:?}"
+    );
+
+    // and over REST
+    let http = &server.http;
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let post = |body: serde_json::Value| {
+        let mut r = agent
+            .post(&format!("{http}/v1/sessions"))
+            .send_json(&body)
+            .expect("post");
+        let code = r.status().as_u16();
+        (code, r.body_mut().read_to_string().unwrap_or_default())
+    };
+    let (code, text) = post(serde_json::json!({"vehicle_id": "rest-grade", "imu_grade": "phone"}));
+    assert_eq!(code, 400, "{text}");
+    assert!(text.contains("imu_grade"), "{text}");
+    let (code, text) = post(
+        serde_json::json!({"vehicle_id": "rest-grade", "velocity_source": "none",
+                                      "imu_grade": "consumer", "imu": {"auto": true}}),
+    );
+    assert_eq!(code, 201, "{text}");
 }

@@ -126,7 +126,11 @@ impl MountEstimator {
     fn climb(&self, t0: f64, t1: f64) -> Option<f64> {
         let inside = || self.heights.iter().filter(|(t, _)| *t >= t0 && *t <= t1);
         let a = inside().next()?;
-        let b = inside().last()?;
+        let b = self
+            .heights
+            .iter()
+            .rev()
+            .find(|(t, _)| *t >= t0 && *t <= t1)?;
         (b.0 - a.0 >= 0.6 * (t1 - t0)).then(|| (b.1 - a.1) / (b.0 - a.0))
     }
 

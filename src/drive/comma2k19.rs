@@ -408,7 +408,7 @@ fn gps_boot_offset(log: &Path) -> Result<f64, ImportError> {
         .collect();
     d.sort_by(f64::total_cmp);
     let spread = d[d.len() - 1] - d[0];
-    if !(spread < 1e-3) {
+    if spread.is_nan() || spread >= 1e-3 {
         return Err(ImportError::Invalid(format!(
             "GNSS/raw_gnss_ublox: the receiver epochs drift against the boot clock by {spread:.4} s"
         )));

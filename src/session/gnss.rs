@@ -86,7 +86,7 @@ impl GnssMonitor {
             // they disagree among themselves: keep the newest RESET_AFTER seconds
             self.refused.retain(|f| fix.t - f.t < RESET_AFTER);
         }
-        if self.refused.len() % INFLATE_AFTER == 0 {
+        if self.refused.len().is_multiple_of(INFLATE_AFTER) {
             self.inflations += 1;
             return Recovery::Inflate;
         }
@@ -144,7 +144,7 @@ fn track(fixes: &[GnssSample]) -> Option<Reset> {
     }
     // mean squared normalised residual per axis (3 (n - 3) degrees of freedom)
     let rms = (chi / (3.0 * (n as f64 - 3.0))).sqrt();
-    if !(rms <= CONSISTENT) {
+    if rms.is_nan() || rms > CONSISTENT {
         return None;
     }
     let var = newest.sigma.component_mul(&newest.sigma);
