@@ -73,6 +73,11 @@ pub struct MountEstimator {
     b: [f64; 9],
     sum_sq: f64,
     level_windows: u32,
+    /// The same over every window, for a drive that never stops accelerating.
+    #[serde(default)]
+    b_all: [f64; 9],
+    #[serde(default)]
+    sum_sq_all: f64,
     /// Every window: `Σ e f_sᵀ` of the horizontal expectation `e` (2x3, row-major),
     /// `Σ |e|²`, `Σ |f_s|²` and `Σ f_s f_sᵀ` (3x3), for the yaw and its residual.
     bh: [f64; 6],
@@ -194,8 +199,12 @@ impl MountEstimator {
             return;
         }
         let f_v = Vector3::new(ax, ay, az2.sqrt());
+        let m = f_v * f_s.transpose();
+        for (k, b) in self.b_all.iter_mut().enumerate() {
+            *b += m[(k / 3, k % 3)];
+        }
+        self.sum_sq_all += f_v.norm_squared() + f_s.norm_squared();
         if ax.hypot(ay) < LEVEL_ACCEL {
-            let m = f_v * f_s.transpose();
             for (k, b) in self.b.iter_mut().enumerate() {
                 *b += m[(k / 3, k % 3)];
             }
@@ -245,21 +254,25 @@ impl MountEstimator {
         }
     }
 
-    /// The best rotation so far and its uncertainty; `None` before three windows in
-    /// which the car barely accelerated.
+    /// The best rotation so far and its uncertainty; `None` before three windows.
     pub fn estimate(&self) -> Option<MountEstimate> {
-        if self.level_windows < 3 {
+        // tilt: Kabsch over the low-dynamics windows, over all of them while there are
+        // fewer than three (a drive that never stops accelerating)
+        let (b, sum_sq, n1) = if self.level_windows >= 3 {
+            (&self.b, self.sum_sq, self.level_windows)
+        } else if self.windows >= 3 {
+            (&self.b_all, self.sum_sq_all, self.windows)
+        } else {
             return None;
-        }
-        // tilt: Kabsch over the low-dynamics windows
-        let b = Matrix3::from_row_slice(&self.b);
+        };
+        let b = Matrix3::from_row_slice(b);
         let svd = b.svd(true, true);
         let (u, v_t) = (svd.u?, svd.v_t?);
         let d = (u * v_t).determinant().signum();
         let r1 = u * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, d)) * v_t;
         // Σ |f_v - R f_s|² = Σ |f_v|² + |f_s|² - 2 tr(Rᵀ B)
-        let rss = (self.sum_sq - 2.0 * (r1.transpose() * b).trace()).max(0.0);
-        let n1 = f64::from(self.level_windows);
+        let rss = (sum_sq - 2.0 * (r1.transpose() * b).trace()).max(0.0);
+        let n1 = f64::from(n1);
         let var1 = rss / (3.0 * n1 - 3.0).max(1.0);
         let g2 = (Vector3::from(self.sum_fs) / f64::from(self.windows)).norm_squared();
         let tilt = (var1 / (n1 * g2.max(1e-9))).sqrt();

@@ -111,3 +111,43 @@ pub fn byte_strings<const W: usize>(path: &Path) -> Result<Vec<[u8; W]>, NpyErro
         })
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A `.npy` file of `values` (float64, little endian) with shape `(rows, 2)`.
+    fn npy(values: &[f64], rows: usize, fortran: bool) -> Vec<u8> {
+        let header = format!(
+            "{{'descr': '<f8', 'fortran_order': {}, 'shape': ({rows}, 2), }}",
+            if fortran { "True" } else { "False" }
+        );
+        let mut h = header.into_bytes();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(b' ');
+        }
+        h.push(b'\n');
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        out.extend((h.len() as u16).to_le_bytes());
+        out.extend(h);
+        for v in values {
+            out.extend(v.to_le_bytes());
+        }
+        out
+    }
+
+    #[test]
+    fn rows_come_out_row_after_row_in_either_order() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let c = dir.path().join("c");
+        let f = dir.path().join("f");
+        // the matrix [[1, 2], [3, 4], [5, 6]]
+        std::fs::write(&c, npy(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], 3, false)).expect("write");
+        std::fs::write(&f, npy(&[1.0, 3.0, 5.0, 2.0, 4.0, 6.0], 3, true)).expect("write");
+        let want = vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        assert_eq!(f64_rows(&c, 2).expect("C order"), want);
+        assert_eq!(f64_rows(&f, 2).expect("Fortran order"), want);
+        let e = f64_rows(&c, 3).expect_err("three columns").to_string();
+        assert!(e.contains("expected (n, 3)"), "{e}");
+    }
+}

@@ -4,7 +4,9 @@
 //! * `v_x`: mean of the rear wheel speeds and of the front ones projected on the body
 //!   axis (`v_front cos δ`), where `δ = steering_wheel_angle / steering_ratio`;
 //! * `v_y`: the kinematic CoG slip, `v_y = v_x tan δ l_r / l` (no tyre slip angles);
-//! * variance: `σ_x = a_x + b_x |v_x|` (tyre radius error, wheel slip, quantisation) and
+//! * variance: `σ_x = a_x + b_x |v_x| + c_x |dv_x/dt|` (tyre radius error, quantisation,
+//!   and the longitudinal slip a driven or braked wheel needs, which grows with the
+//!   acceleration) and
 //!   `σ_y = a_y + b_y |a_lat|` (the tyres' slip angles grow with lateral acceleration,
 //!   which the kinematic model ignores). The defaults are set from the simulated
 //!   training split's baseline errors; `driftless eval` reports the calibration.
@@ -27,6 +29,8 @@ pub struct KinematicParams {
     pub sigma_x_abs: f64,
     /// See `sigma_x_abs`.
     pub sigma_x_rel: f64,
+    /// See `sigma_x_abs` (s).
+    pub sigma_x_per_accel: f64,
     /// `σ_y = sigma_y_abs + sigma_y_per_lat |a_lat|` (m/s, s).
     pub sigma_y_abs: f64,
     /// See `sigma_y_abs`.
@@ -42,22 +46,35 @@ impl KinematicParams {
             steering_ratio,
             sigma_x_abs: 0.05,
             sigma_x_rel: 0.012,
+            // a tyre's slip stiffness is about 15 times its load: slip ratio a / (15 g),
+            // times the speed; 0.1 s bounds it to 35 m/s
+            sigma_x_per_accel: 0.1,
             sigma_y_abs: 0.03,
             sigma_y_per_lat: 0.03,
         }
     }
 }
 
+/// Seconds over which the wheel-speed derivative is smoothed.
+const ACCEL_TIME: f64 = 0.2;
+
 /// The kinematic OSD baseline.
 #[derive(Debug, Clone)]
 pub struct Kinematic {
     params: KinematicParams,
+    /// The previous `(t, v_x)` and the smoothed derivative of `v_x` (m/s²).
+    previous: Option<(f64, f64)>,
+    accel: f64,
 }
 
 impl Kinematic {
     /// A baseline for one vehicle.
     pub fn new(params: KinematicParams) -> Kinematic {
-        Kinematic { params }
+        Kinematic {
+            params,
+            previous: None,
+            accel: 0.0,
+        }
     }
 }
 
@@ -73,7 +90,14 @@ impl VelocitySource for Kinematic {
         let rear = 0.5 * (s.wheel_speed_rl + s.wheel_speed_rr);
         let vx = 0.5 * (front + rear);
         let vy = vx * delta.tan() * p.cog_to_rear_axle / p.wheelbase;
-        let sx = p.sigma_x_abs + p.sigma_x_rel * vx.abs();
+        if let Some((t0, v0)) = self.previous
+            && s.t > t0
+        {
+            let alpha = ((s.t - t0) / ACCEL_TIME).min(1.0);
+            self.accel += ((vx - v0) / (s.t - t0) - self.accel) * alpha;
+        }
+        self.previous = Some((s.t, vx));
+        let sx = p.sigma_x_abs + p.sigma_x_rel * vx.abs() + p.sigma_x_per_accel * self.accel.abs();
         let sy = p.sigma_y_abs + p.sigma_y_per_lat * s.lateral_acceleration.abs();
         Some(VelocityEstimate {
             t: s.t,
@@ -82,6 +106,37 @@ impl VelocitySource for Kinematic {
             parts: None,
             frame: VelocityFrame::Body,
         })
+    }
+
+    fn reset(&mut self) {
+        self.previous = None;
+        self.accel = 0.0;
+    }
+
+    fn save(&self) -> serde_json::Value {
+        serde_json::json!({ "previous": self.previous, "accel": self.accel })
+    }
+
+    fn load(&mut self, state: &serde_json::Value) -> Result<(), String> {
+        if state.is_null() {
+            self.reset(); // a snapshot of a server whose kinematic source kept nothing
+            return Ok(());
+        }
+        #[derive(serde::Deserialize)]
+        struct State {
+            previous: Option<(f64, f64)>,
+            accel: f64,
+        }
+        let s: State = serde_json::from_value(state.clone()).map_err(|e| e.to_string())?;
+        if !s.accel.is_finite()
+            || s.previous
+                .is_some_and(|(t, v)| !(t.is_finite() && v.is_finite()))
+        {
+            return Err("kinematic state: not finite".into());
+        }
+        self.previous = s.previous;
+        self.accel = s.accel;
+        Ok(())
     }
 }
 
@@ -114,5 +169,48 @@ mod tests {
         // more lateral acceleration, more lateral variance
         let hard = k.on_onboard(&sample(5.0, sw, 8.0)).expect("estimate");
         assert!(hard.var.y > e.var.y);
+    }
+
+    #[test]
+    fn accelerating_widens_the_longitudinal_variance_and_a_snapshot_keeps_it() {
+        let mut k = Kinematic::new(KinematicParams::new(2.6, 1.2, 15.0));
+        let at = |t: f64, v: f64| OnboardSample {
+            t,
+            ..sample(v, 0.0, 0.0)
+        };
+        let steady = (0..50)
+            .map(|i| k.on_onboard(&at(f64::from(i) * 0.02, 10.0)))
+            .last()
+            .flatten()
+            .expect("estimate");
+        // 3 m/s² for a second: the wheels slip, the speed is less certain
+        let mut hard = steady;
+        for i in 0..50 {
+            let t = 1.0 + f64::from(i) * 0.02;
+            hard = k
+                .on_onboard(&at(t, 10.0 + 3.0 * (t - 1.0)))
+                .expect("estimate");
+        }
+        let sx = |e: &VelocityEstimate| e.var.x.sqrt();
+        let expected = 0.05 + 0.012 * hard.v.x + 0.1 * 3.0;
+        assert!(
+            (sx(&hard) - expected).abs() < 0.01,
+            "{} vs {expected}",
+            sx(&hard)
+        );
+        assert!(sx(&steady) < 0.05 + 0.012 * 10.0 + 1e-9);
+        // the derivative is state: a snapshot carries it
+        let mut back = Kinematic::new(KinematicParams::new(2.6, 1.2, 15.0));
+        back.load(&k.save()).expect("load");
+        let t = 2.0;
+        let (a, b) = (
+            k.on_onboard(&at(t, 13.0)).expect("estimate"),
+            back.on_onboard(&at(t, 13.0)).expect("estimate"),
+        );
+        assert_eq!(a, b);
+        assert!(
+            back.load(&serde_json::json!({"previous": null, "accel": "x"}))
+                .is_err()
+        );
     }
 }
