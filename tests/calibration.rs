@@ -257,5 +257,64 @@ fn on_a_clean_drive_every_source_stays_healthy_after_initialisation() {
             since < 0.2,
             "{method}: {since} s since the last accepted fix"
         );
+        // and the filter takes its source's velocities: the v_z = 0 that comes with them
+        // allows the body's pitch against its velocity
+        let gated = s
+            .filter()
+            .expect("filter")
+            .rejections()
+            .gated
+            .get("velocity")
+            .copied();
+        eprintln!("{method}: {gated:?} velocities gated");
+        assert!(
+            gated.unwrap_or(0) < 20,
+            "{method}: {gated:?} velocities gated"
+        );
+    }
+}
+
+/// 90 s of a simulated highway drive (cut from `data/sim/sim-s1-018`, seed 1): a session
+/// joins at speed. The body pitches against its velocity on its suspension; a `v_z = 0`
+/// that did not allow for it refused every velocity and the filter dead-reckoned on the
+/// IMU, kilometres in a 10-minute outage.
+#[test]
+fn at_highway_speed_the_filter_keeps_taking_its_velocities() {
+    let drive = Drive::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives-highway/sim-s1-018-highway"),
+    )
+    .expect("fixture drive");
+    let truth = drive.truth.as_deref().expect("truth");
+    for method in ["kinematic", "correvit"] {
+        let spec = open_spec(&drive.meta, "car", method);
+        let registry = SourceRegistry::new(LearnedOptions::default());
+        let mut s = Session::new(
+            spec.config(),
+            registry.make(method, &spec.geometry).expect("source"),
+        );
+        let mut f = Feed::default();
+        let (off, mut worst) = (100.0, 0.0f64);
+        for x in drive.samples() {
+            if matches!(x, Sample::Gnss(g) if g.t >= off) {
+                continue; // a 40 s outage to the end
+            }
+            let t = x.t();
+            f.take(&mut s, [x], &FeedLimits::default());
+            if let (true, Some(p)) = (t >= off, s.pose()) {
+                let i = truth.partition_point(|r| r.t < p.t).min(truth.len() - 1);
+                worst = worst.max((p.state.p - truth[i].position).xy().norm());
+            }
+        }
+        let gated = s
+            .filter()
+            .expect("filter")
+            .rejections()
+            .gated
+            .get("velocity")
+            .copied()
+            .unwrap_or(0);
+        eprintln!("{method}: {gated} velocities gated, {worst:.2} m in the outage");
+        assert!(gated < 50, "{method}: {gated} velocities gated");
+        assert!(worst < 3.0, "{method}: {worst} m in a 40 s outage");
     }
 }

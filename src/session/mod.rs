@@ -50,8 +50,12 @@ pub struct SessionConfig {
     pub gravity: f64,
     /// IMU noise for the process model.
     pub noise: ImuNoise,
-    /// Variance of the body-frame `v_z = 0` constraint that comes with every velocity (m²/s²).
+    /// Variance of the body-frame `v_z = 0` constraint that comes with every velocity
+    /// (m²/s²), at rest.
     pub vz_var: f64,
+    /// The body's pitch against its velocity the constraint allows (rad): its sigma grows
+    /// by this times the speed.
+    pub vz_pitch: f64,
     /// Variance of a zero-velocity update at standstill (m²/s²).
     pub zupt_var: f64,
     /// Probability of the innovation gate.
@@ -66,7 +70,7 @@ pub struct SessionConfig {
 
 impl SessionConfig {
     /// A vehicle's configuration with the filter's standard settings: an IMU of `grade`
-    /// (its noise and bias priors), a 5 cm/s body-frame `v_z = 0` constraint, 1 mm/s zero-velocity updates,
+    /// (its noise and bias priors), a body-frame `v_z = 0` constraint of 5 cm/s plus 0.01 rad times the speed, 1 mm/s zero-velocity updates,
     /// a 99.99 % innovation gate, the source's prior on its scale factor and a 3e-5/√s
     /// walk. Sessions are built with it through [`OpenSpec::config`], in the server and
     /// in `driftless eval` alike, so that their poses agree.
@@ -88,6 +92,7 @@ impl SessionConfig {
             latitude,
             gravity,
             vz_var: 0.05 * 0.05,
+            vz_pitch: VZ_PITCH,
             zupt_var: 1e-6,
             gate: 0.9999,
             velocity_scale_std: None,
@@ -95,6 +100,13 @@ impl SessionConfig {
         }
     }
 }
+
+/// The body's pitch against its velocity that the `v_z = 0` constraint allows (rad): a
+/// car pitches by about a degree on its suspension when braking or accelerating hard, and
+/// a mount estimated from gravity carries the road's mean grade (half a degree on the
+/// real drive, `docs/real-drives.md`). Without it, at highway speed the constraint refused
+/// every velocity of a simulated drive and the filter dead-reckoned on the IMU alone.
+pub const VZ_PITCH: f64 = 0.01;
 
 /// The random walk of the velocity scale factor (1/√s): 0.07 % over ten minutes (chosen
 /// on the validation split from 1e-5, 3e-5, 1e-4 and 3e-4).
@@ -322,7 +334,10 @@ impl Session {
             e.v += f.body_acceleration(&accel, &gyro).xy() * d;
         }
         let cov = Matrix2::from_diagonal(&e.var);
-        let vz_var = self.config.vz_var;
+        // v_z = 0 holds for the road plane; the body pitches against its velocity on the
+        // suspension (braking, accelerating) and the IMU's mount is known to a fraction
+        // of a degree: the constraint's sigma grows with the speed
+        let vz_var = (self.config.vz_var.sqrt() + self.config.vz_pitch * e.v.x.abs()).powi(2);
         f.update(&match e.frame {
             VelocityFrame::Horizontal => Measurement::HorizontalVelocity {
                 z: e.v,
