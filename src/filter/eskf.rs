@@ -698,4 +698,35 @@ mod tests {
         f.update(&Measurement::ZeroVelocity { var: 1e-6 });
         assert!(f.x.v.norm() < 0.01);
     }
+
+    #[test]
+    fn measured_noise_beyond_the_grade_is_process_noise_rotated_into_enu() {
+        let mut f = filter();
+        let dt = 0.01;
+        let base = f.process_noise(dt);
+        // below the grade's figures: nothing changes
+        f.set_measured_noise(&Vector3::repeat(1e-9), &Vector3::repeat(1e-12));
+        assert_eq!(f.process_noise(dt), base);
+        // 0.01 m/s²/√Hz along the body's x only, 1e-4 rad/s/√Hz on its yaw axis
+        let (a, g) = (Vector3::new(0.01, 0.0, 0.0), Vector3::new(0.0, 0.0, 1e-4));
+        f.set_measured_noise(&a, &g);
+        let q = f.process_noise(dt);
+        let extra = q - base;
+        let r = f.nominal().q.to_rotation_matrix().into_inner();
+        let n = f.noise;
+        let qa = (0.01f64.powi(2) - n.accel_white.powi(2)) * dt;
+        let want = r * Matrix3::from_diagonal(&Vector3::new(qa, 0.0, 0.0)) * r.transpose();
+        for i in 0..3 {
+            for j in 0..3 {
+                assert!(
+                    (extra[(I::V + i, I::V + j)] - want[(i, j)]).abs() < 1e-18,
+                    "V {i} {j}"
+                );
+            }
+        }
+        let qg = (1e-8 - n.gyro_white.powi(2)) * dt;
+        assert!((extra[(I::THETA + 2, I::THETA + 2)] - qg).abs() < 1e-20);
+        assert_eq!(extra[(I::THETA, I::THETA)], 0.0);
+        assert_eq!(q, q.transpose(), "symmetric");
+    }
 }

@@ -41,6 +41,15 @@ pub struct GradeSpec {
     pub gyro_bias: f64,
     /// Where the figures come from.
     pub datasheet: &'static str,
+    /// In a car the sensor's noise is not its datasheet's: the session measures it and
+    /// takes the excess as process noise (`Eskf::set_measured_noise`). True for the MEMS
+    /// grades, whose datasheet figure is measured at rest: a phone in its holder showed 15
+    /// to 35 times it, and with the datasheet figures alone the filter was sure of an
+    /// attitude the vibration had moved (`docs/real-drives.md`). False for navigation
+    /// and tactical units, mounted on isolators: there the rapid changes between samples
+    /// are the car's own motion, which the sensor resolves (on the simulated drives,
+    /// counting them as noise doubled the drift of a 10-minute outage).
+    pub vibration: bool,
 }
 
 impl ImuGrade {
@@ -72,6 +81,7 @@ impl ImuGrade {
                 accel_bias: 300.0 * UG,
                 gyro_bias: 0.5 * DEG_PER_H,
                 datasheet: "GeneSys ADMA-class FOG/servo IMU",
+                vibration: false,
             },
             // Honeywell HG4930 datasheet: ARW 0.04 deg/sqrt(h), gyro bias in-run 0.25
             // deg/h (repeatability 7 deg/h), VRW 0.03 m/s/sqrt(h), accel bias 1.7 mg
@@ -85,6 +95,7 @@ impl ImuGrade {
                 accel_bias: 1.7e-3 * G,
                 gyro_bias: 7.0 * DEG_PER_H,
                 datasheet: "Honeywell HG4930",
+                vibration: false,
             },
             // ST ASM330LHH datasheet (automotive): gyro rate noise 5 mdps/sqrt(Hz),
             // zero-rate level +-0.5 dps; accel noise 60 ug/sqrt(Hz), zero-g +-20 mg
@@ -99,6 +110,7 @@ impl ImuGrade {
                 accel_bias: 20e-3 * G / 3.0,
                 gyro_bias: 0.5 * DEG / 3.0,
                 datasheet: "ST ASM330LHH",
+                vibration: true,
             },
             // Bosch BMI160 datasheet (phones): gyro noise 0.007 dps/sqrt(Hz), zero-rate
             // offset +-3 dps before the phone's own calibration (its calibrated output
@@ -114,6 +126,7 @@ impl ImuGrade {
                 accel_bias: 40e-3 * G / 3.0,
                 gyro_bias: 0.3 * DEG / 3.0,
                 datasheet: "Bosch BMI160",
+                vibration: true,
             },
         }
     }

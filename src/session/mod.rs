@@ -236,7 +236,9 @@ impl Session {
         self.calibration.on_vehicle_imu(s.t, &accel, &gyro);
         match (&mut self.filter, dt) {
             (Some(f), Some(dt)) if dt > 0.0 => {
-                if let Some((a, g)) = self.calibration.noise() {
+                if let (true, Some((a, g))) =
+                    (self.config.grade.spec().vibration, self.calibration.noise())
+                {
                     f.set_measured_noise(&a, &g);
                 }
                 f.predict(&accel, &gyro, dt);
