@@ -101,11 +101,14 @@ fn the_mount_of_a_drive_is_found_within_0_3_deg() {
     }
 }
 
-/// A session opened with `mount: auto` on the remounted drive.
-fn auto_session(drive: &Drive, method: &str) -> Session {
+/// A session for the drive's vehicle with `method`, opened as the server opens one;
+/// `auto_mount`: with `mount: auto` and a wrong mount given (it must not matter).
+fn session(drive: &Drive, method: &str, auto_mount: bool) -> Session {
     let mut spec = open_spec(&drive.meta, "car", method);
-    spec.mount_auto = Some(true);
-    spec.imu_rpy = [0.0; 3]; // ignored: a wrong mount must not matter
+    if auto_mount {
+        spec.mount_auto = Some(true);
+        spec.imu_rpy = [0.0; 3];
+    }
     let registry = SourceRegistry::new(LearnedOptions::default());
     Session::new(
         spec.config(),
@@ -124,7 +127,7 @@ fn feed(session: &mut Session, samples: impl IntoIterator<Item = Sample>) {
 fn a_session_with_mount_auto_finds_the_mount_and_tracks() {
     let extra = mounts()[1];
     let (drive, truth) = remounted(fixture("sim-s21-000"), &extra);
-    let mut s = auto_session(&drive, "kinematic");
+    let mut s = session(&drive, "kinematic", true);
     feed(&mut s, drive.samples());
     let fit = s.calibration().mount().expect("an estimated mount");
     let est = Rotation3::from_euler_angles(fit.rpy[0], fit.rpy[1], fit.rpy[2]);
@@ -164,12 +167,7 @@ fn the_onboard_delay_is_the_simulated_yaw_rate_latency() {
 #[test]
 fn a_session_reset_to_gnss_after_refusing_consistent_fixes_recovers() {
     let drive = fixture("sim-s21-000");
-    let spec = open_spec(&drive.meta, "car", "kinematic");
-    let registry = SourceRegistry::new(LearnedOptions::default());
-    let mut s = Session::new(
-        spec.config(),
-        registry.make("kinematic", &spec.geometry).expect("source"),
-    );
+    let mut s = session(&drive, "kinematic", false);
     // from 60 s on every fix is 40 m east: the receiver's datum jumped, and the filter,
     // sure of where it is, refuses them
     let jump = 60.0;
@@ -233,12 +231,7 @@ fn a_session_reset_to_gnss_after_refusing_consistent_fixes_recovers() {
 fn on_a_clean_drive_every_source_stays_healthy_after_initialisation() {
     let drive = fixture("sim-s21-000");
     for method in ["none", "kinematic", "correvit", "evc-mamba"] {
-        let spec = open_spec(&drive.meta, "car", method);
-        let registry = SourceRegistry::new(LearnedOptions::default());
-        let mut s = Session::new(
-            spec.config(),
-            registry.make(method, &spec.geometry).expect("source"),
-        );
+        let mut s = session(&drive, method, false);
         let mut f = Feed::default();
         for x in drive.samples() {
             f.take(&mut s, [x], &FeedLimits::default());
@@ -286,12 +279,7 @@ fn at_highway_speed_the_filter_keeps_taking_its_velocities() {
     .expect("fixture drive");
     let truth = drive.truth.as_deref().expect("truth");
     for method in ["kinematic", "correvit"] {
-        let spec = open_spec(&drive.meta, "car", method);
-        let registry = SourceRegistry::new(LearnedOptions::default());
-        let mut s = Session::new(
-            spec.config(),
-            registry.make(method, &spec.geometry).expect("source"),
-        );
+        let mut s = session(&drive, method, false);
         let mut f = Feed::default();
         let (off, mut worst) = (100.0, 0.0f64);
         for x in drive.samples() {

@@ -200,14 +200,13 @@ fn output(out: &Path, force: bool, name: Option<String>) -> anyhow::Result<Strin
             bail!("{} is not empty (use --force to overwrite)", out.display());
         }
     }
-    Ok(match name {
-        Some(n) => n,
+    match name {
+        Some(n) => Ok(n),
         None => out
             .file_name()
-            .and_then(|n| n.to_str())
-            .unwrap_or("drive")
-            .to_owned(),
-    })
+            .map(|n| n.to_string_lossy().into_owned())
+            .context("cannot take a drive name from --out; give --name"),
+    }
 }
 
 fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
@@ -345,26 +344,7 @@ fn render(s: &Summary) -> String {
 }
 
 fn import_revsted(a: RevstedArgs) -> anyhow::Result<()> {
-    if a.out.exists() {
-        let non_empty = std::fs::read_dir(&a.out)
-            .with_context(|| format!("cannot read {}", a.out.display()))?
-            .next()
-            .is_some();
-        if non_empty && !a.force {
-            bail!(
-                "{} is not empty (use --force to overwrite)",
-                a.out.display()
-            );
-        }
-    }
-    let name = match a.name {
-        Some(n) => n,
-        None => a
-            .out
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .context("cannot take a drive name from --out; give --name")?,
-    };
+    let name = output(&a.out, a.force, a.name.clone())?;
     let opts = ImportOptions {
         name,
         imu_lever_arm_m: a.imu_lever_arm,

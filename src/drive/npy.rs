@@ -68,8 +68,8 @@ fn shape_text(cols: usize) -> String {
     }
 }
 
-/// A one-dimensional int64 array.
-pub fn i64s(path: &Path) -> Result<Vec<i64>, NpyError> {
+/// A one-dimensional array of `T` (`what` names the dtype for messages).
+fn vector<T: npyz::Deserialize>(path: &Path, what: &str) -> Result<Vec<T>, NpyError> {
     let (bytes, name) = open(path)?;
     let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&name, e.to_string()))?;
     if npy.shape().len() != 1 {
@@ -79,23 +79,19 @@ pub fn i64s(path: &Path) -> Result<Vec<i64>, NpyError> {
         ));
     }
     npy.into_vec()
-        .map_err(|e| bad(&name, format!("not int64: {e}")))
+        .map_err(|e| bad(&name, format!("not {what}: {e}")))
+}
+
+/// A one-dimensional int64 array.
+pub fn i64s(path: &Path) -> Result<Vec<i64>, NpyError> {
+    vector(path, "int64")
 }
 
 /// A one-dimensional array of byte strings (`|S8`), each padded back to `width` bytes
 /// (NumPy drops trailing NULs).
 pub fn byte_strings<const W: usize>(path: &Path) -> Result<Vec<[u8; W]>, NpyError> {
-    let (bytes, name) = open(path)?;
-    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&name, e.to_string()))?;
-    if npy.shape().len() != 1 {
-        return Err(bad(
-            &name,
-            format!("shape {:?}, expected (n,)", npy.shape()),
-        ));
-    }
-    let v: Vec<Vec<u8>> = npy
-        .into_vec()
-        .map_err(|e| bad(&name, format!("not a byte-string array: {e}")))?;
+    let name = path.display().to_string();
+    let v: Vec<Vec<u8>> = vector(path, "a byte-string array")?;
     v.into_iter()
         .enumerate()
         .map(|(i, s)| {
