@@ -116,6 +116,12 @@ fn session(drive: &Drive, method: &str, auto_mount: bool) -> Session {
     )
 }
 
+/// The velocities the session's filter refused at its gate.
+fn gated_velocities(s: &Session) -> u64 {
+    let f = s.filter().expect("filter");
+    f.rejections().gated.get("velocity").copied().unwrap_or(0)
+}
+
 fn feed(session: &mut Session, samples: impl IntoIterator<Item = Sample>) {
     let mut f = Feed::default();
     for s in samples {
@@ -252,18 +258,9 @@ fn on_a_clean_drive_every_source_stays_healthy_after_initialisation() {
         );
         // and the filter takes its source's velocities: the v_z = 0 that comes with them
         // allows the body's pitch against its velocity
-        let gated = s
-            .filter()
-            .expect("filter")
-            .rejections()
-            .gated
-            .get("velocity")
-            .copied();
-        eprintln!("{method}: {gated:?} velocities gated");
-        assert!(
-            gated.unwrap_or(0) < 20,
-            "{method}: {gated:?} velocities gated"
-        );
+        let gated = gated_velocities(&s);
+        eprintln!("{method}: {gated} velocities gated");
+        assert!(gated < 20, "{method}: {gated} velocities gated");
     }
 }
 
@@ -293,14 +290,7 @@ fn at_highway_speed_the_filter_keeps_taking_its_velocities() {
                 worst = worst.max((p.state.p - truth[i].position).xy().norm());
             }
         }
-        let gated = s
-            .filter()
-            .expect("filter")
-            .rejections()
-            .gated
-            .get("velocity")
-            .copied()
-            .unwrap_or(0);
+        let gated = gated_velocities(&s);
         eprintln!("{method}: {gated} velocities gated, {worst:.2} m in the outage");
         assert!(gated < 50, "{method}: {gated} velocities gated");
         assert!(worst < 3.0, "{method}: {worst} m in a 40 s outage");

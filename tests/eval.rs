@@ -16,6 +16,20 @@ fn eval_fixtures(args: &[&str]) -> Output {
         .expect("run driftless eval")
 }
 
+/// `driftless eval` on the fixtures with `args`, its JSON report (the run must succeed).
+fn eval_report(args: &[&str]) -> serde_json::Value {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("eval.json");
+    let json_arg = json.to_str().expect("utf-8 path");
+    let out = eval_fixtures(&[args, &["--json", json_arg]].concat());
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse")
+}
+
 #[test]
 fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
     let dir = tempfile::tempdir().expect("tempdir");
@@ -221,9 +235,7 @@ fn bench_replay_times_every_method_on_a_split() {
 
 #[test]
 fn learned_methods_run_on_both_backends_with_the_same_numbers() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let json = dir.path().join("eval.json");
-    let out = eval_fixtures(&[
+    let r = eval_report(&[
         "--methods",
         "evc-mamba,evc-mamba@onnx",
         "--outages",
@@ -232,16 +244,7 @@ fn learned_methods_run_on_both_backends_with_the_same_numbers() {
         "1",
         "--converge",
         "30",
-        "--json",
-        json.to_str().expect("utf-8 path"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
     for axis in ["vx", "vy"] {
         let native = r["velocity"]["evc-mamba"][axis]["rmse"]
             .as_f64()
@@ -295,9 +298,7 @@ fn a_missing_model_or_runtime_is_a_clear_error() {
 /// the drive's beginning, and the error while GNSS was there.
 #[test]
 fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
-    let dir = tempfile::tempdir().expect("tempdir");
-    let json = dir.path().join("eval.json");
-    let out = eval_fixtures(&[
+    let r = eval_report(&[
         "--methods",
         "none,kinematic",
         "--outages",
@@ -308,16 +309,7 @@ fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
         "20",
         "--skip",
         "30",
-        "--json",
-        json.to_str().expect("utf-8 path"),
     ]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let r: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse");
     assert_eq!(r["skip_s"], 30.0);
     for w in r["windows"].as_array().expect("windows") {
         // the drives start at 0 s: 30 s of skip, then 20 s of GNSS

@@ -47,15 +47,8 @@ pub struct Comma2k19Args {
     /// `CM_ "IMPORT ..."` includes are followed).
     #[arg(long)]
     dbc: PathBuf,
-    /// Output drive folder (created; must be empty unless --force).
-    #[arg(long)]
-    out: PathBuf,
-    /// Drive name [default: the output folder's name].
-    #[arg(long)]
-    name: Option<String>,
-    /// Replace an existing --out folder as a whole (only once the new drive is written).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    output: OutputArgs,
     /// 1-sigma of a fix, horizontal and vertical (m) [default: the fixes' own scatter
     /// about their local track].
     #[arg(long, value_name = "H,V", value_parser = parse_vec2)]
@@ -121,15 +114,8 @@ pub struct RevstedArgs {
     /// pieces of one drive file are concatenated in the order given.
     #[arg(required = true)]
     files: Vec<PathBuf>,
-    /// Output drive folder (created; must be empty unless --force).
-    #[arg(long)]
-    out: PathBuf,
-    /// Drive name [default: the output folder's name].
-    #[arg(long)]
-    name: Option<String>,
-    /// Replace an existing --out folder as a whole (only once the new drive is written).
-    #[arg(long)]
-    force: bool,
+    #[command(flatten)]
+    output: OutputArgs,
     /// ADMA measurement point (IMU and INS outputs) relative to the CoG, vehicle frame, m [default: 0,0,0].
     #[arg(long, value_name = "X,Y,Z", value_parser = parse_vec3, allow_hyphen_values = true)]
     imu_lever_arm: Option<[f64; 3]>,
@@ -189,7 +175,28 @@ pub fn run(command: DriveCommand) -> anyhow::Result<()> {
     }
 }
 
-/// Refuses a non-empty `out` unless `force`; the drive name: `name` or the folder's.
+/// Where an importer writes its drive.
+#[derive(Debug, Args)]
+pub struct OutputArgs {
+    /// Output drive folder (created; must be empty unless --force).
+    #[arg(long)]
+    out: PathBuf,
+    /// Drive name [default: the output folder's name].
+    #[arg(long)]
+    name: Option<String>,
+    /// Replace an existing --out folder as a whole (only once the new drive is written).
+    #[arg(long)]
+    force: bool,
+}
+
+impl OutputArgs {
+    /// Refuses a non-empty `--out` unless `--force`; the drive name: `--name` or the
+    /// folder's.
+    fn name(&self) -> anyhow::Result<String> {
+        output(&self.out, self.force, self.name.clone())
+    }
+}
+
 fn output(out: &Path, force: bool, name: Option<String>) -> anyhow::Result<String> {
     if out.exists() {
         let non_empty = std::fs::read_dir(out)
@@ -210,7 +217,8 @@ fn output(out: &Path, force: bool, name: Option<String>) -> anyhow::Result<Strin
 }
 
 fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
-    let name = output(&a.out, a.force, a.name)?;
+    let name = a.output.name()?;
+    let out = &a.output.out;
     let mut opts = comma2k19::ImportOptions::new(name, &a.dbc);
     opts.gnss_sigma_m = a.gnss_sigma;
     opts.brake_pa_per_count = a.brake_pa_per_count;
@@ -220,12 +228,12 @@ fn import_comma2k19(a: Comma2k19Args) -> anyhow::Result<()> {
     opts.skip_checks = a.skip_checks;
     let (drive, found) = comma2k19::import(&a.segment, &opts).context("comma2k19 import failed")?;
     drive
-        .write(&a.out)
-        .with_context(|| format!("cannot write the drive to {}", a.out.display()))?;
+        .write(out)
+        .with_context(|| format!("cannot write the drive to {}", out.display()))?;
     let m = &found.mount;
     println!(
         "wrote {}: {}",
-        a.out.display(),
+        out.display(),
         drive
             .present()
             .iter()
@@ -344,7 +352,8 @@ fn render(s: &Summary) -> String {
 }
 
 fn import_revsted(a: RevstedArgs) -> anyhow::Result<()> {
-    let name = output(&a.out, a.force, a.name.clone())?;
+    let name = a.output.name()?;
+    let out = &a.output.out;
     let opts = ImportOptions {
         name,
         imu_lever_arm_m: a.imu_lever_arm,
@@ -367,8 +376,8 @@ fn import_revsted(a: RevstedArgs) -> anyhow::Result<()> {
     };
     let drive = revsted::import(&a.files, &opts).context("ReV-StED import failed")?;
     drive
-        .write(&a.out)
-        .with_context(|| format!("cannot write the drive to {}", a.out.display()))?;
+        .write(out)
+        .with_context(|| format!("cannot write the drive to {}", out.display()))?;
     let files: Vec<String> = drive
         .present()
         .iter()
@@ -384,7 +393,7 @@ fn import_revsted(a: RevstedArgs) -> anyhow::Result<()> {
             )
         })
         .collect();
-    println!("wrote {}: {}", a.out.display(), files.join(", "));
+    println!("wrote {}: {}", out.display(), files.join(", "));
     Ok(())
 }
 
