@@ -21,6 +21,7 @@ fn ours() -> Eskf {
         b_a: Vector3::zeros(),
         b_w: Vector3::zeros(),
         s: 0.0,
+        c: Vector2::zeros(),
     };
     Eskf::new(
         x,

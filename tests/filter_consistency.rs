@@ -52,6 +52,7 @@ fn run_with(dir: &Path, ba_sigma: f64, bw_sigma: f64) -> Run {
         b_a: Vector3::zeros(),
         b_w: Vector3::zeros(),
         s: 0.0,
+        c: nalgebra::Vector2::zeros(),
     };
     let mut p = Cov::zeros();
     for (block, var) in [

@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use driftless::drive::Drive;
-use driftless::eval::{EvalConfig, LearnedOptions, Report, evaluate, track};
+use driftless::eval::{Errors, EvalConfig, LearnedOptions, Report, evaluate, track};
 
 fn drive_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/comma2k19/rav4-2018-08-02-seg40")
@@ -24,6 +24,7 @@ fn eval(outage: f64, converge: f64) -> Report {
         noise_scale: [1.0, 1.0],
         skip: 0.0,
         velocity_scale_std: None,
+        errors: Errors::Identified,
         learned: LearnedOptions::default(),
     };
     evaluate(&[drive_dir().as_path()], &config, |m| eprintln!("{m}")).expect("eval")

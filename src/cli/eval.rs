@@ -5,7 +5,10 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::Args;
 
-use driftless::eval::{Backend, EvalConfig, LearnedOptions, evaluate, tune_noise, write_report};
+use driftless::eval::{
+    Backend, Errors, EvalConfig, LearnedOptions, evaluate, identify_errors, tune_noise,
+    write_report,
+};
 use driftless::velocity::learned::Mode;
 
 /// Where learned models come from and how they run (`evc-mamba`, `transformer`).
@@ -30,6 +33,26 @@ pub struct LearnedArgs {
     /// The ONNX Runtime library (libonnxruntime.so.1.31.1), if not in the default places.
     #[arg(long)]
     onnxruntime: Option<PathBuf>,
+    /// Error models by source name that replace the built-in and bundled ones (the JSON
+    /// that `driftless calibrate --json` writes).
+    #[arg(long)]
+    error_models: Option<PathBuf>,
+}
+
+/// A `{source: error_model}` file; every model checked, the error names the source and
+/// field.
+pub(super) fn read_error_models(
+    path: &std::path::Path,
+) -> anyhow::Result<std::collections::BTreeMap<String, driftless::velocity::ErrorModel>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let map: std::collections::BTreeMap<String, driftless::velocity::ErrorModel> =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    for (name, m) in &map {
+        m.check()
+            .map_err(|e| anyhow::anyhow!("{}: {name}.{e}", path.display()))?;
+    }
+    Ok(map)
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -54,6 +77,11 @@ impl LearnedArgs {
             window_stride: self.window_stride,
             stream_every: self.stream_every.max(1),
             onnxruntime: self.onnxruntime.clone(),
+            error_models: true,
+            error_model_overrides: match &self.error_models {
+                None => Default::default(),
+                Some(path) => read_error_models(path)?,
+            },
         })
     }
 }
@@ -95,6 +123,11 @@ pub struct EvalArgs {
     /// (default: each source's own; 0 holds the scale fixed, an ablation).
     #[arg(long, value_parser = non_negative)]
     velocity_scale_std: Option<f64>,
+    /// How the sources' errors reach the filter: their identified error models
+    /// (recalibrated sigmas, the correlated part in the filter), recalibrated but white,
+    /// or the raw sigmas taken as white (the ablation of docs/filter.md).
+    #[arg(long, default_value_t = Errors::Identified)]
+    errors: Errors,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -132,6 +165,83 @@ pub struct TuneArgs {
     /// Write every point and the best as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+}
+
+/// Arguments of `driftless calibrate`.
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    /// Data set folder (drive folders and split.json).
+    #[arg(long)]
+    data: PathBuf,
+    /// Which split to identify on (never the test split).
+    #[arg(long, default_value = "validation")]
+    split: String,
+    /// Velocity sources (with a sigma) to identify.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "kinematic,correvit,evc-mamba"
+    )]
+    methods: Vec<String>,
+    /// Write the models as JSON here (`{method: error_model}`).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Also write each learned model's into its bundle's model.json (`error_model`),
+    /// under --models.
+    #[arg(long)]
+    write_bundles: bool,
+    #[command(flatten)]
+    learned: LearnedArgs,
+}
+
+/// Identifies the sources' error models and prints them.
+pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.split != "test",
+        "error models are identified on the validation split, never on the test split"
+    );
+    let dirs = split_dirs(&args.data, &args.split)?;
+    let refs: Vec<&std::path::Path> = dirs.iter().map(|d| d.as_path()).collect();
+    let learned = args.learned.options()?;
+    let mut out = serde_json::Map::new();
+    for method in &args.methods {
+        let Some(model) = identify_errors(&refs, method, &learned)? else {
+            eprintln!("calibrate: {method}: no sigmas or too little data, skipped");
+            continue;
+        };
+        for (axis, a) in [("vx", model.vx), ("vy", model.vy)] {
+            println!(
+                "{method} {axis}: variance x{:.3}, {:.0} % correlated over {:.2} s",
+                a.variance_scale,
+                100.0 * a.correlated,
+                a.tau_s
+            );
+        }
+        if args.write_bundles && matches!(method.as_str(), "evc-mamba" | "transformer") {
+            let path = learned.models.join(method).join("model.json");
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            let mut doc: serde_json::Value = serde_json::from_str(&text)
+                .with_context(|| format!("parsing {}", path.display()))?;
+            let obj = doc
+                .as_object_mut()
+                .with_context(|| format!("{}: not an object", path.display()))?;
+            let mut entry = serde_json::to_value(model)?;
+            if let Some(e) = entry.as_object_mut() {
+                e.insert("identified_on".into(), serde_json::json!(args.split));
+            }
+            obj.insert("error_model".into(), entry);
+            std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")
+                .with_context(|| format!("writing {}", path.display()))?;
+            eprintln!("calibrate: wrote {}", path.display());
+        }
+        out.insert(method.clone(), serde_json::to_value(model)?);
+    }
+    if let Some(path) = args.json {
+        std::fs::write(&path, serde_json::to_string_pretty(&out)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 /// The drive folders of a split.
@@ -177,6 +287,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         noise_scale: [1.0, 1.0],
         skip: 0.0,
         velocity_scale_std: None,
+        errors: Errors::Identified,
         learned: LearnedOptions::default(),
     };
     let (best, points) = tune_noise(&refs, &base, &args.accel_scales, &args.gyro_scales, |p| {
@@ -215,6 +326,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         noise_scale: [args.accel_noise_scale, args.gyro_noise_scale],
         skip: args.skip,
         velocity_scale_std: args.velocity_scale_std,
+        errors: args.errors,
         learned: args.learned.options()?,
     };
     let report = evaluate(&refs, &config, |what| eprintln!("eval: {what}"))?;

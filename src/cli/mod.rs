@@ -29,6 +29,9 @@ enum Command {
     /// Refine the filter's IMU noise on a split (validation): pure dead reckoning whose
     /// 2-sigma containment comes closest to 86.5 %.
     Tune(eval::TuneArgs),
+    /// Identify the velocity sources' error models on a split (validation): variance
+    /// scales and correlated parts, for model.json and the built-in sources.
+    Calibrate(eval::CalibrateArgs),
     /// The localization service: gRPC streaming and REST over per-vehicle sessions.
     Serve(serve::ServeArgs),
     /// Stream a recorded drive to a server over gRPC and report drift and latency.
@@ -48,6 +51,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Drive { command } => drive::run(command),
         Command::Eval(args) => eval::run(args),
         Command::Tune(args) => eval::tune(args),
+        Command::Calibrate(args) => eval::calibrate(args),
         Command::Bench { command } => bench::run(command),
         Command::Serve(args) => serve::run(args),
         Command::Replay(args) => replay::run(args),

@@ -21,7 +21,7 @@ use crate::session::{BatchError, Feed, FeedLimits, OpenSpec, Pose, Session};
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
-use crate::velocity::{VelocityFrame, VelocitySource};
+use crate::velocity::{ErrorModel, VelocityFrame, VelocitySource, identify};
 
 /// Errors of an evaluation.
 #[derive(Debug, thiserror::Error)]
@@ -172,8 +172,72 @@ pub struct EvalConfig {
     pub skip: f64,
     /// Prior of the velocity scale-factor state (`None`: each source's own; 0: off).
     pub velocity_scale_std: Option<f64>,
+    /// How the sources' errors reach the filter.
+    pub errors: Errors,
     /// The learned models.
     pub learned: LearnedOptions,
+}
+
+/// How the velocity sources' errors reach the filter: the ablation of `docs/filter.md`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Errors {
+    /// Each source's identified error model: recalibrated variances, the correlated
+    /// part in the filter's Gauss-Markov states (what the server does).
+    #[default]
+    Identified,
+    /// Recalibrated variances, all of the error taken as white.
+    White,
+    /// The sources' sigmas as built, white (before the error models).
+    Raw,
+}
+
+impl Errors {
+    const ALL: [Errors; 3] = [Errors::Identified, Errors::White, Errors::Raw];
+
+    /// Its name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Errors::Identified => "identified",
+            Errors::White => "white",
+            Errors::Raw => "raw",
+        }
+    }
+}
+
+impl std::fmt::Display for Errors {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Errors {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Errors, String> {
+        Errors::ALL
+            .into_iter()
+            .find(|e| e.name() == s)
+            .ok_or_else(|| format!("unknown error handling {s:?}: identified, white or raw"))
+    }
+}
+
+impl EvalConfig {
+    /// The evaluation's standard settings for `methods`: outages of 2, 5 and 10 min, five
+    /// windows each after 60 s of GNSS, the grade's noise, identified error models.
+    pub fn standard(methods: Vec<String>) -> EvalConfig {
+        EvalConfig {
+            methods,
+            outages: vec![120.0, 300.0, 600.0],
+            scenarios: 5,
+            converge: 60.0,
+            noise_scale: [1.0, 1.0],
+            skip: 0.0,
+            velocity_scale_std: None,
+            errors: Errors::Identified,
+            learned: LearnedOptions::default(),
+        }
+    }
 }
 
 /// The open request for a recorded drive's vehicle: its mounts (absent: at the CoG,
@@ -227,6 +291,8 @@ pub struct FilterSettings {
     pub noise_scale: [f64; 2],
     /// Prior of the velocity scale factor (`None`: the source's own).
     pub velocity_scale_std: Option<f64>,
+    /// Model the sources' correlated errors in the filter.
+    pub correlated_errors: bool,
 }
 
 impl Default for FilterSettings {
@@ -234,6 +300,7 @@ impl Default for FilterSettings {
         FilterSettings {
             noise_scale: [1.0, 1.0],
             velocity_scale_std: None,
+            correlated_errors: true,
         }
     }
 }
@@ -263,6 +330,7 @@ impl Sources {
         config.noise.accel_white *= filter.noise_scale[0];
         config.noise.gyro_white *= filter.noise_scale[1];
         config.velocity_scale_std = filter.velocity_scale_std;
+        config.correlated_errors = filter.correlated_errors;
         Ok(Session::new(config, self.source(method, drive)?))
     }
 
@@ -485,14 +553,23 @@ fn standstill_end(drive: &Drive) -> f64 {
         .map_or(0.0, |s| s.t)
 }
 
-/// A source's error against the truth and its predicted sigma, per axis (m/s).
-type ErrorAndSigma = (Vector2<f64>, Vector2<f64>);
+/// A source's error against the truth and its predicted sigma, per axis.
+struct VelocityError {
+    /// Time (s).
+    t: f64,
+    /// Estimate less truth (m/s).
+    error: Vector2<f64>,
+    /// The sigma the source gave (m/s).
+    sigma: Vector2<f64>,
+    /// The true `v_x` (m/s), the regressor of a scale error.
+    v_x: f64,
+}
 
 fn velocity_errors(
     sources: &Sources,
     drive: &Drive,
     method: &str,
-) -> Result<Vec<ErrorAndSigma>, EvalError> {
+) -> Result<Vec<VelocityError>, EvalError> {
     let Some(truth) = drive.truth.as_deref() else {
         return Ok(Vec::new());
     };
@@ -504,7 +581,12 @@ fn velocity_errors(
             VelocityFrame::Horizontal => tr.velocity_h,
             VelocityFrame::Body => (tr.orientation.inverse() * tr.velocity).xy(),
         };
-        out.push((e.v - reference, e.var.map(f64::sqrt)));
+        out.push(VelocityError {
+            t: e.t,
+            error: e.v - reference,
+            sigma: e.var.map(f64::sqrt),
+            v_x: reference.x,
+        });
     };
     for s in drive.onboard.as_deref().unwrap_or(&[]) {
         if let Some(e) = src.on_onboard(s) {
@@ -517,6 +599,42 @@ fn velocity_errors(
         }
     }
     Ok(out)
+}
+
+/// Identifies `method`'s error model on `drives` (the validation split): its sources
+/// as built, their errors against the truth normalised by their own sigmas
+/// ([`crate::velocity::identify`]). `None` for a source without sigmas or data.
+pub fn identify_errors(
+    drives: &[&Path],
+    method: &str,
+    learned: &LearnedOptions,
+) -> Result<Option<ErrorModel>, EvalError> {
+    let mut sources = Sources::new(LearnedOptions {
+        error_models: false,
+        ..learned.clone()
+    });
+    sources.prepare(method)?;
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    for dir in drives {
+        let d = Drive::load(dir)?;
+        let errs = velocity_errors(&sources, &d, method)?;
+        // the filter learns a scale error of v_x while GNSS is there (its scale state):
+        // what it has to model is what is left of the error after the drive's scale
+        let (ev, vv) = errs.iter().fold((0.0, 0.0), |(ev, vv), e| {
+            (ev + e.error.x * e.v_x, vv + e.v_x * e.v_x)
+        });
+        let scale = if vv > 0.0 { ev / vv } else { 0.0 };
+        x.push(
+            errs.iter()
+                .map(|e| (e.t, e.error.x - scale * e.v_x, e.sigma.x))
+                .collect(),
+        );
+        y.push(errs.iter().map(|e| (e.t, e.error.y, e.sigma.y)).collect());
+    }
+    Ok(match (identify(&x), identify(&y)) {
+        (Some(vx), Some(vy)) => Some(ErrorModel { vx, vy }),
+        _ => None,
+    })
 }
 
 fn mean_std(v: &[f64]) -> (f64, f64) {
@@ -576,6 +694,30 @@ fn first_time(d: &Drive) -> f64 {
     d.samples().first().map_or(0.0, Sample::t)
 }
 
+/// The longest gap between two fixes that still counts as GNSS being there (s).
+const GNSS_GAP: f64 = 1.0;
+
+/// The earliest time from `from + converge` on after `converge` seconds of unbroken GNSS
+/// (no gap over [`GNSS_GAP`]): an outage window starts from a filter that had GNSS, not
+/// from one already dead reckoning through a garage. Infinite when no span of fixes is
+/// long enough.
+fn gnss_for(d: &Drive, from: f64, converge: f64) -> f64 {
+    let fixes = d.gnss.as_deref().unwrap_or(&[]);
+    let mut span_start = None;
+    for (k, f) in fixes.iter().enumerate() {
+        let a = *span_start.get_or_insert(f.t);
+        let span_ends = fixes.get(k + 1).is_none_or(|next| next.t - f.t > GNSS_GAP);
+        if span_ends {
+            let start = from.max(a) + converge;
+            if start <= f.t {
+                return start;
+            }
+            span_start = None;
+        }
+    }
+    f64::INFINITY
+}
+
 fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)> {
     let mut plan = Vec::new();
     for &duration in &config.outages {
@@ -589,14 +731,14 @@ fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)>
                 .as_deref()
                 .and_then(|g| g.iter().find(|f| f.t >= joined))
                 .map_or(f64::INFINITY, |f| f.t);
-            let mut start = standstill_end(d).max(joined).max(fix) + config.converge;
+            let mut start = gnss_for(d, standstill_end(d).max(joined).max(fix), config.converge);
             while start + duration <= end + END_SLACK {
                 if n >= config.scenarios {
                     break 'drives;
                 }
                 plan.push((i, start, duration));
                 n += 1;
-                start += duration + config.converge;
+                start = gnss_for(d, start + duration, config.converge);
             }
         }
     }
@@ -635,7 +777,10 @@ pub fn evaluate(
         .copied()
         .min_by(|a, b| (a - 300.0).abs().total_cmp(&(b - 300.0).abs()));
     report.windows = plan.clone();
-    let mut sources = Sources::new(config.learned.clone());
+    let mut sources = Sources::new(LearnedOptions {
+        error_models: config.errors != Errors::Raw,
+        ..config.learned.clone()
+    });
     for method in &config.methods {
         sources.prepare(method)?; // unknown names and missing models fail before any work
     }
@@ -649,8 +794,8 @@ pub fn evaluate(
             let mut per_axis = BTreeMap::new();
             let mut calib = BTreeMap::new();
             for (axis, name) in [(0, "vx"), (1, "vy")] {
-                let e: Vec<f64> = errs.iter().map(|(e, _)| e[axis]).collect();
-                let s: Vec<f64> = errs.iter().map(|(_, s)| s[axis]).collect();
+                let e: Vec<f64> = errs.iter().map(|v| v.error[axis]).collect();
+                let s: Vec<f64> = errs.iter().map(|v| v.sigma[axis]).collect();
                 let n = e.len() as f64;
                 per_axis.insert(
                     name.to_string(),
@@ -672,6 +817,7 @@ pub fn evaluate(
         let filter = FilterSettings {
             noise_scale: config.noise_scale,
             velocity_scale_std: config.velocity_scale_std,
+            correlated_errors: config.errors == Errors::Identified,
         };
         for &duration in &config.outages {
             let key = format!("{duration:.0}");
@@ -703,8 +849,14 @@ pub fn evaluate(
                             .fold(0.0, f64::max),
                     );
                 }
+                let beside = maxima_from_start
+                    .last()
+                    .filter(|_| config.skip > 0.0)
+                    .map_or(String::new(), |m| {
+                        format!(" (from the drive's start: {m:.2} m)")
+                    });
                 progress(&format!(
-                    "[{done}/{total_runs}] {method}: {} outage {duration:.0} s from {:.0} s: max drift {worst:.2} m",
+                    "[{done}/{total_runs}] {method}: {} outage {duration:.0} s from {:.0} s: max drift {worst:.2} m{beside}",
                     d.meta.name, window.start
                 ));
                 maxima.push(worst);

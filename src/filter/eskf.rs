@@ -1,6 +1,6 @@
 //! The filter: propagation on IMU samples, updates with gating and the reset.
 
-use nalgebra::{Matrix2, Matrix3, SMatrix, Vector3};
+use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 
 use super::gating::{Gate, Rejections};
 use super::measurement::{self, Linearized, Measurement};
@@ -25,8 +25,8 @@ impl ImuNoise {
     pub const NAVIGATION: ImuNoise = ImuNoise {
         accel_white: 30e-6 * crate::units::G,
         gyro_white: 0.01 * std::f64::consts::PI / 180.0 / 60.0,
-        accel_bias_walk: 2e-6,
-        gyro_bias_walk: 2e-8,
+        accel_bias_walk: 1.6e-5,
+        gyro_bias_walk: 2.5e-8,
     };
 }
 
@@ -35,10 +35,13 @@ type BlockRow<'a> = (usize, &'a [Matrix3<f64>], &'a [usize]);
 
 /// `F = I + E` with `E` non-zero only in the blocks below: rows of δp (columns δv, δθ,
 /// δb_a, δb_w), of δv (the same columns) and of δθ (columns δθ, δb_w).
+///
+/// The correlated source error `c` is a block of its own: `c⁺ = Φ c` with `Φ` diagonal.
 struct Transition {
     p: [Matrix3<f64>; 4],
     v: [Matrix3<f64>; 4],
     theta: [Matrix3<f64>; 2],
+    c: Vector2<f64>,
 }
 
 impl Transition {
@@ -73,6 +76,15 @@ impl Transition {
         let ept = ep.transpose();
         let epet = self.left(&ept);
         let mut out = p + ep + ept + epet;
+        // E has no c rows or columns: F = F' ⊕ Φ, so Φ scales the c rows and columns
+        for k in 0..2 {
+            let phi = self.c[k];
+            let i = I::C + k;
+            for j in 0..N {
+                out[(i, j)] *= phi;
+                out[(j, i)] *= phi;
+            }
+        }
         // E P Eᵀ is computed from one side: mirror it so the result is exactly symmetric
         for i in 0..N {
             for j in 0..i {
@@ -86,6 +98,9 @@ impl Transition {
 
     fn dense(&self) -> Cov {
         let mut f = Cov::identity();
+        for k in 0..2 {
+            f[(I::C + k, I::C + k)] = self.c[k];
+        }
         for (row, blocks, cols) in self.rows() {
             for (b, &c) in blocks.iter().zip(cols) {
                 let mut view = f.fixed_view_mut::<3, 3>(row, c);
@@ -144,6 +159,32 @@ pub struct Eskf {
     rejections: Rejections,
     /// Measured noise beyond `noise` (densities² per body axis): accelerometer, gyro.
     vibration: (Vector3<f64>, Vector3<f64>),
+    /// The velocity source's correlated error process.
+    correlated: GaussMarkov,
+}
+
+/// A first-order Gauss-Markov process per axis, `ċ = -c/τ + w`: correlation time (s)
+/// and stationary variance (m²/s²). Infinite times and zero variances hold `c` at zero:
+/// a source whose errors are white.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GaussMarkov {
+    /// Correlation time per axis (s).
+    pub tau: Vector2<f64>,
+    /// Stationary variance per axis (m²/s²).
+    pub var: Vector2<f64>,
+}
+
+impl GaussMarkov {
+    /// No correlated error.
+    pub const WHITE: GaussMarkov = GaussMarkov {
+        tau: Vector2::new(f64::INFINITY, f64::INFINITY),
+        var: Vector2::new(0.0, 0.0),
+    };
+
+    /// `exp(-dt/τ)` per axis.
+    fn decay(&self, dt: f64) -> Vector2<f64> {
+        self.tau.map(|tau| (-dt / tau).exp())
+    }
 }
 
 impl Eskf {
@@ -167,7 +208,28 @@ impl Eskf {
             gate,
             rejections: Rejections::default(),
             vibration: (Vector3::zeros(), Vector3::zeros()),
+            correlated: GaussMarkov::WHITE,
         }
+    }
+
+    /// The velocity source's correlated error now: its correlation times and stationary
+    /// variances (which follow the source's sigma). Where the state's variance is below
+    /// the new stationary one it is raised to it at once: a source that says it is less
+    /// sure is less sure now, not one correlation time later.
+    pub fn set_correlated_error(&mut self, process: GaussMarkov) {
+        for k in 0..2 {
+            let i = I::C + k;
+            let var = process.var[k];
+            if var.is_finite() && var > self.p[(i, i)] {
+                self.p[(i, i)] = var;
+            }
+        }
+        self.correlated = process;
+    }
+
+    /// The correlated error's process (see [`Eskf::set_correlated_error`]).
+    pub fn correlated_error(&self) -> GaussMarkov {
+        self.correlated
     }
 
     /// The white noise the IMU shows in the vehicle (densities per body axis, m/s²/√Hz
@@ -284,9 +346,12 @@ impl Eskf {
         }
     }
 
-    /// Restores [`Eskf::save`]'s output; the covariance must be 16x16 and finite.
+    /// Restores [`Eskf::save`]'s output; the covariance must be 18x18 (or the 16x16 of
+    /// a snapshot from before the correlated-error states, which then start at zero
+    /// variance) and finite.
     pub fn load(&mut self, s: &EskfState) -> Result<(), String> {
-        if s.p.len() != N * N || s.p.iter().any(|v| !v.is_finite()) {
+        const OLD: usize = N - 2;
+        if !(s.p.len() == N * N || s.p.len() == OLD * OLD) || s.p.iter().any(|v| !v.is_finite()) {
             return Err(format!(
                 "covariance: {} values, expected {} finite",
                 s.p.len(),
@@ -294,7 +359,12 @@ impl Eskf {
             ));
         }
         self.x = s.x;
-        self.p = Cov::from_column_slice(&s.p);
+        self.p = if s.p.len() == N * N {
+            Cov::from_column_slice(&s.p)
+        } else {
+            let old = nalgebra::DMatrix::from_column_slice(OLD, OLD, &s.p);
+            Cov::from_fn(|i, j| if i < OLD && j < OLD { old[(i, j)] } else { 0.0 })
+        };
         let kind = |k: &str| -> Option<&'static str> {
             ["velocity", "gnss", "zero_velocity"]
                 .into_iter()
@@ -344,6 +414,7 @@ impl Eskf {
             b_a: x.b_a,
             b_w: x.b_w,
             s: x.s,
+            c: x.c.component_mul(&self.correlated.decay(dt)),
         }
     }
 
@@ -391,6 +462,7 @@ impl Eskf {
                 exp_m(&(-w * dt)) - skew(&earth_b) * dt - eye,
                 -right_jacobian(&(w * dt)) * dt,
             ],
+            c: self.correlated.decay(dt),
         }
     }
 
@@ -410,6 +482,11 @@ impl Eskf {
             }
         }
         q[(I::SCALE, I::SCALE)] = self.scale_walk * self.scale_walk * dt;
+        // the Gauss-Markov states: exactly the variance that keeps them stationary
+        let phi = self.correlated.decay(dt);
+        for k in 0..2 {
+            q[(I::C + k, I::C + k)] = self.correlated.var[k] * (1.0 - phi[k] * phi[k]);
+        }
         // the measured excess: body-axis accelerometer noise rotated into ENU, gyro noise
         // on the body-frame attitude error
         let (a, g) = &self.vibration;
@@ -523,6 +600,7 @@ mod tests {
             b_a: Vector3::new(0.02, -0.01, 0.03),
             b_w: Vector3::new(2e-4, -1e-4, 3e-4),
             s: 0.01,
+            c: Vector2::new(0.02, -0.01),
         };
         let mut p = Cov::zeros();
         for (block, var) in [
@@ -537,14 +615,19 @@ mod tests {
             }
         }
         p[(I::SCALE, I::SCALE)] = 1e-4;
-        Eskf::new(
+        let mut f = Eskf::new(
             x,
             p,
             ImuNoise::NAVIGATION,
             9.81,
             Eskf::earth_rate_enu(48.8f64.to_radians()),
             Gate::new(0.999),
-        )
+        );
+        f.set_correlated_error(GaussMarkov {
+            tau: Vector2::new(5.0, 2.0),
+            var: Vector2::new(4e-4, 1e-4),
+        });
+        f
     }
 
     #[test]
@@ -676,6 +759,7 @@ mod tests {
         let mut f = filter();
         f.x.v = f.x.q * Vector3::new(12.0, 0.3, 0.0);
         f.x.s = 0.0;
+        f.x.c = Vector2::zeros();
         f.p = Cov::identity() * 1e-10;
         f.p[(I::SCALE, I::SCALE)] = 0.02f64.powi(2);
         let truth = measurement::body_velocity(&f.x);
@@ -689,6 +773,53 @@ mod tests {
         }
         assert!((f.x.s - 0.02).abs() < 1e-3, "s = {}", f.x.s);
         assert!((f.x.v - v).norm() < 1e-3);
+    }
+
+    #[test]
+    fn a_correlated_source_error_is_learned_then_forgotten_at_its_own_pace() {
+        // the velocity is known (as with GNSS); the source reads v_y 0.1 m/s off
+        let mut f = filter();
+        f.x.c = Vector2::zeros();
+        f.x.s = 0.0;
+        f.p = Cov::identity() * 1e-10;
+        let gm = GaussMarkov {
+            tau: Vector2::new(5.0, 2.0),
+            var: Vector2::new(0.01, 0.04),
+        };
+        f.set_correlated_error(gm);
+        assert_eq!(
+            f.p[(I::C + 1, I::C + 1)],
+            0.04,
+            "raised to the stationary variance"
+        );
+        let body = measurement::body_velocity(&f.x);
+        for _ in 0..50 {
+            f.update(&Measurement::BodyVelocity {
+                z: Vector2::new(body.x, body.y + 0.1),
+                cov: Matrix2::identity() * 1e-2,
+                vz_var: body.z * body.z + 1e-2,
+            });
+        }
+        assert!((f.x.c.y - 0.1).abs() < 5e-3, "c = {}", f.x.c);
+        assert!((measurement::body_velocity(&f.x) - body).norm() < 1e-3);
+        // no source for three correlation times of c_y: the estimate decays by e^-3 and
+        // its variance returns to the stationary one
+        let gravity = -f.gravity;
+        let accel = f.x.q.inverse() * gravity;
+        for _ in 0..600 {
+            f.predict(&accel, &Vector3::zeros(), 0.01);
+        }
+        let want = 0.1 * (-3.0f64).exp();
+        assert!(
+            (f.x.c.y - want).abs() < 1e-3,
+            "c_y = {}, want {want}",
+            f.x.c.y
+        );
+        let var = f.p[(I::C + 1, I::C + 1)];
+        assert!(
+            var > 0.9 * 0.04 && var <= 0.04 * (1.0 + 1e-9),
+            "var = {var}"
+        );
     }
 
     #[test]

@@ -119,7 +119,9 @@ pub(crate) fn velocity(
         .copy_from(&skew(&v_body).row(2));
     let pred = horizontal_velocity(x);
     scale_row_x(&mut h, x.s, pred.x);
-    let residual = SVector::<f64, 3>::new(z.x - measured_vx(x, pred.x), z.y - pred.y, -v_body.z);
+    correlated_columns(&mut h);
+    let m = measured(x, &pred);
+    let residual = SVector::<f64, 3>::new(z.x - m.x, z.y - m.y, -v_body.z);
     let mut rm = SMatrix::<f64, 3, 3>::zeros();
     rm.fixed_view_mut::<2, 2>(0, 0).copy_from(cov);
     rm[(2, 2)] = vz_var;
@@ -140,9 +142,21 @@ fn scale_row_x(h: &mut SMatrix<f64, 3, N>, s: f64, v_x: f64) {
     h[(0, ErrorIndex::SCALE)] = v_x;
 }
 
+/// Rows 0 and 1 of a velocity Jacobian: the source reads its correlated error on top.
+fn correlated_columns(h: &mut SMatrix<f64, 3, N>) {
+    h[(0, ErrorIndex::C)] = 1.0;
+    h[(1, ErrorIndex::C + 1)] = 1.0;
+}
+
 /// The source's `v_x` as the state predicts it: `(1 + s)` times the body's.
 pub fn measured_vx(x: &Nominal, true_vx: f64) -> f64 {
     (1.0 + x.s) * true_vx
+}
+
+/// What the state predicts the source reads for the true `[v_x, v_y]` (in the source's
+/// frame): the scaled `v_x` and the correlated error on both axes.
+pub fn measured(x: &Nominal, v: &Vector2<f64>) -> Vector2<f64> {
+    Vector2::new(measured_vx(x, v.x), v.y) + x.c
 }
 
 pub(crate) fn velocity_body(
@@ -160,8 +174,9 @@ pub(crate) fn velocity_body(
     h.fixed_view_mut::<3, 3>(0, ErrorIndex::THETA)
         .copy_from(&skew(&v_body));
     scale_row_x(&mut h, x.s, v_body.x);
-    let residual =
-        SVector::<f64, 3>::new(z.x - measured_vx(x, v_body.x), z.y - v_body.y, -v_body.z);
+    correlated_columns(&mut h);
+    let m = measured(x, &v_body.xy());
+    let residual = SVector::<f64, 3>::new(z.x - m.x, z.y - m.y, -v_body.z);
     let mut rm = SMatrix::<f64, 3, 3>::zeros();
     rm.fixed_view_mut::<2, 2>(0, 0).copy_from(cov);
     rm[(2, 2)] = vz_var;
@@ -213,6 +228,7 @@ mod tests {
             b_a: Vector3::new(0.01, -0.02, 0.03),
             b_w: Vector3::new(1e-4, -2e-4, 3e-4),
             s: -0.015,
+            c: Vector2::new(0.04, -0.03),
         }
     }
 
@@ -245,8 +261,8 @@ mod tests {
         let lin = velocity(&x, &Vector2::zeros(), &Matrix2::identity(), 1.0);
         let fd = numeric(
             |y| {
-                let h = horizontal_velocity(y);
-                vec![measured_vx(y, h.x), h.y, body_vertical_velocity(y)]
+                let h = measured(y, &horizontal_velocity(y));
+                vec![h.x, h.y, body_vertical_velocity(y)]
             },
             &x,
         );
@@ -260,7 +276,8 @@ mod tests {
         let fd = numeric(
             |y| {
                 let b = body_velocity(y);
-                vec![measured_vx(y, b.x), b.y, b.z]
+                let m = measured(y, &b.xy());
+                vec![m.x, m.y, b.z]
             },
             &x,
         );

@@ -1,5 +1,5 @@
 //! The error-state EKF: 15 navigation error states (position, velocity, attitude, IMU
-//! biases) and the velocity source's scale factor; IMU mechanization, velocity / GNSS /
+//! biases), the velocity source's scale factor and its correlated error; IMU mechanization, velocity / GNSS /
 //! zero-velocity updates (paper section III-C; Solà, "Quaternion kinematics for
 //! the error-state Kalman filter", with the local error `R = R̂ Exp(δθ)`).
 //!
@@ -15,7 +15,7 @@ pub mod mount;
 pub mod so3;
 pub mod state;
 
-pub use eskf::{Eskf, EskfState, ImuNoise, UpdateOutcome};
+pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use grade::{GradeSpec, ImuGrade};
 pub use measurement::Measurement;

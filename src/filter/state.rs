@@ -1,11 +1,11 @@
 //! Nominal and error state.
 
-use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector3};
+use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 
 use super::so3::exp_q;
 
-/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs]`.
-pub const N: usize = 16;
+/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs, δc]`.
+pub const N: usize = 18;
 /// An error-state vector.
 pub type ErrorVec = SVector<f64, N>;
 /// An error-state covariance (or any N x N matrix).
@@ -28,6 +28,9 @@ impl ErrorIndex {
     pub const BW: usize = 12;
     /// Velocity-source scale factor (1).
     pub const SCALE: usize = 15;
+    /// The velocity source's time-correlated error `[c_x, c_y]` (m/s, the source's frame):
+    /// two first-order Gauss-Markov states (`docs/filter.md`).
+    pub const C: usize = 16;
     /// The navigation states (p, v, θ, b_a, b_w), the block the wire reports.
     pub const NAVIGATION: usize = 15;
 }
@@ -48,6 +51,8 @@ pub struct Prior {
     pub gyro_bias: Vector3<f64>,
     /// The velocity source's scale factor (1); 0 holds it fixed.
     pub scale: f64,
+    /// The source's correlated error (m²/s²); 0 holds it fixed (a white source).
+    pub correlated: Vector2<f64>,
 }
 
 impl Prior {
@@ -66,6 +71,9 @@ impl Prior {
             }
         }
         p[(ErrorIndex::SCALE, ErrorIndex::SCALE)] = self.scale;
+        for k in 0..2 {
+            p[(ErrorIndex::C + k, ErrorIndex::C + k)] = self.correlated[k];
+        }
         p
     }
 }
@@ -87,6 +95,10 @@ pub struct Nominal {
     /// one (a tyre-radius error in wheel speeds, and in what a model learned from them).
     #[serde(default)]
     pub s: f64,
+    /// The source's correlated velocity error (m/s): it reads `(1 + s) v_x + c_x` and
+    /// `v_y + c_y` (plus white noise).
+    #[serde(default = "Vector2::zeros")]
+    pub c: Vector2<f64>,
 }
 
 impl Nominal {
@@ -99,6 +111,7 @@ impl Nominal {
             b_a: Vector3::zeros(),
             b_w: Vector3::zeros(),
             s: 0.0,
+            c: Vector2::zeros(),
         }
     }
 
@@ -112,6 +125,7 @@ impl Nominal {
             b_a: self.b_a + b(ErrorIndex::BA),
             b_w: self.b_w + b(ErrorIndex::BW),
             s: self.s + dx[ErrorIndex::SCALE],
+            c: self.c + Vector2::new(dx[ErrorIndex::C], dx[ErrorIndex::C + 1]),
         }
     }
 
@@ -129,6 +143,8 @@ impl Nominal {
         d.fixed_rows_mut::<3>(ErrorIndex::BW)
             .copy_from(&(self.b_w - y.b_w));
         d[ErrorIndex::SCALE] = self.s - y.s;
+        d.fixed_rows_mut::<2>(ErrorIndex::C)
+            .copy_from(&(self.c - y.c));
         d
     }
 }
@@ -146,6 +162,7 @@ mod tests {
             b_a: Vector3::new(1e-3, -2e-3, 3e-3),
             b_w: Vector3::new(1e-5, 2e-5, -3e-5),
             s: 0.012,
+            c: Vector2::new(0.03, -0.02),
         };
         let dx =
             ErrorVec::from_fn(|i, _| 0.01 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 });

@@ -176,6 +176,8 @@ impl ServeConfig {
             window_stride: 5,
             stream_every: self.learned_update_every,
             onnxruntime: self.onnxruntime.clone(),
+            error_models: true,
+            error_model_overrides: Default::default(),
         })
     }
 }

@@ -263,6 +263,7 @@ impl Initializer {
             b_a: Vector3::zeros(),
             b_w,
             s: 0.0,
+            c: nalgebra::Vector2::zeros(),
         };
         let v_var =
             c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
@@ -280,6 +281,9 @@ impl Initializer {
             gyro_bias: Vector3::repeat(gyro_bias_var),
             // the wheel-speed prior; the session puts its source's in its place
             scale: crate::velocity::WHEEL_SCALE_STD.powi(2),
+            // the source's correlated error: raised to its own variance at its first
+            // estimate (`Eskf::set_correlated_error`)
+            correlated: nalgebra::Vector2::zeros(),
         };
         Some((x, prior, start))
     }
@@ -336,7 +340,11 @@ mod tests {
         assert!(r.abs() < 1e-9 && (pch - pitch).abs() < 1e-9 && (y - heading).abs() < 1e-9);
         assert!((x.b_w - Vector3::new(1e-4, 0.0, 0.0)).norm() < 1e-9);
         assert!((x.v.xy().norm() - 5.0).abs() < 1e-9, "{}", x.v);
-        assert!(p.cholesky().is_some());
+        // positive definite but for the source's correlated error, which its first
+        // estimate sets
+        let free = p
+            .fixed_view::<{ crate::filter::ErrorIndex::C }, { crate::filter::ErrorIndex::C }>(0, 0);
+        assert!(free.into_owned().cholesky().is_some());
         // the position prior is the fix's own sigma
         assert!((prior.position.x - 1e-4).abs() < 1e-12);
     }

@@ -16,7 +16,8 @@ mod spec;
 use nalgebra::{Matrix2, Matrix3, Vector3};
 
 use crate::filter::{
-    Cov, Eskf, Gate, ImuGrade, ImuMount, ImuNoise, Measurement, Nominal, Prior, UpdateOutcome,
+    Cov, Eskf, Gate, GaussMarkov, ImuGrade, ImuMount, ImuNoise, Measurement, Nominal, Prior,
+    UpdateOutcome,
 };
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
@@ -66,6 +67,10 @@ pub struct SessionConfig {
     pub velocity_scale_std: Option<f64>,
     /// Random walk of that scale factor (1/√s).
     pub velocity_scale_walk: f64,
+    /// Model the source's correlated error in the filter (its Gauss-Markov states, from
+    /// the source's [`ErrorModel`](crate::velocity::ErrorModel)); false takes all of
+    /// its error as white (the ablation).
+    pub correlated_errors: bool,
 }
 
 impl SessionConfig {
@@ -97,6 +102,7 @@ impl SessionConfig {
             gate: 0.9999,
             velocity_scale_std: None,
             velocity_scale_walk: VELOCITY_SCALE_WALK,
+            correlated_errors: true,
         }
     }
 }
@@ -287,8 +293,11 @@ impl Session {
         self.init.on_gnss(s);
         let Some(f) = &mut self.filter else { return };
         let cov = Matrix3::from_diagonal(&s.sigma.component_mul(&s.sigma));
+        // a fix stamped after the filter's last IMU sample: where the antenna was then
+        // (first order; at 30 m/s one 10 ms IMU interval is 0.3 m)
+        let ahead = self.last_imu.map_or(0.0, |t| (s.t - t).max(0.0));
         let m = Measurement::Gnss {
-            z: s.position,
+            z: s.position - f.nominal().v * ahead,
             cov,
             lever: self.config.antenna,
         };
@@ -328,14 +337,34 @@ impl Session {
             return; // the zero-velocity update already holds the filter
         }
         let Some(f) = &mut self.filter else { return };
-        // the onboard channels describe the car `delay` ago: carry the velocity forward
-        // by the acceleration the IMU senses now (first order)
-        if let (true, Some(d), Some((accel, gyro))) =
-            (delayed, self.calibration.onboard_delay(), self.last_reading)
-        {
-            e.v += f.body_acceleration(&accel, &gyro).xy() * d;
+        // the estimate describes the car at its stamp less the onboard channels' delay;
+        // the filter is at its last IMU sample: carry the velocity to the filter's time by
+        // the acceleration the IMU senses now (first order)
+        let delay = if delayed {
+            self.calibration.onboard_delay().unwrap_or(0.0)
+        } else {
+            0.0
+        };
+        let ahead = self.last_imu.map_or(0.0, |t| e.t - t);
+        if let Some((accel, gyro)) = self.last_reading {
+            let shift = delay - ahead;
+            if shift != 0.0 {
+                e.v += f.body_acceleration(&accel, &gyro).xy() * shift;
+            }
         }
-        let cov = Matrix2::from_diagonal(&e.var);
+        // the source's error: a white part for this update, a correlated part that the
+        // filter's Gauss-Markov states carry
+        let model = self.source.error_model();
+        let rho = if self.config.correlated_errors {
+            model.correlated()
+        } else {
+            nalgebra::Vector2::zeros()
+        };
+        f.set_correlated_error(GaussMarkov {
+            tau: model.tau(),
+            var: e.var.component_mul(&rho),
+        });
+        let cov = Matrix2::from_diagonal(&e.var.component_mul(&rho.map(|r| 1.0 - r)));
         // v_z = 0 holds for the road plane; the body pitches against its velocity on the
         // suspension (braking, accelerating) and the IMU's mount is known to a fraction
         // of a degree: the constraint's sigma grows with the speed

@@ -31,10 +31,10 @@ pub struct KinematicParams {
     pub sigma_x_rel: f64,
     /// See `sigma_x_abs` (s).
     pub sigma_x_per_accel: f64,
-    /// `σ_y = sigma_y_abs + sigma_y_per_lat |a_lat|` (m/s, s).
+    /// `σ_y = sigma_y_abs + sigma_y_slip |v_x a_lat|` (m/s, s²/m).
     pub sigma_y_abs: f64,
     /// See `sigma_y_abs`.
-    pub sigma_y_per_lat: f64,
+    pub sigma_y_slip: f64,
 }
 
 impl KinematicParams {
@@ -50,7 +50,10 @@ impl KinematicParams {
             // times the speed; 0.1 s bounds it to 35 m/s
             sigma_x_per_accel: 0.1,
             sigma_y_abs: 0.03,
-            sigma_y_per_lat: 0.03,
+            // the kinematic model has the rear axle roll without slip; in a curve its
+            // tyres run at a slip angle of about a_lat / (20 g) (a cornering stiffness of
+            // 20 times the load per radian), which moves the CoG sideways by v_x times it
+            sigma_y_slip: 1.0 / (20.0 * crate::units::G),
         }
     }
 }
@@ -98,7 +101,7 @@ impl VelocitySource for Kinematic {
         }
         self.previous = Some((s.t, vx));
         let sx = p.sigma_x_abs + p.sigma_x_rel * vx.abs() + p.sigma_x_per_accel * self.accel.abs();
-        let sy = p.sigma_y_abs + p.sigma_y_per_lat * s.lateral_acceleration.abs();
+        let sy = p.sigma_y_abs + p.sigma_y_slip * (vx * s.lateral_acceleration).abs();
         Some(VelocityEstimate {
             t: s.t,
             v: Vector2::new(vx, vy),

@@ -4,6 +4,7 @@
 //! A source knows nothing of the filter; the filter knows nothing of sources. The
 //! learned models ([`learned`]) implement the same trait.
 
+mod error_model;
 mod external;
 mod kinematic;
 pub mod learned;
@@ -14,6 +15,7 @@ use nalgebra::Vector2;
 
 use crate::sensors::{ExternalVelocitySample, OnboardSample};
 
+pub use error_model::{AxisError, ErrorModel, ErrorSample, Recalibrated, identify};
 pub use external::External;
 pub use kinematic::{Kinematic, KinematicParams};
 pub use none::NoCorrection;
@@ -81,6 +83,12 @@ pub trait VelocitySource: Send {
     /// learned the delays of its training data: it answers false.
     fn delayed_with_onboard(&self) -> bool {
         true
+    }
+    /// How its errors behave beyond each estimate's sigma (see [`ErrorModel`]): the
+    /// session models the correlated part in the filter. Sources as built answer white;
+    /// the registry wraps them in their identified model ([`Recalibrated`]).
+    fn error_model(&self) -> ErrorModel {
+        ErrorModel::WHITE
     }
     /// Forget any state (a new drive or a session reset).
     fn reset(&mut self) {}

@@ -8,7 +8,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, RwLock};
 
 use super::learned::{Architecture, Bundle, Engine, Learned, Mamba, Mode, ModelError, OnnxRuntime};
-use super::{External, Kinematic, KinematicParams, NoCorrection, VelocitySource};
+use super::{
+    ErrorModel, External, Kinematic, KinematicParams, NoCorrection, Recalibrated, VelocitySource,
+};
 
 /// Why a source could not be made.
 #[derive(Debug, thiserror::Error)]
@@ -33,6 +35,13 @@ pub enum SourceError {
 /// the validation split by the 10-minute drift (`docs/learned.md`): with the filter's
 /// scale-factor state, 1, 5, 10, 20 gave 1.19, 0.96, 1.09, 1.16 m.
 pub const STREAM_EVERY: usize = 5;
+
+/// The kinematic source's error model, identified on the validation split of the
+/// simulated data set (`driftless calibrate`, `docs/filter.md`).
+pub const KINEMATIC_ERRORS: ErrorModel = ErrorModel::WHITE;
+
+/// The Correvit's error model, identified as [`KINEMATIC_ERRORS`].
+pub const CORREVIT_ERRORS: ErrorModel = ErrorModel::WHITE;
 
 /// Which backend runs a learned model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -88,6 +97,13 @@ pub struct LearnedOptions {
     pub stream_every: usize,
     /// ONNX Runtime library, if not found by the default lookup.
     pub onnxruntime: Option<PathBuf>,
+    /// Apply each source's identified error model (its recalibrated variances, its
+    /// correlated part); false gives the sources as built, which is what
+    /// `driftless calibrate` identifies the models from.
+    pub error_models: bool,
+    /// Error models by source name (`kinematic`, `evc-mamba`, ...) that replace the
+    /// built-in or bundled ones (`driftless calibrate --json` writes such a map).
+    pub error_model_overrides: BTreeMap<String, ErrorModel>,
 }
 
 impl Default for LearnedOptions {
@@ -99,6 +115,8 @@ impl Default for LearnedOptions {
             window_stride: 5,
             stream_every: STREAM_EVERY,
             onnxruntime: None,
+            error_models: true,
+            error_model_overrides: BTreeMap::new(),
         }
     }
 }
@@ -229,14 +247,34 @@ impl SourceRegistry {
         Ok(loaded)
     }
 
-    /// A fresh source for one vehicle.
+    /// A fresh source for one vehicle, under its error model (unless the options turn
+    /// the models off).
     pub fn make(
         &self,
         method: &str,
         vehicle: &Geometry,
     ) -> Result<Box<dyn VelocitySource>, SourceError> {
+        let (source, model) = self.make_raw(method, vehicle)?;
+        let name = self.split(method)?.0;
+        let model = self
+            .options
+            .error_model_overrides
+            .get(&name)
+            .copied()
+            .or(model);
+        Ok(match model {
+            Some(m) if self.options.error_models => Box::new(Recalibrated::new(source, m)),
+            _ => source,
+        })
+    }
+
+    fn make_raw(
+        &self,
+        method: &str,
+        vehicle: &Geometry,
+    ) -> Result<(Box<dyn VelocitySource>, Option<ErrorModel>), SourceError> {
         Ok(match method {
-            "none" => Box::new(NoCorrection),
+            "none" => (Box::new(NoCorrection), None),
             "kinematic" => {
                 let ratio = vehicle
                     .steering_ratio
@@ -245,13 +283,16 @@ impl SourceRegistry {
                 if !(vehicle.wheelbase_m > 0.0 && vehicle.cog_to_front_axle_m.is_finite()) {
                     return Err(SourceError::Geometry("wheelbase_m and cog_to_front_axle_m"));
                 }
-                Box::new(Kinematic::new(KinematicParams::new(
-                    vehicle.wheelbase_m,
-                    vehicle.cog_to_front_axle_m,
-                    ratio,
-                )))
+                (
+                    Box::new(Kinematic::new(KinematicParams::new(
+                        vehicle.wheelbase_m,
+                        vehicle.cog_to_front_axle_m,
+                        ratio,
+                    ))),
+                    Some(KINEMATIC_ERRORS),
+                )
             }
-            "correvit" => Box::new(External::default()),
+            "correvit" => (Box::new(External::default()), Some(CORREVIT_ERRORS)),
             _ => {
                 let (name, bundle_name, backend) = self.parse(method)?;
                 if !matches!(name.as_str(), "evc-mamba" | "transformer") {
@@ -277,9 +318,13 @@ impl SourceRegistry {
                         (Engine::onnx(&bundle, window, runtime()?)?, window)
                     }
                 };
-                Box::new(
-                    Learned::new(bundle, engine, mode)?
-                        .with_stream_every(self.options.stream_every),
+                let model = bundle.meta.error_model;
+                (
+                    Box::new(
+                        Learned::new(bundle, engine, mode)?
+                            .with_stream_every(self.options.stream_every),
+                    ),
+                    model,
                 )
             }
         })

@@ -149,6 +149,11 @@ pub struct ModelMeta {
     /// The data set trained on.
     #[serde(default)]
     pub dataset: serde_json::Value,
+    /// The error model identified on the validation split (`driftless calibrate`):
+    /// variance scales and correlated parts, applied by every backend alike. Absent:
+    /// sigmas as the network gives them, errors white.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error_model: Option<crate::velocity::ErrorModel>,
 }
 
 impl ModelMeta {
@@ -222,6 +227,12 @@ impl ModelMeta {
         }
         if !(self.sample_rate_hz > 0.0 && self.sample_rate_hz.is_finite()) {
             return Err(bad("sample_rate_hz", "must be > 0".into()));
+        }
+        if let Some(m) = &self.error_model {
+            m.check().map_err(|e| {
+                let (field, message) = e.split_once(": ").unwrap_or((&e, ""));
+                bad(&format!("error_model.{field}"), message.to_string())
+            })?;
         }
         Ok(())
     }
