@@ -88,6 +88,26 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
         r["velocity"].get("none").is_none(),
         "no correction has no velocity to score"
     );
+    // integrity: rates are fractions of the outage poses; the Stanford points carry a
+    // protection level that, for no correction, grows with its error
+    for m in ["none", "kinematic", "correvit"] {
+        let d = &r["drift"][m]["30"];
+        for key in ["misleading_rate", "availability"] {
+            let v = d[key].as_f64().expect(key);
+            assert!((0.0..=1.0).contains(&v), "{m} {key} {v}");
+        }
+        let nees = r["nees_curve"][m]["30"].as_array().expect("nees curve");
+        assert!(nees.len() >= 29 && nees.iter().all(|p| p[1].as_f64().is_some_and(|v| v >= 0.0)));
+    }
+    let stanford = r["stanford"]["none"].as_array().expect("stanford");
+    assert!(stanford.len() >= 2 * 29, "{} points", stanford.len());
+    let pl = |p: &serde_json::Value| p[1].as_f64().expect("pl");
+    assert!(
+        pl(&stanford[28]) > pl(&stanford[0]),
+        "no correction's protection level grows through its outage"
+    );
+    assert_eq!(r["integrity"]["risk"].as_f64(), Some(1e-3));
+    assert_eq!(r["integrity"]["alert_limit_m"].as_f64(), Some(1.5));
     // the drift curve starts near zero and ends at most at the maximum
     let curve = r["drift_curve"]["none"]["30"].as_array().expect("curve");
     assert!(curve.len() >= 29, "{} seconds", curve.len());
@@ -100,7 +120,9 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
     // the report folder: the same JSON, the tables and every figure in both formats
     let md = std::fs::read_to_string(report.join("report.md")).expect("report.md");
     assert!(
-        md.contains("| kinematic |") && md.contains("## Calibration"),
+        md.contains("| kinematic |")
+            && md.contains("## Calibration")
+            && md.contains("## Integrity"),
         "{md}"
     );
     let folder_json: serde_json::Value = serde_json::from_str(
@@ -108,7 +130,7 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
     )
     .expect("parse");
     assert_eq!(folder_json["drift"], r["drift"]);
-    for name in ["trajectory", "drift", "calibration"] {
+    for name in ["trajectory", "drift", "nees", "stanford", "calibration"] {
         let svg = std::fs::read_to_string(report.join(format!("{name}.svg"))).expect("svg");
         assert!(svg.starts_with("<svg"), "{name}.svg");
         for m in ["kinematic", "correvit"] {

@@ -15,7 +15,7 @@ use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
 use driftless::server::{open_message, wire_batch};
-use driftless::session::OpenSpec;
+use driftless::session::{Integrity, OpenSpec};
 
 /// The open request for a drive's vehicle, as `driftless replay` sends it.
 fn open_for_drive(
@@ -209,7 +209,23 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
                 [s.qw, s.qx, s.qy, s.qz],
                 [o.state.q.w, o.state.q.i, o.state.q.j, o.state.q.k]
             );
+            // the protection level of the offline covariance, and the alert with it
+            let pl = Integrity::default().protection_level(&o.position_cov);
+            assert_eq!(s.protection_level_m, pl, "{source} at {}", s.t);
+            assert_eq!(s.integrity_alert, pl > 1.5, "{source} at {}", s.t);
         }
+        // through the outage the level grows until the pose is not one to act on
+        let in_outage: Vec<_> = served
+            .iter()
+            .filter(|p| p.t >= outage.0 && p.t < outage.1)
+            .collect();
+        let (first, last) = (in_outage[0], in_outage[in_outage.len() - 1]);
+        assert!(
+            last.protection_level_m > first.protection_level_m,
+            "{source}: {} then {}",
+            first.protection_level_m,
+            last.protection_level_m
+        );
         let last = served.last().expect("poses");
         let status = last.status.as_ref().expect("status");
         assert_eq!(status.source, source);
@@ -448,6 +464,13 @@ fn the_rest_flow_end_to_end() {
             .is_some_and(|p| p.len() == 3),
         "{last}"
     );
+    assert!(
+        pose["protection_level_m"]
+            .as_f64()
+            .is_some_and(|pl| pl > 0.0)
+            && pose["integrity_alert"].is_boolean(),
+        "{pose}"
+    );
     let offline = track(
         &drive,
         "kinematic",
@@ -619,6 +642,10 @@ fn the_configuration_is_checked_at_start_naming_the_key() {
     assert!(!ok && err.contains("max_sesions"), "a misspelt key: {err}");
     let (ok, _, err) = run("backend = \"gpu\"\n", &[], &[]);
     assert!(!ok && err.contains("backend"), "{err}");
+    let (ok, _, err) = run("integrity_risk = 1.5\n", &[], &[]);
+    assert!(!ok && err.contains("integrity_risk"), "{err}");
+    let (ok, out, err) = run("", &[("DRIFTLESS_ALERT_LIMIT_M", "0.8")], &[]);
+    assert!(ok && out.contains("alert_limit_m = 0.8"), "{out} {err}");
     // file < environment < flags
     let (ok, out, err) = run(
         "max_sessions = 7\nidle_timeout_s = 9.0\n",

@@ -17,7 +17,7 @@ use crate::drive::{Drive, DriveError, DriveMeta, ImuGrade as ImuGradeOfDrive, Tr
 use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
-use crate::session::{BatchError, Feed, FeedLimits, OpenSpec, Pose, Session};
+use crate::session::{BatchError, Feed, FeedLimits, Integrity, OpenSpec, Pose, Session, exceeds};
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
@@ -74,6 +74,12 @@ pub struct DriftStats {
     pub n: usize,
     /// Fraction of outage samples with the true position inside the filter's 2-sigma ellipse.
     pub containment_2sigma: f64,
+    /// Fraction of outage poses whose error exceeded their protection level (the
+    /// misleading-information rate; the integrity risk bounds it if the covariance is
+    /// honest).
+    pub misleading_rate: f64,
+    /// Fraction of outage poses whose protection level was below the alert limit.
+    pub availability: f64,
 }
 
 /// The horizontal error while GNSS is there.
@@ -119,6 +125,14 @@ pub struct Report {
     /// `drift_curve.<method>.<seconds>`: the mean horizontal error over the windows at
     /// each whole second into the outage, `[s, m]`.
     pub drift_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
+    /// `nees_curve.<method>.<seconds>`: the mean position NEES (2 degrees of freedom;
+    /// 2 for a consistent filter) over the windows at each whole second, `[s, NEES]`.
+    pub nees_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
+    /// `stanford.<method>`: `[error, protection level]` (m) of the outage poses once a
+    /// second, every duration: the Stanford diagram.
+    pub stanford: BTreeMap<String, Vec<[f64; 2]>>,
+    /// The integrity risk and alert limit of the protection levels.
+    pub integrity: Integrity,
     /// The outage windows, the same for every method.
     pub windows: Vec<OutageWindow>,
     /// The drives evaluated.
@@ -438,6 +452,7 @@ struct OutageSample {
     truth: Vector2<f64>,
     error: f64,
     mahalanobis2: f64,
+    protection_level: f64,
 }
 
 /// The truth's horizontal position at `t`, linear between its samples (a 20 Hz
@@ -513,6 +528,7 @@ fn replay(
                 truth: tr,
                 error: e.norm(),
                 mahalanobis2,
+                protection_level: Integrity::default().protection_level(&pose.position_cov),
             });
             Ok(true)
         },
@@ -813,6 +829,8 @@ pub fn evaluate(
         let mut per_duration = BTreeMap::new();
         let mut per_duration_from_start = BTreeMap::new();
         let mut curves = BTreeMap::new();
+        let mut nees_curves = BTreeMap::new();
+        let mut stanford = Vec::new();
         let mut tracking = Vec::new();
         let filter = FilterSettings {
             noise_scale: config.noise_scale,
@@ -824,7 +842,9 @@ pub fn evaluate(
             let mut maxima = Vec::new();
             let mut maxima_from_start = Vec::new();
             let (mut inside, mut total) = (0usize, 0usize);
+            let (mut misleading, mut available) = (0usize, 0usize);
             let mut sums: Vec<(f64, usize)> = Vec::new();
+            let mut nees: Vec<(f64, usize)> = Vec::new();
             for (window, &(drive, _, _)) in plan.iter().zip(&plan_index) {
                 if window.duration != duration {
                     continue;
@@ -863,13 +883,31 @@ pub fn evaluate(
                 // 2-sigma ellipse in 2-D: Mahalanobis distance <= 2
                 inside += run.iter().filter(|r| r.mahalanobis2 <= 4.0).count();
                 total += run.len();
+                misleading += run
+                    .iter()
+                    .filter(|r| exceeds(r.error, r.protection_level))
+                    .count();
+                available += run
+                    .iter()
+                    .filter(|r| !report.integrity.alert(r.protection_level))
+                    .count();
+                let mut next_second = 0;
                 for r in &run {
                     let second = (r.t - window.start).floor().max(0.0) as usize;
                     if sums.len() <= second {
                         sums.resize(second + 1, (0.0, 0));
+                        nees.resize(second + 1, (0.0, 0));
                     }
                     sums[second].0 += r.error;
                     sums[second].1 += 1;
+                    if r.mahalanobis2.is_finite() {
+                        nees[second].0 += r.mahalanobis2;
+                        nees[second].1 += 1;
+                    }
+                    if second >= next_second {
+                        next_second = second + 1;
+                        stanford.push([r.error, r.protection_level]);
+                    }
                 }
                 if Some(window.duration) == fig3_duration
                     && !report.trajectories.contains_key(method)
@@ -894,33 +932,43 @@ pub fn evaluate(
                         std,
                         n: maxima_from_start.len(),
                         containment_2sigma: f64::NAN,
+                        misleading_rate: f64::NAN,
+                        availability: f64::NAN,
                     },
                 );
             }
             let (mean, std) = mean_std(&maxima);
-            curves.insert(
-                key.clone(),
-                sums.iter()
+            let per_second = |v: &[(f64, usize)]| -> Vec<[f64; 2]> {
+                v.iter()
                     .enumerate()
                     .filter(|(_, (_, n))| *n > 0)
                     .map(|(k, (sum, n))| [k as f64, sum / *n as f64])
-                    .collect(),
-            );
+                    .collect()
+            };
+            curves.insert(key.clone(), per_second(&sums));
+            nees_curves.insert(key.clone(), per_second(&nees));
+            let rate = |k: usize| {
+                if total > 0 {
+                    k as f64 / total as f64
+                } else {
+                    0.0
+                }
+            };
             per_duration.insert(
                 key,
                 DriftStats {
                     mean,
                     std,
                     n: maxima.len(),
-                    containment_2sigma: if total > 0 {
-                        inside as f64 / total as f64
-                    } else {
-                        0.0
-                    },
+                    containment_2sigma: rate(inside),
+                    misleading_rate: rate(misleading),
+                    availability: rate(available),
                 },
             );
         }
         report.drift_curve.insert(method.clone(), curves);
+        report.nees_curve.insert(method.clone(), nees_curves);
+        report.stanford.insert(method.clone(), stanford);
         report.drift.insert(method.clone(), per_duration);
         if config.skip > 0.0 {
             report
@@ -967,13 +1015,50 @@ impl Report {
                 }
             }
         }
+        s += &format!(
+            "\n## Integrity\n\nProtection levels at an integrity risk of {} per pose, alert limit {} m: the misleading-information rate (error above the protection level) and the availability (protection level below the alert limit) over the outage poses.\n\n",
+            self.integrity.risk, self.integrity.alert_limit_m
+        );
+        s += &self.integrity_markdown();
         s += "\n## Figures\n\n";
         s += "![trajectory](trajectory.svg)\n\nFig. 3: one outage closest to 5 minutes, every method against the truth.\n\n";
-        s += "![drift](drift.svg)\n\nHorizontal error against time in the longest outage, mean over its windows.\n\n";
+        s += "![drift](drift.svg)\n\nHorizontal error against time in the longest outage, mean over its windows (log axis).\n\n";
+        s += "![nees](nees.svg)\n\nPosition NEES (2 degrees of freedom) against time in the longest outage, mean over its windows, with the chi-square 95 % band of that mean.\n\n";
+        s += "![stanford](stanford.svg)\n\nStanford diagram: error against protection level of the outage poses (once a second), with the alert limit.\n\n";
         s += "![calibration](calibration.svg)\n\nFig. 2: expected against empirical coverage per axis.\n\n";
         s += "## Outage windows\n\n| drive | start (s) | duration (s) |\n|---|---|---|\n";
         for w in &self.windows {
             s += &format!("| {} | {:.1} | {:.0} |\n", w.drive, w.start, w.duration);
+        }
+        s
+    }
+
+    /// The integrity figures per method and outage duration as Markdown.
+    pub fn integrity_markdown(&self) -> String {
+        let durations: Vec<String> = self
+            .drift
+            .values()
+            .next()
+            .map(|d| d.keys().cloned().collect())
+            .unwrap_or_default();
+        let mut s = String::from("| method |");
+        for d in &durations {
+            s += &format!(" {d} s: misleading, available |");
+        }
+        s += "\n|---|";
+        s += &"---|".repeat(durations.len());
+        s += "\n";
+        for (m, per) in &self.drift {
+            s += &format!("| {m} |");
+            for d in &durations {
+                let v = &per[d];
+                s += &format!(
+                    " {:.2e}, {:.1} % |",
+                    v.misleading_rate,
+                    100.0 * v.availability
+                );
+            }
+            s += "\n";
         }
         s
     }

@@ -2,6 +2,7 @@
 //! the paper's figures as SVG and PNG (Fig. 3 trajectory, drift against time in outage,
 //! Fig. 2 calibration curves).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
@@ -145,25 +146,33 @@ fn draw_trajectory<DB: DrawingBackend>(
     figure.present()
 }
 
-/// Mean horizontal error against time in the longest outage, per method.
-fn draw_drift<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>) -> DrawResult<DB> {
-    root.fill(&WHITE)?;
-    let longest = report
-        .drift_curve
+/// The longest outage duration of a set of per-duration curves: `(seconds, key)`.
+fn longest(curves: &BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>) -> Option<(f64, String)> {
+    curves
         .values()
         .flat_map(|per| per.keys())
         .filter_map(|k| k.parse::<f64>().ok().map(|d| (d, k.clone())))
-        .max_by(|a, b| a.0.total_cmp(&b.0));
-    let Some((duration, key)) = longest else {
+        .max_by(|a, b| a.0.total_cmp(&b.0))
+}
+
+/// Mean horizontal error against time in the longest outage, per method, on a log axis:
+/// no correction's hundreds of metres would flatten every other curve onto zero.
+fn draw_drift<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>) -> DrawResult<DB> {
+    root.fill(&WHITE)?;
+    let Some((duration, key)) = longest(&report.drift_curve) else {
         return Ok(());
     };
-    let top = report
-        .drift_curve
-        .values()
-        .filter_map(|per| per.get(&key))
-        .flatten()
-        .map(|p| p[1])
-        .fold(1.0, f64::max);
+    let values = || {
+        report
+            .drift_curve
+            .values()
+            .filter_map(|per| per.get(&key))
+            .flatten()
+            .map(|p| p[1])
+            .filter(|v| *v > 0.0)
+    };
+    let top = values().fold(1.0, f64::max);
+    let bottom = values().fold(top, f64::min).max(1e-3);
     let n = report
         .windows
         .iter()
@@ -177,7 +186,7 @@ fn draw_drift<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>)
         .margin(15)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..duration, 0.0..top * 1.05)?;
+        .build_cartesian_2d(0.0..duration, (bottom * 0.8..top * 1.25).log_scale())?;
     chart
         .configure_mesh()
         .x_desc("time in outage (s)")
@@ -188,11 +197,161 @@ fn draw_drift<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>)
         let c = color(method, i);
         chart
             .draw_series(LineSeries::new(
-                curve.iter().map(|p| (p[0], p[1])),
+                curve.iter().map(|p| (p[0], p[1].max(bottom))),
                 c.stroke_width(2),
             ))?
             .label(method.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()
+}
+
+/// Mean position NEES against time in the longest outage, per method, with the band a
+/// consistent filter's mean over that many windows stays in (chi-square, 95 %).
+fn draw_nees<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>) -> DrawResult<DB> {
+    root.fill(&WHITE)?;
+    let Some((duration, key)) = longest(&report.nees_curve) else {
+        return Ok(());
+    };
+    let n = report
+        .windows
+        .iter()
+        .filter(|w| w.duration == duration)
+        .count()
+        .max(1);
+    let (lo, hi) = nees_band(2, n);
+    let top = report
+        .nees_curve
+        .values()
+        .filter_map(|per| per.get(&key))
+        .flatten()
+        .map(|p| p[1])
+        .filter(|v| v.is_finite() && *v > 0.0)
+        .fold(hi * 2.0, f64::max);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!("position NEES in a {duration:.0} s outage (mean of {n} windows)"),
+            ("sans-serif", 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..duration, (lo.min(0.1) * 0.5..top * 1.25).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("time in outage (s)")
+        .y_desc("NEES (2 dof)")
+        .draw()?;
+    for bound in [lo, hi] {
+        chart.draw_series(DashedLineSeries::new(
+            [(0.0, bound), (duration, bound)],
+            6,
+            4,
+            BLACK.stroke_width(1),
+        ))?;
+    }
+    for (i, (method, per)) in report.nees_curve.iter().enumerate() {
+        let Some(curve) = per.get(&key) else { continue };
+        let c = color(method, i);
+        chart
+            .draw_series(LineSeries::new(
+                curve
+                    .iter()
+                    .filter(|p| p[1].is_finite() && p[1] > 0.0)
+                    .map(|p| (p[0], p[1])),
+                c.stroke_width(2),
+            ))?
+            .label(method.as_str())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperLeft)
+        .draw()?;
+    root.present()
+}
+
+/// The 95 % band of the mean of `n` independent NEES of `dof` degrees of freedom:
+/// `χ²(n dof) / n` at 2.5 % and 97.5 % (Wilson-Hilferty).
+pub(crate) fn nees_band(dof: usize, n: usize) -> (f64, f64) {
+    let k = (dof * n) as f64;
+    let z = 1.959_964;
+    let q = |z: f64| {
+        let a = 2.0 / (9.0 * k);
+        k * (1.0 - a + z * a.sqrt()).powi(3)
+    };
+    (q(-z) / n as f64, q(z) / n as f64)
+}
+
+/// The Stanford diagram: error against protection level of the outage poses, log axes,
+/// with the diagonal (above it the level held) and the alert limit.
+fn draw_stanford<DB: DrawingBackend>(
+    report: &Report,
+    root: DrawingArea<DB, Shift>,
+) -> DrawResult<DB> {
+    root.fill(&WHITE)?;
+    let points = || report.stanford.values().flatten();
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    let top = points()
+        .flat_map(|p| [p[0], p[1]])
+        .filter(|v| positive(*v))
+        .fold(report.integrity.alert_limit_m * 2.0, f64::max)
+        * 1.5;
+    let bottom = points()
+        .flat_map(|p| [p[0], p[1]])
+        .filter(|v| positive(*v))
+        .fold(report.integrity.alert_limit_m, f64::min)
+        .max(1e-3)
+        * 0.7;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(
+            format!(
+                "Stanford diagram (risk {}, alert limit {} m)",
+                report.integrity.risk, report.integrity.alert_limit_m
+            ),
+            ("sans-serif", 22),
+        )
+        .margin(15)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d((bottom..top).log_scale(), (bottom..top).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("horizontal error (m)")
+        .y_desc("protection level (m)")
+        .draw()?;
+    chart.draw_series(LineSeries::new(
+        [(bottom, bottom), (top, top)],
+        BLACK.stroke_width(1),
+    ))?;
+    let al = report.integrity.alert_limit_m;
+    for line in [[(bottom, al), (top, al)], [(al, bottom), (al, top)]] {
+        chart.draw_series(DashedLineSeries::new(line, 6, 4, RED.stroke_width(1)))?;
+    }
+    for (i, (method, pts)) in report.stanford.iter().enumerate() {
+        let c = color(method, i);
+        chart
+            .draw_series(
+                pts.iter()
+                    .filter(|p| positive(p[0]) && positive(p[1]))
+                    .map(|p| {
+                        Circle::new(
+                            (p[0].clamp(bottom, top), p[1].clamp(bottom, top)),
+                            2,
+                            c.mix(0.5).filled(),
+                        )
+                    }),
+            )?
+            .label(method.as_str())
+            .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
     }
     chart
         .configure_series_labels()
@@ -289,6 +448,8 @@ pub fn write_report(report: &Report, dir: &Path) -> Result<Vec<PathBuf>, EvalErr
     written.push(json);
     figure!(dir, "trajectory", report, draw_trajectory, written);
     figure!(dir, "drift", report, draw_drift, written);
+    figure!(dir, "nees", report, draw_nees, written);
+    figure!(dir, "stanford", report, draw_stanford, written);
     figure!(dir, "calibration", report, draw_calibration, written);
     Ok(written)
 }

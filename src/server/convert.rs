@@ -207,6 +207,8 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
         qz: x.q.k,
         velocity_enu: v3(&x.v),
         covariance: r.covariance.clone(),
+        protection_level_m: r.protection_level.unwrap_or(0.0),
+        integrity_alert: r.integrity_alert,
         virtual_velocity: r.velocity.map(|e| {
             let parts = e.parts;
             pb::VirtualVelocity {

@@ -53,6 +53,11 @@ pub struct ServeConfig {
     /// For sessions that send no IMU mount: estimate it from the data (`true`, `mount:
     /// auto`) or take the IMU as aligned with the vehicle (`false`).
     pub default_imu_mount_auto: bool,
+    /// Probability per pose that the error exceeds its protection level.
+    pub integrity_risk: f64,
+    /// Horizontal alert limit (m): a pose whose protection level is above it carries
+    /// `integrity_alert`.
+    pub alert_limit_m: f64,
     /// Folder of model bundles by name (the embedded default model needs none).
     pub models: PathBuf,
     /// Backend of Mamba models: `native` or `onnx`.
@@ -96,6 +101,8 @@ impl Default for ServeConfig {
             default_source: "evc-mamba".into(),
             default_imu_grade: crate::filter::ImuGrade::Navigation,
             default_imu_mount_auto: false,
+            integrity_risk: crate::session::Integrity::default().risk,
+            alert_limit_m: crate::session::Integrity::default().alert_limit_m,
             models: PathBuf::from("models"),
             backend: Backend::Native,
             onnxruntime: None,
@@ -124,9 +131,18 @@ impl ServeConfig {
         toml::from_str(&text).map_err(|e| ServeError::Config(format!("{}: {e}", path.display())))
     }
 
+    /// The protection levels' settings.
+    pub fn integrity(&self) -> crate::session::Integrity {
+        crate::session::Integrity {
+            risk: self.integrity_risk,
+            alert_limit_m: self.alert_limit_m,
+        }
+    }
+
     /// Checks every value; the first problem names its key.
     pub fn check(&self) -> Result<(), ServeError> {
         let bad = |key: &str, why: &str| Err(ServeError::Config(format!("{key}: {why}")));
+        self.integrity().check().map_err(ServeError::Config)?;
         if self.max_sessions == 0 {
             return bad("max_sessions", "must be at least 1");
         }
@@ -211,6 +227,7 @@ impl Server {
             defaults: SessionDefaults {
                 imu_grade: config.default_imu_grade,
                 imu_mount_auto: config.default_imu_mount_auto,
+                integrity: config.integrity(),
             },
         };
         let manager = Arc::new(SessionManager::new(

@@ -271,6 +271,8 @@ pub fn pose_json(r: &PoseReport) -> Value {
         "orientation_wxyz": [x.q.w, x.q.i, x.q.j, x.q.k],
         "velocity_enu": [x.v.x, x.v.y, x.v.z],
         "covariance": r.covariance,
+        "protection_level_m": r.protection_level,
+        "integrity_alert": r.integrity_alert,
         "virtual_velocity": r.velocity.map(|e| json!({
             "t": e.t, "v": [e.v.x, e.v.y], "var": [e.var.x, e.var.y],
             "aleatoric": e.parts.map(|p| [p.aleatoric.x, p.aleatoric.y]),

@@ -64,6 +64,7 @@ pub struct Managed {
     frame: Option<EnuFrame>,
     rejected: BTreeMap<String, u64>,
     last_seen: Instant,
+    integrity: super::Integrity,
 }
 
 impl std::fmt::Debug for Managed {
@@ -142,6 +143,7 @@ impl Managed {
             frame: self.frame.as_ref(),
             rejected: &self.rejected,
             source: &self.info.source,
+            integrity: &self.integrity,
         };
         PoseReport::new(pose, &self.session, &cx)
     }
@@ -277,6 +279,7 @@ impl SessionManager {
             limits,
             rejected: BTreeMap::new(),
             last_seen: Instant::now(),
+            integrity: self.limits.defaults.integrity,
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);

@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use super::{Pose, Session, Start};
+use super::{Integrity, Pose, Session, Start};
 use crate::filter::ImuGrade;
 use crate::geo::{EnuFrame, Geodetic};
 use crate::velocity::VelocityEstimate;
@@ -39,6 +39,11 @@ pub struct PoseReport {
     pub geodetic: Option<Geodetic>,
     /// Covariance of `[p, v, dtheta]`, 9x9 row-major.
     pub covariance: Vec<f64>,
+    /// Horizontal protection level at the configured integrity risk (m); None before
+    /// the filter runs.
+    pub protection_level: Option<f64>,
+    /// The protection level is above the alert limit (or unknown): not a pose to act on.
+    pub integrity_alert: bool,
     /// The last virtual velocity.
     pub velocity: Option<VelocityEstimate>,
     /// Seconds since the last GNSS fix the filter accepted (None: never).
@@ -72,6 +77,7 @@ pub(super) struct Context<'a> {
     pub frame: Option<&'a EnuFrame>,
     pub rejected: &'a BTreeMap<String, u64>,
     pub source: &'a str,
+    pub integrity: &'a Integrity,
 }
 
 impl PoseReport {
@@ -102,9 +108,14 @@ impl PoseReport {
             }
         }
         let since_gnss = session.gnss().last_accepted().map(|t| pose.t - t);
+        let protection_level = session
+            .filter()
+            .map(|_| cx.integrity.protection_level(&pose.position_cov));
         PoseReport {
             geodetic: cx.frame.map(|f| f.to_geodetic(&pose.state.p)),
             covariance,
+            integrity_alert: protection_level.is_none_or(|pl| cx.integrity.alert(pl)),
+            protection_level,
             velocity: session.last_velocity().copied(),
             dead_reckoning: since_gnss.is_none_or(|s| s > 1.0),
             since_gnss,

@@ -43,13 +43,16 @@ pub struct OpenSpec {
     pub snapshot: Vec<u8>,
 }
 
-/// What a server assumes of a vehicle whose open request does not say.
+/// What a server assumes of a vehicle whose open request does not say, and what it
+/// holds every session's poses to.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SessionDefaults {
     /// The IMU grade.
     pub imu_grade: ImuGrade,
     /// Estimate the IMU's mount (`auto`) instead of taking it as aligned.
     pub imu_mount_auto: bool,
+    /// The integrity risk and alert limit of the protection levels.
+    pub integrity: super::Integrity,
 }
 
 impl OpenSpec {
