@@ -25,6 +25,7 @@ fn eval(outage: f64, converge: f64) -> Report {
         skip: 0.0,
         velocity_scale_std: None,
         errors: Errors::Identified,
+        fallback: driftless::eval::default_fallback(),
         learned: LearnedOptions::default(),
     };
     evaluate(&[drive_dir().as_path()], &config, |m| eprintln!("{m}")).expect("eval")

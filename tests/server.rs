@@ -230,6 +230,19 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
         let status = last.status.as_ref().expect("status");
         assert_eq!(status.source, source);
         assert_eq!(last.covariance.len(), 81);
+        // the chain: the session's own source, then the default fallback
+        assert_eq!(status.source_in_use, source, "{status:?}");
+        let chain: Vec<&str> = status.monitors.iter().map(|m| m.source.as_str()).collect();
+        let want: &[&str] = if source == "kinematic" {
+            &["kinematic"]
+        } else {
+            &["evc-mamba", "kinematic"]
+        };
+        assert_eq!(chain, want);
+        assert!(
+            status.monitors.iter().all(|m| m.state == "trusted"),
+            "{status:?}"
+        );
         // the scale factor is the filter's, with its uncertainty below the source's prior
         assert!(status.velocity_scale.abs() < 0.1, "{status:?}");
         assert!(
@@ -471,6 +484,10 @@ fn the_rest_flow_end_to_end() {
             && pose["integrity_alert"].is_boolean(),
         "{pose}"
     );
+    let status = &pose["status"];
+    assert_eq!(status["source_in_use"], "kinematic", "{status}");
+    assert_eq!(status["monitors"][0]["source"], "kinematic", "{status}");
+    assert_eq!(status["monitors"][0]["state"], "trusted", "{status}");
     let offline = track(
         &drive,
         "kinematic",
@@ -532,6 +549,11 @@ fn the_rest_flow_end_to_end() {
     let text = r.body_mut().read_to_string().expect("metrics text");
     assert!(
         text.contains("driftless_samples_total") && text.contains("driftless_batch_seconds_bucket"),
+        "{text}"
+    );
+    // the poses by the source in use: this session's kinematic source throughout
+    assert!(
+        text.contains("driftless_poses_total{source_in_use=\"kinematic\"}"),
         "{text}"
     );
 }

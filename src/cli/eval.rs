@@ -128,6 +128,10 @@ pub struct EvalArgs {
     /// or the raw sigmas taken as white (the ablation of docs/filter.md).
     #[arg(long, default_value_t = Errors::Identified)]
     errors: Errors,
+    /// Sources each method falls back to when the source monitor suspends it, as the
+    /// server's `fallback` (an empty value: none).
+    #[arg(long, value_delimiter = ',', default_value = "kinematic")]
+    fallback: Vec<String>,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -288,6 +292,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         skip: 0.0,
         velocity_scale_std: None,
         errors: Errors::Identified,
+        fallback: Vec::new(),
         learned: LearnedOptions::default(),
     };
     let (best, points) = tune_noise(&refs, &base, &args.accel_scales, &args.gyro_scales, |p| {
@@ -327,6 +332,11 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         skip: args.skip,
         velocity_scale_std: args.velocity_scale_std,
         errors: args.errors,
+        fallback: args
+            .fallback
+            .into_iter()
+            .filter(|f| !f.is_empty())
+            .collect(),
         learned: args.learned.options()?,
     };
     let report = evaluate(&refs, &config, |what| eprintln!("eval: {what}"))?;

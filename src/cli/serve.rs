@@ -30,6 +30,10 @@ pub struct ServeArgs {
     /// Sessions that send no IMU mount estimate it from the data (mount: auto).
     #[arg(long, env = "DRIFTLESS_DEFAULT_IMU_MOUNT_AUTO")]
     default_imu_mount_auto: Option<bool>,
+    /// Velocity sources to fall back to, in order, when a session's own is suspended
+    /// (comma-separated; default kinematic; "none" for no fallback but no correction).
+    #[arg(long, env = "DRIFTLESS_FALLBACK", value_delimiter = ',')]
+    fallback: Option<Vec<String>>,
     /// Probability per pose that the error exceeds its protection level (default 1e-3).
     #[arg(long, env = "DRIFTLESS_INTEGRITY_RISK")]
     integrity_risk: Option<f64>,
@@ -77,7 +81,7 @@ impl ServeArgs {
         }
         over!(grpc => grpc_addr, http => http_addr, default_source => default_source, models => models,
               default_imu_grade => default_imu_grade, default_imu_mount_auto => default_imu_mount_auto,
-              integrity_risk => integrity_risk, alert_limit_m => alert_limit_m,
+              integrity_risk => integrity_risk, alert_limit_m => alert_limit_m, fallback => fallback,
               backend => backend, max_sessions => max_sessions, idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {

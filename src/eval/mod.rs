@@ -17,7 +17,9 @@ use crate::drive::{Drive, DriveError, DriveMeta, ImuGrade as ImuGradeOfDrive, Tr
 use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
-use crate::session::{BatchError, Feed, FeedLimits, Integrity, OpenSpec, Pose, Session, exceeds};
+use crate::session::{
+    BatchError, Feed, FeedLimits, Integrity, OpenSpec, Pose, Session, exceeds, fallback_chain,
+};
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
@@ -188,6 +190,9 @@ pub struct EvalConfig {
     pub velocity_scale_std: Option<f64>,
     /// How the sources' errors reach the filter.
     pub errors: Errors,
+    /// The sources each method's sessions fall back to when the monitor suspends it, as
+    /// the server's (`fallback`).
+    pub fallback: Vec<String>,
     /// The learned models.
     pub learned: LearnedOptions,
 }
@@ -249,9 +254,23 @@ impl EvalConfig {
             skip: 0.0,
             velocity_scale_std: None,
             errors: Errors::Identified,
+            fallback: default_fallback(),
             learned: LearnedOptions::default(),
         }
     }
+}
+
+/// A method's source name without its bundle or backend (`evc-mamba:b@onnx`).
+fn method_name(method: &str) -> &str {
+    method.split(['@', ':']).next().unwrap_or(method)
+}
+
+/// The server's default fallback chain.
+pub fn default_fallback() -> Vec<String> {
+    crate::session::DEFAULT_FALLBACK
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
 }
 
 /// The open request for a recorded drive's vehicle: its mounts (absent: at the CoG,
@@ -299,7 +318,7 @@ pub fn grade(g: ImuGradeOfDrive) -> ImuGrade {
 }
 
 /// What an evaluation sets on every session's filter.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct FilterSettings {
     /// Factors on the grade's accelerometer and gyro white noise.
     pub noise_scale: [f64; 2],
@@ -307,6 +326,8 @@ pub struct FilterSettings {
     pub velocity_scale_std: Option<f64>,
     /// Model the sources' correlated errors in the filter.
     pub correlated_errors: bool,
+    /// The fallback chain after the method's own source.
+    pub fallback: Vec<String>,
 }
 
 impl Default for FilterSettings {
@@ -315,6 +336,7 @@ impl Default for FilterSettings {
             noise_scale: [1.0, 1.0],
             velocity_scale_std: None,
             correlated_errors: true,
+            fallback: default_fallback(),
         }
     }
 }
@@ -345,7 +367,16 @@ impl Sources {
         config.noise.gyro_white *= filter.noise_scale[1];
         config.velocity_scale_std = filter.velocity_scale_std;
         config.correlated_errors = filter.correlated_errors;
-        Ok(Session::new(config, self.source(method, drive)?))
+        let mut chain = Vec::new();
+        for name in fallback_chain(method_name(method), &filter.fallback) {
+            match self.source(&name, drive) {
+                Ok(s) => chain.push(s),
+                // a drive without the geometry of a fallback runs without it
+                Err(EvalError::Missing(_)) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(Session::new(config, self.source(method, drive)?).with_fallback(chain))
     }
 
     fn source(&self, method: &str, drive: &Drive) -> Result<Box<dyn VelocitySource>, EvalError> {
@@ -420,9 +451,29 @@ pub fn track(
     from: f64,
     outage: Option<(f64, f64)>,
 ) -> Result<Vec<Pose>, EvalError> {
+    track_session(drive, method, &default_fallback(), learned, from, outage).map(|(p, _)| p)
+}
+
+/// [`track`] with the fallback chain `fallback`, and the session at the end (its status:
+/// the sources' monitors).
+pub fn track_session(
+    drive: &Drive,
+    method: &str,
+    fallback: &[String],
+    learned: &LearnedOptions,
+    from: f64,
+    outage: Option<(f64, f64)>,
+) -> Result<(Vec<Pose>, Session), EvalError> {
     let mut sources = Sources::new(learned.clone());
     sources.prepare(method)?;
-    let mut session = sources.session(method, drive, &FilterSettings::default())?;
+    for f in fallback {
+        sources.prepare(f)?;
+    }
+    let settings = FilterSettings {
+        fallback: fallback.to_vec(),
+        ..FilterSettings::default()
+    };
+    let mut session = sources.session(method, drive, &settings)?;
     let mut poses = Vec::new();
     stream(
         &mut session,
@@ -434,7 +485,7 @@ pub fn track(
             Ok(true)
         },
     )?;
-    Ok(poses)
+    Ok((poses, session))
 }
 
 /// Truth at time `t` (nearest sample at or after `t`).
@@ -836,6 +887,7 @@ pub fn evaluate(
             noise_scale: config.noise_scale,
             velocity_scale_std: config.velocity_scale_std,
             correlated_errors: config.errors == Errors::Identified,
+            fallback: config.fallback.clone(),
         };
         for &duration in &config.outages {
             let key = format!("{duration:.0}");

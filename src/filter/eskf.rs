@@ -323,6 +323,17 @@ impl Eskf {
         }
     }
 
+    /// Puts the velocity source's scale factor at `s` with variance `var`, uncorrelated
+    /// with the rest: another source takes over, with the scale it showed while waiting.
+    pub fn reset_scale(&mut self, s: f64, var: f64) {
+        self.x.s = s;
+        for j in 0..N {
+            self.p[(I::SCALE, j)] = 0.0;
+            self.p[(j, I::SCALE)] = 0.0;
+        }
+        self.p[(I::SCALE, I::SCALE)] = var.max(0.0);
+    }
+
     /// The rate of change of the body-frame velocity (m/s²) at the current state for an
     /// IMU reading at the CoG in the vehicle frame: `f - b_a + Rᵀ g - (ω - b_w) × v_b`.
     pub fn body_acceleration(&self, accel: &Vector3<f64>, gyro: &Vector3<f64>) -> Vector3<f64> {
@@ -516,23 +527,30 @@ impl Eskf {
 
     /// Apply a measurement: gate, Joseph-form update, positive-definiteness guard, injection, reset.
     pub fn update(&mut self, m: &Measurement) -> UpdateOutcome {
+        let lin = self.linearize(m);
+        self.apply(m.kind(), lin)
+    }
+
+    /// The normalised innovation squared of a measurement and its degrees of freedom,
+    /// without applying it (None where the innovation covariance is singular): what the
+    /// source monitor tests a source that is not in use with.
+    pub fn nis(&self, m: &Measurement) -> Option<(f64, usize)> {
+        let Linearized { residual: y, h, r } = self.linearize(m);
+        let s = h * self.p * h.transpose() + r;
+        let s_inv = s.try_inverse()?;
+        Some(((y.transpose() * s_inv * y)[(0, 0)], y.len()))
+    }
+
+    fn linearize(&self, m: &Measurement) -> Linearized<3> {
         match m {
             Measurement::HorizontalVelocity { z, cov, vz_var } => {
-                let lin = measurement::velocity(&self.x, z, cov, *vz_var);
-                self.apply(m.kind(), lin)
+                measurement::velocity(&self.x, z, cov, *vz_var)
             }
             Measurement::BodyVelocity { z, cov, vz_var } => {
-                let lin = measurement::velocity_body(&self.x, z, cov, *vz_var);
-                self.apply(m.kind(), lin)
+                measurement::velocity_body(&self.x, z, cov, *vz_var)
             }
-            Measurement::Gnss { z, cov, lever } => {
-                let lin = measurement::gnss(&self.x, z, cov, lever);
-                self.apply(m.kind(), lin)
-            }
-            Measurement::ZeroVelocity { var } => {
-                let lin = measurement::zero_velocity(&self.x, *var);
-                self.apply(m.kind(), lin)
-            }
+            Measurement::Gnss { z, cov, lever } => measurement::gnss(&self.x, z, cov, lever),
+            Measurement::ZeroVelocity { var } => measurement::zero_velocity(&self.x, *var),
         }
     }
 

@@ -252,6 +252,17 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
             imu_rpy_sigma_rad: r.imu_mount.and_then(|(_, s)| v3(&Vector3::from(s))),
             imu_grade: r.imu_grade.name().into(),
             start: r.start.map_or("", Start::name).into(),
+            source_in_use: r.source_in_use.clone(),
+            monitors: r
+                .monitors
+                .iter()
+                .map(|m| pb::SourceMonitor {
+                    source: m.source.clone(),
+                    state: m.state.name().into(),
+                    statistic: m.statistic.unwrap_or(-1.0),
+                    suspensions: m.suspensions,
+                })
+                .collect(),
         }),
     }
 }

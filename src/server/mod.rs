@@ -53,6 +53,9 @@ pub struct ServeConfig {
     /// For sessions that send no IMU mount: estimate it from the data (`true`, `mount:
     /// auto`) or take the IMU as aligned with the vehicle (`false`).
     pub default_imu_mount_auto: bool,
+    /// Velocity sources a session falls back to, in order, when its own is suspended by
+    /// the source monitor (no correction after them): `["kinematic"]`.
+    pub fallback: Vec<String>,
     /// Probability per pose that the error exceeds its protection level.
     pub integrity_risk: f64,
     /// Horizontal alert limit (m): a pose whose protection level is above it carries
@@ -101,6 +104,10 @@ impl Default for ServeConfig {
             default_source: "evc-mamba".into(),
             default_imu_grade: crate::filter::ImuGrade::Navigation,
             default_imu_mount_auto: false,
+            fallback: crate::session::DEFAULT_FALLBACK
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
             integrity_risk: crate::session::Integrity::default().risk,
             alert_limit_m: crate::session::Integrity::default().alert_limit_m,
             models: PathBuf::from("models"),
@@ -215,6 +222,11 @@ impl Server {
         registry
             .prepare(&config.default_source)
             .map_err(|e| ServeError::Config(format!("default_source: {e}")))?;
+        for name in &config.fallback {
+            registry
+                .prepare(name)
+                .map_err(|e| ServeError::Config(format!("fallback: {e}")))?;
+        }
         let limits = ManagerLimits {
             max_sessions: config.max_sessions,
             idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
@@ -228,6 +240,7 @@ impl Server {
                 imu_grade: config.default_imu_grade,
                 imu_mount_auto: config.default_imu_mount_auto,
                 integrity: config.integrity(),
+                fallback: config.fallback.clone(),
             },
         };
         let manager = Arc::new(SessionManager::new(

@@ -291,6 +291,11 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),
             "imu_grade": r.imu_grade.name(),
             "start": r.start.map(Start::name),
+            "source_in_use": r.source_in_use,
+            "monitors": r.monitors.iter().map(|m| json!({
+                "source": m.source, "state": m.state.name(), "statistic": m.statistic,
+                "suspensions": m.suspensions,
+            })).collect::<Vec<_>>(),
         },
     })
 }

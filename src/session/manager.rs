@@ -65,6 +65,7 @@ pub struct Managed {
     rejected: BTreeMap<String, u64>,
     last_seen: Instant,
     integrity: super::Integrity,
+    fallback: Vec<String>,
 }
 
 impl std::fmt::Debug for Managed {
@@ -88,7 +89,16 @@ impl Managed {
             return Err(e);
         }
         let batch = samples.into_iter().map(|(_, s)| s);
+        let before: Vec<u32> = self
+            .session
+            .monitors()
+            .map(|(_, m)| m.suspensions())
+            .collect();
         let poses = self.feed.take(&mut self.session, batch, &self.limits);
+        for ((name, m), was) in self.session.monitors().zip(before) {
+            metrics::suspended(name, m.suspensions() - was);
+        }
+        metrics::in_use(self.session.source_in_use(), poses.len());
         Ok(poses.into_iter().map(|p| self.report(p)).collect())
     }
 
@@ -133,7 +143,7 @@ impl Managed {
 
     /// Back to uninitialised with the same configuration.
     pub fn reset(&mut self, registry: &SourceRegistry) -> Result<(), ManagerError> {
-        self.session = build(&self.spec, registry, &self.info.source)?;
+        self.session = build(&self.spec, registry, &self.info.source, &self.fallback)?;
         self.feed.clear();
         Ok(())
     }
@@ -150,7 +160,7 @@ impl Managed {
 }
 
 /// Limits of the manager.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct ManagerLimits {
     /// Most live sessions.
     pub max_sessions: usize,
@@ -190,11 +200,18 @@ fn build(
     spec: &OpenSpec,
     registry: &SourceRegistry,
     source: &str,
+    fallback: &[String],
 ) -> Result<Session, ManagerError> {
-    Ok(Session::new(
-        spec.config(),
-        registry.make(source, &spec.geometry)?,
-    ))
+    let mut chain = Vec::new();
+    for name in super::spec::fallback_chain(source, fallback) {
+        match registry.make(&name, &spec.geometry) {
+            Ok(s) => chain.push(s),
+            // a vehicle without the geometry of a fallback simply does not have it
+            Err(SourceError::Geometry(_)) => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(Session::new(spec.config(), registry.make(source, &spec.geometry)?).with_fallback(chain))
 }
 
 /// Locks a session; a session whose lock was poisoned by a panic is still readable
@@ -254,7 +271,8 @@ impl SessionManager {
             return Ok(info);
         }
         self.registry.prepare(&spec.source)?;
-        let session = build(&spec, &self.registry, &spec.source)?;
+        let fallback = self.limits.defaults.fallback.clone();
+        let session = build(&spec, &self.registry, &spec.source, &fallback)?;
         let mut sessions = self.lock_sessions();
         if sessions.len() >= self.limits.max_sessions {
             return Err(ManagerError::Full(self.limits.max_sessions));
@@ -280,6 +298,7 @@ impl SessionManager {
             rejected: BTreeMap::new(),
             last_seen: Instant::now(),
             integrity: self.limits.defaults.integrity,
+            fallback,
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);

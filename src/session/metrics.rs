@@ -19,3 +19,19 @@ pub(super) fn batch(samples: usize, took: Duration, outcome: Result<(), &BatchEr
         }
     }
 }
+
+/// A source's suspensions by the source monitor in one batch.
+pub(super) fn suspended(source: &'static str, n: u32) {
+    if n > 0 {
+        metrics::counter!("driftless_source_suspensions_total", "source" => source)
+            .increment(u64::from(n));
+    }
+}
+
+/// Poses answered with `source` in use (the session's own, a fallback, or `none`).
+pub(super) fn in_use(source: &'static str, poses: usize) {
+    if poses > 0 {
+        metrics::counter!("driftless_poses_total", "source_in_use" => source)
+            .increment(poses as u64);
+    }
+}

@@ -10,6 +10,7 @@ mod init;
 mod integrity;
 mod manager;
 mod metrics;
+mod monitor;
 mod report;
 mod snapshot;
 mod spec;
@@ -29,9 +30,10 @@ pub use gnss::{GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery}
 pub use init::{Initializer, Start};
 pub use integrity::{Integrity, exceeds};
 pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
-pub use report::{Health, PoseReport};
+pub use monitor::{SourceMonitor, SourceState};
+pub use report::{Health, MonitorReport, PoseReport};
 pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot};
-pub use spec::{OpenSpec, SessionDefaults};
+pub use spec::{DEFAULT_FALLBACK, OpenSpec, SessionDefaults, fallback_chain};
 
 /// What a session needs to know about its vehicle and sensors.
 #[derive(Debug, Clone)]
@@ -131,11 +133,65 @@ pub struct Pose {
     pub position_cov: Matrix2<f64>,
 }
 
+/// One velocity source of a session's chain and its monitor.
+struct Link {
+    source: Box<dyn VelocitySource>,
+    monitor: SourceMonitor,
+    /// Its `v_x` scale against the filter's while it waits with GNSS there.
+    scale: StandbyScale,
+}
+
+impl Link {
+    fn new(source: Box<dyn VelocitySource>) -> Link {
+        Link {
+            source,
+            monitor: SourceMonitor::default(),
+            scale: StandbyScale::default(),
+        }
+    }
+}
+
+/// A standby source's scale factor: the least-squares ratio of its `v_x` to the
+/// filter's, forgetting over [`StandbyScale::MEMORY_S`], so that it takes over calibrated
+/// (the filter's scale state is the source in use's).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StandbyScale {
+    zv: f64,
+    vv: f64,
+    t: Option<f64>,
+}
+
+impl StandbyScale {
+    /// Seconds of memory.
+    const MEMORY_S: f64 = 60.0;
+    /// Fewest (m/s)² of `v_x` seen before the estimate counts (a few seconds of driving).
+    const MIN_VV: f64 = 1000.0;
+
+    fn observe(&mut self, t: f64, measured: f64, filter: f64) {
+        let keep = self
+            .t
+            .map_or(1.0, |t0| (-(t - t0).max(0.0) / Self::MEMORY_S).exp());
+        self.zv = self.zv * keep + measured * filter;
+        self.vv = self.vv * keep + filter * filter;
+        self.t = Some(t);
+    }
+
+    /// `s` with the source reading `(1 + s)` times the filter's `v_x`, once known.
+    fn scale(&self) -> Option<f64> {
+        (self.vv >= Self::MIN_VV).then(|| self.zv / self.vv - 1.0)
+    }
+}
+
 /// One vehicle's estimator.
 pub struct Session {
     config: SessionConfig,
     mount: ImuMount,
-    source: Box<dyn VelocitySource>,
+    /// The velocity sources, the session's own first, then its fallbacks: the first
+    /// that is not suspended is applied, the others are tested (none left: no
+    /// correction).
+    chain: Vec<Link>,
+    /// The link the filter took its last velocity from.
+    in_use: Option<usize>,
     init: Initializer,
     filter: Option<Eskf>,
     start: Option<Start>,
@@ -158,7 +214,8 @@ impl Session {
         Session {
             config,
             mount,
-            source,
+            chain: vec![Link::new(source)],
+            in_use: Some(0),
             init,
             filter: None,
             start: None,
@@ -171,9 +228,32 @@ impl Session {
         }
     }
 
+    /// Falls back to `sources`, in order, when the ones before are suspended.
+    pub fn with_fallback(mut self, sources: Vec<Box<dyn VelocitySource>>) -> Session {
+        self.chain.extend(sources.into_iter().map(Link::new));
+        self
+    }
+
     /// The velocity source's name.
     pub fn method(&self) -> &'static str {
-        self.source.name()
+        self.chain[0].source.name()
+    }
+
+    /// The source whose estimates the filter takes now (`none`: every one suspended).
+    pub fn source_in_use(&self) -> &'static str {
+        self.active()
+            .map_or("none", |i| self.chain[i].source.name())
+    }
+
+    /// Each source of the chain, in order, with its monitor.
+    pub fn monitors(&self) -> impl Iterator<Item = (&'static str, &SourceMonitor)> {
+        self.chain.iter().map(|l| (l.source.name(), &l.monitor))
+    }
+
+    fn active(&self) -> Option<usize> {
+        self.chain
+            .iter()
+            .position(|l| l.monitor.state() != SourceState::Suspended)
     }
 
     /// The filter, once initialised.
@@ -276,16 +356,20 @@ impl Session {
             self.mount.set_previous(previous);
         }
         self.init.on_onboard(s);
-        if let Some(e) = self.source.on_onboard(s) {
-            let delayed = self.source.delayed_with_onboard();
-            self.apply_velocity(e, delayed);
+        for i in 0..self.chain.len() {
+            if let Some(e) = self.chain[i].source.on_onboard(s) {
+                let delayed = self.chain[i].source.delayed_with_onboard();
+                self.apply_velocity(i, e, delayed);
+            }
         }
     }
 
     /// One external velocity reading (used by sources built on it).
     pub fn on_external_velocity(&mut self, s: &ExternalVelocitySample) {
-        if let Some(e) = self.source.on_external_velocity(s) {
-            self.apply_velocity(e, false);
+        for i in 0..self.chain.len() {
+            if let Some(e) = self.chain[i].source.on_external_velocity(s) {
+                self.apply_velocity(i, e, false);
+            }
         }
     }
 
@@ -332,9 +416,18 @@ impl Session {
         }
     }
 
-    /// A velocity of the source; `delayed`: of the car the onboard channels' delay ago.
-    fn apply_velocity(&mut self, mut e: VelocityEstimate, delayed: bool) {
-        self.last_velocity = Some(e);
+    /// A velocity of source `i` of the chain; `delayed`: of the car the onboard channels'
+    /// delay ago. The source in use updates the filter (its variance scaled by its
+    /// monitor); every source's innovation is tested.
+    fn apply_velocity(&mut self, i: usize, mut e: VelocityEstimate, delayed: bool) {
+        let now = self.active();
+        if now != self.in_use {
+            self.switch_to(now);
+        }
+        let active = now == Some(i);
+        if active {
+            self.last_velocity = Some(e);
+        }
         if self.standstill {
             return; // the zero-velocity update already holds the filter
         }
@@ -356,39 +449,76 @@ impl Session {
         }
         // the source's error: a white part for this update, a correlated part that the
         // filter's Gauss-Markov states carry
-        let model = self.source.error_model();
+        let link = &mut self.chain[i];
+        let model = link.source.error_model();
         let rho = if self.config.correlated_errors {
             model.correlated()
         } else {
             nalgebra::Vector2::zeros()
         };
-        f.set_correlated_error(GaussMarkov {
-            tau: model.tau(),
-            var: e.var.component_mul(&rho),
-        });
-        let cov = Matrix2::from_diagonal(&e.var.component_mul(&rho.map(|r| 1.0 - r)));
+        let white = e.var.component_mul(&rho.map(|r| 1.0 - r));
         // v_z = 0 holds for the road plane; the body pitches against its velocity on the
         // suspension (braking, accelerating) and the IMU's mount is known to a fraction
         // of a degree: the constraint's sigma grows with the speed
         let vz_var = (self.config.vz_var.sqrt() + self.config.vz_pitch * e.v.x.abs()).powi(2);
-        f.update(&match e.frame {
-            VelocityFrame::Horizontal => Measurement::HorizontalVelocity {
-                z: e.v,
-                cov,
-                vz_var,
-            },
-            VelocityFrame::Body => Measurement::BodyVelocity {
-                z: e.v,
-                cov,
-                vz_var,
-            },
-        });
+        let measurement = |scale: f64| {
+            let cov = Matrix2::from_diagonal(&(white * scale));
+            match e.frame {
+                VelocityFrame::Horizontal => Measurement::HorizontalVelocity {
+                    z: e.v,
+                    cov,
+                    vz_var,
+                },
+                VelocityFrame::Body => Measurement::BodyVelocity {
+                    z: e.v,
+                    cov,
+                    vz_var,
+                },
+            }
+        };
+        let tested = f.nis(&measurement(1.0));
+        let with_gnss = self
+            .gnss
+            .last_accepted()
+            .zip(self.last_imu)
+            .is_some_and(|(fix, t)| t - fix <= 1.0);
+        if !active && with_gnss {
+            let x = f.nominal();
+            let v_x = match e.frame {
+                VelocityFrame::Horizontal => crate::filter::measurement::horizontal_velocity(x).x,
+                VelocityFrame::Body => crate::filter::measurement::body_velocity(x).x,
+            };
+            link.scale.observe(e.t, e.v.x, v_x);
+        }
+        if active {
+            f.set_correlated_error(GaussMarkov {
+                tau: model.tau(),
+                var: e.var.component_mul(&rho),
+            });
+            f.update(&measurement(link.monitor.inflation()));
+        }
+        if let Some((nis, dof)) = tested {
+            link.monitor.observe(e.t, nis, dof);
+        }
+    }
+
+    /// Another link of the chain takes over (or none): the filter's scale state becomes
+    /// the new source's, as it showed while waiting, under its prior's variance.
+    fn switch_to(&mut self, next: Option<usize>) {
+        self.in_use = next;
+        let (Some(i), Some(f)) = (next, &mut self.filter) else {
+            return;
+        };
+        let link = &self.chain[i];
+        let std = (self.config.velocity_scale_std).unwrap_or_else(|| link.source.scale_std());
+        f.reset_scale(link.scale.scale().unwrap_or(0.0), std * std);
     }
 
     /// A filter from the initializer's navigation state and prior, with the scale
     /// factor's prior put in.
     fn open_filter(&self, x: Nominal, mut prior: Prior) -> Eskf {
-        let std = (self.config.velocity_scale_std).unwrap_or_else(|| self.source.scale_std());
+        let std =
+            (self.config.velocity_scale_std).unwrap_or_else(|| self.chain[0].source.scale_std());
         prior.scale = std.powi(2);
         self.filter_at(x, prior.covariance())
     }

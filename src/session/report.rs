@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use super::{Integrity, Pose, Session, Start};
+use super::{Integrity, Pose, Session, SourceState, Start};
 use crate::filter::ImuGrade;
 use crate::geo::{EnuFrame, Geodetic};
 use crate::velocity::VelocityEstimate;
@@ -67,8 +67,25 @@ pub struct PoseReport {
     pub rejected: BTreeMap<String, u64>,
     /// Source name.
     pub source: String,
+    /// The source the filter takes now (`none`: every one of the chain suspended).
+    pub source_in_use: String,
+    /// Each source of the chain: name, state, window statistic, suspensions.
+    pub monitors: Vec<MonitorReport>,
     /// Standard deviation of the velocity scale factor (`pose.state.s`).
     pub velocity_scale_std: f64,
+}
+
+/// One source of a session's chain as its monitor judges it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MonitorReport {
+    /// Source name.
+    pub source: String,
+    /// Trusted, inflated or suspended.
+    pub state: SourceState,
+    /// Mean NIS per degree of freedom over the window (None: too few estimates).
+    pub statistic: Option<f64>,
+    /// Suspensions so far.
+    pub suspensions: u32,
 }
 
 /// What a report needs beside the session: the session's frame, the batches it refused
@@ -127,6 +144,16 @@ impl PoseReport {
             health,
             rejected,
             source: cx.source.to_string(),
+            source_in_use: session.source_in_use().to_string(),
+            monitors: session
+                .monitors()
+                .map(|(name, m)| MonitorReport {
+                    source: name.to_string(),
+                    state: m.state(),
+                    statistic: m.statistic(),
+                    suspensions: m.suspensions(),
+                })
+                .collect(),
             velocity_scale_std,
             pose,
         }

@@ -33,6 +33,18 @@ pub struct SessionSnapshot {
     last_reading: Option<(Vector3<f64>, Vector3<f64>)>,
     source: String,
     source_state: serde_json::Value,
+    /// The chain's fallbacks: name and state.
+    #[serde(default)]
+    fallback: Vec<(String, serde_json::Value)>,
+    /// The monitor of each source of the chain, in order.
+    #[serde(default)]
+    monitors: Vec<super::SourceMonitor>,
+    /// Each source's standby scale, in order.
+    #[serde(default)]
+    standby_scales: Vec<super::StandbyScale>,
+    /// The link in use.
+    #[serde(default)]
+    in_use: Option<usize>,
 }
 
 impl Session {
@@ -49,21 +61,45 @@ impl Session {
             calibration: self.calibration.clone(),
             start: self.start,
             last_reading: self.last_reading,
-            source: self.source.name().to_string(),
-            source_state: self.source.save(),
+            source: self.chain[0].source.name().to_string(),
+            source_state: self.chain[0].source.save(),
+            fallback: self.chain[1..]
+                .iter()
+                .map(|l| (l.source.name().to_string(), l.source.save()))
+                .collect(),
+            monitors: self.chain.iter().map(|l| l.monitor.clone()).collect(),
+            standby_scales: self.chain.iter().map(|l| l.scale).collect(),
+            in_use: self.in_use,
         }
     }
 
     /// Continues from a snapshot of a session with the same configuration and source.
     pub fn restore(&mut self, s: &SessionSnapshot) -> Result<(), String> {
-        if s.source != self.source.name() {
+        let names: Vec<&str> = std::iter::once(s.source.as_str())
+            .chain(s.fallback.iter().map(|(n, _)| n.as_str()))
+            .collect();
+        let ours: Vec<&str> = self.chain.iter().map(|l| l.source.name()).collect();
+        // a snapshot from before the fallback chains carries the first source only
+        if names[0] != ours[0] || (!s.fallback.is_empty() && names != ours) {
             return Err(format!(
                 "the snapshot is of a {} session, this one runs {}",
-                s.source,
-                self.source.name()
+                names.join(" -> "),
+                ours.join(" -> ")
             ));
         }
-        self.source.load(&s.source_state)?;
+        let states = std::iter::once(&s.source_state).chain(s.fallback.iter().map(|(_, v)| v));
+        for (link, state) in self.chain.iter_mut().zip(states) {
+            link.source.load(state)?;
+        }
+        for (link, m) in self.chain.iter_mut().zip(&s.monitors) {
+            link.monitor = m.clone();
+        }
+        for (link, m) in self.chain.iter_mut().zip(&s.standby_scales) {
+            link.scale = *m;
+        }
+        if !s.monitors.is_empty() {
+            self.in_use = s.in_use;
+        }
         self.filter = match &s.filter {
             Some(st) => {
                 let mut f = self.filter_at(st.x, Cov::zeros());

@@ -45,7 +45,7 @@ pub struct OpenSpec {
 
 /// What a server assumes of a vehicle whose open request does not say, and what it
 /// holds every session's poses to.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SessionDefaults {
     /// The IMU grade.
     pub imu_grade: ImuGrade,
@@ -53,6 +53,37 @@ pub struct SessionDefaults {
     pub imu_mount_auto: bool,
     /// The integrity risk and alert limit of the protection levels.
     pub integrity: super::Integrity,
+    /// The sources a session falls back to, in order, when its own is suspended (after
+    /// them: no correction); a session's own source and those its vehicle cannot run
+    /// (no geometry for `kinematic`) are left out.
+    pub fallback: Vec<String>,
+}
+
+impl Default for SessionDefaults {
+    fn default() -> Self {
+        SessionDefaults {
+            imu_grade: ImuGrade::default(),
+            imu_mount_auto: false,
+            integrity: super::Integrity::default(),
+            fallback: DEFAULT_FALLBACK.iter().map(|s| s.to_string()).collect(),
+        }
+    }
+}
+
+/// The default fallback chain after a session's own source: `evc-mamba -> kinematic ->
+/// none`.
+pub const DEFAULT_FALLBACK: [&str; 1] = ["kinematic"];
+
+/// The chain of fallbacks for a session of `source`: `fallback` without `source`, `none`
+/// (which is what is left at the end of any chain) or repeats.
+pub fn fallback_chain(source: &str, fallback: &[String]) -> Vec<String> {
+    let mut out: Vec<String> = Vec::new();
+    for f in fallback {
+        if f != source && f != "none" && !out.contains(f) {
+            out.push(f.clone());
+        }
+    }
+    out
 }
 
 impl OpenSpec {
