@@ -145,3 +145,62 @@ fn a_healthy_drive_keeps_every_source_trusted() {
         );
     }
 }
+
+/// The fixture with `fault` applied to its onboard samples.
+fn onboard_fault(fault: impl Fn(&mut driftless::sensors::OnboardSample)) -> Drive {
+    let mut drive = fixture();
+    for s in drive.onboard.as_mut().expect("onboard stream") {
+        fault(s);
+    }
+    drive
+}
+
+/// The learned source with the kinematic fallback under an onboard fault: never more
+/// than 10 % above the fallback alone under the same fault.
+fn within_the_fallback(drive: &Drive, what: &str) -> Vec<(String, SourceState, u32)> {
+    let (chain, monitors, _) = run(drive, "evc-mamba", &["kinematic"]);
+    let (alone, _, _) = run(drive, "kinematic", &[]);
+    assert!(
+        chain <= 1.1 * alone,
+        "{what}: with the chain {chain:.2} m, kinematic alone {alone:.2} m ({monitors:?})"
+    );
+    monitors
+}
+
+#[test]
+fn one_frozen_wheel_speed_steering_offset_and_tyre_scale_stay_within_the_fallback() {
+    // the rear left wheel speed holds its value from 60 s on (measured: chain 1.49 m,
+    // kinematic alone 6.04 m; the learned source was suspended once and re-admitted)
+    let hold = fixture()
+        .onboard
+        .as_deref()
+        .and_then(|o| o.iter().find(|s| s.t >= BEFORE).copied())
+        .expect("a sample at the fault");
+    let frozen = onboard_fault(|s| {
+        if s.t >= BEFORE {
+            s.wheel_speed_rl = hold.wheel_speed_rl;
+        }
+    });
+    let monitors = within_the_fallback(&frozen, "frozen rear-left wheel");
+    assert!(suspended(&monitors, "evc-mamba"), "{monitors:?}");
+    // a 5 deg offset of the steering wheel angle, and 5 % on every wheel and the
+    // speedometer (the scale state takes the latter in while GNSS is there)
+    within_the_fallback(
+        &onboard_fault(|s| s.steering_wheel_angle += 5f64.to_radians()),
+        "steering offset",
+    );
+    within_the_fallback(
+        &onboard_fault(|s| {
+            for w in [
+                &mut s.wheel_speed_fl,
+                &mut s.wheel_speed_fr,
+                &mut s.wheel_speed_rl,
+                &mut s.wheel_speed_rr,
+                &mut s.speedometer,
+            ] {
+                *w *= 1.05;
+            }
+        }),
+        "5 % wheel scale",
+    );
+}
