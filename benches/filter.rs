@@ -38,7 +38,7 @@ fn bench(c: &mut Criterion) {
     let accel = Vector3::from(ACCEL);
     let gyro = Vector3::from(GYRO);
     let mut f = ours();
-    g.bench_function("driftless predict (f64, 16 states)", |b| {
+    g.bench_function("driftless predict (f64, 18 states)", |b| {
         b.iter(|| f.predict(black_box(&accel), black_box(&gyro), black_box(DT)))
     });
     let mut other = eskf::Builder::new()

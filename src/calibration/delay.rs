@@ -83,22 +83,21 @@ impl DelayEstimator {
         self.estimate
     }
 
-    /// The gyro's rate at `t` by linear interpolation.
-    fn gyro_at(&self, t: f64) -> Option<f64> {
-        let i = self.gyro.partition_point(|(ti, _)| *ti < t);
-        if i == 0 || i >= self.gyro.len() {
-            return None;
-        }
-        let ((t0, r0), (t1, r1)) = (self.gyro[i - 1], self.gyro[i]);
-        Some(r0 + (r1 - r0) * (t - t0) / (t1 - t0))
-    }
-
     fn correlation(&self, lag: f64) -> Option<f64> {
         let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        // both histories are in time order: one pass with a cursor into the gyro's
+        // (the estimator runs every EVERY seconds over 20 s of both, at 151 lags)
+        let mut i = 0;
         for &(t, b) in &self.onboard {
-            let Some(a) = self.gyro_at(t - lag) else {
+            let at = t - lag;
+            while i < self.gyro.len() && self.gyro[i].0 < at {
+                i += 1;
+            }
+            if i == 0 || i >= self.gyro.len() {
                 continue;
-            };
+            }
+            let ((t0, r0), (t1, r1)) = (self.gyro[i - 1], self.gyro[i]);
+            let a = r0 + (r1 - r0) * (at - t0) / (t1 - t0);
             n += 1.0;
             sa += a;
             sb += b;
@@ -119,9 +118,24 @@ impl DelayEstimator {
 
     fn solve(&self) -> Option<DelayEstimate> {
         let steps = (MAX_DELAY / STEP).round() as usize;
-        let c: Vec<Option<f64>> = (0..=steps)
-            .map(|k| self.correlation(k as f64 * STEP))
-            .collect();
+        // every COARSE-th lag, then every lag around the best of those: the correlation
+        // of two yaw rates is smooth over tens of milliseconds
+        const COARSE: usize = 5;
+        let mut c: Vec<Option<f64>> = vec![None; steps + 1];
+        for k in (0..=steps).step_by(COARSE) {
+            c[k] = self.correlation(k as f64 * STEP);
+        }
+        let (coarse, _) = c
+            .iter()
+            .enumerate()
+            .filter_map(|(k, v)| v.map(|v| (k, v)))
+            .max_by(|a, b| a.1.total_cmp(&b.1))?;
+        let around = coarse.saturating_sub(COARSE)..=(coarse + COARSE).min(steps);
+        for (k, v) in c.iter_mut().enumerate().filter(|(k, _)| around.contains(k)) {
+            if v.is_none() {
+                *v = self.correlation(k as f64 * STEP);
+            }
+        }
         let (k, best) = c
             .iter()
             .enumerate()
