@@ -96,6 +96,8 @@ fn eval_writes_the_report_and_velocity_sources_bound_the_drift() {
             let v = d[key].as_f64().expect(key);
             assert!((0.0..=1.0).contains(&v), "{m} {key} {v}");
         }
+        // healthy simulated drives: the monitor suspends no baseline source
+        assert_eq!(d["windows_suspended"].as_u64(), Some(0), "{m}: {d}");
         let nees = r["nees_curve"][m]["30"].as_array().expect("nees curve");
         assert!(nees.len() >= 29 && nees.iter().all(|p| p[1].as_f64().is_some_and(|v| v >= 0.0)));
     }

@@ -82,6 +82,9 @@ pub struct DriftStats {
     pub misleading_rate: f64,
     /// Fraction of outage poses whose protection level was below the alert limit.
     pub availability: f64,
+    /// Windows in which the source monitor suspended the method's own source (and the
+    /// session fell back), from the session's start to the window's end.
+    pub windows_suspended: usize,
 }
 
 /// The horizontal error while GNSS is there.
@@ -523,6 +526,8 @@ pub fn truth_position_at(truth: &[TruthSample], t: f64) -> Vector2<f64> {
 struct Run {
     outage: Vec<OutageSample>,
     tracking: Vec<f64>,
+    /// Suspensions of the method's own source by the source monitor.
+    suspensions: u32,
 }
 
 /// Replays a drive through a session from `from` until `until`, with GNSS off in
@@ -543,6 +548,7 @@ fn replay(
     let mut run = Run {
         outage: Vec::new(),
         tracking: Vec::new(),
+        suspensions: 0,
     };
     stream(
         &mut session,
@@ -584,6 +590,10 @@ fn replay(
             Ok(true)
         },
     )?;
+    run.suspensions = session
+        .monitors()
+        .next()
+        .map_or(0, |(_, m)| m.suspensions());
     Ok(run)
 }
 
@@ -895,6 +905,7 @@ pub fn evaluate(
             let mut maxima_from_start = Vec::new();
             let (mut inside, mut total) = (0usize, 0usize);
             let (mut misleading, mut available) = (0usize, 0usize);
+            let mut windows_suspended = 0;
             let mut sums: Vec<(f64, usize)> = Vec::new();
             let mut nees: Vec<(f64, usize)> = Vec::new();
             for (window, &(drive, _, _)) in plan.iter().zip(&plan_index) {
@@ -908,7 +919,9 @@ pub fn evaluate(
                 let Run {
                     outage: run,
                     tracking: tracked,
+                    suspensions,
                 } = replay(&sources, d, method, &filter, from, span)?;
+                windows_suspended += usize::from(suspensions > 0);
                 tracking.extend(tracked);
                 let worst = run.iter().map(|r| r.error).fold(0.0, f64::max);
                 if config.skip > 0.0 {
@@ -986,6 +999,7 @@ pub fn evaluate(
                         containment_2sigma: f64::NAN,
                         misleading_rate: f64::NAN,
                         availability: f64::NAN,
+                        windows_suspended: 0,
                     },
                 );
             }
@@ -1015,6 +1029,7 @@ pub fn evaluate(
                     containment_2sigma: rate(inside),
                     misleading_rate: rate(misleading),
                     availability: rate(available),
+                    windows_suspended,
                 },
             );
         }
@@ -1095,7 +1110,7 @@ impl Report {
             .unwrap_or_default();
         let mut s = String::from("| method |");
         for d in &durations {
-            s += &format!(" {d} s: misleading, available |");
+            s += &format!(" {d} s: misleading, available, windows with a suspension |");
         }
         s += "\n|---|";
         s += &"---|".repeat(durations.len());
@@ -1105,9 +1120,11 @@ impl Report {
             for d in &durations {
                 let v = &per[d];
                 s += &format!(
-                    " {:.2e}, {:.1} % |",
+                    " {:.2e}, {:.1} %, {}/{} |",
                     v.misleading_rate,
-                    100.0 * v.availability
+                    100.0 * v.availability,
+                    v.windows_suspended,
+                    v.n
                 );
             }
             s += "\n";
