@@ -1102,34 +1102,18 @@ impl Report {
 
     /// The integrity figures per method and outage duration as Markdown.
     pub fn integrity_markdown(&self) -> String {
-        let durations: Vec<String> = self
-            .drift
-            .values()
-            .next()
-            .map(|d| d.keys().cloned().collect())
-            .unwrap_or_default();
-        let mut s = String::from("| method |");
-        for d in &durations {
-            s += &format!(" {d} s: misleading, available, windows with a suspension |");
-        }
-        s += "\n|---|";
-        s += &"---|".repeat(durations.len());
-        s += "\n";
-        for (m, per) in &self.drift {
-            s += &format!("| {m} |");
-            for d in &durations {
-                let v = &per[d];
-                s += &format!(
-                    " {:.2e}, {:.1} %, {}/{} |",
+        self.per_duration_table(
+            |d| format!("{d} s: misleading, available, windows with a suspension"),
+            |v| {
+                format!(
+                    "{:.2e}, {:.1} %, {}/{}",
                     v.misleading_rate,
                     100.0 * v.availability,
                     v.windows_suspended,
                     v.n
-                );
-            }
-            s += "\n";
-        }
-        s
+                )
+            },
+        )
     }
 
     /// Table I and Table II as Markdown.
@@ -1144,15 +1128,42 @@ impl Report {
                 x.mae, x.rmse, y.mae, y.rmse
             );
         }
+        s += "\n";
+        s += &self.per_duration_table(
+            |d| format!("{d} s"),
+            |v| {
+                if v.n == 0 {
+                    "– (no window fits)".into()
+                } else {
+                    format!(
+                        "{:.2} ± {:.2} (n={}, 2σ {:.0} %)",
+                        v.mean,
+                        v.std,
+                        v.n,
+                        100.0 * v.containment_2sigma
+                    )
+                }
+            },
+        );
+        s
+    }
+
+    /// A Markdown table of the drift figures, a row per method and a column per outage
+    /// duration: `header` names a column, `cell` writes one.
+    fn per_duration_table(
+        &self,
+        header: impl Fn(&str) -> String,
+        cell: impl Fn(&DriftStats) -> String,
+    ) -> String {
         let durations: Vec<String> = self
             .drift
             .values()
             .next()
             .map(|d| d.keys().cloned().collect())
             .unwrap_or_default();
-        s += "\n| method |";
+        let mut s = String::from("| method |");
         for d in &durations {
-            s += &format!(" {d} s |");
+            s += &format!(" {} |", header(d));
         }
         s += "\n|---|";
         s += &"---|".repeat(durations.len());
@@ -1160,18 +1171,7 @@ impl Report {
         for (m, per) in &self.drift {
             s += &format!("| {m} |");
             for d in &durations {
-                let v = &per[d];
-                if v.n == 0 {
-                    s += " – (no window fits) |";
-                    continue;
-                }
-                s += &format!(
-                    " {:.2} ± {:.2} (n={}, 2σ {:.0} %) |",
-                    v.mean,
-                    v.std,
-                    v.n,
-                    100.0 * v.containment_2sigma
-                );
+                s += &format!(" {} |", cell(&per[d]));
             }
             s += "\n";
         }
