@@ -841,6 +841,33 @@ mod tests {
     }
 
     #[test]
+    fn a_snapshot_from_before_the_correlated_states_still_loads() {
+        let f = filter();
+        let mut st = f.save();
+        // the 16x16 covariance of a filter without c: the upper-left block, column-major
+        const OLD: usize = N - 2;
+        let full = f.covariance();
+        st.p = (0..OLD)
+            .flat_map(|c| (0..OLD).map(move |r| (r, c)))
+            .map(|(r, c)| full[(r, c)])
+            .collect();
+        let mut g = filter();
+        g.load(&st).expect("a 16-state snapshot");
+        for r in 0..N {
+            for c in 0..N {
+                let want = if r < OLD && c < OLD {
+                    full[(r, c)]
+                } else {
+                    0.0
+                };
+                assert_eq!(g.covariance()[(r, c)], want, "({r}, {c})");
+            }
+        }
+        st.p.pop();
+        assert!(g.load(&st).is_err(), "any other size is refused");
+    }
+
+    #[test]
     fn zero_velocity_update_stops_the_filter() {
         let mut f = filter();
         f.x.v = Vector3::new(0.05, -0.02, 0.01);
