@@ -75,9 +75,13 @@ impl Default for SessionDefaults {
 pub const DEFAULT_FALLBACK: [&str; 1] = ["kinematic"];
 
 /// The chain of fallbacks for a session of `source`: `fallback` without `source`, `none`
-/// (which is what is left at the end of any chain) or repeats.
+/// (which is what is left at the end of any chain) or repeats; none for a session
+/// without correction.
 pub fn fallback_chain(source: &str, fallback: &[String]) -> Vec<String> {
     let mut out: Vec<String> = Vec::new();
+    if source == "none" {
+        return out; // no correction is where every chain ends
+    }
     for f in fallback {
         if f != source && f != "none" && !out.contains(f) {
             out.push(f.clone());
@@ -181,6 +185,16 @@ impl OpenSpec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_chain_leaves_out_the_source_itself_none_and_repeats() {
+        let fb: Vec<String> = ["kinematic", "none", "correvit", "kinematic"]
+            .map(String::from)
+            .to_vec();
+        assert_eq!(fallback_chain("evc-mamba", &fb), ["kinematic", "correvit"]);
+        assert_eq!(fallback_chain("kinematic", &fb), ["correvit"]);
+        assert!(fallback_chain("none", &fb).is_empty());
+    }
 
     #[test]
     fn the_defaults_pass_and_each_bad_field_is_named() {
