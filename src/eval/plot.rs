@@ -14,6 +14,23 @@ use super::{EvalError, Report};
 /// Figure size in pixels (SVG user units too).
 const SIZE: (u32, u32) = (900, 640);
 
+/// The legend box every figure draws: white, framed, at `pos`.
+macro_rules! legend {
+    ($chart:expr, $pos:expr) => {
+        $chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .position($pos)
+            .draw()?
+    };
+}
+
+/// A line series' key in the legend.
+fn line_key(c: RGBColor) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
+}
+
 /// The same colour for a method in every figure.
 fn color(method: &str, index: usize) -> RGBColor {
     match method {
@@ -105,14 +122,9 @@ fn draw_trajectory<DB: DrawingBackend>(
                 c.stroke_width(2),
             ))?
             .label(method.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            .legend(line_key(c));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()?;
+    legend!(chart, SeriesLabelPosition::UpperRight);
     // the same outage as error against time: at road scale the tracks overlap
     let top = report
         .trajectories
@@ -201,14 +213,9 @@ fn draw_drift<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>)
                 c.stroke_width(2),
             ))?
             .label(method.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            .legend(line_key(c));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()?;
+    legend!(chart, SeriesLabelPosition::LowerRight);
     root.present()
 }
 
@@ -268,14 +275,9 @@ fn draw_nees<DB: DrawingBackend>(report: &Report, root: DrawingArea<DB, Shift>) 
                 c.stroke_width(2),
             ))?
             .label(method.as_str())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+            .legend(line_key(c));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()?;
+    legend!(chart, SeriesLabelPosition::UpperLeft);
     root.present()
 }
 
@@ -353,12 +355,7 @@ fn draw_stanford<DB: DrawingBackend>(
             .label(method.as_str())
             .legend(move |(x, y)| Circle::new((x + 10, y), 4, c.filled()));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()?;
+    legend!(chart, SeriesLabelPosition::UpperLeft);
     root.present()
 }
 
@@ -402,17 +399,10 @@ fn draw_calibration<DB: DrawingBackend>(
             chart
                 .draw_series(LineSeries::new(points.clone(), c.stroke_width(2)))?
                 .label(format!("{method} (r = {:.2})", cal.pearson_r))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2))
-                });
+                .legend(line_key(c));
             chart.draw_series(points.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .position(SeriesLabelPosition::UpperLeft)
-            .draw()?;
+        legend!(chart, SeriesLabelPosition::UpperLeft);
     }
     root.present()
 }
