@@ -139,13 +139,27 @@ pub struct EskfState {
     pub gated: std::collections::BTreeMap<String, u64>,
     /// Refused (not positive definite) updates by kind.
     pub not_positive_definite: std::collections::BTreeMap<String, u64>,
+    /// The covariance of the actual error under the sources' error models, column-major
+    /// (absent: the design's own, `p`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub actual: Option<Vec<f64>>,
 }
 
-/// The error-state EKF: 15 navigation states and the velocity source's scale factor.
+/// The error-state EKF: 15 navigation states, the velocity source's scale factor and its
+/// correlated error.
+///
+/// It keeps two covariances. The design covariance `p` gives the gains and the gates:
+/// it takes each velocity as white with the source's own sigma, and never estimates the
+/// correlated error (its `c` block stays zero). The actual covariance is that of the
+/// errors this very filter makes when the sources' errors are as their error models say
+/// (calibrated variances, a Gauss-Markov part): the same transition, the same gains,
+/// Joseph's form with the model's noise (a suboptimal filter's covariance analysis,
+/// Maybeck 1979, ch. 6). The mean is the design's; the covariance it reports is the
+/// actual one (`docs/filter.md`).
 ///
 /// It keeps its state to itself: callers read the estimate and its covariance through
 /// the accessors and change them only through predictions, updates and the operations
-/// below, so that the covariance stays symmetric and positive definite.
+/// below, so that the covariances stay symmetric and positive definite.
 #[derive(Debug, Clone)]
 pub struct Eskf {
     x: Nominal,
@@ -159,8 +173,11 @@ pub struct Eskf {
     rejections: Rejections,
     /// Measured noise beyond `noise` (densities² per body axis): accelerometer, gyro.
     vibration: (Vector3<f64>, Vector3<f64>),
-    /// The velocity source's correlated error process.
+    /// The velocity source's correlated error process (of the actual covariance).
     correlated: GaussMarkov,
+    /// The actual covariance; `None` while it is the design's (no error model has
+    /// differed from white yet).
+    actual: Option<Box<Cov>>,
 }
 
 /// A first-order Gauss-Markov process per axis, `ċ = -c/τ + w`: correlation time (s)
@@ -209,22 +226,55 @@ impl Eskf {
             rejections: Rejections::default(),
             vibration: (Vector3::zeros(), Vector3::zeros()),
             correlated: GaussMarkov::WHITE,
+            actual: None,
         }
     }
 
     /// The velocity source's correlated error now: its correlation times and stationary
-    /// variances (which follow the source's sigma). Where the state's variance is below
-    /// the new stationary one it is raised to it at once: a source that says it is less
-    /// sure is less sure now, not one correlation time later.
+    /// variances (which follow the source's sigma), in the actual covariance. Where its
+    /// variance is below the new stationary one it is raised to it at once: a source
+    /// that says it is less sure is less sure now, not one correlation time later.
     pub fn set_correlated_error(&mut self, process: GaussMarkov) {
-        for k in 0..2 {
-            let i = I::C + k;
-            let var = process.var[k];
-            if var.is_finite() && var > self.p[(i, i)] {
-                self.p[(i, i)] = var;
+        if process.var.iter().any(|v| *v > 0.0) || self.actual.is_some() {
+            let a = self.actual_mut();
+            for k in 0..2 {
+                let i = I::C + k;
+                let var = process.var[k];
+                if var.is_finite() && var > a[(i, i)] {
+                    a[(i, i)] = var;
+                }
             }
         }
         self.correlated = process;
+    }
+
+    /// Another source takes over: its correlated error is not the last one's (zero
+    /// until its first estimate raises it to its own stationary variance).
+    pub fn forget_correlated_error(&mut self) {
+        self.x.c = Vector2::zeros();
+        self.correlated = GaussMarkov::WHITE;
+        self.each_covariance(|p| {
+            for k in 0..2 {
+                for j in 0..N {
+                    p[(I::C + k, j)] = 0.0;
+                    p[(j, I::C + k)] = 0.0;
+                }
+            }
+        });
+    }
+
+    /// The actual covariance, split from the design's on first use.
+    fn actual_mut(&mut self) -> &mut Cov {
+        let p = &self.p;
+        self.actual.get_or_insert_with(|| Box::new(*p))
+    }
+
+    /// Both covariances, for an operation that changes them alike.
+    fn each_covariance(&mut self, mut op: impl FnMut(&mut Cov)) {
+        op(&mut self.p);
+        if let Some(a) = &mut self.actual {
+            op(a);
+        }
     }
 
     /// The correlated error's process (see [`Eskf::set_correlated_error`]).
@@ -262,40 +312,52 @@ impl Eskf {
         &self.x
     }
 
-    /// The whole error-state covariance.
-    pub fn covariance(&self) -> &Cov {
+    /// The design covariance: what the gains and gates are computed from.
+    pub fn design_covariance(&self) -> &Cov {
         &self.p
+    }
+
+    /// The actual error-state covariance (the design's where no error model differs):
+    /// what every reported covariance below is taken from.
+    pub fn covariance(&self) -> &Cov {
+        self.actual.as_deref().unwrap_or(&self.p)
     }
 
     /// The horizontal position covariance (m², ENU x and y).
     pub fn horizontal_position_covariance(&self) -> Matrix2<f64> {
-        self.p.fixed_view::<2, 2>(I::P, I::P).into_owned()
+        self.covariance()
+            .fixed_view::<2, 2>(I::P, I::P)
+            .into_owned()
     }
 
     /// The covariance of `[δp, δv, δθ]`: position, velocity, attitude.
     pub fn pose_covariance(&self) -> SMatrix<f64, 9, 9> {
-        self.p.fixed_view::<9, 9>(I::P, I::P).into_owned()
+        self.covariance()
+            .fixed_view::<9, 9>(I::P, I::P)
+            .into_owned()
     }
 
     /// The covariance of the 15 navigation states (without the scale factor).
     pub fn navigation_covariance(&self) -> SMatrix<f64, { I::NAVIGATION }, { I::NAVIGATION }> {
-        self.p
+        self.covariance()
             .fixed_view::<{ I::NAVIGATION }, { I::NAVIGATION }>(I::P, I::P)
             .into_owned()
     }
 
     /// The standard deviation of the velocity scale factor (1).
     pub fn scale_std(&self) -> f64 {
-        self.p[(I::SCALE, I::SCALE)].max(0.0).sqrt()
+        self.covariance()[(I::SCALE, I::SCALE)].max(0.0).sqrt()
     }
 
     /// Adds `position` (m²) and `velocity` (m²/s²) to the variance of each position and
     /// velocity axis: the filter admits it is less sure of where it is than it thought.
     pub fn inflate_position_velocity(&mut self, position: f64, velocity: f64) {
-        for k in 0..3 {
-            self.p[(I::P + k, I::P + k)] += position;
-            self.p[(I::V + k, I::V + k)] += velocity;
-        }
+        self.each_covariance(|p| {
+            for k in 0..3 {
+                p[(I::P + k, I::P + k)] += position;
+                p[(I::V + k, I::V + k)] += velocity;
+            }
+        });
     }
 
     /// Puts position and velocity where an outside source (a run of GNSS fixes) says
@@ -311,27 +373,31 @@ impl Eskf {
     ) {
         self.x.p = p;
         self.x.v = v;
-        for k in 0..6 {
-            for j in 0..N {
-                self.p[(I::P + k, j)] = 0.0;
-                self.p[(j, I::P + k)] = 0.0;
+        self.each_covariance(|cov| {
+            for k in 0..6 {
+                for j in 0..N {
+                    cov[(I::P + k, j)] = 0.0;
+                    cov[(j, I::P + k)] = 0.0;
+                }
             }
-        }
-        for k in 0..3 {
-            self.p[(I::P + k, I::P + k)] = var_p[k].max(1e-6);
-            self.p[(I::V + k, I::V + k)] = var_v[k].max(1e-6);
-        }
+            for k in 0..3 {
+                cov[(I::P + k, I::P + k)] = var_p[k].max(1e-6);
+                cov[(I::V + k, I::V + k)] = var_v[k].max(1e-6);
+            }
+        });
     }
 
     /// Puts the velocity source's scale factor at `s` with variance `var`, uncorrelated
     /// with the rest: another source takes over, with the scale it showed while waiting.
     pub fn reset_scale(&mut self, s: f64, var: f64) {
         self.x.s = s;
-        for j in 0..N {
-            self.p[(I::SCALE, j)] = 0.0;
-            self.p[(j, I::SCALE)] = 0.0;
-        }
-        self.p[(I::SCALE, I::SCALE)] = var.max(0.0);
+        self.each_covariance(|p| {
+            for j in 0..N {
+                p[(I::SCALE, j)] = 0.0;
+                p[(j, I::SCALE)] = 0.0;
+            }
+            p[(I::SCALE, I::SCALE)] = var.max(0.0);
+        });
     }
 
     /// The rate of change of the body-frame velocity (m/s²) at the current state for an
@@ -354,28 +420,38 @@ impl Eskf {
             p: self.p.iter().copied().collect(),
             gated: name(&self.rejections.gated),
             not_positive_definite: name(&self.rejections.not_positive_definite),
+            actual: self.actual.as_ref().map(|a| a.iter().copied().collect()),
         }
     }
 
-    /// Restores [`Eskf::save`]'s output; the covariance must be 18x18 (or the 16x16 of
+    /// Restores [`Eskf::save`]'s output; the covariances must be 18x18 (or the 16x16 of
     /// a snapshot from before the correlated-error states, which then start at zero
     /// variance) and finite.
     pub fn load(&mut self, s: &EskfState) -> Result<(), String> {
-        const OLD: usize = N - 2;
-        if !(s.p.len() == N * N || s.p.len() == OLD * OLD) || s.p.iter().any(|v| !v.is_finite()) {
-            return Err(format!(
-                "covariance: {} values, expected {} finite",
-                s.p.len(),
-                N * N
-            ));
-        }
-        self.x = s.x;
-        self.p = if s.p.len() == N * N {
-            Cov::from_column_slice(&s.p)
-        } else {
-            let old = nalgebra::DMatrix::from_column_slice(OLD, OLD, &s.p);
-            Cov::from_fn(|i, j| if i < OLD && j < OLD { old[(i, j)] } else { 0.0 })
+        let p = covariance_from(&s.p).map_err(|e| format!("covariance: {e}"))?;
+        let actual = match &s.actual {
+            None => None,
+            Some(a) => Some(Box::new(
+                covariance_from(a).map_err(|e| format!("actual: {e}"))?,
+            )),
         };
+        self.x = s.x;
+        self.p = p;
+        self.actual = actual;
+        // the design never estimates the correlated error (a snapshot of a build whose
+        // design did keeps it in the actual covariance only)
+        if self.actual.is_none()
+            && (0..N).any(|j| self.p[(I::C, j)] != 0.0 || self.p[(I::C + 1, j)] != 0.0)
+        {
+            self.actual = Some(Box::new(self.p));
+        }
+        self.x.c = Vector2::zeros();
+        for k in 0..2 {
+            for j in 0..N {
+                self.p[(I::C + k, j)] = 0.0;
+                self.p[(j, I::C + k)] = 0.0;
+            }
+        }
         let kind = |k: &str| -> Option<&'static str> {
             ["velocity", "gnss", "zero_velocity"]
                 .into_iter()
@@ -477,8 +553,9 @@ impl Eskf {
         }
     }
 
-    /// Discrete process noise over `dt` (Solà, eq. 262: V, Θ, A, Ω on v, θ, b_a, b_w;
-    /// and the scale factor's walk).
+    /// Discrete process noise of the design over `dt` (Solà, eq. 262: V, Θ, A, Ω on v,
+    /// θ, b_a, b_w; and the scale factor's walk). The actual covariance adds
+    /// [`Eskf::correlated_noise`].
     pub fn process_noise(&self, dt: f64) -> Cov {
         let mut q = Cov::zeros();
         let n = &self.noise;
@@ -493,11 +570,6 @@ impl Eskf {
             }
         }
         q[(I::SCALE, I::SCALE)] = self.scale_walk * self.scale_walk * dt;
-        // the Gauss-Markov states: exactly the variance that keeps them stationary
-        let phi = self.correlated.decay(dt);
-        for k in 0..2 {
-            q[(I::C + k, I::C + k)] = self.correlated.var[k] * (1.0 - phi[k] * phi[k]);
-        }
         // the measured excess: body-axis accelerometer noise rotated into ENU, gyro noise
         // on the body-frame attitude error
         let (a, g) = &self.vibration;
@@ -515,20 +587,50 @@ impl Eskf {
         q
     }
 
-    /// One IMU sample: nominal state and covariance forward by `dt`.
+    /// The Gauss-Markov states' process noise over `dt`: exactly the variance that keeps
+    /// them stationary (diagonal, `[c_x, c_y]`).
+    pub fn correlated_noise(&self, dt: f64) -> Vector2<f64> {
+        let phi = self.correlated.decay(dt);
+        self.correlated
+            .var
+            .zip_map(&phi, |var, phi| var * (1.0 - phi * phi))
+    }
+
+    /// One IMU sample: nominal state and covariances forward by `dt`.
     pub fn predict(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>, dt: f64) {
         let f = self.transition_blocks(&self.x, accel, gyro, dt);
         self.x = self.propagate_nominal(&self.x, accel, gyro, dt);
         // F P Fᵀ of a symmetric P is symmetric by construction, and so is Q
-        self.p = f.propagate(&self.p);
         let q = self.process_noise(dt);
+        self.p = f.propagate(&self.p);
         self.p += q;
+        let qc = self.correlated_noise(dt);
+        if let Some(a) = &mut self.actual {
+            **a = f.propagate(a) + q;
+            for k in 0..2 {
+                a[(I::C + k, I::C + k)] += qc[k];
+            }
+        }
     }
 
     /// Apply a measurement: gate, Joseph-form update, positive-definiteness guard, injection, reset.
     pub fn update(&mut self, m: &Measurement) -> UpdateOutcome {
         let lin = self.linearize(m);
-        self.apply(m.kind(), lin)
+        let r = lin.r;
+        self.apply(m.kind(), lin, r)
+    }
+
+    /// Apply a velocity measurement whose gain follows its own covariance (the source's
+    /// sigma, white), while its actual error is `white` now plus the correlated error
+    /// states: the actual covariance takes that noise through the same gain.
+    pub fn update_velocity(&mut self, m: &Measurement, white: &Matrix2<f64>) -> UpdateOutcome {
+        let lin = self.linearize(m);
+        let mut r = lin.r;
+        r.fixed_view_mut::<2, 2>(0, 0).copy_from(white);
+        if r != lin.r {
+            self.actual_mut();
+        }
+        self.apply(m.kind(), lin, r)
     }
 
     /// The normalised innovation squared of a measurement and its degrees of freedom,
@@ -554,7 +656,13 @@ impl Eskf {
         }
     }
 
-    fn apply<const M: usize>(&mut self, kind: &'static str, lin: Linearized<M>) -> UpdateOutcome {
+    /// The update with design noise `lin.r` and actual noise `r_actual`.
+    fn apply<const M: usize>(
+        &mut self,
+        kind: &'static str,
+        lin: Linearized<M>,
+        r_actual: SMatrix<f64, M, M>,
+    ) -> UpdateOutcome {
         let Linearized { residual: y, h, r } = lin;
         let ht = h.transpose();
         let s = h * self.p * ht + r;
@@ -575,6 +683,11 @@ impl Eskf {
             self.rejections.not_positive_definite(kind);
             return UpdateOutcome::NotPositiveDefinite;
         }
+        // the actual error through the same gain: Joseph's form holds for any gain
+        let actual = self.actual.as_ref().map(|a| {
+            let pa = ikh * **a * ikh.transpose() + k * r_actual * k.transpose();
+            0.5 * (pa + pa.transpose())
+        });
         let dx: ErrorVec = k * y;
         self.x = self.x.inject(&dx);
         // reset: the error is now about the new nominal (Solà eq. 287)
@@ -583,8 +696,32 @@ impl Eskf {
         g.fixed_view_mut::<3, 3>(I::THETA, I::THETA)
             .copy_from(&(Matrix3::identity() - 0.5 * skew(&dtheta)));
         self.p = g * p * g.transpose();
+        if let (Some(a), Some(pa)) = (&mut self.actual, actual) {
+            **a = g * pa * g.transpose();
+        }
         UpdateOutcome::Applied { nis }
     }
+}
+
+/// A covariance from its column-major values: 18x18, or the 16x16 of a snapshot from
+/// before the correlated-error states (which then start at zero variance); finite.
+fn covariance_from(values: &[f64]) -> Result<Cov, String> {
+    const OLD: usize = N - 2;
+    if !(values.len() == N * N || values.len() == OLD * OLD)
+        || values.iter().any(|v| !v.is_finite())
+    {
+        return Err(format!(
+            "{} values, expected {} finite",
+            values.len(),
+            N * N
+        ));
+    }
+    Ok(if values.len() == N * N {
+        Cov::from_column_slice(values)
+    } else {
+        let old = nalgebra::DMatrix::from_column_slice(OLD, OLD, values);
+        Cov::from_fn(|i, j| if i < OLD && j < OLD { old[(i, j)] } else { 0.0 })
+    })
 }
 
 /// Whether `p` is positive definite over the states that are not held fixed. A state
@@ -727,7 +864,7 @@ mod tests {
         assert!(matches!(out, UpdateOutcome::Applied { .. }));
         assert!((f.x.p - truth).norm() < 0.01);
         assert!(f.p[(I::P, I::P)] < 0.1 * before);
-        assert!(f.p.cholesky().is_some());
+        assert!(positive_definite(&f.p));
     }
 
     #[test]
@@ -793,57 +930,152 @@ mod tests {
         assert!((f.x.v - v).norm() < 1e-3);
     }
 
+    /// A small deterministic normal generator (splitmix64 and Box-Muller) for the
+    /// Monte Carlo test below.
+    struct Normal(u64);
+
+    impl Normal {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+
+        fn sample(&mut self) -> f64 {
+            let (u, v) = (self.uniform().max(1e-300), self.uniform());
+            (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+        }
+    }
+
     #[test]
-    fn a_correlated_source_error_is_learned_then_forgotten_at_its_own_pace() {
-        // the velocity is known (as with GNSS); the source reads v_y 0.1 m/s off
-        let mut f = filter();
-        f.x.c = Vector2::zeros();
-        f.x.s = 0.0;
-        f.p = Cov::identity() * 1e-10;
+    fn the_actual_covariance_holds_a_correlated_source_error_that_the_design_does_not() {
+        // a car at 10 m/s east, a perfect IMU, no GNSS; its velocity source errs by a
+        // Gauss-Markov process (0.1 m/s, 2 s) plus 0.02 m/s white noise, and the design
+        // takes all of it as white at 20 Hz. Over 200 runs the spread of the position
+        // error is the actual covariance's, and several times the design's.
+        let (runs, steps, dt) = (200, 100, 0.05);
         let gm = GaussMarkov {
-            tau: Vector2::new(5.0, 2.0),
-            var: Vector2::new(0.01, 0.04),
+            tau: Vector2::new(2.0, 2.0),
+            var: Vector2::new(0.01, 0.01),
         };
-        f.set_correlated_error(gm);
-        assert_eq!(
-            f.p[(I::C + 1, I::C + 1)],
-            0.04,
-            "raised to the stationary variance"
-        );
+        let white = 0.02f64.powi(2);
+        let noise = ImuNoise {
+            accel_white: 1e-6,
+            gyro_white: 1e-9,
+            accel_bias_walk: 1e-9,
+            gyro_bias_walk: 1e-12,
+        };
+        let truth = Nominal {
+            v: Vector3::new(10.0, 0.0, 0.0),
+            ..Nominal::identity()
+        };
+        let mut p0 = Cov::zeros();
+        for (block, var) in [
+            (I::P, 1e-4),
+            (I::V, 1e-4),
+            (I::THETA, 1e-10),
+            (I::BA, 1e-12),
+            (I::BW, 1e-16),
+        ] {
+            for k in 0..3 {
+                p0[(block + k, block + k)] = var;
+            }
+        }
+        let mut rng = Normal(7);
+        let (mut sum, mut design, mut actual) =
+            (Vector2::zeros(), Matrix2::zeros(), Matrix2::zeros());
+        let mut sq = Vector2::zeros();
+        for _ in 0..runs {
+            let mut x = truth;
+            x.p += Vector3::new(rng.sample(), rng.sample(), 0.0) * 1e-2;
+            x.v += Vector3::new(rng.sample(), rng.sample(), 0.0) * 1e-2;
+            let mut f = Eskf::new(x, p0, noise, 9.81, Vector3::zeros(), Gate::new(0.999_999));
+            let mut c = Vector2::new(rng.sample(), rng.sample()) * gm.var.x.sqrt();
+            let phi = (-dt / gm.tau.x).exp();
+            let mut t = truth;
+            for _ in 0..steps {
+                f.predict(&Vector3::new(0.0, 0.0, 9.81), &Vector3::zeros(), dt);
+                t.p += t.v * dt;
+                for k in 0..2 {
+                    c[k] = phi * c[k] + (gm.var[k] * (1.0 - phi * phi)).sqrt() * rng.sample();
+                }
+                let z = Vector2::new(10.0, 0.0)
+                    + c
+                    + Vector2::new(rng.sample(), rng.sample()) * white.sqrt();
+                f.set_correlated_error(gm);
+                f.update_velocity(
+                    &Measurement::BodyVelocity {
+                        z,
+                        cov: Matrix2::identity() * (gm.var.x + white),
+                        vz_var: 1e-4,
+                    },
+                    &(Matrix2::identity() * white),
+                );
+            }
+            let e = (f.nominal().p - t.p).xy();
+            sum += e;
+            sq += e.component_mul(&e);
+            design = f
+                .design_covariance()
+                .fixed_view::<2, 2>(I::P, I::P)
+                .into_owned();
+            actual = f.horizontal_position_covariance();
+        }
+        let n = runs as f64;
+        let var = sq / n - (sum / n).component_mul(&(sum / n));
+        for k in 0..2 {
+            let ratio = var[k] / actual[(k, k)];
+            // a sample variance of 200 draws is within 25 % of the truth at 3 sigma
+            assert!(
+                (0.75..1.3).contains(&ratio),
+                "axis {k}: empirical / actual {ratio}"
+            );
+            assert!(
+                var[k] > 4.0 * design[(k, k)],
+                "axis {k}: the design's {} against {}",
+                design[(k, k)],
+                var[k]
+            );
+        }
+    }
+
+    #[test]
+    fn the_actual_covariance_is_the_designs_until_an_error_model_differs() {
+        let mut f = filter();
+        f.correlated = GaussMarkov::WHITE;
+        f.actual = None;
         let body = measurement::body_velocity(&f.x);
-        for _ in 0..50 {
-            f.update(&Measurement::BodyVelocity {
-                z: Vector2::new(body.x, body.y + 0.1),
-                cov: Matrix2::identity() * 1e-2,
-                vz_var: body.z * body.z + 1e-2,
-            });
-        }
-        assert!((f.x.c.y - 0.1).abs() < 5e-3, "c = {}", f.x.c);
-        assert!((measurement::body_velocity(&f.x) - body).norm() < 1e-3);
-        // no source for three correlation times of c_y: the estimate decays by e^-3 and
-        // its variance returns to the stationary one
-        let gravity = -f.gravity;
-        let accel = f.x.q.inverse() * gravity;
-        for _ in 0..600 {
-            f.predict(&accel, &Vector3::zeros(), 0.01);
-        }
-        let want = 0.1 * (-3.0f64).exp();
-        assert!(
-            (f.x.c.y - want).abs() < 1e-3,
-            "c_y = {}, want {want}",
-            f.x.c.y
-        );
-        let var = f.p[(I::C + 1, I::C + 1)];
-        assert!(
-            var > 0.9 * 0.04 && var <= 0.04 * (1.0 + 1e-9),
-            "var = {var}"
-        );
+        let m = Measurement::BodyVelocity {
+            z: Vector2::new(body.x + 0.01, body.y),
+            cov: Matrix2::identity() * 1e-2,
+            vz_var: 1e-2,
+        };
+        f.set_correlated_error(GaussMarkov::WHITE);
+        f.update_velocity(&m, &(Matrix2::identity() * 1e-2));
+        assert!(f.actual.is_none());
+        assert_eq!(f.covariance(), f.design_covariance());
+        // a calibrated white part smaller than the sigma: the actual covariance splits
+        // off, the mean is the design's alike
+        let mut g = f.clone();
+        f.update(&m);
+        g.update_velocity(&m, &(Matrix2::identity() * 1e-3));
+        assert_eq!(f.nominal(), g.nominal());
+        assert_eq!(f.design_covariance(), g.design_covariance());
+        assert!(g.covariance()[(I::V, I::V)] < g.design_covariance()[(I::V, I::V)]);
+        // and it survives a snapshot
+        let mut h = filter();
+        h.load(&g.save()).expect("load");
+        assert_eq!(h.covariance(), g.covariance());
+        assert_eq!(h.design_covariance(), g.design_covariance());
     }
 
     #[test]
     fn a_snapshot_from_before_the_correlated_states_still_loads() {
         let f = filter();
         let mut st = f.save();
+        st.actual = None;
         // the 16x16 covariance of a filter without c: the upper-left block, column-major
         const OLD: usize = N - 2;
         let full = f.covariance();
@@ -860,7 +1092,7 @@ mod tests {
                 } else {
                     0.0
                 };
-                assert_eq!(g.covariance()[(r, c)], want, "({r}, {c})");
+                assert_eq!(g.design_covariance()[(r, c)], want, "({r}, {c})");
             }
         }
         st.p.pop();

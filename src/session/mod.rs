@@ -447,10 +447,13 @@ impl Session {
                 e.v += f.body_acceleration(&accel, &gyro).xy() * shift;
             }
         }
-        // the source's error: a white part for this update, a correlated part that the
-        // filter's Gauss-Markov states carry
+        // the gain takes the source's own sigma as white (the design: what the drift
+        // figures are tuned with); the actual covariance takes its error model, a
+        // calibrated white part for this update and a correlated part in the filter's
+        // Gauss-Markov states
         let link = &mut self.chain[i];
         let model = link.source.error_model();
+        let own = e.var.component_div(&model.variance_scale());
         let rho = if self.config.correlated_errors {
             model.correlated()
         } else {
@@ -462,7 +465,7 @@ impl Session {
         // of a degree: the constraint's sigma grows with the speed
         let vz_var = (self.config.vz_var.sqrt() + self.config.vz_pitch * e.v.x.abs()).powi(2);
         let measurement = |scale: f64| {
-            let cov = Matrix2::from_diagonal(&(white * scale));
+            let cov = Matrix2::from_diagonal(&(own * scale));
             match e.frame {
                 VelocityFrame::Horizontal => Measurement::HorizontalVelocity {
                     z: e.v,
@@ -491,11 +494,17 @@ impl Session {
             link.scale.observe(e.t, e.v.x, v_x);
         }
         if active {
+            // a source the monitor de-weights has larger errors than its model says: the
+            // actual noise grows with the design's
+            let inflation = link.monitor.inflation();
             f.set_correlated_error(GaussMarkov {
                 tau: model.tau(),
-                var: e.var.component_mul(&rho),
+                var: e.var.component_mul(&rho) * inflation,
             });
-            f.update(&measurement(link.monitor.inflation()));
+            f.update_velocity(
+                &measurement(inflation),
+                &Matrix2::from_diagonal(&(white * inflation)),
+            );
         }
         if let Some((nis, dof)) = tested {
             link.monitor.observe(e.t, nis, dof);
@@ -512,6 +521,7 @@ impl Session {
         let link = &self.chain[i];
         let std = (self.config.velocity_scale_std).unwrap_or_else(|| link.source.scale_std());
         f.reset_scale(link.scale.scale().unwrap_or(0.0), std * std);
+        f.forget_correlated_error();
     }
 
     /// A filter from the initializer's navigation state and prior, with the scale

@@ -82,6 +82,11 @@ impl ErrorModel {
         }
     }
 
+    /// Variance scale per axis.
+    pub fn variance_scale(&self) -> nalgebra::Vector2<f64> {
+        nalgebra::Vector2::new(self.vx.variance_scale, self.vy.variance_scale)
+    }
+
     /// Correlated fraction per axis.
     pub fn correlated(&self) -> nalgebra::Vector2<f64> {
         nalgebra::Vector2::new(self.vx.correlated, self.vy.correlated)
@@ -94,7 +99,7 @@ impl ErrorModel {
 
     /// Scales an estimate's variances (and their aleatoric and epistemic parts alike).
     pub fn recalibrate(&self, e: &mut VelocityEstimate) {
-        let k = nalgebra::Vector2::new(self.vx.variance_scale, self.vy.variance_scale);
+        let k = self.variance_scale();
         e.var = e.var.component_mul(&k);
         if let Some(p) = &mut e.parts {
             p.aleatoric = p.aleatoric.component_mul(&k);
