@@ -215,7 +215,8 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
         };
         for (axis, a) in [("vx", model.vx), ("vy", model.vy)] {
             println!(
-                "{method} {axis}: variance x{:.3}, {:.0} % correlated over {:.2} s",
+                "{method} {axis}: sigma x{:.3}; in the filter variance x{:.3}, {:.0} % correlated over {:.2} s",
+                a.sigma_scale,
                 a.variance_scale,
                 100.0 * a.correlated,
                 a.tau_s

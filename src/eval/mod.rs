@@ -23,7 +23,9 @@ use crate::session::{
 use crate::velocity::learned::ModelError;
 pub use crate::velocity::registry::{Backend, LearnedOptions};
 use crate::velocity::registry::{Geometry, SourceError, SourceRegistry};
-use crate::velocity::{ErrorModel, VelocityFrame, VelocitySource, identify};
+use crate::velocity::{
+    AxisError, ErrorModel, ErrorSample, VelocityFrame, VelocitySource, fit_sigma_scale, identify,
+};
 
 /// Errors of an evaluation.
 #[derive(Debug, thiserror::Error)]
@@ -691,7 +693,7 @@ pub fn identify_errors(
         ..learned.clone()
     });
     sources.prepare(method)?;
-    let (mut x, mut y) = (Vec::new(), Vec::new());
+    let (mut x, mut raw, mut y) = (Vec::new(), Vec::new(), Vec::new());
     for dir in drives {
         let d = Drive::load(dir)?;
         let errs = velocity_errors(&sources, &d, method)?;
@@ -706,9 +708,16 @@ pub fn identify_errors(
                 .map(|e| (e.t, e.error.x - scale * e.v_x, e.sigma.x))
                 .collect(),
         );
+        raw.push(errs.iter().map(|e| (e.t, e.error.x, e.sigma.x)).collect());
         y.push(errs.iter().map(|e| (e.t, e.error.y, e.sigma.y)).collect());
     }
-    Ok(match (identify(&x), identify(&y)) {
+    // the reported sigma covers the error as it is (the drive's scale error included)
+    let axis = |filter: &[Vec<ErrorSample>], reported: &[Vec<ErrorSample>]| {
+        let a = identify(filter)?;
+        let (sigma_scale, _) = fit_sigma_scale(reported)?;
+        Some(AxisError { sigma_scale, ..a })
+    };
+    Ok(match (axis(&x, &raw), axis(&y, &y)) {
         (Some(vx), Some(vy)) => Some(ErrorModel { vx, vy }),
         _ => None,
     })

@@ -453,13 +453,14 @@ impl Session {
         // Gauss-Markov states
         let link = &mut self.chain[i];
         let model = link.source.error_model();
-        let own = e.var.component_div(&model.variance_scale());
+        let own = e.var.component_div(&model.reported_variance_scale());
+        let actual = own.component_mul(&model.variance_scale());
         let rho = if self.config.correlated_errors {
             model.correlated()
         } else {
             nalgebra::Vector2::zeros()
         };
-        let white = e.var.component_mul(&rho.map(|r| 1.0 - r));
+        let white = actual.component_mul(&rho.map(|r| 1.0 - r));
         // v_z = 0 holds for the road plane; the body pitches against its velocity on the
         // suspension (braking, accelerating) and the IMU's mount is known to a fraction
         // of a degree: the constraint's sigma grows with the speed
@@ -499,7 +500,7 @@ impl Session {
             let inflation = link.monitor.inflation();
             f.set_correlated_error(GaussMarkov {
                 tau: model.tau(),
-                var: e.var.component_mul(&rho) * inflation,
+                var: actual.component_mul(&rho) * inflation,
             });
             f.update_velocity(
                 &measurement(inflation),

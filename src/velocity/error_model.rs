@@ -1,9 +1,15 @@
-//! How a source's errors behave beyond the sigma it gives with each estimate, per axis:
-//! a variance scale (its sigmas recalibrated so that they cover what they claim) and
-//! the part of its error that is correlated over time, with its correlation time.
+//! How a source's errors behave beyond the sigma it gives with each estimate, per axis,
+//! in two parts for two readers:
+//!
+//! * for whoever reads the velocity (the wire), a sigma scale: its sigmas recalibrated so
+//!   that they cover what they claim, from 10 % to 90 %;
+//! * for the filter's actual covariance, a variance scale and the part of the error that
+//!   is correlated over time, with its correlation time, of what is left once the
+//!   filter's scale state has taken the drive's scale error out of `v_x`.
 //!
 //! Identified on the validation split (`driftless calibrate`) from the source's error
-//! against the truth, normalised by its own sigma: the scale is the mean square of the
+//! against the truth, normalised by its own sigma: the sigma scale minimises the largest
+//! coverage error over the levels; the variance scale is the mean square of the
 //! normalised error; the correlated part and its time are the least-squares fit of
 //! `ρ exp(-lag/τ)` to the normalised error's autocorrelation. A filter that takes a
 //! source at 10-100 Hz as white noise averages an error that lasts seconds away and
@@ -17,7 +23,12 @@ use crate::sensors::{ExternalVelocitySample, OnboardSample};
 /// One axis of an [`ErrorModel`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct AxisError {
-    /// Factor on the source's variance (1: its sigmas are right).
+    /// Factor on the sigma the source gives, for the velocity it reports: the one whose
+    /// coverage is closest to nominal at every level from 10 % to 90 %.
+    #[serde(default = "one")]
+    pub sigma_scale: f64,
+    /// Factor on the source's own variance for its error in the filter (1: its sigmas
+    /// are right).
     pub variance_scale: f64,
     /// Fraction of the (scaled) variance that is correlated over time, in `[0, 1]`.
     pub correlated: f64,
@@ -28,12 +39,16 @@ pub struct AxisError {
 impl AxisError {
     /// Sigmas as given, errors white.
     pub const WHITE: AxisError = AxisError {
+        sigma_scale: 1.0,
         variance_scale: 1.0,
         correlated: 0.0,
         tau_s: 1.0,
     };
 
     fn check(&self, axis: &str) -> Result<(), String> {
+        if !(self.sigma_scale.is_finite() && self.sigma_scale > 0.0) {
+            return Err(format!("{axis}.sigma_scale: must be finite and > 0"));
+        }
         if !(self.variance_scale.is_finite() && self.variance_scale > 0.0) {
             return Err(format!("{axis}.variance_scale: must be finite and > 0"));
         }
@@ -45,6 +60,10 @@ impl AxisError {
         }
         Ok(())
     }
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 /// A source's error model, `v_x` and `v_y` (in the source's frame).
@@ -82,7 +101,13 @@ impl ErrorModel {
         }
     }
 
-    /// Variance scale per axis.
+    /// The factor per axis from the variance a source gives to the one it reports
+    /// (the square of the sigma scale).
+    pub fn reported_variance_scale(&self) -> nalgebra::Vector2<f64> {
+        nalgebra::Vector2::new(self.vx.sigma_scale.powi(2), self.vy.sigma_scale.powi(2))
+    }
+
+    /// Variance scale per axis, for the filter.
     pub fn variance_scale(&self) -> nalgebra::Vector2<f64> {
         nalgebra::Vector2::new(self.vx.variance_scale, self.vy.variance_scale)
     }
@@ -97,9 +122,10 @@ impl ErrorModel {
         nalgebra::Vector2::new(self.vx.tau_s, self.vy.tau_s)
     }
 
-    /// Scales an estimate's variances (and their aleatoric and epistemic parts alike).
+    /// Scales an estimate's variances by the sigma scale (and their aleatoric and
+    /// epistemic parts alike).
     pub fn recalibrate(&self, e: &mut VelocityEstimate) {
-        let k = self.variance_scale();
+        let k = self.reported_variance_scale();
         e.var = e.var.component_mul(&k);
         if let Some(p) = &mut e.parts {
             p.aleatoric = p.aleatoric.component_mul(&k);
@@ -217,10 +243,48 @@ pub fn identify(series: &[Vec<ErrorSample>]) -> Option<AxisError> {
         }
     }
     Some(AxisError {
+        sigma_scale: 1.0,
         variance_scale,
         correlated: best.1,
         tau_s: best.2,
     })
+}
+
+/// The coverage levels a sigma scale is fitted at.
+const LEVELS: [f64; 9] = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9];
+
+/// The factor on a source's sigmas whose Gaussian coverage of its errors is closest to
+/// nominal at the worst of the levels 10 % .. 90 % (on a log grid from 0.01 to 100),
+/// with that worst coverage error. `None` without enough data.
+pub fn fit_sigma_scale(series: &[Vec<ErrorSample>]) -> Option<(f64, f64)> {
+    use statrs::distribution::{ContinuousCDF, Normal};
+    let mut u: Vec<f64> = series
+        .iter()
+        .flatten()
+        .filter(|(_, e, sigma)| *sigma > 0.0 && e.is_finite())
+        .map(|&(_, e, sigma)| (e / sigma).abs())
+        .collect();
+    if u.len() < 100 {
+        return None;
+    }
+    u.sort_by(f64::total_cmp);
+    let normal = Normal::standard();
+    let z: Vec<f64> = LEVELS
+        .iter()
+        .map(|l| normal.inverse_cdf(0.5 + l / 2.0))
+        .collect();
+    let n = u.len() as f64;
+    let worst = |k: f64| {
+        LEVELS
+            .iter()
+            .zip(&z)
+            .map(|(l, z)| (u.partition_point(|v| *v <= z * k) as f64 / n - l).abs())
+            .fold(0.0, f64::max)
+    };
+    (0..=400)
+        .map(|i| 0.01 * 10f64.powf(f64::from(i) / 100.0))
+        .map(|k| (k, worst(k)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
 }
 
 /// The autocorrelation of the normalised error at `lag` (s), pooled over the series: each
@@ -307,6 +371,19 @@ mod tests {
     }
 
     #[test]
+    fn the_sigma_scale_makes_the_coverage_nominal() {
+        // errors of sigma 1 claimed as 0.5: a sigma scale of 2, and at it every level
+        // within the sampling error of 30 000 draws
+        let s: Vec<_> = (0..5)
+            .map(|k| series(0.0, 1.0, 0.5, 120.0, k + 3))
+            .collect();
+        let (k, worst) = fit_sigma_scale(&s).expect("enough data");
+        assert!((k - 2.0).abs() < 0.05, "k = {k}");
+        assert!(worst < 0.01, "worst coverage error {worst}");
+        assert!(fit_sigma_scale(&[s[0][..50].to_vec()]).is_none());
+    }
+
+    #[test]
     fn white_errors_have_no_correlated_part() {
         let s: Vec<_> = (0..5)
             .map(|k| series(0.0, 1.0, 1.0, 600.0, k + 7))
@@ -343,16 +420,19 @@ mod tests {
         };
         let m = ErrorModel {
             vx: AxisError {
-                variance_scale: 2.0,
+                sigma_scale: 2f64.sqrt(),
                 ..AxisError::WHITE
             },
             vy: AxisError {
-                variance_scale: 0.5,
+                sigma_scale: 0.5f64.sqrt(),
+                variance_scale: 3.0,
                 ..AxisError::WHITE
             },
         };
         m.recalibrate(&mut e);
         assert!((e.var - nalgebra::Vector2::new(0.02, 0.02)).norm() < 1e-15);
+        // the filter's variance scale is not the reported one
+        assert_eq!(m.variance_scale(), nalgebra::Vector2::new(1.0, 3.0));
         let p = e.parts.expect("parts");
         assert!((p.aleatoric + p.epistemic - e.var).norm() < 1e-15);
     }

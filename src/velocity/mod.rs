@@ -15,7 +15,9 @@ use nalgebra::Vector2;
 
 use crate::sensors::{ExternalVelocitySample, OnboardSample};
 
-pub use error_model::{AxisError, ErrorModel, ErrorSample, Recalibrated, identify};
+pub use error_model::{
+    AxisError, ErrorModel, ErrorSample, Recalibrated, fit_sigma_scale, identify,
+};
 pub use external::External;
 pub use kinematic::{Kinematic, KinematicParams};
 pub use none::NoCorrection;

@@ -9,7 +9,8 @@ use std::sync::{Arc, RwLock};
 
 use super::learned::{Architecture, Bundle, Engine, Learned, Mamba, Mode, ModelError, OnnxRuntime};
 use super::{
-    ErrorModel, External, Kinematic, KinematicParams, NoCorrection, Recalibrated, VelocitySource,
+    AxisError, ErrorModel, External, Kinematic, KinematicParams, NoCorrection, Recalibrated,
+    VelocitySource,
 };
 
 /// Why a source could not be made.
@@ -36,12 +37,31 @@ pub enum SourceError {
 /// scale-factor state, 1, 5, 10, 20 gave 1.19, 0.96, 1.09, 1.16 m.
 pub const STREAM_EVERY: usize = 5;
 
-/// The kinematic source's error model, identified on the validation split of the
-/// simulated data set (`driftless calibrate`, `docs/filter.md`).
-pub const KINEMATIC_ERRORS: ErrorModel = ErrorModel::WHITE;
+/// One axis of a built-in error model.
+const fn axis(sigma_scale: f64, variance_scale: f64, correlated: f64, tau_s: f64) -> AxisError {
+    AxisError {
+        sigma_scale,
+        variance_scale,
+        correlated,
+        tau_s,
+    }
+}
 
-/// The Correvit's error model, identified as [`KINEMATIC_ERRORS`].
-pub const CORREVIT_ERRORS: ErrorModel = ErrorModel::WHITE;
+/// The kinematic source's error model, identified on the validation split of the
+/// seed-1 simulated data set (`driftless calibrate`, `docs/filter.md`). Its sigmas are
+/// wide: the filter's gain keeps them (the design), its actual covariance takes these.
+pub const KINEMATIC_ERRORS: ErrorModel = ErrorModel {
+    vx: axis(0.490, 0.0112, 0.763, 5.40),
+    vy: axis(0.234, 0.0694, 0.800, 8.56),
+};
+
+/// The Correvit's error model, identified as [`KINEMATIC_ERRORS`]: its `v_y` error is
+/// the sensor's mounting angle times the speed, constant over a drive (the longest
+/// correlation time the fit allows).
+pub const CORREVIT_ERRORS: ErrorModel = ErrorModel {
+    vx: axis(0.324, 0.0406, 0.0006, 500.0),
+    vy: axis(0.347, 0.106, 0.708, 500.0),
+};
 
 /// Which backend runs a learned model.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
