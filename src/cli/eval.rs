@@ -177,9 +177,10 @@ pub struct CalibrateArgs {
     /// Data set folder (drive folders and split.json).
     #[arg(long)]
     data: PathBuf,
-    /// Which split to identify on (never the test split).
-    #[arg(long, default_value = "validation")]
-    split: String,
+    /// Which splits to identify on, comma-separated (never a test split): the
+    /// validation split, or every split but test of a data set set aside for it.
+    #[arg(long, value_delimiter = ',', default_value = "validation")]
+    split: Vec<String>,
     /// Velocity sources (with a sigma) to identify.
     #[arg(
         long,
@@ -201,10 +202,13 @@ pub struct CalibrateArgs {
 /// Identifies the sources' error models and prints them.
 pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.split != "test",
+        !args.split.iter().any(|s| s == "test"),
         "error models are identified on the validation split, never on the test split"
     );
-    let dirs = split_dirs(&args.data, &args.split)?;
+    let mut dirs = Vec::new();
+    for split in &args.split {
+        dirs.extend(split_dirs(&args.data, split)?);
+    }
     let refs: Vec<&std::path::Path> = dirs.iter().map(|d| d.as_path()).collect();
     let learned = args.learned.options()?;
     let mut out = serde_json::Map::new();
@@ -233,7 +237,14 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("{}: not an object", path.display()))?;
             let mut entry = serde_json::to_value(model)?;
             if let Some(e) = entry.as_object_mut() {
-                e.insert("identified_on".into(), serde_json::json!(args.split));
+                e.insert(
+                    "identified_on".into(),
+                    serde_json::json!({
+                        "data": args.data.file_name().map(|n| n.to_string_lossy()),
+                        "splits": args.split,
+                        "drives": dirs.len(),
+                    }),
+                );
             }
             obj.insert("error_model".into(), entry);
             std::fs::write(&path, serde_json::to_string_pretty(&doc)? + "\n")

@@ -47,20 +47,22 @@ const fn axis(sigma_scale: f64, variance_scale: f64, correlated: f64, tau_s: f64
     }
 }
 
-/// The kinematic source's error model, identified on the validation split of the
-/// seed-1 simulated data set (`driftless calibrate`, `docs/filter.md`). Its sigmas are
-/// wide: the filter's gain keeps them (the design), its actual covariance takes these.
+/// The kinematic source's error model, identified on the drives set aside for it: every
+/// drive but the test split's of the seed-2 simulated data set, 24 drives that no model
+/// was trained, selected or tested on (`driftless calibrate`, `docs/filter.md`). Its
+/// sigmas are wide: the filter's gain keeps them (the design), its actual covariance
+/// takes these.
 pub const KINEMATIC_ERRORS: ErrorModel = ErrorModel {
-    vx: axis(0.490, 0.0112, 0.763, 5.40),
-    vy: axis(0.234, 0.0694, 0.800, 8.56),
+    vx: axis(0.692, 0.0332, 0.874, 2.32),
+    vy: axis(0.331, 0.125, 0.775, 21.5),
 };
 
 /// The Correvit's error model, identified as [`KINEMATIC_ERRORS`]: its `v_y` error is
 /// the sensor's mounting angle times the speed, constant over a drive (the longest
 /// correlation time the fit allows).
 pub const CORREVIT_ERRORS: ErrorModel = ErrorModel {
-    vx: axis(0.324, 0.0406, 0.0006, 500.0),
-    vy: axis(0.347, 0.106, 0.708, 500.0),
+    vx: axis(0.389, 0.0417, 0.0044, 5.4),
+    vy: axis(0.575, 0.306, 0.93, 500.0),
 };
 
 /// Which backend runs a learned model.
