@@ -232,6 +232,39 @@ fn the_scale_state_can_be_held_fixed_for_an_ablation() {
     );
 }
 
+/// The sources' error models change the covariance a session reports, not its
+/// estimate: the same drift, and with them the truth inside the 2-sigma ellipse far more
+/// often than with the sigmas alone taken as white (measured on the fixtures: kinematic
+/// 81 % against 43 %, Correvit 89 % against 9 %).
+#[test]
+fn the_error_models_widen_the_covariance_to_hold_the_truth_and_move_no_estimate() {
+    let base = [&["--methods", "kinematic,correvit"][..], &SHORT_OUTAGES[..]].concat();
+    let modelled = eval_report(&[&base[..], &["--errors", "identified"]].concat());
+    let raw = eval_report(&[&base[..], &["--errors", "raw"]].concat());
+    for method in ["kinematic", "correvit"] {
+        let (m, r) = (
+            &modelled["drift"][method]["30"],
+            &raw["drift"][method]["30"],
+        );
+        // the same estimate up to the rounding of the sigma's scale and its inverse
+        let drift = |v: &serde_json::Value| v["mean"].as_f64().expect("mean");
+        assert!(
+            (drift(m) - drift(r)).abs() <= 1e-9 * drift(r),
+            "{method}: the estimate moved, {} against {}",
+            drift(m),
+            drift(r)
+        );
+        let c = |v: &serde_json::Value| v["containment_2sigma"].as_f64().expect("containment");
+        assert!(
+            c(m) >= 0.75 && c(m) > c(r) + 0.3,
+            "{method}: containment {} with the error models, {} without",
+            c(m),
+            c(r)
+        );
+        let mi = |v: &serde_json::Value| v["misleading_rate"].as_f64().expect("misleading");
+        assert!(mi(m) <= mi(r), "{method}: {} against {}", mi(m), mi(r));
+    }
+}
 #[test]
 fn bench_replay_times_every_method_on_a_split() {
     let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/drives");
