@@ -22,6 +22,7 @@ fn ours() -> Eskf {
         b_w: Vector3::zeros(),
         s: 0.0,
         c: Vector2::zeros(),
+        gnss: Vector3::zeros(),
     };
     Eskf::new(
         x,

@@ -53,6 +53,7 @@ fn run_with(dir: &Path, ba_sigma: f64, bw_sigma: f64) -> Run {
         b_w: Vector3::zeros(),
         s: 0.0,
         c: nalgebra::Vector2::zeros(),
+        gnss: nalgebra::Vector3::zeros(),
     };
     let mut p = Cov::zeros();
     for (block, var) in [

@@ -6,8 +6,8 @@ use anyhow::Context;
 use clap::Args;
 
 use driftless::eval::{
-    Backend, Errors, EvalConfig, LearnedOptions, evaluate, identify_errors, tune_noise,
-    write_report,
+    Backend, Errors, EvalConfig, LearnedOptions, evaluate, identify_errors, identify_gnss_errors,
+    tune_noise, write_report,
 };
 use driftless::velocity::learned::Mode;
 
@@ -39,20 +39,40 @@ pub struct LearnedArgs {
     error_models: Option<PathBuf>,
 }
 
-/// A `{source: error_model}` file; every model checked, the error names the source and
-/// field.
-pub(super) fn read_error_models(
-    path: &std::path::Path,
-) -> anyhow::Result<std::collections::BTreeMap<String, driftless::velocity::ErrorModel>> {
+/// The models of a `{source: error_model}` file, and its `gnss` receiver model (one
+/// axis for all three).
+type ErrorModels = (
+    std::collections::BTreeMap<String, driftless::velocity::ErrorModel>,
+    Option<driftless::velocity::AxisError>,
+);
+
+/// A `{source: error_model, "gnss": axis}` file; every model checked, the error names
+/// the source and field.
+pub(super) fn read_error_models(path: &std::path::Path) -> anyhow::Result<ErrorModels> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let map: std::collections::BTreeMap<String, driftless::velocity::ErrorModel> =
+    let mut map: serde_json::Map<String, serde_json::Value> =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    for (name, m) in &map {
+    let gnss = match map.remove("gnss") {
+        None => None,
+        Some(v) => {
+            let a: driftless::velocity::AxisError = serde_json::from_value(v)
+                .with_context(|| format!("parsing {}: gnss", path.display()))?;
+            driftless::velocity::ErrorModel { vx: a, vy: a }
+                .check()
+                .map_err(|e| anyhow::anyhow!("{}: gnss: {e}", path.display()))?;
+            Some(a)
+        }
+    };
+    let mut models = std::collections::BTreeMap::new();
+    for (name, v) in map {
+        let m: driftless::velocity::ErrorModel = serde_json::from_value(v)
+            .with_context(|| format!("parsing {}: {name}", path.display()))?;
         m.check()
             .map_err(|e| anyhow::anyhow!("{}: {name}.{e}", path.display()))?;
+        models.insert(name, m);
     }
-    Ok(map)
+    Ok((models, gnss))
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -65,6 +85,10 @@ impl LearnedArgs {
     /// The library's options.
     pub fn options(&self) -> anyhow::Result<LearnedOptions> {
         anyhow::ensure!(self.window_stride > 0, "--window-stride must be at least 1");
+        let (overrides, gnss) = match &self.error_models {
+            None => Default::default(),
+            Some(path) => read_error_models(path)?,
+        };
         Ok(LearnedOptions {
             models: self.models.clone(),
             backend: self.backend,
@@ -78,10 +102,8 @@ impl LearnedArgs {
             stream_every: self.stream_every.max(1),
             onnxruntime: self.onnxruntime.clone(),
             error_models: true,
-            error_model_overrides: match &self.error_models {
-                None => Default::default(),
-                Some(path) => read_error_models(path)?,
-            },
+            error_model_overrides: overrides,
+            gnss_error_model: gnss,
         })
     }
 }
@@ -195,6 +217,9 @@ pub struct CalibrateArgs {
     /// under --models.
     #[arg(long)]
     write_bundles: bool,
+    /// Also identify the GNSS receiver's error model (`gnss` in the JSON).
+    #[arg(long)]
+    gnss: bool,
     #[command(flatten)]
     learned: LearnedArgs,
 }
@@ -252,6 +277,20 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
             eprintln!("calibrate: wrote {}", path.display());
         }
         out.insert(method.clone(), serde_json::to_value(model)?);
+    }
+    if args.gnss {
+        match identify_gnss_errors(&dirs.iter().map(|d| d.as_path()).collect::<Vec<_>>())? {
+            None => eprintln!("calibrate: gnss: no fixes with truth, skipped"),
+            Some(a) => {
+                println!(
+                    "gnss (every axis): variance x{:.3}, {:.0} % correlated over {:.2} s",
+                    a.variance_scale,
+                    100.0 * a.correlated,
+                    a.tau_s
+                );
+                out.insert("gnss".into(), serde_json::to_value(a)?);
+            }
+        }
     }
     if let Some(path) = args.json {
         std::fs::write(&path, serde_json::to_string_pretty(&out)?)

@@ -331,6 +331,8 @@ pub struct FilterSettings {
     pub velocity_scale_std: Option<f64>,
     /// Model the sources' correlated errors in the filter.
     pub correlated_errors: bool,
+    /// The GNSS receiver's error model.
+    pub gnss_errors: AxisError,
     /// The fallback chain after the method's own source.
     pub fallback: Vec<String>,
 }
@@ -341,6 +343,7 @@ impl Default for FilterSettings {
             noise_scale: [1.0, 1.0],
             velocity_scale_std: None,
             correlated_errors: true,
+            gnss_errors: crate::session::GNSS_ERRORS,
             fallback: default_fallback(),
         }
     }
@@ -372,6 +375,7 @@ impl Sources {
         config.noise.gyro_white *= filter.noise_scale[1];
         config.velocity_scale_std = filter.velocity_scale_std;
         config.correlated_errors = filter.correlated_errors;
+        config.gnss_errors = filter.gnss_errors;
         let mut chain = Vec::new();
         for name in fallback_chain(method_name(method), &filter.fallback) {
             match self.source(&name, drive) {
@@ -680,6 +684,40 @@ fn velocity_errors(
     Ok(out)
 }
 
+/// Identifies the GNSS receiver's error model on `drives`: each fix's error against the
+/// true antenna position, normalised by the fix's own sigma, its three axes pooled
+/// ([`crate::velocity::identify`]). `None` without fixes and truth.
+pub fn identify_gnss_errors(drives: &[&Path]) -> Result<Option<AxisError>, EvalError> {
+    let mut series = Vec::new();
+    for dir in drives {
+        let d = Drive::load(dir)?;
+        let (Some(truth), Some(fixes)) = (d.truth.as_deref(), d.gnss.as_deref()) else {
+            continue;
+        };
+        if truth.is_empty() {
+            continue;
+        }
+        let lever = open_spec(&d.meta, &d.meta.name, "none").config().antenna;
+        let errors: Vec<(f64, nalgebra::Vector3<f64>, nalgebra::Vector3<f64>)> = fixes
+            .iter()
+            .map(|f| {
+                let tr = truth_at(truth, f.t);
+                let p = truth_position_at(truth, f.t);
+                let antenna =
+                    nalgebra::Vector3::new(p.x, p.y, tr.position.z) + tr.orientation * lever;
+                (f.t, f.position - antenna, f.sigma)
+            })
+            .collect();
+        for k in 0..3 {
+            series.push(errors.iter().map(|(t, e, s)| (*t, e[k], s[k])).collect());
+        }
+    }
+    Ok(identify(&series).map(|a| AxisError {
+        sigma_scale: 1.0,
+        ..a
+    }))
+}
+
 /// Identifies `method`'s error model on `drives` (the validation split): its sources
 /// as built, their errors against the truth normalised by their own sigmas
 /// ([`crate::velocity::identify`]). `None` for a source without sigmas or data.
@@ -906,6 +944,13 @@ pub fn evaluate(
             noise_scale: config.noise_scale,
             velocity_scale_std: config.velocity_scale_std,
             correlated_errors: config.errors == Errors::Identified,
+            gnss_errors: match config.errors {
+                Errors::Raw => AxisError::WHITE,
+                _ => config
+                    .learned
+                    .gnss_error_model
+                    .unwrap_or(crate::session::GNSS_ERRORS),
+            },
             fallback: config.fallback.clone(),
         };
         for &duration in &config.outages {

@@ -36,12 +36,14 @@ type BlockRow<'a> = (usize, &'a [Matrix3<f64>], &'a [usize]);
 /// `F = I + E` with `E` non-zero only in the blocks below: rows of δp (columns δv, δθ,
 /// δb_a, δb_w), of δv (the same columns) and of δθ (columns δθ, δb_w).
 ///
-/// The correlated source error `c` is a block of its own: `c⁺ = Φ c` with `Φ` diagonal.
+/// The correlated source error `c` and the receiver's error `r` are blocks of their own:
+/// `c⁺ = Φ c`, `r⁺ = Φ_r r` with diagonal `Φ`s.
 struct Transition {
     p: [Matrix3<f64>; 4],
     v: [Matrix3<f64>; 4],
     theta: [Matrix3<f64>; 2],
     c: Vector2<f64>,
+    gnss: f64,
 }
 
 impl Transition {
@@ -76,10 +78,8 @@ impl Transition {
         let ept = ep.transpose();
         let epet = self.left(&ept);
         let mut out = p + ep + ept + epet;
-        // E has no c rows or columns: F = F' ⊕ Φ, so Φ scales the c rows and columns
-        for k in 0..2 {
-            let phi = self.c[k];
-            let i = I::C + k;
+        // E has no c or r rows or columns: F = F' ⊕ Φ, so Φ scales their rows and columns
+        for (i, phi) in self.decays() {
             for j in 0..N {
                 out[(i, j)] *= phi;
                 out[(j, i)] *= phi;
@@ -96,10 +96,21 @@ impl Transition {
         out
     }
 
+    /// The diagonal decays: index and factor.
+    fn decays(&self) -> [(usize, f64); 5] {
+        [
+            (I::C, self.c[0]),
+            (I::C + 1, self.c[1]),
+            (I::GNSS, self.gnss),
+            (I::GNSS + 1, self.gnss),
+            (I::GNSS + 2, self.gnss),
+        ]
+    }
+
     fn dense(&self) -> Cov {
         let mut f = Cov::identity();
-        for k in 0..2 {
-            f[(I::C + k, I::C + k)] = self.c[k];
+        for (i, phi) in self.decays() {
+            f[(i, i)] = phi;
         }
         for (row, blocks, cols) in self.rows() {
             for (b, &c) in blocks.iter().zip(cols) {
@@ -175,6 +186,8 @@ pub struct Eskf {
     vibration: (Vector3<f64>, Vector3<f64>),
     /// The velocity source's correlated error process (of the actual covariance).
     correlated: GaussMarkov,
+    /// The GNSS receiver's correlated error process (of the actual covariance).
+    receiver: ReceiverError,
     /// The actual covariance; `None` while it is the design's (no error model has
     /// differed from white yet).
     actual: Option<Box<Cov>>,
@@ -189,6 +202,28 @@ pub struct GaussMarkov {
     pub tau: Vector2<f64>,
     /// Stationary variance per axis (m²/s²).
     pub var: Vector2<f64>,
+}
+
+/// The GNSS receiver's correlated position error: a first-order Gauss-Markov process of
+/// correlation time `tau` (s) and stationary variance `var` (m², ENU per axis).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReceiverError {
+    /// Correlation time (s).
+    pub tau: f64,
+    /// Stationary variance per axis (m²).
+    pub var: Vector3<f64>,
+}
+
+impl ReceiverError {
+    /// Fixes with white errors.
+    pub const WHITE: ReceiverError = ReceiverError {
+        tau: f64::INFINITY,
+        var: Vector3::new(0.0, 0.0, 0.0),
+    };
+
+    fn decay(&self, dt: f64) -> f64 {
+        (-dt / self.tau).exp()
+    }
 }
 
 impl GaussMarkov {
@@ -226,6 +261,7 @@ impl Eskf {
             rejections: Rejections::default(),
             vibration: (Vector3::zeros(), Vector3::zeros()),
             correlated: GaussMarkov::WHITE,
+            receiver: ReceiverError::WHITE,
             actual: None,
         }
     }
@@ -246,6 +282,23 @@ impl Eskf {
             }
         }
         self.correlated = process;
+    }
+
+    /// The GNSS receiver's correlated error now (its variance follows the fix's sigma),
+    /// in the actual covariance, raised as [`Eskf::set_correlated_error`] raises the
+    /// source's.
+    pub fn set_receiver_error(&mut self, process: ReceiverError) {
+        if process.var.iter().any(|v| *v > 0.0) || self.actual.is_some() {
+            let a = self.actual_mut();
+            for k in 0..3 {
+                let i = I::GNSS + k;
+                let var = process.var[k];
+                if var.is_finite() && var > a[(i, i)] {
+                    a[(i, i)] = var;
+                }
+            }
+        }
+        self.receiver = process;
     }
 
     /// Another source takes over: its correlated error is not the last one's (zero
@@ -424,9 +477,9 @@ impl Eskf {
         }
     }
 
-    /// Restores [`Eskf::save`]'s output; the covariances must be 18x18 (or the 16x16 of
-    /// a snapshot from before the correlated-error states, which then start at zero
-    /// variance) and finite.
+    /// Restores [`Eskf::save`]'s output; the covariances must be 21x21, or the 18x18 or
+    /// 16x16 of a snapshot of an earlier build (the states it lacks start at zero
+    /// variance), and finite.
     pub fn load(&mut self, s: &EskfState) -> Result<(), String> {
         let p = covariance_from(&s.p).map_err(|e| format!("covariance: {e}"))?;
         let actual = match &s.actual {
@@ -441,15 +494,18 @@ impl Eskf {
         // the design never estimates the correlated error (a snapshot of a build whose
         // design did keeps it in the actual covariance only)
         if self.actual.is_none()
-            && (0..N).any(|j| self.p[(I::C, j)] != 0.0 || self.p[(I::C + 1, j)] != 0.0)
+            && MODELLED_ONLY
+                .iter()
+                .any(|&i| (0..N).any(|j| self.p[(i, j)] != 0.0))
         {
             self.actual = Some(Box::new(self.p));
         }
         self.x.c = Vector2::zeros();
-        for k in 0..2 {
+        self.x.gnss = Vector3::zeros();
+        for i in MODELLED_ONLY {
             for j in 0..N {
-                self.p[(I::C + k, j)] = 0.0;
-                self.p[(j, I::C + k)] = 0.0;
+                self.p[(i, j)] = 0.0;
+                self.p[(j, i)] = 0.0;
             }
         }
         let kind = |k: &str| -> Option<&'static str> {
@@ -502,6 +558,7 @@ impl Eskf {
             b_w: x.b_w,
             s: x.s,
             c: x.c.component_mul(&self.correlated.decay(dt)),
+            gnss: x.gnss * self.receiver.decay(dt),
         }
     }
 
@@ -550,6 +607,7 @@ impl Eskf {
                 -right_jacobian(&(w * dt)) * dt,
             ],
             c: self.correlated.decay(dt),
+            gnss: self.receiver.decay(dt),
         }
     }
 
@@ -588,12 +646,16 @@ impl Eskf {
     }
 
     /// The Gauss-Markov states' process noise over `dt`: exactly the variance that keeps
-    /// them stationary (diagonal, `[c_x, c_y]`).
-    pub fn correlated_noise(&self, dt: f64) -> Vector2<f64> {
+    /// them stationary (diagonal: the source's `[c_x, c_y]`, the receiver's `r`).
+    pub fn correlated_noise(&self, dt: f64) -> (Vector2<f64>, Vector3<f64>) {
         let phi = self.correlated.decay(dt);
-        self.correlated
-            .var
-            .zip_map(&phi, |var, phi| var * (1.0 - phi * phi))
+        let phi_r = self.receiver.decay(dt);
+        (
+            self.correlated
+                .var
+                .zip_map(&phi, |var, phi| var * (1.0 - phi * phi)),
+            self.receiver.var * (1.0 - phi_r * phi_r),
+        )
     }
 
     /// One IMU sample: nominal state and covariances forward by `dt`.
@@ -604,11 +666,14 @@ impl Eskf {
         let q = self.process_noise(dt);
         self.p = f.propagate(&self.p);
         self.p += q;
-        let qc = self.correlated_noise(dt);
+        let (qc, qr) = self.correlated_noise(dt);
         if let Some(a) = &mut self.actual {
             **a = f.propagate(a) + q;
             for k in 0..2 {
                 a[(I::C + k, I::C + k)] += qc[k];
+            }
+            for k in 0..3 {
+                a[(I::GNSS + k, I::GNSS + k)] += qr[k];
             }
         }
     }
@@ -631,6 +696,16 @@ impl Eskf {
             self.actual_mut();
         }
         self.apply(m.kind(), lin, r)
+    }
+
+    /// Apply a GNSS fix whose gain follows its own covariance (white), while its actual
+    /// error is `white` now plus the receiver's correlated error states.
+    pub fn update_gnss(&mut self, m: &Measurement, white: &Matrix3<f64>) -> UpdateOutcome {
+        let lin = self.linearize(m);
+        if *white != lin.r {
+            self.actual_mut();
+        }
+        self.apply(m.kind(), lin, *white)
     }
 
     /// The normalised innovation squared of a measurement and its degrees of freedom,
@@ -703,25 +778,34 @@ impl Eskf {
     }
 }
 
-/// A covariance from its column-major values: 18x18, or the 16x16 of a snapshot from
-/// before the correlated-error states (which then start at zero variance); finite.
+/// The states only the actual covariance models (the design's rows and columns of them
+/// stay zero): the source's correlated error and the receiver's.
+const MODELLED_ONLY: [usize; 5] = [I::C, I::C + 1, I::GNSS, I::GNSS + 1, I::GNSS + 2];
+
+/// The sizes of the covariances of earlier snapshots: before the receiver's states (18)
+/// and before the source's correlated states (16). What they lack starts at zero.
+const OLD_SIZES: [usize; 2] = [N - 3, N - 5];
+
+/// A covariance from its column-major values: 21x21, or the 18x18 or 16x16 of a snapshot
+/// of an earlier build; finite.
 fn covariance_from(values: &[f64]) -> Result<Cov, String> {
-    const OLD: usize = N - 2;
-    if !(values.len() == N * N || values.len() == OLD * OLD)
-        || values.iter().any(|v| !v.is_finite())
-    {
+    let n = [N]
+        .into_iter()
+        .chain(OLD_SIZES)
+        .find(|n| n * n == values.len());
+    let (Some(n), true) = (n, values.iter().all(|v| v.is_finite())) else {
         return Err(format!(
             "{} values, expected {} finite",
             values.len(),
             N * N
         ));
-    }
-    Ok(if values.len() == N * N {
-        Cov::from_column_slice(values)
-    } else {
-        let old = nalgebra::DMatrix::from_column_slice(OLD, OLD, values);
-        Cov::from_fn(|i, j| if i < OLD && j < OLD { old[(i, j)] } else { 0.0 })
-    })
+    };
+    let m = nalgebra::DMatrix::from_column_slice(n, n, values);
+    Ok(Cov::from_fn(
+        |i, j| {
+            if i < n && j < n { m[(i, j)] } else { 0.0 }
+        },
+    ))
 }
 
 /// Whether `p` is positive definite over the states that are not held fixed. A state
@@ -756,6 +840,7 @@ mod tests {
             b_w: Vector3::new(2e-4, -1e-4, 3e-4),
             s: 0.01,
             c: Vector2::new(0.02, -0.01),
+            gnss: Vector3::new(0.005, -0.004, 0.01),
         };
         let mut p = Cov::zeros();
         for (block, var) in [
@@ -852,6 +937,7 @@ mod tests {
     #[test]
     fn gnss_update_pulls_the_position_and_shrinks_its_covariance() {
         let mut f = filter();
+        f.x.gnss = Vector3::zeros(); // as the design keeps it
         let before = f.p[(I::P, I::P)];
         let lever = Vector3::new(-0.4, 0.0, 0.95);
         let truth = f.x.p + Vector3::new(0.05, -0.03, 0.02);
@@ -1042,6 +1128,45 @@ mod tests {
     }
 
     #[test]
+    fn fixes_with_a_correlated_error_leave_the_position_known_no_better_than_it() {
+        // a minute of 10 Hz fixes of 1 cm, 40 % of whose variance wanders over 60 s:
+        // averaged as white the design is sure of the position to a quarter of a fix;
+        // the actual covariance keeps about the wandering part
+        let mut f = filter();
+        let var = 1e-4;
+        let receiver = ReceiverError {
+            tau: 60.0,
+            var: Vector3::repeat(0.4 * var),
+        };
+        let lever = Vector3::new(-0.4, 0.0, 0.95);
+        let gravity = -f.gravity;
+        for _ in 0..600 {
+            let accel = f.x.q.inverse() * gravity;
+            for _ in 0..10 {
+                f.predict(&accel, &Vector3::zeros(), 0.01);
+            }
+            let z = measurement::fix(&f.x, &lever);
+            f.set_receiver_error(receiver);
+            f.update_gnss(
+                &Measurement::Gnss {
+                    z,
+                    cov: Matrix3::identity() * var,
+                    lever,
+                },
+                &(Matrix3::identity() * 0.6 * var),
+            );
+        }
+        let design = f.design_covariance()[(I::P, I::P)];
+        let actual = f.covariance()[(I::P, I::P)];
+        assert!(design < 0.1 * var, "design {design}");
+        assert!(
+            actual > 0.25 * var && actual < 0.5 * var,
+            "actual {actual} against the wandering part's {}",
+            0.4 * var
+        );
+    }
+
+    #[test]
     fn the_actual_covariance_is_the_designs_until_an_error_model_differs() {
         let mut f = filter();
         f.correlated = GaussMarkov::WHITE;
@@ -1072,31 +1197,37 @@ mod tests {
     }
 
     #[test]
-    fn a_snapshot_from_before_the_correlated_states_still_loads() {
+    fn snapshots_of_earlier_builds_still_load() {
         let f = filter();
-        let mut st = f.save();
-        st.actual = None;
-        // the 16x16 covariance of a filter without c: the upper-left block, column-major
-        const OLD: usize = N - 2;
-        let full = f.covariance();
-        st.p = (0..OLD)
-            .flat_map(|c| (0..OLD).map(move |r| (r, c)))
-            .map(|(r, c)| full[(r, c)])
-            .collect();
-        let mut g = filter();
-        g.load(&st).expect("a 16-state snapshot");
-        for r in 0..N {
-            for c in 0..N {
-                let want = if r < OLD && c < OLD {
-                    full[(r, c)]
-                } else {
-                    0.0
-                };
-                assert_eq!(g.design_covariance()[(r, c)], want, "({r}, {c})");
+        let full = *f.design_covariance();
+        // the 16x16 and 18x18 covariances of the builds before the correlated states
+        // and before the receiver's: the upper-left block, column-major
+        for old in OLD_SIZES {
+            let mut st = f.save();
+            st.actual = None;
+            st.p = (0..old)
+                .flat_map(|c| (0..old).map(move |r| (r, c)))
+                .map(|(r, c)| full[(r, c)])
+                .collect();
+            let mut g = filter();
+            g.load(&st).expect("an earlier snapshot");
+            for r in 0..N {
+                for c in 0..N {
+                    let want = if r < old
+                        && c < old
+                        && !MODELLED_ONLY.contains(&r)
+                        && !MODELLED_ONLY.contains(&c)
+                    {
+                        full[(r, c)]
+                    } else {
+                        0.0
+                    };
+                    assert_eq!(g.design_covariance()[(r, c)], want, "{old}: ({r}, {c})");
+                }
             }
+            st.p.pop();
+            assert!(g.load(&st).is_err(), "any other size is refused");
         }
-        st.p.pop();
-        assert!(g.load(&st).is_err(), "any other size is refused");
     }
 
     #[test]

@@ -89,6 +89,12 @@ pub fn antenna_position(x: &Nominal, lever: &Vector3<f64>) -> Vector3<f64> {
     x.p + x.q * lever
 }
 
+/// What the state predicts a GNSS fix reads: the antenna's position and the receiver's
+/// correlated error.
+pub fn fix(x: &Nominal, lever: &Vector3<f64>) -> Vector3<f64> {
+    antenna_position(x, lever) + x.gnss
+}
+
 pub(crate) fn velocity(
     x: &Nominal,
     z: &Vector2<f64>,
@@ -195,8 +201,10 @@ pub(crate) fn gnss(
         .copy_from(&Matrix3::identity());
     h.fixed_view_mut::<3, 3>(0, ErrorIndex::THETA)
         .copy_from(&(-r * skew(lever)));
+    h.fixed_view_mut::<3, 3>(0, ErrorIndex::GNSS)
+        .copy_from(&Matrix3::identity());
     Linearized {
-        residual: z - antenna_position(x, lever),
+        residual: z - fix(x, lever),
         h,
         r: *cov,
     }
@@ -229,6 +237,7 @@ mod tests {
             b_w: Vector3::new(1e-4, -2e-4, 3e-4),
             s: -0.015,
             c: Vector2::new(0.04, -0.03),
+            gnss: Vector3::new(0.01, 0.02, -0.01),
         }
     }
 
@@ -289,7 +298,7 @@ mod tests {
         let x = state();
         let lever = Vector3::new(-0.4, 0.1, 0.95);
         let lin = gnss(&x, &Vector3::zeros(), &Matrix3::identity(), &lever);
-        let fd = numeric(|y| antenna_position(y, &lever).as_slice().to_vec(), &x);
+        let fd = numeric(|y| fix(y, &lever).as_slice().to_vec(), &x);
         assert_close(&DMatrix::from_column_slice(3, N, lin.h.as_slice()), &fd);
     }
 

@@ -15,7 +15,7 @@ pub mod mount;
 pub mod so3;
 pub mod state;
 
-pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, UpdateOutcome};
+pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, ReceiverError, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use grade::{GradeSpec, ImuGrade};
 pub use measurement::Measurement;

@@ -4,8 +4,8 @@ use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 
 use super::so3::exp_q;
 
-/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs, δc]`.
-pub const N: usize = 18;
+/// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs, δc, δr]`.
+pub const N: usize = 21;
 /// An error-state vector.
 pub type ErrorVec = SVector<f64, N>;
 /// An error-state covariance (or any N x N matrix).
@@ -31,6 +31,9 @@ impl ErrorIndex {
     /// The velocity source's time-correlated error `[c_x, c_y]` (m/s, the source's frame):
     /// two first-order Gauss-Markov states (`docs/filter.md`).
     pub const C: usize = 16;
+    /// The GNSS receiver's time-correlated position error (m, ENU): three first-order
+    /// Gauss-Markov states (multipath, atmosphere; `docs/filter.md`).
+    pub const GNSS: usize = 18;
     /// The navigation states (p, v, θ, b_a, b_w), the block the wire reports.
     pub const NAVIGATION: usize = 15;
 }
@@ -53,6 +56,8 @@ pub struct Prior {
     pub scale: f64,
     /// The source's correlated error (m²/s²); 0 holds it fixed (a white source).
     pub correlated: Vector2<f64>,
+    /// The GNSS receiver's correlated error (m²); 0 holds it fixed.
+    pub gnss: Vector3<f64>,
 }
 
 impl Prior {
@@ -73,6 +78,9 @@ impl Prior {
         p[(ErrorIndex::SCALE, ErrorIndex::SCALE)] = self.scale;
         for k in 0..2 {
             p[(ErrorIndex::C + k, ErrorIndex::C + k)] = self.correlated[k];
+        }
+        for k in 0..3 {
+            p[(ErrorIndex::GNSS + k, ErrorIndex::GNSS + k)] = self.gnss[k];
         }
         p
     }
@@ -99,6 +107,10 @@ pub struct Nominal {
     /// `v_y + c_y` (plus white noise).
     #[serde(default = "Vector2::zeros")]
     pub c: Vector2<f64>,
+    /// The GNSS receiver's correlated position error (m, ENU): a fix reads the antenna's
+    /// position plus it (plus white noise).
+    #[serde(default = "Vector3::zeros")]
+    pub gnss: Vector3<f64>,
 }
 
 impl Nominal {
@@ -112,6 +124,7 @@ impl Nominal {
             b_w: Vector3::zeros(),
             s: 0.0,
             c: Vector2::zeros(),
+            gnss: Vector3::zeros(),
         }
     }
 
@@ -126,6 +139,7 @@ impl Nominal {
             b_w: self.b_w + b(ErrorIndex::BW),
             s: self.s + dx[ErrorIndex::SCALE],
             c: self.c + Vector2::new(dx[ErrorIndex::C], dx[ErrorIndex::C + 1]),
+            gnss: self.gnss + b(ErrorIndex::GNSS),
         }
     }
 
@@ -145,6 +159,8 @@ impl Nominal {
         d[ErrorIndex::SCALE] = self.s - y.s;
         d.fixed_rows_mut::<2>(ErrorIndex::C)
             .copy_from(&(self.c - y.c));
+        d.fixed_rows_mut::<3>(ErrorIndex::GNSS)
+            .copy_from(&(self.gnss - y.gnss));
         d
     }
 }
@@ -163,6 +179,7 @@ mod tests {
             b_w: Vector3::new(1e-5, 2e-5, -3e-5),
             s: 0.012,
             c: Vector2::new(0.03, -0.02),
+            gnss: Vector3::new(0.01, -0.008, 0.02),
         };
         let dx =
             ErrorVec::from_fn(|i, _| 0.01 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 });

@@ -201,6 +201,7 @@ impl ServeConfig {
             onnxruntime: self.onnxruntime.clone(),
             error_models: true,
             error_model_overrides: Default::default(),
+            gnss_error_model: None,
         })
     }
 }

@@ -17,6 +17,21 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::sensors::GnssSample;
+use crate::velocity::AxisError;
+
+/// The GNSS receiver's error model, one for its three axes (normalised by each fix's own
+/// sigma): the variance scale, the fraction correlated over time and its time. The
+/// filter's gain takes each fix as white with its sigma; the actual covariance takes
+/// this (`docs/filter.md`). Identified by `driftless calibrate` on the drives set aside
+/// for it (every drive but the test split's of the seed-2 simulated data set): an RTK
+/// fix's error wanders over a minute (multipath, atmosphere), so a filter that averages
+/// ten of them a second is no surer of its position than one of them makes it.
+pub const GNSS_ERRORS: AxisError = AxisError {
+    sigma_scale: 1.0,
+    variance_scale: 0.851,
+    correlated: 0.35,
+    tau_s: 50.0,
+};
 
 /// Seconds of refused fixes after which a consistent run resets the filter.
 pub const RESET_AFTER: f64 = 3.0;

@@ -264,6 +264,7 @@ impl Initializer {
             b_w,
             s: 0.0,
             c: nalgebra::Vector2::zeros(),
+            gnss: Vector3::zeros(),
         };
         let v_var =
             c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
@@ -284,6 +285,8 @@ impl Initializer {
             // the source's correlated error: raised to its own variance at its first
             // estimate (`Eskf::set_correlated_error`)
             correlated: nalgebra::Vector2::zeros(),
+            // the receiver's: raised at the first fix (`Eskf::set_receiver_error`)
+            gnss: Vector3::zeros(),
         };
         Some((x, prior, start))
     }

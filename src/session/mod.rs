@@ -19,14 +19,14 @@ use nalgebra::{Matrix2, Matrix3, Vector3};
 
 use crate::filter::{
     Cov, Eskf, Gate, GaussMarkov, ImuGrade, ImuMount, ImuNoise, Measurement, Nominal, Prior,
-    UpdateOutcome,
+    ReceiverError, UpdateOutcome,
 };
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
 pub use calibrate::Calibration;
 pub use feed::{BatchError, Feed, FeedLimits};
-pub use gnss::{GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
+pub use gnss::{GNSS_ERRORS, GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
 pub use init::{Initializer, Start};
 pub use integrity::{Integrity, exceeds};
 pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
@@ -75,6 +75,9 @@ pub struct SessionConfig {
     /// the source's [`ErrorModel`](crate::velocity::ErrorModel)); false takes all of
     /// its error as white (the ablation).
     pub correlated_errors: bool,
+    /// The GNSS receiver's error model (its correlated part only where
+    /// `correlated_errors`).
+    pub gnss_errors: crate::velocity::AxisError,
 }
 
 impl SessionConfig {
@@ -107,6 +110,7 @@ impl SessionConfig {
             velocity_scale_std: None,
             velocity_scale_walk: VELOCITY_SCALE_WALK,
             correlated_errors: true,
+            gnss_errors: GNSS_ERRORS,
         }
     }
 }
@@ -387,7 +391,21 @@ impl Session {
             cov,
             lever: self.config.antenna,
         };
-        match f.update(&m) {
+        // the gain takes the fix as white with its sigma; the actual covariance takes the
+        // receiver's model: a white part and a part the receiver's error states carry
+        let model = self.config.gnss_errors;
+        let actual = s.sigma.component_mul(&s.sigma) * model.variance_scale;
+        let rho = if self.config.correlated_errors {
+            model.correlated
+        } else {
+            0.0
+        };
+        f.set_receiver_error(ReceiverError {
+            tau: model.tau_s,
+            var: actual * rho,
+        });
+        let white = Matrix3::from_diagonal(&(actual * (1.0 - rho)));
+        match f.update_gnss(&m, &white) {
             UpdateOutcome::Applied { .. } => self.gnss.accepted(s.t),
             UpdateOutcome::Gated { .. } | UpdateOutcome::NotPositiveDefinite => {
                 match self.gnss.refused(s) {
@@ -396,7 +414,7 @@ impl Session {
                         // refused in a row: the filter is less sure than it says; offer
                         // the fix again
                         f.inflate_position_velocity(1.0, 0.25);
-                        if let UpdateOutcome::Applied { .. } = f.update(&m) {
+                        if let UpdateOutcome::Applied { .. } = f.update_gnss(&m, &white) {
                             self.gnss.accepted(s.t);
                         }
                     }

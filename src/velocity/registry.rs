@@ -126,6 +126,9 @@ pub struct LearnedOptions {
     /// Error models by source name (`kinematic`, `evc-mamba`, ...) that replace the
     /// built-in or bundled ones (`driftless calibrate --json` writes such a map).
     pub error_model_overrides: BTreeMap<String, ErrorModel>,
+    /// The GNSS receiver's error model in place of the built-in one
+    /// (`session::GNSS_ERRORS`).
+    pub gnss_error_model: Option<AxisError>,
 }
 
 impl Default for LearnedOptions {
@@ -139,6 +142,7 @@ impl Default for LearnedOptions {
             onnxruntime: None,
             error_models: true,
             error_model_overrides: BTreeMap::new(),
+            gnss_error_model: None,
         }
     }
 }
