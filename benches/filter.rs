@@ -1,12 +1,13 @@
 //! One IMU prediction and one velocity update of the ES-EKF, side by side with the
-//! `eskf` crate's prediction on the same inputs (ours: f64, 15 states, Earth rate and
-//! Coriolis; eskf 0.2: f32, 18 states, no Earth terms).
+//! `eskf` crate's prediction on the same inputs (ours: f64, 21 states, Earth rate and
+//! Coriolis, with and without the actual covariance beside the design's; eskf 0.2: f32,
+//! 18 states, no Earth terms).
 
 use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use driftless::filter::{Cov, Eskf, Gate, ImuNoise, Measurement, Nominal};
+use driftless::filter::{Cov, Eskf, Gate, ImuNoise, Measurement, Nominal, ReceiverError};
 use nalgebra::{Matrix2, UnitQuaternion, Vector2, Vector3};
 
 const ACCEL: [f64; 3] = [0.8, -1.2, 9.9];
@@ -39,8 +40,17 @@ fn bench(c: &mut Criterion) {
     let accel = Vector3::from(ACCEL);
     let gyro = Vector3::from(GYRO);
     let mut f = ours();
-    g.bench_function("driftless predict (f64, 18 states)", |b| {
+    g.bench_function("driftless predict (f64, 21 states)", |b| {
         b.iter(|| f.predict(black_box(&accel), black_box(&gyro), black_box(DT)))
+    });
+    // a session with error models keeps the actual covariance too: two propagations
+    let mut both = ours();
+    both.set_receiver_error(ReceiverError {
+        tau: 50.0,
+        var: Vector3::repeat(6e-5),
+    });
+    g.bench_function("driftless predict, design and actual covariance", |b| {
+        b.iter(|| both.predict(black_box(&accel), black_box(&gyro), black_box(DT)))
     });
     let mut other = eskf::Builder::new()
         .acceleration_variance(0.01)

@@ -750,32 +750,62 @@ impl Eskf {
             self.rejections.gated(kind);
             return UpdateOutcome::Gated { nis };
         }
-        let k: SMatrix<f64, N, M> = self.p * ht * s_inv;
-        let ikh = Cov::identity() - k * h;
-        let mut p = ikh * self.p * ikh.transpose() + k * r * k.transpose();
-        p = 0.5 * (p + p.transpose());
+        let pht = self.p * ht;
+        let k: SMatrix<f64, N, M> = pht * s_inv;
+        let mut p = joseph(&self.p, &pht, &k, &h, &r);
         if !positive_definite(&p) {
             self.rejections.not_positive_definite(kind);
             return UpdateOutcome::NotPositiveDefinite;
         }
         // the actual error through the same gain: Joseph's form holds for any gain
-        let actual = self.actual.as_ref().map(|a| {
-            let pa = ikh * **a * ikh.transpose() + k * r_actual * k.transpose();
-            0.5 * (pa + pa.transpose())
-        });
+        let mut actual = self
+            .actual
+            .as_ref()
+            .map(|a| joseph(a, &(**a * ht), &k, &h, &r_actual));
         let dx: ErrorVec = k * y;
         self.x = self.x.inject(&dx);
         // reset: the error is now about the new nominal (Solà eq. 287)
-        let mut g = Cov::identity();
         let dtheta = Vector3::new(dx[I::THETA], dx[I::THETA + 1], dx[I::THETA + 2]);
-        g.fixed_view_mut::<3, 3>(I::THETA, I::THETA)
-            .copy_from(&(Matrix3::identity() - 0.5 * skew(&dtheta)));
-        self.p = g * p * g.transpose();
-        if let (Some(a), Some(pa)) = (&mut self.actual, actual) {
-            **a = g * pa * g.transpose();
+        let g = Matrix3::identity() - 0.5 * skew(&dtheta);
+        reset_attitude(&mut p, &g);
+        self.p = p;
+        if let (Some(a), Some(pa)) = (&mut self.actual, actual.as_mut()) {
+            reset_attitude(pa, &g);
+            **a = *pa;
         }
         UpdateOutcome::Applied { nis }
     }
+}
+
+/// Joseph's form `(I - K H) P (I - K H)ᵀ + K R Kᵀ` for any gain `K`, expanded as
+/// `P - K (H P) - (P Hᵀ) Kᵀ + K (H P Hᵀ + R) Kᵀ` so that it costs `O(N² M)`, not `O(N³)`;
+/// `pht` is `P Hᵀ`. Symmetric on return.
+fn joseph<const M: usize>(
+    p: &Cov,
+    pht: &SMatrix<f64, N, M>,
+    k: &SMatrix<f64, N, M>,
+    h: &SMatrix<f64, M, N>,
+    r: &SMatrix<f64, M, M>,
+) -> Cov {
+    let kpht = k * pht.transpose();
+    let s = h * pht + r;
+    let mut out = p - kpht - kpht.transpose() + k * s * k.transpose();
+    for i in 0..N {
+        for j in 0..i {
+            let m = 0.5 * (out[(i, j)] + out[(j, i)]);
+            out[(i, j)] = m;
+            out[(j, i)] = m;
+        }
+    }
+    out
+}
+
+/// `G P Gᵀ` for the reset Jacobian `G`, the identity but for its attitude block `g`.
+fn reset_attitude(p: &mut Cov, g: &Matrix3<f64>) {
+    let rows = g * p.fixed_rows::<3>(I::THETA);
+    p.fixed_rows_mut::<3>(I::THETA).copy_from(&rows);
+    let cols = p.fixed_columns::<3>(I::THETA) * g.transpose();
+    p.fixed_columns_mut::<3>(I::THETA).copy_from(&cols);
 }
 
 /// The states only the actual covariance models (the design's rows and columns of them
