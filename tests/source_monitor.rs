@@ -204,3 +204,16 @@ fn one_frozen_wheel_speed_steering_offset_and_tyre_scale_stay_within_the_fallbac
         "5 % wheel scale",
     );
 }
+
+#[test]
+fn a_vehicle_of_other_geometry_under_the_learned_model_stays_within_the_fallback() {
+    // the learned model was trained on one car; this one steers through a 30 % longer
+    // ratio (its drive.json says so, which the kinematic source reads and the model
+    // does not): the same path, a steering wheel turned 1.3 times as far. Measured:
+    // 0.40 m with the chain, the learned source never suspended (its yaw rate and
+    // lateral acceleration carry it), 0.71 m on the kinematic source alone
+    let mut drive = onboard_fault(|s| s.steering_wheel_angle *= 1.3);
+    let ratio = drive.meta.vehicle.steering_ratio.expect("a steering ratio");
+    drive.meta.vehicle.steering_ratio = Some(1.3 * ratio);
+    within_the_fallback(&drive, "steering ratio x1.3");
+}
