@@ -271,16 +271,7 @@ impl Eskf {
     /// variance is below the new stationary one it is raised to it at once: a source
     /// that says it is less sure is less sure now, not one correlation time later.
     pub fn set_correlated_error(&mut self, process: GaussMarkov) {
-        if process.var.iter().any(|v| *v > 0.0) || self.actual.is_some() {
-            let a = self.actual_mut();
-            for k in 0..2 {
-                let i = I::C + k;
-                let var = process.var[k];
-                if var.is_finite() && var > a[(i, i)] {
-                    a[(i, i)] = var;
-                }
-            }
-        }
+        self.raise_stationary(I::C, process.var.as_slice());
         self.correlated = process;
     }
 
@@ -288,17 +279,24 @@ impl Eskf {
     /// in the actual covariance, raised as [`Eskf::set_correlated_error`] raises the
     /// source's.
     pub fn set_receiver_error(&mut self, process: ReceiverError) {
-        if process.var.iter().any(|v| *v > 0.0) || self.actual.is_some() {
-            let a = self.actual_mut();
-            for k in 0..3 {
-                let i = I::GNSS + k;
-                let var = process.var[k];
-                if var.is_finite() && var > a[(i, i)] {
-                    a[(i, i)] = var;
-                }
+        self.raise_stationary(I::GNSS, process.var.as_slice());
+        self.receiver = process;
+    }
+
+    /// Raises the actual variances of the Gauss-Markov states from `first` on to their
+    /// new stationary variances `var` where they are lower (splitting the actual
+    /// covariance off on the first non-zero one).
+    fn raise_stationary(&mut self, first: usize, var: &[f64]) {
+        if !(var.iter().any(|v| *v > 0.0) || self.actual.is_some()) {
+            return;
+        }
+        let a = self.actual_mut();
+        for (k, &v) in var.iter().enumerate() {
+            let i = first + k;
+            if v.is_finite() && v > a[(i, i)] {
+                a[(i, i)] = v;
             }
         }
-        self.receiver = process;
     }
 
     /// Another source takes over: its correlated error is not the last one's (zero
