@@ -71,9 +71,11 @@ pub struct SessionConfig {
     pub velocity_scale_std: Option<f64>,
     /// Random walk of that scale factor (1/√s).
     pub velocity_scale_walk: f64,
-    /// Model the source's correlated error in the filter (its Gauss-Markov states, from
-    /// the source's [`ErrorModel`](crate::velocity::ErrorModel)); false takes all of
-    /// its error as white (the ablation).
+    /// Model the sources' and the receiver's correlated errors in the actual covariance
+    /// (their Gauss-Markov states, from each source's
+    /// [`ErrorModel`](crate::velocity::ErrorModel) and [`SessionConfig::gnss_errors`]);
+    /// false takes all of their error as white (the ablation). The gain never depends
+    /// on it.
     pub correlated_errors: bool,
     /// The GNSS receiver's error model (its correlated part only where
     /// `correlated_errors`).
