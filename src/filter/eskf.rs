@@ -1085,18 +1085,17 @@ mod tests {
             v: Vector3::new(10.0, 0.0, 0.0),
             ..Nominal::identity()
         };
-        let mut p0 = Cov::zeros();
-        for (block, var) in [
-            (I::P, 1e-4),
-            (I::V, 1e-4),
-            (I::THETA, 1e-10),
-            (I::BA, 1e-12),
-            (I::BW, 1e-16),
-        ] {
-            for k in 0..3 {
-                p0[(block + k, block + k)] = var;
-            }
+        let p0 = crate::filter::Prior {
+            position: Vector3::repeat(1e-4),
+            velocity: Vector3::repeat(1e-4),
+            attitude: Vector3::repeat(1e-10),
+            accel_bias: Vector3::repeat(1e-12),
+            gyro_bias: Vector3::repeat(1e-16),
+            scale: 0.0,
+            correlated: Vector2::zeros(),
+            gnss: Vector3::zeros(),
         }
+        .covariance();
         let mut rng = Normal(7);
         let (mut sum, mut design, mut actual) =
             (Vector2::zeros(), Matrix2::zeros(), Matrix2::zeros());
