@@ -86,13 +86,7 @@ impl Transition {
             }
         }
         // E P Eᵀ is computed from one side: mirror it so the result is exactly symmetric
-        for i in 0..N {
-            for j in 0..i {
-                let m = 0.5 * (out[(i, j)] + out[(j, i)]);
-                out[(i, j)] = m;
-                out[(j, i)] = m;
-            }
-        }
+        symmetrize(&mut out);
         out
     }
 
@@ -788,14 +782,20 @@ fn joseph<const M: usize>(
     let kpht = k * pht.transpose();
     let s = h * pht + r;
     let mut out = p - kpht - kpht.transpose() + k * s * k.transpose();
+    symmetrize(&mut out);
+    out
+}
+
+/// Mirrors the mean of each off-diagonal pair, so that a covariance computed from one
+/// side is exactly symmetric.
+fn symmetrize(p: &mut Cov) {
     for i in 0..N {
         for j in 0..i {
-            let m = 0.5 * (out[(i, j)] + out[(j, i)]);
-            out[(i, j)] = m;
-            out[(j, i)] = m;
+            let m = 0.5 * (p[(i, j)] + p[(j, i)]);
+            p[(i, j)] = m;
+            p[(j, i)] = m;
         }
     }
-    out
 }
 
 /// `G P Gᵀ` for the reset Jacobian `G`, the identity but for its attitude block `g`.
