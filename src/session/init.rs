@@ -7,6 +7,10 @@
 //!   derivative along the car, speed times yaw rate across it).
 //! * The gyro bias is the standstill mean (less the Earth's rotation) when the car stood;
 //!   in motion it is left to the filter under the IMU grade's prior.
+//! * The standstill means leave out the last [`HOLD`] seconds before the wheels turn:
+//!   wheel speeds stamped late (CAN behind the IMU) still read zero while the car already
+//!   moves off, and its acceleration in the mean is a tilt the filter cannot tell from an
+//!   accelerometer bias (0.3 s at 2 m/s² in a 48 s standstill: 1.3 mrad).
 //!
 //! Every variance of the prior follows from what was measured: the fixes' own sigma, the
 //! length of the course, the grade's bias figures.
@@ -38,6 +42,9 @@ const LEVEL_SPAN: f64 = 1.0;
 const OWN_ACCEL_SIGMA: f64 = 0.1;
 /// Heading allowance for the car's slip angle and the course's curvature (rad).
 const SLIP_SIGMA: f64 = 0.02;
+/// Seconds of standstill samples held back from the means until the standstill has
+/// lasted past them: longer than any onboard delay the session compensates.
+const HOLD: f64 = crate::calibration::MAX_DELAY + 0.2;
 
 /// How the session started, for its status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -81,6 +88,9 @@ pub struct Initializer {
     sum_f: Vector3<f64>,
     sum_w: Vector3<f64>,
     n: u32,
+    /// The newest standstill samples, not yet in the sums (`HOLD`).
+    #[serde(default)]
+    held: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
     fixes: Vec<GnssSample>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     course_fit: Option<Course>,
@@ -108,6 +118,7 @@ impl Initializer {
             sum_f: Vector3::zeros(),
             sum_w: Vector3::zeros(),
             n: 0,
+            held: VecDeque::new(),
             fixes: Vec::new(),
             course_fit: None,
             recent: VecDeque::new(),
@@ -118,6 +129,10 @@ impl Initializer {
     pub(crate) fn on_onboard(&mut self, s: &OnboardSample) {
         let v = s.mean_wheel_speed();
         self.standstill = v == 0.0;
+        if !self.standstill {
+            // the car may have moved off up to the onboard delay before this sample
+            self.held.clear();
+        }
         self.speeds.push_back((s.t, v));
         while self
             .speeds
@@ -194,9 +209,16 @@ impl Initializer {
         gyro: &Vector3<f64>,
     ) -> Option<(Nominal, Prior, Start)> {
         if self.standstill {
-            self.sum_f += accel;
-            self.sum_w += gyro;
-            self.n += 1;
+            self.held.push_back((t, *accel, *gyro));
+            while let Some(&(ts, f, w)) = self.held.front() {
+                if t - ts <= HOLD {
+                    break;
+                }
+                self.sum_f += f;
+                self.sum_w += w;
+                self.n += 1;
+                self.held.pop_front();
+            }
             return None;
         }
         self.recent.push_back((t, *accel, *gyro));
@@ -321,8 +343,8 @@ mod tests {
         let f = tilt.inverse() * Vector3::new(0.0, 0.0, 9.81);
         let w = Vector3::new(1e-4, 0.0, 0.0) + q.inverse() * Eskf::earth_rate_enu(lat);
         init.on_onboard(&osd(0.0, 0.0));
-        for _ in 0..100 {
-            assert!(init.on_imu(0.0, &f, &w).is_none());
+        for k in 0..200 {
+            assert!(init.on_imu(-2.0 + f64::from(k) * 0.01, &f, &w).is_none());
         }
         init.on_onboard(&osd(0.1, 5.0));
         let dir = Vector3::new(heading.cos(), heading.sin(), 0.0);
@@ -350,6 +372,32 @@ mod tests {
         assert!(free.into_owned().cholesky().is_some());
         // the position prior is the fix's own sigma
         assert!((prior.position.x - 1e-4).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_standstill_levels_without_the_move_off_that_late_wheel_speeds_still_call_still() {
+        let mut init = Initializer::new(Vector3::zeros(), 0.8, &nav());
+        let level = Vector3::new(0.0, 0.0, 9.81);
+        init.on_onboard(&osd(0.0, 0.0));
+        // 10 s standing, then 0.3 s of 2 m/s² before the (late) wheel speeds turn
+        for k in 0..1030 {
+            let t = f64::from(k) * 0.01;
+            let f = if t < 10.0 {
+                level
+            } else {
+                level + Vector3::new(2.0, 0.0, 0.0)
+            };
+            assert!(init.on_imu(t, &f, &Vector3::zeros()).is_none());
+        }
+        init.on_onboard(&osd(10.3, 0.6));
+        assert_eq!(init.n, 1030 - 50 - 1, "{} samples in the means", init.n);
+        let pitch = (-init.sum_f.x / f64::from(init.n)).atan2(9.81);
+        assert!(
+            pitch.abs() < 1e-12,
+            "pitch {pitch} from the held-back move-off"
+        );
+        // (without the hold the mean would have tilted by 0.3 s x 2 m/s² over 10.3 s:
+        // 5.9 mrad)
     }
 
     #[test]

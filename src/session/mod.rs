@@ -364,8 +364,8 @@ impl Session {
         self.init.on_onboard(s);
         for i in 0..self.chain.len() {
             if let Some(e) = self.chain[i].source.on_onboard(s) {
-                let delayed = self.chain[i].source.delayed_with_onboard();
-                self.apply_velocity(i, e, delayed);
+                let allowed = self.chain[i].source.onboard_delay_allowed();
+                self.apply_velocity(i, e, allowed);
             }
         }
     }
@@ -374,7 +374,7 @@ impl Session {
     pub fn on_external_velocity(&mut self, s: &ExternalVelocitySample) {
         for i in 0..self.chain.len() {
             if let Some(e) = self.chain[i].source.on_external_velocity(s) {
-                self.apply_velocity(i, e, false);
+                self.apply_velocity(i, e, None);
             }
         }
     }
@@ -436,10 +436,11 @@ impl Session {
         }
     }
 
-    /// A velocity of source `i` of the chain; `delayed`: of the car the onboard channels'
-    /// delay ago. The source in use updates the filter (its variance scaled by its
-    /// monitor); every source's innovation is tested.
-    fn apply_velocity(&mut self, i: usize, mut e: VelocityEstimate, delayed: bool) {
+    /// A velocity of source `i` of the chain; `allowed`: from onboard samples, of the car
+    /// the onboard channels' delay less this much ago (`None`: at its stamp). The source
+    /// in use updates the filter (its variance scaled by its monitor); every source's
+    /// innovation is tested.
+    fn apply_velocity(&mut self, i: usize, mut e: VelocityEstimate, allowed: Option<f64>) {
         let now = self.active();
         if now != self.in_use {
             self.switch_to(now);
@@ -452,13 +453,13 @@ impl Session {
             return; // the zero-velocity update already holds the filter
         }
         let Some(f) = &mut self.filter else { return };
-        // the estimate describes the car at its stamp less the onboard channels' delay;
-        // the filter is at its last IMU sample: carry the velocity to the filter's time by
-        // the acceleration the IMU senses now (first order)
-        let delay = if delayed {
-            self.calibration.onboard_delay().unwrap_or(0.0)
-        } else {
-            0.0
+        // the estimate describes the car at its stamp less the onboard channels' delay
+        // (what the source does not allow for already); the filter is at its last IMU
+        // sample: carry the velocity to the filter's time by the acceleration the IMU
+        // senses now (first order)
+        let delay = match (allowed, self.calibration.onboard_delay()) {
+            (Some(allowed), Some(measured)) => measured - allowed,
+            _ => 0.0,
         };
         let ahead = self.last_imu.map_or(0.0, |t| e.t - t);
         if let Some((accel, gyro)) = self.last_reading {

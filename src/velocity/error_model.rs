@@ -179,8 +179,8 @@ impl VelocitySource for Recalibrated {
     fn scale_std(&self) -> f64 {
         self.inner.scale_std()
     }
-    fn delayed_with_onboard(&self) -> bool {
-        self.inner.delayed_with_onboard()
+    fn onboard_delay_allowed(&self) -> Option<f64> {
+        self.inner.onboard_delay_allowed()
     }
     fn error_model(&self) -> ErrorModel {
         self.model

@@ -79,12 +79,14 @@ pub trait VelocitySource: Send {
     fn scale_std(&self) -> f64 {
         WHEEL_SCALE_STD
     }
-    /// True when the estimates from onboard samples are of the car at the samples'
-    /// (delayed) receive time, so that the session carries them forward by the onboard
-    /// channels' delay. A learned source was trained on receive-time targets and has
-    /// learned the delays of its training data: it answers false.
-    fn delayed_with_onboard(&self) -> bool {
-        true
+    /// How much of the onboard channels' delay behind the IMU (s) the estimates from
+    /// onboard samples already allow for: the session carries them forward by the rest
+    /// of the delay it measures. A source that takes the samples at face value answers 0
+    /// (the default); a learned source the delay of its training data, whose receive-time
+    /// targets it learned (`onboard_delay_s` in `model.json`), or `None` where that is
+    /// not known and nothing is carried.
+    fn onboard_delay_allowed(&self) -> Option<f64> {
+        Some(0.0)
     }
     /// How its errors behave beyond each estimate's sigma (see [`ErrorModel`]): the
     /// session models the correlated part in the filter. Sources as built answer white;

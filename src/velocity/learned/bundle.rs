@@ -154,6 +154,12 @@ pub struct ModelMeta {
     /// sigmas as the network gives them, errors white.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error_model: Option<crate::velocity::ErrorModel>,
+    /// The onboard channels' delay behind the IMU in the training drives (s), as the
+    /// session measures it (from the yaw rate): the model's estimates allow for that
+    /// much, and a vehicle whose channels lag more has its estimates carried forward by
+    /// the difference. Absent: nothing is carried.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub onboard_delay_s: Option<f64>,
 }
 
 impl ModelMeta {
@@ -173,6 +179,17 @@ impl ModelMeta {
             return Err(bad(
                 "format",
                 format!("{:?}, this build reads {FORMAT:?}", self.format),
+            ));
+        }
+        if let Some(d) = self.onboard_delay_s
+            && !(d.is_finite() && (0.0..=crate::calibration::MAX_DELAY).contains(&d))
+        {
+            return Err(bad(
+                "onboard_delay_s",
+                format!(
+                    "{d} s: must be within [0, {}] s",
+                    crate::calibration::MAX_DELAY
+                ),
             ));
         }
         let m = self.inputs.channels.len();

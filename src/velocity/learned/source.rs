@@ -227,8 +227,8 @@ impl VelocitySource for Learned {
         }
     }
 
-    fn delayed_with_onboard(&self) -> bool {
-        false
+    fn onboard_delay_allowed(&self) -> Option<f64> {
+        self.bundle.meta.onboard_delay_s
     }
 
     fn save(&self) -> serde_json::Value {
