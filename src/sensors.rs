@@ -11,6 +11,11 @@
 use nalgebra::{Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
+/// The largest delay of the onboard channels behind the IMU (s) that a session measures
+/// and compensates (`calibration::DelayEstimator`); a learned bundle's training delay is
+/// within it.
+pub const MAX_ONBOARD_DELAY: f64 = 0.3;
+
 /// One IMU reading in the IMU's own sensor frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ImuSample {

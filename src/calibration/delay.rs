@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 /// Seconds of history the correlation runs over.
 const HISTORY: f64 = 20.0;
 /// Largest delay considered (s).
-pub const MAX_DELAY: f64 = 0.3;
+const MAX_DELAY: f64 = crate::sensors::MAX_ONBOARD_DELAY;
 /// Step between candidate lags (s).
 const STEP: f64 = 0.002;
 /// Standard deviation of the yaw rate (rad/s) below which the delay is not observable.

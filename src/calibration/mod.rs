@@ -10,5 +10,5 @@
 mod delay;
 mod mount;
 
-pub use delay::{DelayEstimate, DelayEstimator, MAX_DELAY};
+pub use delay::{DelayEstimate, DelayEstimator};
 pub use mount::{MountEstimate, MountEstimator};

@@ -44,7 +44,7 @@ const OWN_ACCEL_SIGMA: f64 = 0.1;
 const SLIP_SIGMA: f64 = 0.02;
 /// Seconds of standstill samples held back from the means until the standstill has
 /// lasted past them: longer than any onboard delay the session compensates.
-const HOLD: f64 = crate::calibration::MAX_DELAY + 0.2;
+const HOLD: f64 = crate::sensors::MAX_ONBOARD_DELAY + 0.2;
 
 /// How the session started, for its status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

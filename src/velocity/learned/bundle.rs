@@ -182,13 +182,13 @@ impl ModelMeta {
             ));
         }
         if let Some(d) = self.onboard_delay_s
-            && !(d.is_finite() && (0.0..=crate::calibration::MAX_DELAY).contains(&d))
+            && !(d.is_finite() && (0.0..=crate::sensors::MAX_ONBOARD_DELAY).contains(&d))
         {
             return Err(bad(
                 "onboard_delay_s",
                 format!(
                     "{d} s: must be within [0, {}] s",
-                    crate::calibration::MAX_DELAY
+                    crate::sensors::MAX_ONBOARD_DELAY
                 ),
             ));
         }
