@@ -45,6 +45,8 @@ const SLIP_SIGMA: f64 = 0.02;
 /// Seconds of standstill samples held back from the means until the standstill has
 /// lasted past them: longer than any onboard delay the session compensates.
 const HOLD: f64 = crate::sensors::MAX_ONBOARD_DELAY + 0.2;
+/// Most samples held back, whatever a client's sample rate: half a second at 2 kHz.
+const HOLD_SAMPLES: usize = 1000;
 
 /// How the session started, for its status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -211,7 +213,7 @@ impl Initializer {
         if self.standstill {
             self.held.push_back((t, *accel, *gyro));
             while let Some(&(ts, f, w)) = self.held.front() {
-                if t - ts <= HOLD {
+                if t - ts <= HOLD && self.held.len() <= HOLD_SAMPLES {
                     break;
                 }
                 self.sum_f += f;
