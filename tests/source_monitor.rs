@@ -121,14 +121,13 @@ fn frozen_wheel_speeds_suspend_every_onboard_source_down_to_no_correction() {
     }
     let (chain, monitors, in_use) = run(&drive, "evc-mamba", &["kinematic"]);
     let (none, _, _) = run(&drive, "none", &[]);
+    // measured: 0.14 m against 0.20 m; 0.43 m when the innovation monitor alone had to
+    // find the fault, seconds after the frozen readings had moved the filter
     assert!(suspended(&monitors, "evc-mamba"), "{monitors:?}");
     assert!(suspended(&monitors, "kinematic"), "{monitors:?}");
     assert_eq!(in_use, "none", "{monitors:?}");
-    // the bound is 1.1 times no correction; measured 0.43 m against 0.20 m: the
-    // two to four seconds before both were suspended moved the biases, and eight seconds
-    // of GNSS do not take that out again (docs/filter.md). This bounds a regression.
     assert!(
-        chain <= 2.5 * none,
+        chain <= 1.1 * none,
         "with the chain {chain:.2} m, no correction {none:.2} m"
     );
 }

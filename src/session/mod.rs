@@ -5,6 +5,7 @@
 
 mod calibrate;
 mod feed;
+mod freeze;
 mod gnss;
 mod init;
 mod integrity;
@@ -26,6 +27,7 @@ use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
 pub use calibrate::Calibration;
 pub use feed::{BatchError, Feed, FeedLimits};
+use freeze::WheelFreeze;
 pub use gnss::{GNSS_ERRORS, GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
 pub use init::{Initializer, Start};
 pub use integrity::{Integrity, exceeds};
@@ -209,6 +211,8 @@ pub struct Session {
     last_velocity: Option<VelocityEstimate>,
     gnss: GnssMonitor,
     calibration: Calibration,
+    /// Whether the wheel speeds froze under a car the IMU says changes speed.
+    wheels: WheelFreeze,
 }
 
 impl Session {
@@ -231,6 +235,7 @@ impl Session {
             last_velocity: None,
             gnss: GnssMonitor::default(),
             calibration,
+            wheels: WheelFreeze::default(),
         }
     }
 
@@ -336,6 +341,8 @@ impl Session {
                     f.set_measured_noise(&a, &g);
                 }
                 f.predict(&accel, &gyro, dt);
+                self.wheels
+                    .on_acceleration(s.t, f.body_acceleration(&accel, &gyro).x, dt);
                 if self.standstill {
                     f.update(&Measurement::ZeroVelocity {
                         var: self.config.zupt_var,
@@ -362,8 +369,22 @@ impl Session {
             self.mount.set_previous(previous);
         }
         self.init.on_onboard(s);
+        let frozen = self.wheels.on_wheels(
+            s.t,
+            [
+                s.wheel_speed_fl,
+                s.wheel_speed_fr,
+                s.wheel_speed_rl,
+                s.wheel_speed_rr,
+            ],
+        );
         for i in 0..self.chain.len() {
             if let Some(e) = self.chain[i].source.on_onboard(s) {
+                if frozen {
+                    // every onboard source reads the wheel speeds (the learned ones
+                    // through their window): none of them may be applied
+                    self.chain[i].monitor.fault(e.t);
+                }
                 let allowed = self.chain[i].source.onboard_delay_allowed();
                 self.apply_velocity(i, e, allowed);
             }

@@ -106,6 +106,17 @@ impl SourceMonitor {
         }
     }
 
+    /// Suspends the source now, whatever its innovations say: a check of its inputs
+    /// found them faulty (a frozen wheel-speed stream). Re-admitted as any suspended
+    /// source, once consistent for [`READMIT_AFTER_S`] after the last such call.
+    pub fn fault(&mut self, t: f64) {
+        if self.state != SourceState::Suspended {
+            self.suspensions += 1;
+            self.state = SourceState::Suspended;
+        }
+        self.since = Some(t);
+    }
+
     /// One estimate's NIS against the filter (computed with its own variance, not the
     /// inflated one) and its degrees of freedom, at `t`; the state after it.
     pub fn observe(&mut self, t: f64, nis: f64, dof: usize) -> SourceState {
@@ -189,6 +200,21 @@ mod tests {
         feed(&mut m, 20.0, 28.0, 1.0);
         assert_eq!(m.state(), SourceState::Suspended, "not before ten seconds");
         feed(&mut m, 28.0, 35.0, 1.0);
+        assert_eq!(m.state(), SourceState::Trusted);
+    }
+
+    #[test]
+    fn a_faulted_source_is_suspended_at_once_and_readmitted_only_after_the_fault() {
+        let mut m = SourceMonitor::default();
+        feed(&mut m, 0.0, 10.0, 1.0);
+        m.fault(10.0);
+        assert_eq!(m.state(), SourceState::Suspended);
+        feed(&mut m, 10.0, 15.0, 1.0);
+        m.fault(15.0);
+        assert_eq!(m.suspensions(), 1, "one fault, however long");
+        feed(&mut m, 15.0, 24.9, 1.0);
+        assert_eq!(m.state(), SourceState::Suspended);
+        feed(&mut m, 24.9, 26.0, 1.0);
         assert_eq!(m.state(), SourceState::Trusted);
     }
 

@@ -45,6 +45,9 @@ pub struct SessionSnapshot {
     /// The link in use.
     #[serde(default)]
     in_use: Option<usize>,
+    /// The wheel-speed freeze check.
+    #[serde(default)]
+    wheels: super::WheelFreeze,
 }
 
 impl Session {
@@ -70,6 +73,7 @@ impl Session {
             monitors: self.chain.iter().map(|l| l.monitor.clone()).collect(),
             standby_scales: self.chain.iter().map(|l| l.scale).collect(),
             in_use: self.in_use,
+            wheels: self.wheels,
         }
     }
 
@@ -120,6 +124,7 @@ impl Session {
         self.gnss = s.gnss.clone();
         self.start = s.start;
         self.last_reading = s.last_reading;
+        self.wheels = s.wheels;
         Ok(())
     }
 }
