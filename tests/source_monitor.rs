@@ -220,11 +220,13 @@ fn a_vehicle_of_other_geometry_under_the_learned_model_stays_within_the_fallback
 #[test]
 fn an_onboard_stream_300_ms_late_costs_no_correction_and_the_kinematic_source_nothing() {
     // every onboard channel stamped 0.3 s late (a CAN gateway that buffers): the session
-    // measures the delay and carries the onboard velocities forward by it. Measured: no
-    // correction 0.19 m (0.20 m on time; 20 m before the standstill means left out the
-    // move-off that late wheel speeds still call standstill), kinematic 0.59 m (0.71 m on
-    // time), the learned source with the kinematic fallback 0.79 m: suspended once, 1.34
-    // times the fallback alone, against the 1.1 (docs/service.md)
+    // measures the delay and carries the onboard velocities forward by it, and until it
+    // has measured it takes them as late by up to 0.3 s. Measured: no correction 0.19 m
+    // (0.20 m on time; 20 m before the standstill means left out the move-off that late
+    // wheel speeds still call standstill), kinematic 0.65 m (0.71 m on time), the learned
+    // source with the kinematic fallback 0.31 m, never suspended (0.79 m and suspended
+    // when the move-off's velocities, 0.3 s late before the delay was measured, had put
+    // their error into the scale state)
     let late = onboard_fault(|s| s.t += 0.3);
     let on_time = fixture();
     let (none, _, _) = run(&late, "none", &[]);
@@ -240,9 +242,8 @@ fn an_onboard_stream_300_ms_late_costs_no_correction_and_the_kinematic_source_no
         "kinematic: {kinematic:.2} m late, {kinematic_on_time:.2} m on time"
     );
     let (chain, monitors, _) = run(&late, "evc-mamba", &["kinematic"]);
-    // bounds a regression of what is not met yet
     assert!(
-        chain <= 1.6 * kinematic,
+        chain <= 1.1 * kinematic,
         "with the chain {chain:.2} m, kinematic alone {kinematic:.2} m ({monitors:?})"
     );
 }

@@ -84,11 +84,6 @@ impl WheelFreeze {
             }
         }
     }
-
-    /// Whether the wheel speeds are frozen.
-    pub fn frozen(&self) -> bool {
-        self.frozen
-    }
 }
 
 #[cfg(test)]

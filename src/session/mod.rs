@@ -4,6 +4,7 @@
 //! same numbers.
 
 mod calibrate;
+mod carry;
 mod feed;
 mod freeze;
 mod gnss;
@@ -26,6 +27,7 @@ use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSampl
 use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
 
 pub use calibrate::Calibration;
+use carry::AccelHistory;
 pub use feed::{BatchError, Feed, FeedLimits};
 use freeze::WheelFreeze;
 pub use gnss::{GNSS_ERRORS, GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
@@ -126,6 +128,11 @@ impl SessionConfig {
 /// every velocity of a simulated drive and the filter dead-reckoned on the IMU alone.
 pub const VZ_PITCH: f64 = 0.01;
 
+/// The sigma of an onboard delay not measured yet (s): half the largest the session
+/// compensates, about the RMS distance of a delay anywhere in it from a source's
+/// allowance.
+const UNMEASURED_DELAY_SIGMA: f64 = 0.5 * crate::sensors::MAX_ONBOARD_DELAY;
+
 /// The random walk of the velocity scale factor (1/√s): 0.07 % over ten minutes (chosen
 /// on the validation split from 1e-5, 3e-5, 1e-4 and 3e-4).
 pub const VELOCITY_SCALE_WALK: f64 = 3e-5;
@@ -213,6 +220,8 @@ pub struct Session {
     calibration: Calibration,
     /// Whether the wheel speeds froze under a car the IMU says changes speed.
     wheels: WheelFreeze,
+    /// The body's recent acceleration, for velocities stamped late.
+    accel: AccelHistory,
 }
 
 impl Session {
@@ -236,6 +245,7 @@ impl Session {
             gnss: GnssMonitor::default(),
             calibration,
             wheels: WheelFreeze::default(),
+            accel: AccelHistory::default(),
         }
     }
 
@@ -340,9 +350,10 @@ impl Session {
                 {
                     f.set_measured_noise(&a, &g);
                 }
+                let a = f.body_acceleration(&accel, &gyro);
                 f.predict(&accel, &gyro, dt);
-                self.wheels
-                    .on_acceleration(s.t, f.body_acceleration(&accel, &gyro).x, dt);
+                self.wheels.on_acceleration(s.t, a.x, dt);
+                self.accel.push(s.t - dt, s.t, a.xy());
                 if self.standstill {
                     f.update(&Measurement::ZeroVelocity {
                         var: self.config.zupt_var,
@@ -476,16 +487,19 @@ impl Session {
         let Some(f) = &mut self.filter else { return };
         // the estimate describes the car at its stamp less the onboard channels' delay
         // (what the source does not allow for already); the filter is at its last IMU
-        // sample: carry the velocity to the filter's time by the acceleration the IMU
-        // senses now (first order)
+        // sample: carry the velocity to the filter's time by what the IMU sensed in
+        // between (`carry.rs`; first order by the acceleration sensed now where there is
+        // no history yet)
         let delay = match (allowed, self.calibration.onboard_delay()) {
             (Some(allowed), Some(measured)) => measured - allowed,
             _ => 0.0,
         };
         let ahead = self.last_imu.map_or(0.0, |t| e.t - t);
-        if let Some((accel, gyro)) = self.last_reading {
-            let shift = delay - ahead;
-            if shift != 0.0 {
+        let shift = delay - ahead;
+        if shift != 0.0 {
+            if let Some(dv) = self.accel.change_since(e.t - delay) {
+                e.v += dv;
+            } else if let Some((accel, gyro)) = self.last_reading {
                 e.v += f.body_acceleration(&accel, &gyro).xy() * shift;
             }
         }
@@ -493,16 +507,30 @@ impl Session {
         // figures are tuned with); the actual covariance takes its error model, a
         // calibrated white part for this update and a correlated part in the filter's
         // Gauss-Markov states
+        // a delay not measured yet (its estimator needs the car to turn): the velocity is
+        // of the car up to `MAX_ONBOARD_DELAY` before its stamp, off by the acceleration
+        // times that, white in both covariances; without it a car moving off at 1.6 m/s²
+        // with its onboard stream 0.1 s late put -2.9 % into the scale state
+        let unmeasured = match (allowed, self.calibration.onboard_delay()) {
+            (Some(_), None) => self
+                .accel
+                .latest()
+                .map_or_else(nalgebra::Vector2::zeros, |a| {
+                    (a * UNMEASURED_DELAY_SIGMA).map(|x| x * x)
+                }),
+            _ => nalgebra::Vector2::zeros(),
+        };
         let link = &mut self.chain[i];
         let model = link.source.error_model();
-        let own = e.var.component_div(&model.reported_variance_scale());
-        let actual = own.component_mul(&model.variance_scale());
+        let reported = e.var.component_div(&model.reported_variance_scale());
+        let own = reported + unmeasured;
+        let actual = reported.component_mul(&model.variance_scale());
         let rho = if self.config.correlated_errors {
             model.correlated()
         } else {
             nalgebra::Vector2::zeros()
         };
-        let white = actual.component_mul(&rho.map(|r| 1.0 - r));
+        let white = actual.component_mul(&rho.map(|r| 1.0 - r)) + unmeasured;
         // v_z = 0 holds for the road plane; the body pitches against its velocity on the
         // suspension (braking, accelerating) and the IMU's mount is known to a fraction
         // of a degree: the constraint's sigma grows with the speed

@@ -48,6 +48,9 @@ pub struct SessionSnapshot {
     /// The wheel-speed freeze check.
     #[serde(default)]
     wheels: super::WheelFreeze,
+    /// The body's recent acceleration.
+    #[serde(default)]
+    accel: super::AccelHistory,
 }
 
 impl Session {
@@ -74,6 +77,7 @@ impl Session {
             standby_scales: self.chain.iter().map(|l| l.scale).collect(),
             in_use: self.in_use,
             wheels: self.wheels,
+            accel: self.accel.clone(),
         }
     }
 
@@ -125,6 +129,7 @@ impl Session {
         self.start = s.start;
         self.last_reading = s.last_reading;
         self.wheels = s.wheels;
+        self.accel = s.accel.clone();
         Ok(())
     }
 }
