@@ -719,7 +719,9 @@ impl Eskf {
                 measurement::velocity_body(&self.x, z, cov, *vz_var)
             }
             Measurement::Gnss { z, cov, lever } => measurement::gnss(&self.x, z, cov, lever),
-            Measurement::ZeroVelocity { var } => measurement::zero_velocity(&self.x, *var),
+            Measurement::ZeroVelocity { var, moved } => {
+                measurement::zero_velocity(&self.x, *var, moved)
+            }
         }
     }
 
@@ -1261,8 +1263,17 @@ mod tests {
     fn zero_velocity_update_stops_the_filter() {
         let mut f = filter();
         f.x.v = Vector3::new(0.05, -0.02, 0.01);
-        f.update(&Measurement::ZeroVelocity { var: 1e-6 });
+        f.update(&Measurement::ZeroVelocity {
+            var: 1e-6,
+            moved: Vector3::zeros(),
+        });
         assert!(f.x.v.norm() < 0.01);
+        // the wheels stood a moment ago, the IMU has sensed a move-off since
+        let mut f = filter();
+        f.x.v = Vector3::new(0.05, -0.02, 0.01);
+        let moved = Vector3::new(0.3, 0.2, 0.0);
+        f.update(&Measurement::ZeroVelocity { var: 1e-6, moved });
+        assert!((f.x.v - moved).norm() < 0.01, "{}", f.x.v);
     }
 
     #[test]

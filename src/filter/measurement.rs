@@ -42,10 +42,14 @@ pub enum Measurement {
         /// Antenna lever arm.
         lever: Vector3<f64>,
     },
-    /// The vehicle stands still: ENU velocity zero with variance `var`.
+    /// The vehicle stood still (its wheels said so) and its velocity is what it gained
+    /// since: `moved` (ENU, m/s), zero while it stands, the move-off the IMU sensed while
+    /// late wheel speeds still read zero.
     ZeroVelocity {
         /// Variance per axis (m²/s²).
         var: f64,
+        /// The ENU velocity gained since the wheels stood (m/s).
+        moved: Vector3<f64>,
     },
 }
 
@@ -210,12 +214,12 @@ pub(crate) fn gnss(
     }
 }
 
-pub(crate) fn zero_velocity(x: &Nominal, var: f64) -> Linearized<3> {
+pub(crate) fn zero_velocity(x: &Nominal, var: f64, moved: &Vector3<f64>) -> Linearized<3> {
     let mut h = SMatrix::<f64, 3, N>::zeros();
     h.fixed_view_mut::<3, 3>(0, ErrorIndex::V)
         .copy_from(&Matrix3::identity());
     Linearized {
-        residual: -x.v,
+        residual: moved - x.v,
         h,
         r: Matrix3::identity() * var,
     }
@@ -305,7 +309,7 @@ mod tests {
     #[test]
     fn zero_velocity_jacobian_matches_finite_differences() {
         let x = state();
-        let lin = zero_velocity(&x, 1.0);
+        let lin = zero_velocity(&x, 1.0, &Vector3::new(0.1, 0.2, 0.0));
         let fd = numeric(|y| y.v.as_slice().to_vec(), &x);
         assert_close(&DMatrix::from_column_slice(3, N, lin.h.as_slice()), &fd);
     }

@@ -16,9 +16,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::sensors::MAX_ONBOARD_DELAY;
 
-/// Seconds of history kept beyond the largest delay (a velocity stamped between IMU
-/// samples, the IMU's own interval).
-const MARGIN_S: f64 = 0.1;
+/// Seconds of history kept: the largest delay and a margin (a velocity stamped between
+/// IMU samples, the IMU's own interval, an onboard stream at 10 Hz).
+pub const SPAN_S: f64 = MAX_ONBOARD_DELAY + 0.1;
 /// Most steps kept, whatever a client's IMU rate: 0.4 s at 2.5 kHz.
 const MAX_STEPS: usize = 1000;
 
@@ -36,7 +36,7 @@ impl AccelHistory {
             || self
                 .steps
                 .front()
-                .is_some_and(|(_, end, _)| t1 - end > MAX_ONBOARD_DELAY + MARGIN_S)
+                .is_some_and(|(_, end, _)| t1 - end > SPAN_S)
         {
             self.steps.pop_front();
         }
@@ -48,12 +48,16 @@ impl AccelHistory {
     }
 
     /// The change of velocity from `from` to the newest step's end (m/s): each step's
-    /// acceleration over its part of the span; before the oldest step, the oldest
-    /// acceleration; a `from` after the newest step's end gives the negative integral of
-    /// the newest acceleration. `None` without history.
+    /// acceleration over its part of the span; before the oldest step (a gap in the
+    /// IMU), the oldest acceleration; a `from` after the newest step's end gives the
+    /// negative integral of the newest acceleration. `None` without history or for a
+    /// `from` more than [`SPAN_S`] before the newest step's end.
     pub fn change_since(&self, from: f64) -> Option<Vector2<f64>> {
         let &(first_t0, _, first_a) = self.steps.front()?;
         let &(_, last_t1, last_a) = self.steps.back()?;
+        if last_t1 - from > SPAN_S {
+            return None;
+        }
         if from >= last_t1 {
             return Some(-last_a * (from - last_t1));
         }
@@ -93,10 +97,12 @@ mod tests {
         assert!((dv.x + 0.995 * 0.02).abs() < 1e-12, "{dv}");
         // the history is bounded to the largest delay and its margin
         assert!(h.steps.len() <= 41, "{} steps", h.steps.len());
-        // before the oldest step: the oldest acceleration
-        let oldest = h.steps.front().map(|s| s.0).expect("steps");
-        let dv = h.change_since(oldest - 0.1).expect("history");
-        let inside = h.change_since(oldest).expect("history");
-        assert!((dv.y - inside.y + 0.1).abs() < 1e-12);
+        // beyond it: nothing to tell
+        assert_eq!(h.change_since(1.0 - SPAN_S - 0.01), None);
+        // a gap in the IMU before the oldest step: the oldest acceleration over it
+        let mut gap = AccelHistory::default();
+        gap.push(0.9, 1.0, Vector2::new(2.0, 0.0));
+        let dv = gap.change_since(0.8).expect("history");
+        assert!((dv.x - 0.4).abs() < 1e-12, "{dv}");
     }
 }

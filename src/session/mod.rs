@@ -133,6 +133,10 @@ pub const VZ_PITCH: f64 = 0.01;
 /// allowance.
 const UNMEASURED_DELAY_SIGMA: f64 = 0.5 * crate::sensors::MAX_ONBOARD_DELAY;
 
+/// How well the filter's acceleration is known over the span a late standstill is
+/// carried (m/s²): its tilt and accelerometer bias, generously for a consumer IMU.
+const ZUPT_CARRY_SIGMA: f64 = 0.02;
+
 /// The random walk of the velocity scale factor (1/√s): 0.07 % over ten minutes (chosen
 /// on the validation split from 1e-5, 3e-5, 1e-4 and 3e-4).
 pub const VELOCITY_SCALE_WALK: f64 = 3e-5;
@@ -222,6 +226,8 @@ pub struct Session {
     wheels: WheelFreeze,
     /// The body's recent acceleration, for velocities stamped late.
     accel: AccelHistory,
+    /// The newest onboard sample's stamp.
+    last_onboard: Option<f64>,
 }
 
 impl Session {
@@ -246,6 +252,7 @@ impl Session {
             calibration,
             wheels: WheelFreeze::default(),
             accel: AccelHistory::default(),
+            last_onboard: None,
         }
     }
 
@@ -355,9 +362,23 @@ impl Session {
                 self.wheels.on_acceleration(s.t, a.x, dt);
                 self.accel.push(s.t - dt, s.t, a.xy());
                 if self.standstill {
-                    f.update(&Measurement::ZeroVelocity {
-                        var: self.config.zupt_var,
-                    });
+                    // the wheels said still at their stamp less the onboard delay: the
+                    // car's velocity now is what the IMU sensed since (nothing while it
+                    // stands; the move-off while late wheel speeds still read zero)
+                    let since = self
+                        .last_onboard
+                        .zip(self.calibration.onboard_delay())
+                        .map(|(t, d)| t - d);
+                    // older than the history (a stale stream): taken as standing now
+                    let (moved, var) =
+                        match since.and_then(|t| Some((t, self.accel.change_since(t)?))) {
+                            Some((t0, dv)) => (
+                                f.nominal().q * Vector3::new(dv.x, dv.y, 0.0),
+                                self.config.zupt_var + (ZUPT_CARRY_SIGMA * (s.t - t0)).powi(2),
+                            ),
+                            None => (Vector3::zeros(), self.config.zupt_var),
+                        };
+                    f.update(&Measurement::ZeroVelocity { var, moved });
                 }
             }
             (None, _) => {
@@ -373,6 +394,7 @@ impl Session {
     /// One onboard sample: standstill detection, calibration and the velocity source.
     pub fn on_onboard(&mut self, s: &OnboardSample) {
         self.standstill = s.mean_wheel_speed() == 0.0;
+        self.last_onboard = Some(s.t);
         if let Some(fit) = self.calibration.on_onboard(s) {
             // the estimate moved on: the filter follows it (changes shrink as it converges)
             let previous = self.mount.previous();

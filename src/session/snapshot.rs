@@ -51,6 +51,9 @@ pub struct SessionSnapshot {
     /// The body's recent acceleration.
     #[serde(default)]
     accel: super::AccelHistory,
+    /// The newest onboard sample's stamp.
+    #[serde(default)]
+    last_onboard: Option<f64>,
 }
 
 impl Session {
@@ -78,6 +81,7 @@ impl Session {
             in_use: self.in_use,
             wheels: self.wheels,
             accel: self.accel.clone(),
+            last_onboard: self.last_onboard,
         }
     }
 
@@ -130,6 +134,7 @@ impl Session {
         self.last_reading = s.last_reading;
         self.wheels = s.wheels;
         self.accel = s.accel.clone();
+        self.last_onboard = s.last_onboard;
         Ok(())
     }
 }
