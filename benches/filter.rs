@@ -24,6 +24,7 @@ fn ours() -> Eskf {
         s: 0.0,
         c: Vector2::zeros(),
         gnss: Vector3::zeros(),
+        m: 0.0,
     };
     Eskf::new(
         x,

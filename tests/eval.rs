@@ -233,9 +233,12 @@ fn the_scale_state_can_be_held_fixed_for_an_ablation() {
 }
 
 /// The sources' error models change the covariance a session reports, not its
-/// estimate: the same drift, and with them the truth inside the 2-sigma ellipse far more
+/// estimate: the same drift, and with them the truth inside the 2-sigma ellipse more
 /// often than with the sigmas alone taken as white (measured on the fixtures: kinematic
-/// 81 % against 43 %, Correvit 89 % against 9 %).
+/// 81 % against 43 %, misleading 0 against 25 % of the poses; Correvit 100 % against 91
+/// %, misleading 0 against 2.5 %. Before the filter estimated the Correvit's mounting
+/// angle, its sigmas alone held the truth 9 % of the time: the angle times the speed was
+/// its largest error, which only the error model's correlated part took in).
 #[test]
 fn the_error_models_widen_the_covariance_to_hold_the_truth_and_move_no_estimate() {
     let base = [&["--methods", "kinematic,correvit"][..], &SHORT_OUTAGES[..]].concat();
@@ -255,14 +258,20 @@ fn the_error_models_widen_the_covariance_to_hold_the_truth_and_move_no_estimate(
             drift(r)
         );
         let c = |v: &serde_json::Value| v["containment_2sigma"].as_f64().expect("containment");
+        let widened = if method == "kinematic" { 0.3 } else { 0.0 };
         assert!(
-            c(m) >= 0.75 && c(m) > c(r) + 0.3,
+            c(m) >= 0.75 && c(m) >= c(r) + widened,
             "{method}: containment {} with the error models, {} without",
             c(m),
             c(r)
         );
         let mi = |v: &serde_json::Value| v["misleading_rate"].as_f64().expect("misleading");
-        assert!(mi(m) <= mi(r), "{method}: {} against {}", mi(m), mi(r));
+        assert!(
+            mi(m) < mi(r),
+            "{method}: misleading {} with the error models, {} without",
+            mi(m),
+            mi(r)
+        );
     }
 }
 #[test]

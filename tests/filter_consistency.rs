@@ -54,6 +54,7 @@ fn run_with(dir: &Path, ba_sigma: f64, bw_sigma: f64) -> Run {
         s: 0.0,
         c: nalgebra::Vector2::zeros(),
         gnss: nalgebra::Vector3::zeros(),
+        m: 0.0,
     };
     let mut p = Cov::zeros();
     for (block, var) in [

@@ -445,6 +445,29 @@ impl Eskf {
         });
     }
 
+    /// Puts the velocity source's mounting angle at `m` (rad) with variance `var`,
+    /// uncorrelated with the rest: another source takes over.
+    pub fn reset_boresight(&mut self, m: f64, var: f64) {
+        self.x.m = m;
+        self.each_covariance(|p| {
+            for j in 0..N {
+                p[(I::BORESIGHT, j)] = 0.0;
+                p[(j, I::BORESIGHT)] = 0.0;
+            }
+            p[(I::BORESIGHT, I::BORESIGHT)] = var.max(0.0);
+        });
+    }
+
+    /// The source's mounting angle about the vertical (rad) and its standard deviation.
+    pub fn boresight(&self) -> (f64, f64) {
+        (
+            self.x.m,
+            self.covariance()[(I::BORESIGHT, I::BORESIGHT)]
+                .max(0.0)
+                .sqrt(),
+        )
+    }
+
     /// The rate of change of the body-frame velocity (m/s²) at the current state for an
     /// IMU reading at the CoG in the vehicle frame: `f - b_a + Rᵀ g - (ω - b_w) × v_b`.
     pub fn body_acceleration(&self, accel: &Vector3<f64>, gyro: &Vector3<f64>) -> Vector3<f64> {
@@ -551,6 +574,7 @@ impl Eskf {
             s: x.s,
             c: x.c.component_mul(&self.correlated.decay(dt)),
             gnss: x.gnss * self.receiver.decay(dt),
+            m: x.m,
         }
     }
 
@@ -812,9 +836,10 @@ fn reset_attitude(p: &mut Cov, g: &Matrix3<f64>) {
 /// stay zero): the source's correlated error and the receiver's.
 const MODELLED_ONLY: [usize; 5] = [I::C, I::C + 1, I::GNSS, I::GNSS + 1, I::GNSS + 2];
 
-/// The sizes of the covariances of earlier snapshots: before the receiver's states (18)
-/// and before the source's correlated states (16). What they lack starts at zero.
-const OLD_SIZES: [usize; 2] = [N - 3, N - 5];
+/// The sizes of the covariances of earlier snapshots: before the source's mounting angle
+/// (21), before the receiver's states (18) and before the source's correlated states
+/// (16). What they lack starts at zero.
+const OLD_SIZES: [usize; 3] = [21, 18, 16];
 
 /// A covariance from its column-major values: 21x21, or the 18x18 or 16x16 of a snapshot
 /// of an earlier build; finite.
@@ -871,6 +896,7 @@ mod tests {
             s: 0.01,
             c: Vector2::new(0.02, -0.01),
             gnss: Vector3::new(0.005, -0.004, 0.01),
+            m: 0.003,
         };
         let mut p = Cov::zeros();
         for (block, var) in [
@@ -1096,6 +1122,7 @@ mod tests {
             scale: 0.0,
             correlated: Vector2::zeros(),
             gnss: Vector3::zeros(),
+            boresight: 0.0,
         }
         .covariance();
         let mut rng = Normal(7);
@@ -1229,8 +1256,8 @@ mod tests {
     fn snapshots_of_earlier_builds_still_load() {
         let f = filter();
         let full = *f.design_covariance();
-        // the 16x16 and 18x18 covariances of the builds before the correlated states
-        // and before the receiver's: the upper-left block, column-major
+        // the 16x16, 18x18 and 21x21 covariances of the builds before the correlated
+        // states, the receiver's and the mounting angle: the upper-left block
         for old in OLD_SIZES {
             let mut st = f.save();
             st.actual = None;

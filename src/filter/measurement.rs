@@ -129,6 +129,7 @@ pub(crate) fn velocity(
         .copy_from(&skew(&v_body).row(2));
     let pred = horizontal_velocity(x);
     scale_row_x(&mut h, x.s, pred.x);
+    boresight_rows(&mut h, x, &pred);
     correlated_columns(&mut h);
     let m = measured(x, &pred);
     let residual = SVector::<f64, 3>::new(z.x - m.x, z.y - m.y, -v_body.z);
@@ -152,6 +153,21 @@ fn scale_row_x(h: &mut SMatrix<f64, 3, N>, s: f64, v_x: f64) {
     h[(0, ErrorIndex::SCALE)] = v_x;
 }
 
+/// Rows 0 and 1 of a velocity Jacobian for the source's reading turned by its mounting
+/// angle `m`: the rows turned alike, and `∂R(m)/∂m` of the scaled velocity in the
+/// mounting angle's column (`v` the true `[v_x, v_y]` in the source's frame).
+fn boresight_rows(h: &mut SMatrix<f64, 3, N>, x: &Nominal, v: &Vector2<f64>) {
+    let (sin, cos) = x.m.sin_cos();
+    for j in 0..N {
+        let (a, b) = (h[(0, j)], h[(1, j)]);
+        h[(0, j)] = cos * a - sin * b;
+        h[(1, j)] = sin * a + cos * b;
+    }
+    let u = measured_vx(x, v.x);
+    h[(0, ErrorIndex::BORESIGHT)] = -sin * u - cos * v.y;
+    h[(1, ErrorIndex::BORESIGHT)] = cos * u - sin * v.y;
+}
+
 /// Rows 0 and 1 of a velocity Jacobian: the source reads its correlated error on top.
 fn correlated_columns(h: &mut SMatrix<f64, 3, N>) {
     h[(0, ErrorIndex::C)] = 1.0;
@@ -164,9 +180,12 @@ pub fn measured_vx(x: &Nominal, true_vx: f64) -> f64 {
 }
 
 /// What the state predicts the source reads for the true `[v_x, v_y]` (in the source's
-/// frame): the scaled `v_x` and the correlated error on both axes.
+/// frame): the scaled `v_x`, turned by the source's mounting angle, and the correlated
+/// error on both axes.
 pub fn measured(x: &Nominal, v: &Vector2<f64>) -> Vector2<f64> {
-    Vector2::new(measured_vx(x, v.x), v.y) + x.c
+    let (sin, cos) = x.m.sin_cos();
+    let u = measured_vx(x, v.x);
+    Vector2::new(cos * u - sin * v.y, sin * u + cos * v.y) + x.c
 }
 
 pub(crate) fn velocity_body(
@@ -184,6 +203,7 @@ pub(crate) fn velocity_body(
     h.fixed_view_mut::<3, 3>(0, ErrorIndex::THETA)
         .copy_from(&skew(&v_body));
     scale_row_x(&mut h, x.s, v_body.x);
+    boresight_rows(&mut h, x, &v_body.xy());
     correlated_columns(&mut h);
     let m = measured(x, &v_body.xy());
     let residual = SVector::<f64, 3>::new(z.x - m.x, z.y - m.y, -v_body.z);
@@ -242,6 +262,7 @@ mod tests {
             s: -0.015,
             c: Vector2::new(0.04, -0.03),
             gnss: Vector3::new(0.01, 0.02, -0.01),
+            m: 0.006,
         }
     }
 

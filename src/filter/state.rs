@@ -5,7 +5,7 @@ use nalgebra::{SMatrix, SVector, UnitQuaternion, Vector2, Vector3};
 use super::so3::exp_q;
 
 /// Error-state dimension: `[δp, δv, δθ, δb_a, δb_w, δs, δc, δr]`.
-pub const N: usize = 21;
+pub const N: usize = 22;
 /// An error-state vector.
 pub type ErrorVec = SVector<f64, N>;
 /// An error-state covariance (or any N x N matrix).
@@ -34,6 +34,9 @@ impl ErrorIndex {
     /// The GNSS receiver's time-correlated position error (m, ENU): three first-order
     /// Gauss-Markov states (multipath, atmosphere; `docs/filter.md`).
     pub const GNSS: usize = 18;
+    /// The velocity source's mounting angle about the vertical (rad): it reads its
+    /// velocity turned by it (an optical sensor on its bracket).
+    pub const BORESIGHT: usize = 21;
     /// The navigation states (p, v, θ, b_a, b_w), the block the wire reports.
     pub const NAVIGATION: usize = 15;
 }
@@ -58,6 +61,8 @@ pub struct Prior {
     pub correlated: Vector2<f64>,
     /// The GNSS receiver's correlated error (m²); 0 holds it fixed.
     pub gnss: Vector3<f64>,
+    /// The velocity source's mounting angle (rad²); 0 holds it fixed.
+    pub boresight: f64,
 }
 
 impl Prior {
@@ -82,6 +87,7 @@ impl Prior {
         for k in 0..3 {
             p[(ErrorIndex::GNSS + k, ErrorIndex::GNSS + k)] = self.gnss[k];
         }
+        p[(ErrorIndex::BORESIGHT, ErrorIndex::BORESIGHT)] = self.boresight;
         p
     }
 }
@@ -111,6 +117,10 @@ pub struct Nominal {
     /// position plus it (plus white noise).
     #[serde(default = "Vector3::zeros")]
     pub gnss: Vector3<f64>,
+    /// The velocity source's mounting angle about the vertical (rad): it reads the
+    /// velocity in its frame turned by it, `R(m) [(1 + s) v_x, v_y] + c`.
+    #[serde(default)]
+    pub m: f64,
 }
 
 impl Nominal {
@@ -125,6 +135,7 @@ impl Nominal {
             s: 0.0,
             c: Vector2::zeros(),
             gnss: Vector3::zeros(),
+            m: 0.0,
         }
     }
 
@@ -140,6 +151,7 @@ impl Nominal {
             s: self.s + dx[ErrorIndex::SCALE],
             c: self.c + Vector2::new(dx[ErrorIndex::C], dx[ErrorIndex::C + 1]),
             gnss: self.gnss + b(ErrorIndex::GNSS),
+            m: self.m + dx[ErrorIndex::BORESIGHT],
         }
     }
 
@@ -161,6 +173,7 @@ impl Nominal {
             .copy_from(&(self.c - y.c));
         d.fixed_rows_mut::<3>(ErrorIndex::GNSS)
             .copy_from(&(self.gnss - y.gnss));
+        d[ErrorIndex::BORESIGHT] = self.m - y.m;
         d
     }
 }
@@ -180,6 +193,7 @@ mod tests {
             s: 0.012,
             c: Vector2::new(0.03, -0.02),
             gnss: Vector3::new(0.01, -0.008, 0.02),
+            m: -0.004,
         };
         let dx =
             ErrorVec::from_fn(|i, _| 0.01 * (i as f64 + 1.0) * if i % 2 == 0 { 1.0 } else { -1.0 });

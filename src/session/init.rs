@@ -289,6 +289,7 @@ impl Initializer {
             s: 0.0,
             c: nalgebra::Vector2::zeros(),
             gnss: Vector3::zeros(),
+            m: 0.0,
         };
         let v_var =
             c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
@@ -311,6 +312,8 @@ impl Initializer {
             correlated: nalgebra::Vector2::zeros(),
             // the receiver's: raised at the first fix (`Eskf::set_receiver_error`)
             gnss: Vector3::zeros(),
+            // the source's mounting angle: the session puts its source's prior in
+            boresight: 0.0,
         };
         Some((x, prior, start))
     }

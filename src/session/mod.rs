@@ -614,6 +614,7 @@ impl Session {
         let link = &self.chain[i];
         let std = (self.config.velocity_scale_std).unwrap_or_else(|| link.source.scale_std());
         f.reset_scale(link.scale.scale().unwrap_or(0.0), std * std);
+        f.reset_boresight(0.0, link.source.boresight_std().powi(2));
         f.forget_correlated_error();
     }
 
@@ -623,6 +624,7 @@ impl Session {
         let std =
             (self.config.velocity_scale_std).unwrap_or_else(|| self.chain[0].source.scale_std());
         prior.scale = std.powi(2);
+        prior.boresight = self.chain[0].source.boresight_std().powi(2);
         self.filter_at(x, prior.covariance())
     }
 

@@ -179,6 +179,9 @@ impl VelocitySource for Recalibrated {
     fn scale_std(&self) -> f64 {
         self.inner.scale_std()
     }
+    fn boresight_std(&self) -> f64 {
+        self.inner.boresight_std()
+    }
     fn onboard_delay_allowed(&self) -> Option<f64> {
         self.inner.onboard_delay_allowed()
     }

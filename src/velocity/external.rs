@@ -14,6 +14,9 @@ pub struct External {
     pub rel: f64,
     /// Absolute 1-sigma (m/s).
     pub abs: f64,
+    /// 1-sigma of the angle (rad) about the vertical it is mounted at, which the filter
+    /// learns while GNSS is there.
+    pub angle: f64,
 }
 
 impl Default for External {
@@ -21,6 +24,9 @@ impl Default for External {
         External {
             rel: 0.002,
             abs: 0.01,
+            // twice the angle error of a sensor on its bracket that the simulator draws
+            // (0.1 deg per drive, `docs/simulator.md`)
+            angle: 0.2f64.to_radians(),
         }
     }
 }
@@ -37,6 +43,10 @@ impl VelocitySource for External {
     /// A calibrated optical sensor: its specified accuracy, `rel` of the speed.
     fn scale_std(&self) -> f64 {
         self.rel
+    }
+
+    fn boresight_std(&self) -> f64 {
+        self.angle
     }
 
     fn on_external_velocity(&mut self, s: &ExternalVelocitySample) -> Option<VelocityEstimate> {

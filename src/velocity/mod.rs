@@ -79,6 +79,13 @@ pub trait VelocitySource: Send {
     fn scale_std(&self) -> f64 {
         WHEEL_SCALE_STD
     }
+    /// Prior standard deviation of the angle (rad) about the vertical by which the source
+    /// reads its velocity turned: the mounting of a sensor on its bracket, which the
+    /// filter learns while GNSS is there. Sources in the vehicle's own frame (wheel
+    /// speeds, models learned from them) answer 0, the angle held at zero.
+    fn boresight_std(&self) -> f64 {
+        0.0
+    }
     /// How much of the onboard channels' delay behind the IMU (s) the estimates from
     /// onboard samples already allow for: the session carries them forward by the rest
     /// of the delay it measures. A source that takes the samples at face value answers 0
