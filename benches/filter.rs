@@ -1,5 +1,5 @@
 //! One IMU prediction and one velocity update of the ES-EKF, side by side with the
-//! `eskf` crate's prediction on the same inputs (ours: f64, 21 states, Earth rate and
+//! `eskf` crate's prediction on the same inputs (ours: f64, 22 states, Earth rate and
 //! Coriolis, with and without the actual covariance beside the design's; eskf 0.2: f32,
 //! 18 states, no Earth terms).
 
@@ -41,7 +41,7 @@ fn bench(c: &mut Criterion) {
     let accel = Vector3::from(ACCEL);
     let gyro = Vector3::from(GYRO);
     let mut f = ours();
-    g.bench_function("driftless predict (f64, 21 states)", |b| {
+    g.bench_function("driftless predict (f64, 22 states)", |b| {
         b.iter(|| f.predict(black_box(&accel), black_box(&gyro), black_box(DT)))
     });
     // a session with error models keeps the actual covariance too: two propagations
