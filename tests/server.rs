@@ -249,6 +249,14 @@ fn a_drive_streamed_over_grpc_gives_exactly_the_offline_poses() {
             status.velocity_scale_std > 0.0 && status.velocity_scale_std < 0.02,
             "{status:?}"
         );
+        // wheel speeds and the models learned from them read in the vehicle's own frame
+        assert_eq!(
+            (
+                status.velocity_boresight_rad,
+                status.velocity_boresight_std_rad
+            ),
+            (0.0, 0.0)
+        );
         assert!(last.position_wgs84.is_some(), "the drive has an origin");
         if source == "evc-mamba" {
             let vv = last.virtual_velocity.as_ref().expect("virtual velocity");

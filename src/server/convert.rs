@@ -244,6 +244,8 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
             source: r.source.clone(),
             velocity_scale: r.pose.state.s,
             velocity_scale_std: r.velocity_scale_std,
+            velocity_boresight_rad: r.pose.state.m,
+            velocity_boresight_std_rad: r.velocity_boresight_std,
             gnss_resets: r.gnss_resets,
             onboard_delay_s: r.onboard_delay.unwrap_or(0.0),
             onboard_delay_known: r.onboard_delay.is_some(),

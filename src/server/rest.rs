@@ -286,6 +286,8 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "source": r.source,
             "velocity_scale": x.s,
             "velocity_scale_std": r.velocity_scale_std,
+            "velocity_boresight_rad": x.m,
+            "velocity_boresight_std_rad": r.velocity_boresight_std,
             "gnss_resets": r.gnss_resets,
             "onboard_delay_s": r.onboard_delay,
             "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),

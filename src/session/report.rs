@@ -73,6 +73,8 @@ pub struct PoseReport {
     pub monitors: Vec<MonitorReport>,
     /// Standard deviation of the velocity scale factor (`pose.state.s`).
     pub velocity_scale_std: f64,
+    /// Standard deviation of the velocity source's mounting angle (`pose.state.m`, rad).
+    pub velocity_boresight_std: f64,
 }
 
 /// One source of a session's chain as its monitor judges it.
@@ -104,8 +106,10 @@ impl PoseReport {
         let mut health = Health::Uninitialised;
         let mut covariance = Vec::new();
         let mut velocity_scale_std = 0.0;
+        let mut velocity_boresight_std = 0.0;
         if let Some(f) = session.filter() {
             velocity_scale_std = f.scale_std();
+            velocity_boresight_std = f.boresight().1;
             health = if session.gnss().recovering() {
                 Health::Recovering
             } else {
@@ -155,6 +159,7 @@ impl PoseReport {
                 })
                 .collect(),
             velocity_scale_std,
+            velocity_boresight_std,
             pose,
         }
     }
