@@ -436,25 +436,25 @@ impl Eskf {
     /// with the rest: another source takes over, with the scale it showed while waiting.
     pub fn reset_scale(&mut self, s: f64, var: f64) {
         self.x.s = s;
-        self.each_covariance(|p| {
-            for j in 0..N {
-                p[(I::SCALE, j)] = 0.0;
-                p[(j, I::SCALE)] = 0.0;
-            }
-            p[(I::SCALE, I::SCALE)] = var.max(0.0);
-        });
+        self.reset_variance(I::SCALE, var);
     }
 
     /// Puts the velocity source's mounting angle at `m` (rad) with variance `var`,
     /// uncorrelated with the rest: another source takes over.
     pub fn reset_boresight(&mut self, m: f64, var: f64) {
         self.x.m = m;
+        self.reset_variance(I::BORESIGHT, var);
+    }
+
+    /// Error state `i` with variance `var` (0: held fixed), uncorrelated with the rest, in
+    /// both covariances.
+    fn reset_variance(&mut self, i: usize, var: f64) {
         self.each_covariance(|p| {
             for j in 0..N {
-                p[(I::BORESIGHT, j)] = 0.0;
-                p[(j, I::BORESIGHT)] = 0.0;
+                p[(i, j)] = 0.0;
+                p[(j, i)] = 0.0;
             }
-            p[(I::BORESIGHT, I::BORESIGHT)] = var.max(0.0);
+            p[(i, i)] = var.max(0.0);
         });
     }
 
