@@ -45,6 +45,24 @@ impl AxisError {
         tau_s: 1.0,
     };
 
+    /// The correlated variance `ρ k` times `factor`, the white `(1 - ρ) k` kept: a new
+    /// variance scale `k (1 - ρ + ρ f)` of which `ρ f / (1 - ρ + ρ f)` is correlated.
+    pub fn with_correlated_scale(&self, factor: f64) -> AxisError {
+        if factor == 1.0 {
+            return *self;
+        }
+        let (k, rho) = (self.variance_scale, self.correlated);
+        let total = 1.0 - rho + rho * factor;
+        if !(factor.is_finite() && factor >= 0.0 && total > 0.0) {
+            return *self;
+        }
+        AxisError {
+            variance_scale: k * total,
+            correlated: rho * factor / total,
+            ..*self
+        }
+    }
+
     fn check(&self, axis: &str) -> Result<(), String> {
         if !(self.sigma_scale.is_finite() && self.sigma_scale > 0.0) {
             return Err(format!("{axis}.sigma_scale: must be finite and > 0"));
@@ -98,6 +116,15 @@ impl ErrorModel {
         ErrorModel {
             vx: w(self.vx),
             vy: w(self.vy),
+        }
+    }
+
+    /// The same model with the correlated part's variance times `factor` and the white
+    /// part as it is (what [`fit_consistency`](crate::eval::fit_consistency) fits).
+    pub fn with_correlated_scale(&self, factor: f64) -> ErrorModel {
+        ErrorModel {
+            vx: self.vx.with_correlated_scale(factor),
+            vy: self.vy.with_correlated_scale(factor),
         }
     }
 
@@ -371,6 +398,29 @@ mod tests {
         assert!((a.variance_scale - 4.0).abs() < 0.2, "{a:?}");
         assert!((a.correlated - 0.6).abs() < 0.06, "{a:?}");
         assert!((a.tau_s - 3.0).abs() < 0.6, "{a:?}");
+    }
+
+    #[test]
+    fn a_correlated_scale_keeps_the_white_part_and_scales_the_correlated_one() {
+        let a = AxisError {
+            sigma_scale: 0.7,
+            variance_scale: 0.3,
+            correlated: 0.8,
+            tau_s: 4.0,
+        };
+        for f in [0.0, 0.1, 1.0, 3.0] {
+            let b = a.with_correlated_scale(f);
+            let white = |x: &AxisError| x.variance_scale * (1.0 - x.correlated);
+            let corr = |x: &AxisError| x.variance_scale * x.correlated;
+            assert!((white(&b) - white(&a)).abs() < 1e-12, "{f}: white {b:?}");
+            assert!(
+                (corr(&b) - f * corr(&a)).abs() < 1e-12,
+                "{f}: correlated {b:?}"
+            );
+            assert_eq!((b.sigma_scale, b.tau_s), (a.sigma_scale, a.tau_s));
+            assert!(b.check("vx").is_ok());
+        }
+        assert_eq!(a.with_correlated_scale(1.0), a);
     }
 
     #[test]
