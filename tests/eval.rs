@@ -398,3 +398,93 @@ fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
     let none = r["drift"]["none"]["30"]["mean"].as_f64().expect("drift");
     assert!(kin < none, "kinematic {kin} vs none {none}");
 }
+
+/// `driftless calibrate` on the fixture drives' train split with `args`, its JSON.
+fn calibrate_fixtures(args: &[&str]) -> serde_json::Value {
+    let data = format!("{}/tests/data/drives", env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().expect("tempdir");
+    let json = dir.path().join("models.json");
+    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
+        .args(["calibrate", "--data", &data, "--split", "train"])
+        .args(["--methods", "kinematic", "--json"])
+        .arg(&json)
+        .args(args)
+        .output()
+        .expect("run driftless calibrate");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse")
+}
+
+#[test]
+fn calibrate_fits_the_least_conservative_correlated_variance_that_holds_the_truth() {
+    let plain = calibrate_fixtures(&[]);
+    let fitted = calibrate_fixtures(&[
+        "--consistency",
+        "--outages",
+        "30",
+        "--scenarios",
+        "2",
+        "--converge",
+        "30",
+    ]);
+    let fit = &fitted["consistency"]["kinematic"];
+    let points = fit["points"].as_array().expect("points");
+    assert_eq!(
+        points.len(),
+        6,
+        "one evaluation at 1 and five halvings: {fit}"
+    );
+    let nominal = 1.0 - (-2.0f64).exp();
+    let point = |p: &serde_json::Value| {
+        (
+            p["factor"].as_f64().expect("factor"),
+            p["containment_2sigma"].as_f64().expect("containment"),
+            p["misleading_rate"].as_f64().expect("misleading"),
+        )
+    };
+    let holds = |p: (f64, f64, f64)| p.1 >= nominal && p.2 <= 1e-3;
+    assert_eq!(point(&points[0]).0, 1.0, "the identified model first");
+    // a wider correlated error, a wider ellipse and a higher protection level, the same
+    // estimate: containment never falls and misleading information never rises with it
+    let mut sorted: Vec<(f64, f64, f64)> = points.iter().map(point).collect();
+    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+    for w in sorted.windows(2) {
+        assert!(w[0].0 < w[1].0, "distinct factors: {fit}");
+        assert!(w[0].1 <= w[1].1 && w[0].2 >= w[1].2, "monotone: {fit}");
+    }
+    let f = |m: &serde_json::Value, k: &str| m[k].as_f64().expect(k);
+    let factor = fit["factor"].as_f64();
+    for axis in ["vx", "vy"] {
+        let (a, b) = (&plain["kinematic"][axis], &fitted["kinematic"][axis]);
+        let white = |m| f(m, "variance_scale") * (1.0 - f(m, "correlated"));
+        let corr = |m| f(m, "variance_scale") * f(m, "correlated");
+        // the white part as identified, the correlated part times the factor
+        assert!(
+            (white(a) - white(b)).abs() <= 1e-9 * white(a),
+            "{axis}: {a} {b}"
+        );
+        let k = factor.unwrap_or(1.0);
+        assert!(
+            (corr(b) - k * corr(a)).abs() <= 1e-9 * corr(a).max(1e-12),
+            "{axis}"
+        );
+        assert_eq!(f(a, "tau_s"), f(b, "tau_s"));
+        assert_eq!(f(a, "sigma_scale"), f(b, "sigma_scale"));
+    }
+    match factor {
+        // the smallest factor tried that holds
+        Some(k) => {
+            let chosen = sorted.iter().find(|p| p.0 == k).expect("a tried factor");
+            assert!(holds(*chosen), "{fit}");
+            assert!(
+                sorted.iter().filter(|p| p.0 < k).all(|p| !holds(*p)),
+                "{fit}"
+            );
+        }
+        None => assert!(sorted.iter().all(|p| !holds(*p)), "{fit}"),
+    }
+}

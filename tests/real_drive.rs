@@ -25,6 +25,7 @@ fn eval(outage: f64, converge: f64) -> Report {
         skip: 0.0,
         velocity_scale_std: None,
         errors: Errors::Identified,
+        velocity_table: true,
         fallback: driftless::eval::default_fallback(),
         learned: LearnedOptions::default(),
     };

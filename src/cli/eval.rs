@@ -6,8 +6,8 @@ use anyhow::Context;
 use clap::Args;
 
 use driftless::eval::{
-    Backend, Errors, EvalConfig, LearnedOptions, evaluate, identify_errors, identify_gnss_errors,
-    tune_noise, write_report,
+    Backend, Errors, EvalConfig, LearnedOptions, evaluate, fit_consistency, identify_errors,
+    identify_gnss_errors, tune_noise, write_report,
 };
 use driftless::velocity::learned::Mode;
 
@@ -46,6 +46,9 @@ type ErrorModels = (
     Option<driftless::velocity::AxisError>,
 );
 
+/// The key of a calibration file under which `--consistency` lists its fits per source.
+const CONSISTENCY_KEY: &str = "consistency";
+
 /// A `{source: error_model, "gnss": axis}` file; every model checked, the error names
 /// the source and field.
 pub(super) fn read_error_models(path: &std::path::Path) -> anyhow::Result<ErrorModels> {
@@ -53,6 +56,8 @@ pub(super) fn read_error_models(path: &std::path::Path) -> anyhow::Result<ErrorM
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let mut map: serde_json::Map<String, serde_json::Value> =
         serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    // what `calibrate --consistency` found, not a model
+    map.remove(CONSISTENCY_KEY);
     let gnss = match map.remove("gnss") {
         None => None,
         Some(v) => {
@@ -220,6 +225,22 @@ pub struct CalibrateArgs {
     /// Also identify the GNSS receiver's error model (`gnss` in the JSON).
     #[arg(long)]
     gnss: bool,
+    /// Then scale each source's correlated variance down (or up) to the least
+    /// conservative model that still holds the truth in GNSS outages (--outages) on the
+    /// same drives: nominal 2-sigma containment at every duration, misleading
+    /// information at most 1e-3 (`fit_consistency`; six evaluations per source).
+    #[arg(long)]
+    consistency: bool,
+    /// Outage windows per duration for --consistency (with 5 the kinematic fit on the 24
+    /// seed-2 drives missed a tail that 10 show).
+    #[arg(long, default_value_t = 10)]
+    scenarios: usize,
+    /// Outage durations (s) for --consistency.
+    #[arg(long, value_delimiter = ',', default_value = "120,300,600")]
+    outages: Vec<f64>,
+    /// Seconds of GNSS before each outage for --consistency.
+    #[arg(long, default_value_t = 60.0)]
+    converge: f64,
     #[command(flatten)]
     learned: LearnedArgs,
 }
@@ -237,11 +258,49 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
     let refs: Vec<&std::path::Path> = dirs.iter().map(|d| d.as_path()).collect();
     let learned = args.learned.options()?;
     let mut out = serde_json::Map::new();
+    let mut fits = serde_json::Map::new();
     for method in &args.methods {
-        let Some(model) = identify_errors(&refs, method, &learned)? else {
+        let Some(mut model) = identify_errors(&refs, method, &learned)? else {
             eprintln!("calibrate: {method}: no sigmas or too little data, skipped");
             continue;
         };
+        let mut consistency = None;
+        if args.consistency {
+            let config = EvalConfig {
+                scenarios: args.scenarios,
+                outages: args.outages.clone(),
+                converge: args.converge,
+                learned: learned.clone(),
+                ..EvalConfig::standard(vec![method.clone()])
+            };
+            let (best, points) = fit_consistency(&refs, method, &model, &config, 5, |p| {
+                let per: Vec<String> = p
+                    .per_duration
+                    .iter()
+                    .map(|c| format!("{:.1}", 100.0 * c))
+                    .collect();
+                eprintln!(
+                    "calibrate: {method}: correlated variance x{:.3}: 2-sigma containment {} %, misleading {:.4}{}",
+                    p.factor,
+                    per.join(" / "),
+                    p.misleading_rate,
+                    if p.holds() { "" } else { " (does not hold)" }
+                )
+            })?;
+            match &best {
+                Some(b) => model = model.with_correlated_scale(b.factor),
+                None => eprintln!(
+                    "calibrate: {method}: no factor up to 10 holds the truth on these drives; the identified model kept"
+                ),
+            }
+            let fit = serde_json::json!({
+                "factor": best.as_ref().map(|b| b.factor),
+                "best": best,
+                "points": points,
+            });
+            fits.insert(method.clone(), fit.clone());
+            consistency = Some(fit);
+        }
         for (axis, a) in [("vx", model.vx), ("vy", model.vy)] {
             println!(
                 "{method} {axis}: sigma x{:.3}; in the filter variance x{:.3}, {:.0} % correlated over {:.2} s",
@@ -268,6 +327,7 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
                         "data": args.data.file_name().map(|n| n.to_string_lossy()),
                         "splits": args.split,
                         "drives": dirs.len(),
+                        "consistency": consistency,
                     }),
                 );
             }
@@ -291,6 +351,9 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
                 out.insert("gnss".into(), serde_json::to_value(a)?);
             }
         }
+    }
+    if !fits.is_empty() {
+        out.insert(CONSISTENCY_KEY.into(), fits.into());
     }
     if let Some(path) = args.json {
         std::fs::write(&path, serde_json::to_string_pretty(&out)?)
@@ -343,6 +406,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         skip: 0.0,
         velocity_scale_std: None,
         errors: Errors::Identified,
+        velocity_table: true,
         fallback: Vec::new(),
         learned: LearnedOptions::default(),
     };
@@ -383,6 +447,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         skip: args.skip,
         velocity_scale_std: args.velocity_scale_std,
         errors: args.errors,
+        velocity_table: true,
         fallback: args
             .fallback
             .into_iter()

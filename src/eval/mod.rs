@@ -195,6 +195,9 @@ pub struct EvalConfig {
     pub velocity_scale_std: Option<f64>,
     /// How the sources' errors reach the filter.
     pub errors: Errors,
+    /// Compute Table I and the calibration (the sources alone against the truth); off
+    /// where only the outages matter.
+    pub velocity_table: bool,
     /// The sources each method's sessions fall back to when the monitor suspends it, as
     /// the server's (`fallback`).
     pub fallback: Vec<String>,
@@ -259,6 +262,7 @@ impl EvalConfig {
             skip: 0.0,
             velocity_scale_std: None,
             errors: Errors::Identified,
+            velocity_table: true,
             fallback: default_fallback(),
             learned: LearnedOptions::default(),
         }
@@ -761,6 +765,116 @@ pub fn identify_errors(
     })
 }
 
+/// 2-sigma containment of a consistent 2-D position covariance: `1 - exp(-2)`.
+pub const NOMINAL_CONTAINMENT: f64 = 0.864_664_716_763_387_3;
+
+/// One point of [`fit_consistency`]: the factor on the correlated variance and the
+/// containment it gave.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConsistencyPoint {
+    /// Factor on the correlated part's variance.
+    pub factor: f64,
+    /// 2-sigma containment in the outages of each duration, in `config.outages` order.
+    pub per_duration: Vec<f64>,
+    /// The lowest of them.
+    pub containment_2sigma: f64,
+    /// The highest misleading-information rate over the durations.
+    pub misleading_rate: f64,
+}
+
+/// The misleading-information rate a fitted model may show on the drives it is fitted
+/// on: the integrity target of the outages (error above the protection level).
+pub const MISLEADING_LIMIT: f64 = 1e-3;
+
+impl ConsistencyPoint {
+    /// The model holds the truth here: no duration under-covered, no more misleading
+    /// poses than [`MISLEADING_LIMIT`].
+    pub fn holds(&self) -> bool {
+        self.containment_2sigma >= NOMINAL_CONTAINMENT && self.misleading_rate <= MISLEADING_LIMIT
+    }
+}
+
+/// The smallest factor on a source's correlated error variance (white part kept) under
+/// which the model still holds the truth in GNSS outages on `drives` at every duration
+/// of `config.outages` ([`ConsistencyPoint::holds`]: 2-sigma containment at least
+/// [`NOMINAL_CONTAINMENT`], misleading information at most [`MISLEADING_LIMIT`]): the
+/// least conservative model these drives allow. A bisection in `log f` over
+/// `[0.01, 10]` after a first evaluation at 1, `steps` halvings; every point is
+/// returned, the source runs alone (no fallback). `None` where even 10 does not hold. Why: the autocorrelation of a
+/// source's raw error counts what the filter's own states take out of it while GNSS is
+/// there (the heading, the scale, the mounting angle), and through the design's gain
+/// such an error corrupts the gyro bias in the actual covariance, which then widens the
+/// heading through every long outage (`docs/filter.md`).
+pub fn fit_consistency(
+    drives: &[&Path],
+    method: &str,
+    model: &ErrorModel,
+    config: &EvalConfig,
+    steps: usize,
+    mut progress: impl FnMut(&ConsistencyPoint),
+) -> Result<(Option<ConsistencyPoint>, Vec<ConsistencyPoint>), EvalError> {
+    let mut points = Vec::new();
+    let mut at = |factor: f64| -> Result<ConsistencyPoint, EvalError> {
+        let mut learned = config.learned.clone();
+        learned.error_model_overrides.insert(
+            method_name(method).to_string(),
+            model.with_correlated_scale(factor),
+        );
+        let c = EvalConfig {
+            methods: vec![method.to_string()],
+            errors: Errors::Identified,
+            velocity_table: false,
+            fallback: Vec::new(),
+            learned,
+            ..config.clone()
+        };
+        let report = evaluate(drives, &c, |_| {})?;
+        let drift = report.drift.get(method);
+        let stats: Vec<&DriftStats> = config
+            .outages
+            .iter()
+            .filter_map(|d| drift?.get(&format!("{d:.0}")))
+            .filter(|d| d.n > 0)
+            .collect();
+        let per_duration: Vec<f64> = stats.iter().map(|d| d.containment_2sigma).collect();
+        let misleading_rate = stats.iter().map(|d| d.misleading_rate).fold(0.0, f64::max);
+        let Some(lowest) = per_duration.iter().copied().reduce(f64::min) else {
+            return Err(EvalError::Missing(format!(
+                "{method}: no outage window fits these drives"
+            )));
+        };
+        let point = ConsistencyPoint {
+            factor,
+            per_duration,
+            containment_2sigma: lowest,
+            misleading_rate,
+        };
+        progress(&point);
+        points.push(point.clone());
+        Ok(point)
+    };
+    let first = at(1.0)?;
+    // both grow with the factor: the actual covariance is linear in the noise, the gain
+    // the design's
+    let (mut lo, mut hi) = if first.holds() {
+        (0.01f64.ln(), 0.0)
+    } else {
+        (0.0, 10f64.ln())
+    };
+    let mut best = first.holds().then_some(first);
+    for _ in 0..steps {
+        let mid = 0.5 * (lo + hi);
+        let p = at(mid.exp())?;
+        if p.holds() {
+            hi = mid;
+            best = Some(p);
+        } else {
+            lo = mid;
+        }
+    }
+    Ok((best, points))
+}
+
 fn mean_std(v: &[f64]) -> (f64, f64) {
     let n = v.len().max(1) as f64;
     let m = v.iter().sum::<f64>() / n;
@@ -911,7 +1025,7 @@ pub fn evaluate(
     for method in &config.methods {
         // Table I
         let mut errs = Vec::new();
-        for d in &loaded {
+        for d in loaded.iter().filter(|_| config.velocity_table) {
             errs.extend(velocity_errors(&sources, d, method)?);
         }
         if !errs.is_empty() {
