@@ -49,20 +49,24 @@ const fn axis(sigma_scale: f64, variance_scale: f64, correlated: f64, tau_s: f64
 
 /// The kinematic source's error model, identified on the drives set aside for it: every
 /// drive but the test split's of the seed-2 simulated data set, 24 drives that no model
-/// was trained, selected or tested on (`driftless calibrate`, `docs/filter.md`). Its
-/// sigmas are wide: the filter's gain keeps them (the design), its actual covariance
-/// takes these.
+/// was trained, selected or tested on (`driftless calibrate --consistency`,
+/// `docs/filter.md`): the correlated variance of the autocorrelation fit (variance
+/// x0.0332 and x0.125, 87 % and 77 % correlated) times 0.649, the least conservative
+/// factor that still held the truth in the outages of those drives. Its sigmas are wide: the filter's
+/// gain keeps them (the design), its actual covariance takes these.
 pub const KINEMATIC_ERRORS: ErrorModel = ErrorModel {
-    vx: axis(0.692, 0.0332, 0.874, 2.32),
-    vy: axis(0.331, 0.125, 0.775, 21.5),
+    vx: axis(0.692, 0.0230, 0.818, 2.32),
+    vy: axis(0.331, 0.0912, 0.691, 21.5),
 };
 
-/// The Correvit's error model, identified as [`KINEMATIC_ERRORS`]: its `v_y` error is
-/// the sensor's mounting angle times the speed, constant over a drive (the longest
-/// correlation time the fit allows).
+/// The Correvit's error model, identified as [`KINEMATIC_ERRORS`] (correlated variance
+/// x0.049): its `v_y` error is the sensor's mounting angle times the speed, constant
+/// over a drive (the longest correlation time the fit allows), and the filter's
+/// mounting-angle state takes most of it out (before the consistency fit: variance
+/// x0.306, 93 % correlated).
 pub const CORREVIT_ERRORS: ErrorModel = ErrorModel {
-    vx: axis(0.389, 0.0417, 0.0044, 5.4),
-    vy: axis(0.575, 0.306, 0.93, 500.0),
+    vx: axis(0.389, 0.0416, 0.0002, 5.4),
+    vy: axis(0.575, 0.0351, 0.394, 500.0),
 };
 
 /// Which backend runs a learned model.
