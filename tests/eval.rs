@@ -7,27 +7,39 @@ use std::process::{Command, Output};
 const SHORT_OUTAGES: [&str; 6] = ["--outages", "30", "--scenarios", "2", "--converge", "30"];
 
 /// `driftless eval` on the fixture drives' train split, with more arguments.
-fn eval_fixtures(args: &[&str]) -> Output {
+fn eval_command(args: &[&str]) -> Command {
     let data = format!("{}/tests/data/drives", env!("CARGO_MANIFEST_DIR"));
-    Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args(["eval", "--data", &data, "--split", "train"])
-        .args(args)
-        .output()
-        .expect("run driftless eval")
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_driftless"));
+    cmd.args(["eval", "--data", &data, "--split", "train"])
+        .args(args);
+    cmd
 }
 
-/// `driftless eval` on the fixtures with `args`, its JSON report (the run must succeed).
-fn eval_report(args: &[&str]) -> serde_json::Value {
+/// [`eval_command`], run.
+fn eval_fixtures(args: &[&str]) -> Output {
+    eval_command(args).output().expect("run driftless eval")
+}
+
+/// Runs `cmd` with `--json FILE` and parses FILE (the run must succeed).
+fn json_output(mut cmd: Command) -> serde_json::Value {
     let dir = tempfile::tempdir().expect("tempdir");
-    let json = dir.path().join("eval.json");
-    let json_arg = json.to_str().expect("utf-8 path");
-    let out = eval_fixtures(&[args, &["--json", json_arg]].concat());
+    let json = dir.path().join("out.json");
+    let out = cmd
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .expect("run driftless");
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
     serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse")
+}
+
+/// `driftless eval` on the fixtures with `args`, its JSON report (the run must succeed).
+fn eval_report(args: &[&str]) -> serde_json::Value {
+    json_output(eval_command(args))
 }
 
 #[test]
@@ -402,21 +414,11 @@ fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
 /// `driftless calibrate` on the fixture drives' train split with `args`, its JSON.
 fn calibrate_fixtures(args: &[&str]) -> serde_json::Value {
     let data = format!("{}/tests/data/drives", env!("CARGO_MANIFEST_DIR"));
-    let dir = tempfile::tempdir().expect("tempdir");
-    let json = dir.path().join("models.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args(["calibrate", "--data", &data, "--split", "train"])
-        .args(["--methods", "kinematic", "--json"])
-        .arg(&json)
-        .args(args)
-        .output()
-        .expect("run driftless calibrate");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_str(&std::fs::read_to_string(&json).expect("json")).expect("parse")
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_driftless"));
+    cmd.args(["calibrate", "--data", &data, "--split", "train"])
+        .args(["--methods", "kinematic"])
+        .args(args);
+    json_output(cmd)
 }
 
 #[test]
