@@ -424,15 +424,7 @@ fn calibrate_fixtures(args: &[&str]) -> serde_json::Value {
 #[test]
 fn calibrate_fits_the_least_conservative_correlated_variance_that_holds_the_truth() {
     let plain = calibrate_fixtures(&[]);
-    let fitted = calibrate_fixtures(&[
-        "--consistency",
-        "--outages",
-        "30",
-        "--scenarios",
-        "2",
-        "--converge",
-        "30",
-    ]);
+    let fitted = calibrate_fixtures(&[&["--consistency"][..], &SHORT_OUTAGES[..]].concat());
     let fit = &fitted["consistency"]["kinematic"];
     let points = fit["points"].as_array().expect("points");
     assert_eq!(
