@@ -774,7 +774,8 @@ pub const NOMINAL_CONTAINMENT: f64 = 0.864_664_716_763_387_3;
 pub struct ConsistencyPoint {
     /// Factor on the correlated part's variance.
     pub factor: f64,
-    /// 2-sigma containment in the outages of each duration, in `config.outages` order.
+    /// 2-sigma containment in the outages of each duration that had a window, in
+    /// `config.outages` order.
     pub per_duration: Vec<f64>,
     /// The lowest of them.
     pub containment_2sigma: f64,
@@ -800,11 +801,13 @@ impl ConsistencyPoint {
 /// [`NOMINAL_CONTAINMENT`], misleading information at most [`MISLEADING_LIMIT`]): the
 /// least conservative model these drives allow. A bisection in `log f` over
 /// `[0.01, 10]` after a first evaluation at 1, `steps` halvings; every point is
-/// returned, the source runs alone (no fallback). `None` where even 10 does not hold. Why: the autocorrelation of a
-/// source's raw error counts what the filter's own states take out of it while GNSS is
-/// there (the heading, the scale, the mounting angle), and through the design's gain
-/// such an error corrupts the gyro bias in the actual covariance, which then widens the
-/// heading through every long outage (`docs/filter.md`).
+/// returned, the source runs alone (no fallback); `None` where no point held.
+///
+/// Why: the autocorrelation of a source's raw error counts what the filter's own states
+/// take out of it while GNSS is there (the heading, the scale, the mounting angle), and
+/// through the design's gain such an error corrupts the gyro bias in the actual
+/// covariance, which then widens the heading through every long outage
+/// (`docs/filter.md`).
 pub fn fit_consistency(
     drives: &[&Path],
     method: &str,
@@ -854,8 +857,8 @@ pub fn fit_consistency(
         Ok(point)
     };
     let first = at(1.0)?;
-    // both grow with the factor: the actual covariance is linear in the noise, the gain
-    // the design's
+    // containment grows and misleading information falls with the factor: the actual
+    // covariance is linear in the noise, the gain and the estimate are the design's
     let (mut lo, mut hi) = if first.holds() {
         (0.01f64.ln(), 0.0)
     } else {
