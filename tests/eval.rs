@@ -424,61 +424,94 @@ fn calibrate_fixtures(args: &[&str]) -> serde_json::Value {
 #[test]
 fn calibrate_fits_the_least_conservative_correlated_variance_that_holds_the_truth() {
     let plain = calibrate_fixtures(&[]);
-    let fitted = calibrate_fixtures(&[&["--consistency"][..], &SHORT_OUTAGES[..]].concat());
+    let fitted = calibrate_fixtures(
+        &[
+            &["--consistency", "--vy-ratios", "1,0.25"][..],
+            &SHORT_OUTAGES[..],
+        ]
+        .concat(),
+    );
     let fit = &fitted["consistency"]["kinematic"];
     let points = fit["points"].as_array().expect("points");
     assert_eq!(
         points.len(),
-        6,
-        "one evaluation at 1 and five halvings: {fit}"
+        12,
+        "per ray, one evaluation at 1 and five halvings: {fit}"
     );
     let nominal = 1.0 - (-2.0f64).exp();
+    let f = |m: &serde_json::Value, k: &str| m[k].as_f64().expect(k);
+    // (v_x factor, v_y factor, lowest containment, misleading, highest containment)
     let point = |p: &serde_json::Value| {
+        let per: Vec<f64> = p["per_duration"]
+            .as_array()
+            .expect("per_duration")
+            .iter()
+            .map(|c| c.as_f64().expect("containment"))
+            .collect();
         (
-            p["factor"].as_f64().expect("factor"),
-            p["containment_2sigma"].as_f64().expect("containment"),
-            p["misleading_rate"].as_f64().expect("misleading"),
+            f(p, "factor_vx"),
+            f(p, "factor_vy"),
+            f(p, "containment_2sigma"),
+            f(p, "misleading_rate"),
+            per.iter().copied().fold(0.0, f64::max),
         )
     };
-    let holds = |p: (f64, f64, f64)| p.1 >= nominal && p.2 <= 1e-3;
-    assert_eq!(point(&points[0]).0, 1.0, "the identified model first");
-    // a wider correlated error, a wider ellipse and a higher protection level, the same
-    // estimate: containment never falls and misleading information never rises with it
-    let mut sorted: Vec<(f64, f64, f64)> = points.iter().map(point).collect();
-    sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
-    for w in sorted.windows(2) {
-        assert!(w[0].0 < w[1].0, "distinct factors: {fit}");
-        assert!(w[0].1 <= w[1].1 && w[0].2 >= w[1].2, "monotone: {fit}");
+    let holds = |p: &(f64, f64, f64, f64, f64)| p.2 >= nominal && p.3 <= 1e-3;
+    let tried: Vec<_> = points.iter().map(point).collect();
+    let mut rays_best = Vec::new();
+    for (k, ratio) in [1.0, 0.25].into_iter().enumerate() {
+        let ray = &tried[6 * k..6 * (k + 1)];
+        assert_eq!((ray[0].0, ray[0].1), (1.0, ratio), "each ray from 1: {fit}");
+        assert!(
+            ray.iter().all(|p| (p.1 - ratio * p.0).abs() <= 1e-12 * p.0),
+            "on the ray: {fit}"
+        );
+        // a wider correlated error, a wider ellipse and a higher protection level, the
+        // same estimate: containment never falls and misleading information never rises
+        // with it
+        let mut sorted = ray.to_vec();
+        sorted.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for w in sorted.windows(2) {
+            assert!(w[0].0 < w[1].0, "distinct factors: {fit}");
+            assert!(w[0].2 <= w[1].2 && w[0].3 >= w[1].3, "monotone: {fit}");
+        }
+        // the smallest factor of the ray that holds
+        if let Some(b) = sorted.iter().find(|p| holds(p)) {
+            assert!(sorted.iter().filter(|p| p.0 > b.0).all(holds), "{fit}");
+            rays_best.push(*b);
+        }
     }
-    let f = |m: &serde_json::Value, k: &str| m[k].as_f64().expect(k);
-    let factor = fit["factor"].as_f64();
-    for axis in ["vx", "vy"] {
+    let chosen = match (fit["factor_vx"].as_f64(), fit["factor_vy"].as_f64()) {
+        (Some(x), Some(y)) => Some((x, y)),
+        _ => None,
+    };
+    match chosen {
+        // of the rays' smallest holding points, the least conservative at its most
+        // conservative duration
+        Some((x, y)) => {
+            let c = rays_best
+                .iter()
+                .find(|p| (p.0, p.1) == (x, y))
+                .expect("a ray's smallest holding point");
+            assert!(rays_best.iter().all(|p| c.4 <= p.4), "{fit}");
+        }
+        None => assert!(rays_best.is_empty() && !tried.iter().any(holds), "{fit}"),
+    }
+    let (kx, ky) = chosen.unwrap_or((1.0, 1.0));
+    for (axis, k) in [("vx", kx), ("vy", ky)] {
         let (a, b) = (&plain["kinematic"][axis], &fitted["kinematic"][axis]);
         let white = |m| f(m, "variance_scale") * (1.0 - f(m, "correlated"));
         let corr = |m| f(m, "variance_scale") * f(m, "correlated");
-        // the white part as identified, the correlated part times the factor
+        // the white part as identified, the correlated part times the axis's factor
         assert!(
             (white(a) - white(b)).abs() <= 1e-9 * white(a),
             "{axis}: {a} {b}"
         );
-        let k = factor.unwrap_or(1.0);
         assert!(
             (corr(b) - k * corr(a)).abs() <= 1e-9 * corr(a).max(1e-12),
             "{axis}"
         );
         assert_eq!(f(a, "tau_s"), f(b, "tau_s"));
         assert_eq!(f(a, "sigma_scale"), f(b, "sigma_scale"));
-    }
-    match factor {
-        // the smallest factor tried that holds
-        Some(k) => {
-            let chosen = sorted.iter().find(|p| p.0 == k).expect("a tried factor");
-            assert!(holds(*chosen), "{fit}");
-            assert!(
-                sorted.iter().filter(|p| p.0 < k).all(|p| !holds(*p)),
-                "{fit}"
-            );
-        }
-        None => assert!(sorted.iter().all(|p| !holds(*p)), "{fit}"),
     }
 }

@@ -228,7 +228,8 @@ pub struct CalibrateArgs {
     /// Then scale each source's correlated variance down (or up) to the least
     /// conservative model that still holds the truth in GNSS outages (--outages) on the
     /// same drives: nominal 2-sigma containment at every duration, misleading
-    /// information at most 1e-3 (`fit_consistency`; six evaluations per source).
+    /// information at most 1e-3 (`fit_consistency`; six evaluations per ray of
+    /// --vy-ratios and source).
     #[arg(long)]
     consistency: bool,
     /// Outage windows per duration for --consistency (with 5 the kinematic fit on the 24
@@ -241,6 +242,11 @@ pub struct CalibrateArgs {
     /// Seconds of GNSS before each outage for --consistency.
     #[arg(long, default_value_t = 60.0)]
     converge: f64,
+    /// For --consistency: the rays of the fit, the cross-track factor as a multiple of
+    /// the along-track one (a bisection along each, six evaluations per ray; 1: one
+    /// factor for both axes).
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    vy_ratios: Vec<f64>,
     #[command(flatten)]
     learned: LearnedArgs,
 }
@@ -273,28 +279,32 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
                 learned: learned.clone(),
                 ..EvalConfig::standard(vec![method.clone()])
             };
-            let (best, points) = fit_consistency(&refs, method, &model, &config, 5, |p| {
+            let fit = fit_consistency(&refs, method, &model, &config, 5, &args.vy_ratios, |p| {
                 let per: Vec<String> = p
                     .per_duration
                     .iter()
                     .map(|c| format!("{:.1}", 100.0 * c))
                     .collect();
                 eprintln!(
-                    "calibrate: {method}: correlated variance x{:.3}: 2-sigma containment {} %, misleading {:.4}{}",
-                    p.factor,
+                    "calibrate: {method}: correlated variance x{:.3} (v_x), x{:.3} (v_y): 2-sigma containment {} %, misleading {:.4}{}",
+                    p.factor_vx,
+                    p.factor_vy,
                     per.join(" / "),
                     p.misleading_rate,
                     if p.holds() { "" } else { " (does not hold)" }
                 )
-            })?;
+            });
+            let (best, points) = fit?;
             match &best {
-                Some(b) => model = model.with_correlated_scale(b.factor),
+                Some(b) => model = model.with_correlated_scales(b.factor_vx, b.factor_vy),
                 None => eprintln!(
                     "calibrate: {method}: no factor up to 10 holds the truth on these drives; the identified model kept"
                 ),
             }
             let fit = serde_json::json!({
-                "factor": best.as_ref().map(|b| b.factor),
+                "factor_vx": best.as_ref().map(|b| b.factor_vx),
+                "factor_vy": best.as_ref().map(|b| b.factor_vy),
+                "vy_ratios": args.vy_ratios,
                 "best": best,
                 "points": points,
             });

@@ -36,6 +36,9 @@ pub enum EvalError {
     /// The data set or a drive lacks something the evaluation needs.
     #[error("{0}")]
     Missing(String),
+    /// A setting of the evaluation is out of range.
+    #[error("{0}")]
+    Config(String),
     /// A report file could not be written.
     #[error("writing the report: {0}")]
     Io(String),
@@ -768,12 +771,14 @@ pub fn identify_errors(
 /// 2-sigma containment of a consistent 2-D position covariance: `1 - exp(-2)`.
 pub const NOMINAL_CONTAINMENT: f64 = 0.864_664_716_763_387_3;
 
-/// One point of [`fit_consistency`]: the factor on the correlated variance and the
-/// containment it gave.
+/// One point of [`fit_consistency`]: the factors on the correlated variance and the
+/// containment they gave.
 #[derive(Debug, Clone, Serialize)]
 pub struct ConsistencyPoint {
-    /// Factor on the correlated part's variance.
-    pub factor: f64,
+    /// Factor on the correlated part's variance of `v_x`.
+    pub factor_vx: f64,
+    /// Factor on the correlated part's variance of `v_y`.
+    pub factor_vy: f64,
     /// 2-sigma containment in the outages of each duration that had a window, in
     /// `config.outages` order.
     pub per_duration: Vec<f64>,
@@ -793,35 +798,48 @@ impl ConsistencyPoint {
     pub fn holds(&self) -> bool {
         self.containment_2sigma >= NOMINAL_CONTAINMENT && self.misleading_rate <= MISLEADING_LIMIT
     }
+
+    /// The containment of the duration it is most conservative at.
+    pub fn highest_containment(&self) -> f64 {
+        self.per_duration.iter().copied().fold(0.0, f64::max)
+    }
 }
 
-/// The smallest factor on a source's correlated error variance (white part kept) under
-/// which the model still holds the truth in GNSS outages on `drives` at every duration
-/// of `config.outages` ([`ConsistencyPoint::holds`]: 2-sigma containment at least
-/// [`NOMINAL_CONTAINMENT`], misleading information at most [`MISLEADING_LIMIT`]): the
-/// least conservative model these drives allow. A bisection in `log f` over
-/// `[0.01, 10]` after a first evaluation at 1, `steps` halvings; every point is
-/// returned, the source runs alone (no fallback); `None` where no point held.
+/// The least conservative scaling of a source's correlated error variance (white part
+/// kept) under which the model still holds the truth in GNSS outages on `drives` at
+/// every duration of `config.outages` ([`ConsistencyPoint::holds`]: 2-sigma containment
+/// at least [`NOMINAL_CONTAINMENT`], misleading information at most
+/// [`MISLEADING_LIMIT`]).
+///
+/// Along each ray `(f, r f)` of `vy_ratios` (`v_x`'s factor `f`, `v_y`'s `r f`): a
+/// bisection in `log f` over `[0.01, 10]` after a first evaluation at 1, `steps`
+/// halvings, for the smallest `f` that holds. Of the rays' points that hold, the one
+/// whose most conservative duration is the least so
+/// ([`ConsistencyPoint::highest_containment`]); every point is returned, the source
+/// runs alone (no fallback); `None` where no point held.
 ///
 /// Why: the autocorrelation of a source's raw error counts what the filter's own states
 /// take out of it while GNSS is there (the heading, the scale, the mounting angle), and
 /// through the design's gain such an error corrupts the gyro bias in the actual
 /// covariance, which then widens the heading through every long outage
-/// (`docs/filter.md`).
+/// (`docs/filter.md`). The cross-track part does most of that, the along-track part
+/// most of the short outages' error: one factor for both is conservative in one or the
+/// other.
 pub fn fit_consistency(
     drives: &[&Path],
     method: &str,
     model: &ErrorModel,
     config: &EvalConfig,
     steps: usize,
+    vy_ratios: &[f64],
     mut progress: impl FnMut(&ConsistencyPoint),
 ) -> Result<(Option<ConsistencyPoint>, Vec<ConsistencyPoint>), EvalError> {
     let mut points = Vec::new();
-    let mut at = |factor: f64| -> Result<ConsistencyPoint, EvalError> {
+    let mut at = |fx: f64, fy: f64| -> Result<ConsistencyPoint, EvalError> {
         let mut learned = config.learned.clone();
         learned.error_model_overrides.insert(
             method_name(method).to_string(),
-            model.with_correlated_scale(factor),
+            model.with_correlated_scales(fx, fy),
         );
         let c = EvalConfig {
             methods: vec![method.to_string()],
@@ -847,7 +865,8 @@ pub fn fit_consistency(
             )));
         };
         let point = ConsistencyPoint {
-            factor,
+            factor_vx: fx,
+            factor_vy: fy,
             per_duration,
             containment_2sigma: lowest,
             misleading_rate,
@@ -856,23 +875,40 @@ pub fn fit_consistency(
         points.push(point.clone());
         Ok(point)
     };
-    let first = at(1.0)?;
-    // containment grows and misleading information falls with the factor: the actual
-    // covariance is linear in the noise, the gain and the estimate are the design's
-    let (mut lo, mut hi) = if first.holds() {
-        (0.01f64.ln(), 0.0)
-    } else {
-        (0.0, 10f64.ln())
-    };
-    let mut best = first.holds().then_some(first);
-    for _ in 0..steps {
-        let mid = 0.5 * (lo + hi);
-        let p = at(mid.exp())?;
-        if p.holds() {
-            hi = mid;
-            best = Some(p);
+    let mut best: Option<ConsistencyPoint> = None;
+    for &ratio in vy_ratios {
+        if !(ratio.is_finite() && ratio > 0.0) {
+            return Err(EvalError::Config(format!(
+                "vy_ratios: {ratio} is not a finite positive ratio"
+            )));
+        }
+        let first = at(1.0, ratio)?;
+        // containment grows and misleading information falls with the factors: the
+        // actual covariance is linear in the noise, the gain and the estimate are the
+        // design's
+        let (mut lo, mut hi) = if first.holds() {
+            (0.01f64.ln(), 0.0)
         } else {
-            lo = mid;
+            (0.0, 10f64.ln())
+        };
+        let mut ray_best = first.holds().then_some(first);
+        for _ in 0..steps {
+            let mid = 0.5 * (lo + hi);
+            let p = at(mid.exp(), ratio * mid.exp())?;
+            if p.holds() {
+                hi = mid;
+                ray_best = Some(p);
+            } else {
+                lo = mid;
+            }
+        }
+        if let Some(p) = ray_best {
+            let better = best
+                .as_ref()
+                .is_none_or(|b| p.highest_containment() < b.highest_containment());
+            if better {
+                best = Some(p);
+            }
         }
     }
     Ok((best, points))

@@ -120,11 +120,18 @@ impl ErrorModel {
     }
 
     /// The same model with the correlated part's variance times `factor` and the white
-    /// part as it is (what [`fit_consistency`](crate::eval::fit_consistency) fits).
+    /// part as it is.
     pub fn with_correlated_scale(&self, factor: f64) -> ErrorModel {
+        self.with_correlated_scales(factor, factor)
+    }
+
+    /// [`with_correlated_scale`](Self::with_correlated_scale) per axis: the correlated
+    /// variance of `v_x` times `vx`, of `v_y` times `vy` (what
+    /// [`fit_consistency`](crate::eval::fit_consistency) fits).
+    pub fn with_correlated_scales(&self, vx: f64, vy: f64) -> ErrorModel {
         ErrorModel {
-            vx: self.vx.with_correlated_scale(factor),
-            vy: self.vy.with_correlated_scale(factor),
+            vx: self.vx.with_correlated_scale(vx),
+            vy: self.vy.with_correlated_scale(vy),
         }
     }
 
@@ -421,6 +428,15 @@ mod tests {
             assert!(b.check("vx").is_ok());
         }
         assert_eq!(a.with_correlated_scale(1.0), a);
+        // per axis: each axis its own factor, the other untouched
+        let m = ErrorModel {
+            vx: a,
+            vy: AxisError { tau_s: 20.0, ..a },
+        };
+        let b = m.with_correlated_scales(0.2, 3.0);
+        assert_eq!(b.vx, m.vx.with_correlated_scale(0.2));
+        assert_eq!(b.vy, m.vy.with_correlated_scale(3.0));
+        assert_eq!(m.with_correlated_scales(1.0, 1.0), m);
     }
 
     #[test]
