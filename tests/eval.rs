@@ -515,3 +515,39 @@ fn calibrate_fits_the_least_conservative_correlated_variance_that_holds_the_trut
         assert_eq!(f(a, "sigma_scale"), f(b, "sigma_scale"));
     }
 }
+
+#[test]
+fn eval_calibrated_starts_each_joined_session_from_the_drive_before() {
+    // the highway cut: in motion from its first sample, so that the 70 s before the
+    // skip are a minute of driving with GNSS to learn from
+    let data = format!("{}/tests/data/drives-highway", env!("CARGO_MANIFEST_DIR"));
+    let report = |extra: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_driftless"));
+        cmd.args(["eval", "--data", &data, "--split", "train"])
+            .args(["--methods", "kinematic", "--skip", "70", "--converge", "5"])
+            .args(["--outages", "10"])
+            .args(extra);
+        json_output(cmd)
+    };
+    let plain = report(&[]);
+    let calibrated = report(&["--calibrated"]);
+    assert_eq!(plain["calibrated"], false);
+    assert_eq!(calibrated["calibrated"], true);
+    let drift = |r: &serde_json::Value| {
+        r["drift"]["kinematic"]["10"]["mean"]
+            .as_f64()
+            .expect("drift")
+    };
+    assert!(drift(&calibrated).is_finite());
+    assert_ne!(
+        drift(&plain),
+        drift(&calibrated),
+        "the calibration moved the estimate"
+    );
+    // a calibration needs a drive before the session
+    let out = eval_command(&["--methods", "kinematic", "--calibrated"])
+        .output()
+        .expect("run");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--skip"));
+}

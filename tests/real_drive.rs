@@ -23,6 +23,7 @@ fn eval(outage: f64, converge: f64) -> Report {
         converge,
         noise_scale: [1.0, 1.0],
         skip: 0.0,
+        calibrated: false,
         velocity_scale_std: None,
         errors: Errors::Identified,
         velocity_table: true,

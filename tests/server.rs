@@ -1062,3 +1062,186 @@ fn imu_grade_and_mount_auto_reach_the_status() {
     );
     assert_eq!(code, 201, "{text}");
 }
+
+/// The last pose's status of a stream's answers.
+fn last_status(answers: &[server_message::Message]) -> pb::Status {
+    answers
+        .iter()
+        .rev()
+        .find_map(|a| match a {
+            server_message::Message::Poses(p) => p.poses.last().and_then(|p| p.status.clone()),
+            _ => None,
+        })
+        .expect("a status")
+}
+
+/// The first pose's status of a stream's answers.
+fn first_status(answers: &[server_message::Message]) -> pb::Status {
+    answers
+        .iter()
+        .find_map(|a| match a {
+            server_message::Message::Poses(p) => p.poses.first().and_then(|p| p.status.clone()),
+            _ => None,
+        })
+        .expect("a status")
+}
+
+#[test]
+fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-000");
+    let all = batches(&drive, (0.0, 0.0));
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let get = |vehicle: &str| {
+        let mut r = agent
+            .get(&format!(
+                "{}/v1/vehicles/{vehicle}/calibration",
+                server.http
+            ))
+            .call()
+            .expect("get");
+        let code = r.status().as_u16();
+        let body: serde_json::Value =
+            serde_json::from_str(&r.body_mut().read_to_string().expect("body")).expect("json");
+        (code, body)
+    };
+    // nothing learned yet: not found, naming the field
+    let (code, body) = get("cal-1");
+    assert_eq!(code, 404, "{body}");
+    assert_eq!(body["error"]["field"], "vehicle_id", "{body}");
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let vehicle = |id: &str| pb::VehicleRef {
+            vehicle_id: id.into(),
+        };
+        let e = client
+            .get_vehicle_calibration(vehicle("cal-1"))
+            .await
+            .expect_err("nothing learned");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+
+        // the whole two-minute drive with GNSS
+        let first = stream(
+            &server.grpc,
+            open_for_drive(&drive.meta, "cal-1", "kinematic", 0.0),
+            all.clone(),
+        )
+        .await;
+        let Some(server_message::Message::Opened(a)) = first.first() else {
+            panic!("not opened")
+        };
+        let learned = last_status(&first);
+        assert!(!learned.calibrated, "a first session starts from nothing");
+        // while it is live its calibration is readable already
+        let live = client
+            .get_vehicle_calibration(vehicle("cal-1"))
+            .await
+            .expect("live")
+            .into_inner();
+        client
+            .close_session(pb::SessionRef {
+                session_id: a.session_id.clone(),
+            })
+            .await
+            .expect("close");
+        let c = client
+            .get_vehicle_calibration(vehicle("cal-1"))
+            .await
+            .expect("stored")
+            .into_inner();
+        assert_eq!(
+            c, live,
+            "the stored calibration is the live one's at its close"
+        );
+        assert_eq!(c.vehicle_id, "cal-1");
+        let k = c
+            .sources
+            .iter()
+            .find(|s| s.source == "kinematic")
+            .expect("the kinematic source's");
+        let duration = drive.samples().last().map(|s| s.t()).expect("samples");
+        assert!(k.seconds >= 60.0 && k.seconds <= duration, "{k:?}");
+        // the filter's own scale at the drive's last velocity update (a fix after it
+        // moves it by a sliver of its sigma), and a bias and noise learned
+        assert!(
+            (k.scale - learned.velocity_scale).abs() < 0.1 * k.scale_std,
+            "{k:?} {learned:?}"
+        );
+        assert!(k.scale_std > 0.0 && k.scale_std < 0.02, "{k:?}");
+        for v in [
+            k.bias_x_std_mps,
+            k.bias_y_std_mps,
+            k.noise_ratio_x,
+            k.noise_ratio_y,
+        ] {
+            assert!(v.is_finite() && v > 0.0, "{k:?}");
+        }
+
+        // the same over REST
+        let (code, body) = get("cal-1");
+        assert_eq!(code, 200, "{body}");
+        assert_eq!(
+            body["sources"]["kinematic"]["scale"].as_f64(),
+            Some(k.scale)
+        );
+        assert_eq!(
+            body["sources"]["kinematic"]["noise_ratio"][1].as_f64(),
+            Some(k.noise_ratio_y)
+        );
+
+        // the vehicle's next session starts from it: the filter's scale where the last
+        // one left it (the car stands when the filter starts: nothing moves the scale),
+        // its sigma no more than the source's prior
+        let second = stream(
+            &server.grpc,
+            open_for_drive(&drive.meta, "cal-1", "kinematic", 0.0),
+            all[..700].to_vec(),
+        )
+        .await;
+        let start = first_status(&second);
+        assert!(start.calibrated, "{start:?}");
+        assert_eq!(start.velocity_scale, k.scale);
+        assert!(
+            start.velocity_scale_std > k.scale_std && start.velocity_scale_std <= 0.02,
+            "{start:?}"
+        );
+        let Some(server_message::Message::Opened(b)) = second.first() else {
+            panic!("not opened")
+        };
+        client
+            .close_session(pb::SessionRef {
+                session_id: b.session_id.clone(),
+            })
+            .await
+            .expect("close");
+        // 70 s, most of them standing (the filter starts at 52 s), learn nothing new:
+        // the stored one stays
+        let again = client
+            .get_vehicle_calibration(vehicle("cal-1"))
+            .await
+            .expect("stored")
+            .into_inner();
+        let kept = again.sources.iter().find(|s| s.source == "kinematic");
+        assert_eq!(kept.map(|s| s.seconds), Some(k.seconds));
+
+        // a vehicle whose tyres changed asks for a fresh start
+        let mut fresh = open_for_drive(&drive.meta, "cal-1", "kinematic", 0.0);
+        fresh.fresh_calibration = true;
+        let third = stream(&server.grpc, fresh, all[..700].to_vec()).await;
+        let start = first_status(&third);
+        assert!(!start.calibrated, "{start:?}");
+        assert_eq!(start.velocity_scale, 0.0);
+        // another vehicle never sees it
+        let e = client
+            .get_vehicle_calibration(vehicle("cal-2"))
+            .await
+            .expect_err("another vehicle");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+    });
+}

@@ -140,6 +140,11 @@ pub struct EvalArgs {
     /// the drive's beginning are reported beside them (`drift_from_start`).
     #[arg(long, default_value_t = 0.0, value_parser = non_negative)]
     skip: f64,
+    /// With --skip: every session starts with the calibration a session over the drive
+    /// before the skip learned (scale, mounting angle, bias and noise of its sources), as
+    /// the server starts a vehicle's next session from its last one's.
+    #[arg(long, requires = "skip")]
+    calibrated: bool,
     /// Factor on the filter's accelerometer white noise (from `driftless tune`).
     #[arg(long, default_value_t = 1.0)]
     accel_noise_scale: f64,
@@ -414,6 +419,7 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         converge: args.converge,
         noise_scale: [1.0, 1.0],
         skip: 0.0,
+        calibrated: false,
         velocity_scale_std: None,
         errors: Errors::Identified,
         velocity_table: true,
@@ -455,6 +461,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         converge: args.converge,
         noise_scale: [args.accel_noise_scale, args.gyro_noise_scale],
         skip: args.skip,
+        calibrated: args.calibrated,
         velocity_scale_std: args.velocity_scale_std,
         errors: args.errors,
         velocity_table: true,

@@ -52,6 +52,9 @@ pub struct ServeArgs {
     /// Most live sessions.
     #[arg(long, env = "DRIFTLESS_MAX_SESSIONS")]
     max_sessions: Option<usize>,
+    /// Most vehicles whose calibration is kept after their sessions closed.
+    #[arg(long, env = "DRIFTLESS_MAX_VEHICLES")]
+    max_vehicles: Option<usize>,
     /// Idle sessions are closed after this many seconds.
     #[arg(long, env = "DRIFTLESS_IDLE_TIMEOUT_S")]
     idle_timeout_s: Option<f64>,
@@ -82,7 +85,8 @@ impl ServeArgs {
         over!(grpc => grpc_addr, http => http_addr, default_source => default_source, models => models,
               default_imu_grade => default_imu_grade, default_imu_mount_auto => default_imu_mount_auto,
               integrity_risk => integrity_risk, alert_limit_m => alert_limit_m, fallback => fallback,
-              backend => backend, max_sessions => max_sessions, idle_timeout_s => idle_timeout_s,
+              backend => backend, max_sessions => max_sessions, max_vehicles => max_vehicles,
+              idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {
             c.onnxruntime = self.onnxruntime.clone();

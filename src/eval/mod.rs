@@ -132,6 +132,8 @@ pub struct Report {
     pub drift_from_start: BTreeMap<String, BTreeMap<String, DriftStats>>,
     /// Seconds into each drive the sessions started.
     pub skip_s: f64,
+    /// Whether they started with the calibration of a session over the drive before.
+    pub calibrated: bool,
     /// `drift_curve.<method>.<seconds>`: the mean horizontal error over the windows at
     /// each whole second into the outage, `[s, m]`.
     pub drift_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
@@ -194,6 +196,10 @@ pub struct EvalConfig {
     /// drives); the outage windows are planned from there. With a skip the drift of the
     /// same windows from sessions started at the beginning is reported beside it.
     pub skip: f64,
+    /// With a skip, each session starts with the calibration (`session::VehicleCalibration`)
+    /// a session over the drive before the skip learned, as the server starts a
+    /// vehicle's next session from its last one's.
+    pub calibrated: bool,
     /// Prior of the velocity scale-factor state (`None`: each source's own; 0: off).
     pub velocity_scale_std: Option<f64>,
     /// How the sources' errors reach the filter.
@@ -263,6 +269,7 @@ impl EvalConfig {
             converge: 60.0,
             noise_scale: [1.0, 1.0],
             skip: 0.0,
+            calibrated: false,
             velocity_scale_std: None,
             errors: Errors::Identified,
             velocity_table: true,
@@ -342,6 +349,9 @@ pub struct FilterSettings {
     pub gnss_errors: AxisError,
     /// The fallback chain after the method's own source.
     pub fallback: Vec<String>,
+    /// A session that starts after the drive's beginning starts with the calibration
+    /// of one over the drive before it.
+    pub calibrated: bool,
 }
 
 impl Default for FilterSettings {
@@ -352,6 +362,7 @@ impl Default for FilterSettings {
             correlated_errors: true,
             gnss_errors: crate::session::GNSS_ERRORS,
             fallback: default_fallback(),
+            calibrated: false,
         }
     }
 }
@@ -558,6 +569,18 @@ fn replay(
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
     let mut session = sources.session(method, drive, filter)?;
+    if filter.calibrated && from > first_time(drive) {
+        // the vehicle's session before: the drive up to `from`, GNSS all along
+        let mut before = sources.session(method, drive, filter)?;
+        stream(
+            &mut before,
+            drive,
+            f64::NEG_INFINITY,
+            |_| false,
+            |t, _| Ok(t < from),
+        )?;
+        session.start_calibrated(&before.vehicle_calibration());
+    }
     let mut run = Run {
         outage: Vec::new(),
         tracking: Vec::new(),
@@ -1030,6 +1053,7 @@ pub fn evaluate(
 ) -> Result<Report, EvalError> {
     let mut report = Report {
         skip_s: config.skip,
+        calibrated: config.calibrated && config.skip > 0.0,
         ..Report::default()
     };
     let loaded: Vec<Drive> = drives
@@ -1105,6 +1129,7 @@ pub fn evaluate(
                     .unwrap_or(crate::session::GNSS_ERRORS),
             },
             fallback: config.fallback.clone(),
+            calibrated: config.calibrated,
         };
         for &duration in &config.outages {
             let key = format!("{duration:.0}");

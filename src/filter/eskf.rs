@@ -734,6 +734,15 @@ impl Eskf {
         Some(((y.transpose() * s_inv * y)[(0, 0)], y.len()))
     }
 
+    /// The residual of `m` against the state and the variance of each of its components
+    /// under the design (the diagonal of `H P Hᵀ + R`): what a calibration learns a
+    /// source's bias and noise from.
+    pub fn residual(&self, m: &Measurement) -> (Vector3<f64>, Vector3<f64>) {
+        let Linearized { residual: y, h, r } = self.linearize(m);
+        let s = h * self.p * h.transpose() + r;
+        (y, s.diagonal())
+    }
+
     fn linearize(&self, m: &Measurement) -> Linearized<3> {
         match m {
             Measurement::HorizontalVelocity { z, cov, vz_var } => {

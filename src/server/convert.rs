@@ -6,7 +6,7 @@ use nalgebra::{Vector2, Vector3};
 use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, Start};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, Start, VehicleCalibration};
 use crate::units;
 use crate::velocity::VelocityFrame;
 use crate::velocity::registry::Geometry;
@@ -72,6 +72,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
         },
         output_rate_hz: o.output_rate_hz,
         snapshot: o.snapshot.clone(),
+        fresh_calibration: o.fresh_calibration,
     })
 }
 
@@ -246,6 +247,7 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
             velocity_scale_std: r.velocity_scale_std,
             velocity_boresight_rad: r.pose.state.m,
             velocity_boresight_std_rad: r.velocity_boresight_std,
+            calibrated: r.calibrated,
             gnss_resets: r.gnss_resets,
             onboard_delay_s: r.onboard_delay.unwrap_or(0.0),
             onboard_delay_known: r.onboard_delay.is_some(),
@@ -308,5 +310,31 @@ pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
         output_rate_hz: spec.output_rate_hz,
         gravity_mps2: spec.gravity,
         snapshot: spec.snapshot.clone(),
+        fresh_calibration: spec.fresh_calibration,
+    }
+}
+
+/// A vehicle's calibration on the wire.
+pub fn vehicle_calibration(vehicle_id: &str, c: &VehicleCalibration) -> pb::VehicleCalibration {
+    pb::VehicleCalibration {
+        vehicle_id: vehicle_id.into(),
+        sources: c
+            .sources
+            .iter()
+            .map(|(name, s)| pb::SourceCalibration {
+                source: name.clone(),
+                scale: s.scale,
+                scale_std: s.scale_std,
+                boresight_rad: s.boresight_rad,
+                boresight_std_rad: s.boresight_std_rad,
+                bias_x_mps: s.bias_mps[0],
+                bias_y_mps: s.bias_mps[1],
+                bias_x_std_mps: s.bias_std_mps[0],
+                bias_y_std_mps: s.bias_std_mps[1],
+                noise_ratio_x: s.noise_ratio[0],
+                noise_ratio_y: s.noise_ratio[1],
+                seconds: s.seconds,
+            })
+            .collect(),
     }
 }

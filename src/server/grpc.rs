@@ -31,7 +31,7 @@ pub fn status(e: ManagerError) -> Status {
             SourceError::Unknown(_) | SourceError::Geometry(_) | SourceError::NoBundle(..),
         ) => Status::invalid_argument(e.to_string()),
         ManagerError::Source(SourceError::Model(_)) => Status::failed_precondition(e.to_string()),
-        ManagerError::NotFound(_) => Status::not_found(e.to_string()),
+        ManagerError::NotFound(_) | ManagerError::NoCalibration => Status::not_found(e.to_string()),
         ManagerError::Full(_) => Status::resource_exhausted(e.to_string()),
     }
 }
@@ -181,6 +181,15 @@ impl pb::localization_server::Localization for Localization {
             .close(&request.get_ref().session_id)
             .map_err(status)?;
         Ok(Response::new(convert::info(&info)))
+    }
+
+    async fn get_vehicle_calibration(
+        &self,
+        request: Request<pb::VehicleRef>,
+    ) -> Result<Response<pb::VehicleCalibration>, Status> {
+        let id = &request.get_ref().vehicle_id;
+        let c = self.manager.vehicle_calibration(id).map_err(status)?;
+        Ok(Response::new(convert::vehicle_calibration(id, &c)))
     }
 
     async fn list_sessions(

@@ -71,6 +71,8 @@ pub struct ServeConfig {
     pub learned_update_every: usize,
     /// Most live sessions.
     pub max_sessions: usize,
+    /// Most vehicles whose calibration is kept after their sessions closed.
+    pub max_vehicles: usize,
     /// Idle sessions are closed after this long (s).
     pub idle_timeout_s: f64,
     /// Samples may arrive this late (s) and still be applied in order.
@@ -115,6 +117,7 @@ impl Default for ServeConfig {
             onnxruntime: None,
             learned_update_every: crate::velocity::registry::STREAM_EVERY,
             max_sessions: 1000,
+            max_vehicles: 100_000,
             idle_timeout_s: 300.0,
             reorder_window_s: 0.0,
             max_batch_samples: 10_000,
@@ -152,6 +155,9 @@ impl ServeConfig {
         self.integrity().check().map_err(ServeError::Config)?;
         if self.max_sessions == 0 {
             return bad("max_sessions", "must be at least 1");
+        }
+        if self.max_vehicles == 0 {
+            return bad("max_vehicles", "must be at least 1");
         }
         if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
             return bad("idle_timeout_s", "must be > 0");
@@ -231,6 +237,7 @@ impl Server {
         let limits = ManagerLimits {
             max_sessions: config.max_sessions,
             idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
+            max_vehicles: config.max_vehicles,
             feed: FeedLimits {
                 reorder_window: config.reorder_window_s,
                 max_pending: config.max_pending_samples,

@@ -46,7 +46,7 @@ impl IntoResponse for ApiError {
 impl From<ManagerError> for ApiError {
     fn from(e: ManagerError) -> Self {
         let code = match &e {
-            ManagerError::NotFound(_) => StatusCode::NOT_FOUND,
+            ManagerError::NotFound(_) | ManagerError::NoCalibration => StatusCode::NOT_FOUND,
             ManagerError::Full(_) => StatusCode::TOO_MANY_REQUESTS,
             ManagerError::Source(SourceError::Model(_)) => StatusCode::FAILED_DEPENDENCY,
             _ => StatusCode::BAD_REQUEST,
@@ -59,6 +59,14 @@ impl From<ManagerError> for ApiError {
                 "session_id".into(),
                 format!("session {id:?} not found (unknown, closed or evicted)"),
             ),
+            other @ ManagerError::NoCalibration => {
+                let text = other.to_string();
+                let reason = text
+                    .strip_prefix("vehicle_id: ")
+                    .unwrap_or(&text)
+                    .to_string();
+                ApiError(code, "vehicle_id".into(), reason)
+            }
             other => ApiError(code, String::new(), other.to_string()),
         }
     }
@@ -131,6 +139,10 @@ struct OpenJson {
     /// navigation (default), tactical, automotive, consumer.
     #[serde(default)]
     imu_grade: String,
+    /// Start without the vehicle's stored calibration (`GET
+    /// /v1/vehicles/{id}/calibration`): its tyres, sensors or mounts changed.
+    #[serde(default)]
+    fresh_calibration: bool,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -288,6 +300,7 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "velocity_scale_std": r.velocity_scale_std,
             "velocity_boresight_rad": x.m,
             "velocity_boresight_std_rad": r.velocity_boresight_std,
+            "calibrated": r.calibrated,
             "gnss_resets": r.gnss_resets,
             "onboard_delay_s": r.onboard_delay,
             "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),
@@ -330,6 +343,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         gravity: o.gravity_mps2.unwrap_or(crate::units::G),
         output_rate_hz: o.output_rate_hz,
         snapshot: Vec::new(),
+        fresh_calibration: o.fresh_calibration,
     };
     let i = s.manager.open(spec)?;
     let code = if i.resumed {
@@ -375,6 +389,19 @@ async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Respon
     responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session")))]
 async fn delete(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
     Ok(axum::Json(info(&s.manager.close(&id)?)).into_response())
+}
+
+/// What a vehicle's sessions learned about its velocity sources while GNSS was good
+/// (its live session's over its last closed one's): its next session starts from it.
+#[utoipa::path(get, path = "/v1/vehicles/{id}/calibration", params(("id" = String, Path, description = "vehicle id")),
+    responses((status = 200, description = "`{\"vehicle_id\": String, \"sources\": {name: SourceCalibration}}`"),
+              (status = 404, description = "no calibration for this vehicle")))]
+async fn vehicle_calibration(
+    State(s): State<Rest>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let c = s.manager.vehicle_calibration(&id)?;
+    Ok(axum::Json(json!({"vehicle_id": id, "sources": c.sources})).into_response())
 }
 
 /// The live sessions.
@@ -432,7 +459,17 @@ async fn not_found() -> ApiError {
         title = "driftless REST API",
         description = "Per-vehicle localization sessions: JSON batches in, poses out (the REST mirror of driftless.v1)."
     ),
-    paths(create, push, get_one, delete, list, healthz, readyz, metrics),
+    paths(
+        create,
+        push,
+        get_one,
+        delete,
+        list,
+        vehicle_calibration,
+        healthz,
+        readyz,
+        metrics
+    ),
     components(schemas(
         OpenJson,
         MountJson,
@@ -459,6 +496,7 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/v1/sessions", get(list).post(create))
         .route("/v1/sessions/{id}", get(get_one).delete(delete))
         .route("/v1/sessions/{id}/samples", axum::routing::post(push))
+        .route("/v1/vehicles/{id}/calibration", get(vehicle_calibration))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))

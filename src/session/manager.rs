@@ -9,8 +9,8 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use super::{
-    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults, metrics,
-    report, snapshot,
+    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults,
+    VehicleCalibration, metrics, report, snapshot,
 };
 use crate::geo::EnuFrame;
 use crate::sensors::Sample;
@@ -30,6 +30,9 @@ pub enum ManagerError {
     /// No such (live) session.
     #[error("session {0:?} not found (unknown, closed or evicted)")]
     NotFound(String),
+    /// No session of the vehicle learned a calibration.
+    #[error("vehicle_id: no calibration for this vehicle (none of its sessions ran {min:.0} s with GNSS)", min = super::MIN_SECONDS)]
+    NoCalibration,
     /// The server holds its maximum of sessions.
     #[error("the server holds its maximum of {0} sessions")]
     Full(usize),
@@ -166,6 +169,9 @@ pub struct ManagerLimits {
     pub max_sessions: usize,
     /// Sessions idle this long are closed.
     pub idle_timeout: Duration,
+    /// Most vehicles whose calibration is kept after their sessions closed (the least
+    /// recently closed is forgotten first).
+    pub max_vehicles: usize,
     /// Per-session feed limits (the output rate comes from each open).
     pub feed: FeedLimits,
     /// What a session assumes when its open request does not say.
@@ -177,6 +183,7 @@ impl Default for ManagerLimits {
         ManagerLimits {
             max_sessions: 1000,
             idle_timeout: Duration::from_secs(300),
+            max_vehicles: 100_000,
             feed: FeedLimits::default(),
             defaults: SessionDefaults::default(),
         }
@@ -185,11 +192,53 @@ impl Default for ManagerLimits {
 
 type Shared = Arc<Mutex<Managed>>;
 
+/// The calibrations of vehicles whose sessions closed, by vehicle id, bounded: past
+/// its bound the least recently stored is forgotten.
+#[derive(Debug, Default)]
+struct CalibrationStore {
+    by_vehicle: HashMap<String, (u64, VehicleCalibration)>,
+    order: BTreeMap<u64, String>,
+    next: u64,
+}
+
+impl CalibrationStore {
+    fn get(&self, vehicle_id: &str) -> Option<&VehicleCalibration> {
+        self.by_vehicle.get(vehicle_id).map(|(_, c)| c)
+    }
+
+    /// Stores what a closing session learned over what the vehicle had (source by source).
+    fn put(&mut self, vehicle_id: &str, learned: VehicleCalibration, max: usize) {
+        if learned.is_empty() {
+            return;
+        }
+        let seq = self.next;
+        self.next += 1;
+        let mut calibration = match self.by_vehicle.remove(vehicle_id) {
+            Some((old, c)) => {
+                self.order.remove(&old);
+                c
+            }
+            None => VehicleCalibration::default(),
+        };
+        calibration.merge(learned);
+        self.by_vehicle
+            .insert(vehicle_id.to_string(), (seq, calibration));
+        self.order.insert(seq, vehicle_id.to_string());
+        while self.by_vehicle.len() > max {
+            let Some((_, id)) = self.order.pop_first() else {
+                break;
+            };
+            self.by_vehicle.remove(&id);
+        }
+    }
+}
+
 /// All live sessions.
 #[derive(Debug)]
 pub struct SessionManager {
     sessions: Mutex<HashMap<String, Shared>>,
     by_vehicle: Mutex<HashMap<String, String>>,
+    calibrations: Mutex<CalibrationStore>,
     registry: SourceRegistry,
     limits: ManagerLimits,
     default_source: String,
@@ -230,6 +279,7 @@ impl SessionManager {
         SessionManager {
             sessions: Mutex::new(HashMap::new()),
             by_vehicle: Mutex::new(HashMap::new()),
+            calibrations: Mutex::new(CalibrationStore::default()),
             registry,
             limits,
             default_source: default_source.into(),
@@ -272,7 +322,13 @@ impl SessionManager {
         }
         self.registry.prepare(&spec.source)?;
         let fallback = self.limits.defaults.fallback.clone();
-        let session = build(&spec, &self.registry, &spec.source, &fallback)?;
+        let mut session = build(&spec, &self.registry, &spec.source, &fallback)?;
+        if !spec.fresh_calibration
+            && let Some(c) = self.lock_calibrations().get(&spec.vehicle_id)
+        {
+            // a snapshot below replaces it with the snapshot's own
+            session.start_calibrated(c);
+        }
         let mut sessions = self.lock_sessions();
         if sessions.len() >= self.limits.max_sessions {
             return Err(ManagerError::Full(self.limits.max_sessions));
@@ -319,6 +375,28 @@ impl SessionManager {
         self.by_vehicle.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    fn lock_calibrations(&self) -> MutexGuard<'_, CalibrationStore> {
+        self.calibrations.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// What a vehicle's sessions learned about its velocity sources: its live session's
+    /// over its stored one.
+    pub fn vehicle_calibration(
+        &self,
+        vehicle_id: &str,
+    ) -> Result<VehicleCalibration, ManagerError> {
+        let mut out = self.lock_calibrations().get(vehicle_id).cloned();
+        let live = self.lock_vehicles().get(vehicle_id).cloned();
+        if let Some(s) = live.and_then(|id| self.lock_sessions().get(&id).cloned()) {
+            let learned = lock(&s).session.vehicle_calibration();
+            if !learned.is_empty() {
+                out.get_or_insert_with(VehicleCalibration::default)
+                    .merge(learned);
+            }
+        }
+        out.ok_or(ManagerError::NoCalibration)
+    }
+
     /// A live session.
     pub fn get(&self, id: &str) -> Result<Shared, ManagerError> {
         self.lock_sessions()
@@ -361,7 +439,12 @@ impl SessionManager {
             .lock_sessions()
             .remove(id)
             .ok_or_else(|| ManagerError::NotFound(id.into()))?;
-        let info = lock(&s).info.clone();
+        let (info, learned) = {
+            let m = lock(&s);
+            (m.info.clone(), m.session.vehicle_calibration())
+        };
+        self.lock_calibrations()
+            .put(&info.vehicle_id, learned, self.limits.max_vehicles);
         let mut vehicles = self.lock_vehicles();
         if vehicles.get(&info.vehicle_id) == Some(&info.session_id) {
             vehicles.remove(&info.vehicle_id);
@@ -390,5 +473,44 @@ impl SessionManager {
             let _ = self.close(id);
         }
         idle.len()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::session::SourceCalibration;
+
+    fn one(source: &str, seconds: f64) -> VehicleCalibration {
+        let c = SourceCalibration {
+            scale: 0.01,
+            scale_std: 0.001,
+            boresight_rad: 0.0,
+            boresight_std_rad: 0.0,
+            bias_mps: [0.0; 2],
+            bias_std_mps: [0.01; 2],
+            noise_ratio: [1.0; 2],
+            seconds,
+        };
+        VehicleCalibration {
+            sources: [(source.to_string(), c)].into(),
+        }
+    }
+
+    #[test]
+    fn the_store_merges_per_source_and_forgets_the_least_recent_past_its_bound() {
+        let mut store = CalibrationStore::default();
+        store.put("a", one("kinematic", 60.0), 2);
+        store.put("b", one("kinematic", 60.0), 2);
+        // a's second session ran another source: both kept, a now the most recent
+        store.put("a", one("evc-mamba", 90.0), 2);
+        store.put("a", VehicleCalibration::default(), 2);
+        let a = store.get("a").expect("a");
+        assert_eq!(a.sources.len(), 2);
+        assert_eq!(a.sources["evc-mamba"].seconds, 90.0);
+        store.put("c", one("kinematic", 60.0), 2);
+        assert!(store.get("b").is_none(), "b was stored least recently");
+        assert!(store.get("a").is_some() && store.get("c").is_some());
+        assert_eq!(store.by_vehicle.len(), store.order.len());
     }
 }

@@ -16,6 +16,7 @@ mod monitor;
 mod report;
 mod snapshot;
 mod spec;
+mod vehicle;
 
 use nalgebra::{Matrix2, Matrix3, Vector3};
 
@@ -38,6 +39,8 @@ pub use monitor::{SourceMonitor, SourceState};
 pub use report::{Health, MonitorReport, PoseReport};
 pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot};
 pub use spec::{DEFAULT_FALLBACK, OpenSpec, SessionDefaults, fallback_chain};
+use vehicle::Learner;
+pub use vehicle::{BETWEEN_SESSIONS_S, MIN_SECONDS, SourceCalibration, VehicleCalibration};
 
 /// What a session needs to know about its vehicle and sensors.
 #[derive(Debug, Clone)]
@@ -158,6 +161,8 @@ struct Link {
     monitor: SourceMonitor,
     /// Its `v_x` scale against the filter's while it waits with GNSS there.
     scale: StandbyScale,
+    /// What it learns about itself on this vehicle, from what earlier sessions did.
+    learner: Learner,
 }
 
 impl Link {
@@ -166,6 +171,7 @@ impl Link {
             source,
             monitor: SourceMonitor::default(),
             scale: StandbyScale::default(),
+            learner: Learner::default(),
         }
     }
 }
@@ -198,6 +204,29 @@ impl StandbyScale {
     /// `s` with the source reading `(1 + s)` times the filter's `v_x`, once known.
     fn scale(&self) -> Option<f64> {
         (self.vv >= Self::MIN_VV).then(|| self.zv / self.vv - 1.0)
+    }
+}
+
+/// The scale factor and mounting angle a source starts with and their variances: its
+/// priors (`scale_std`: the scale's), centred on the vehicle's calibration where it has
+/// one, the scale's variance then its calibration's grown by
+/// [`BETWEEN_SESSIONS_S`] of the scale's walk (`walk`, 1/√s). Never surer than the prior; a scale
+/// held fixed (`scale_std` 0) or a source without an angle stays so.
+fn start_states(link: &Link, scale_std: f64, walk: f64) -> (f64, f64, f64, f64) {
+    let (scale_prior, angle_prior) = (scale_std.powi(2), link.source.boresight_std().powi(2));
+    match link.learner.start() {
+        Some(c) => {
+            let between = walk.powi(2) * BETWEEN_SESSIONS_S;
+            let scale_var = (c.scale_std.powi(2) + between).min(scale_prior);
+            let scale = if scale_prior > 0.0 { c.scale } else { 0.0 };
+            let angle = if angle_prior > 0.0 {
+                c.boresight_rad
+            } else {
+                0.0
+            };
+            (scale, scale_var, angle, angle_prior)
+        }
+        None => (0.0, scale_prior, 0.0, angle_prior),
     }
 }
 
@@ -302,6 +331,44 @@ impl Session {
     /// What the session estimated about its sensors (mount, onboard delay).
     pub fn calibration(&self) -> &Calibration {
         &self.calibration
+    }
+
+    /// What this session learned about its velocity sources on this vehicle, with what
+    /// it started from ([`Session::start_calibrated`]) carried in: the sources that ran
+    /// [`MIN_SECONDS`] with GNSS, and those it was given.
+    pub fn vehicle_calibration(&self) -> VehicleCalibration {
+        let mut out = VehicleCalibration::default();
+        for link in &self.chain {
+            let learned = link
+                .learner
+                .learned(link.source.error_model().tau())
+                .or(link.learner.start().copied());
+            if let Some(c) = learned {
+                out.sources.insert(link.source.name().to_string(), c);
+            }
+        }
+        out
+    }
+
+    /// Starts from what the vehicle's earlier sessions learned: each source of the
+    /// chain with an entry has its bias subtracted and its variance inflated by its
+    /// noise ratio from now on, and the filter's scale and mounting angle start from
+    /// its values (under the source's own prior variance at most: never surer than a
+    /// session that knows nothing). For a session not yet initialised; an entry that
+    /// fails [`SourceCalibration::check`] is ignored.
+    pub fn start_calibrated(&mut self, calibration: &VehicleCalibration) {
+        for link in &mut self.chain {
+            if let Some(c) = calibration.sources.get(link.source.name())
+                && c.check().is_ok()
+            {
+                link.learner = Learner::from(Some(*c));
+            }
+        }
+    }
+
+    /// Whether a source of the chain started from the vehicle's calibration.
+    pub fn started_calibrated(&self) -> bool {
+        self.chain.iter().any(|l| l.learner.start().is_some())
     }
 
     /// How the filter was started, once it was.
@@ -495,6 +562,16 @@ impl Session {
     /// in use updates the filter (its variance scaled by its monitor); every source's
     /// innovation is tested.
     fn apply_velocity(&mut self, i: usize, mut e: VelocityEstimate, allowed: Option<f64>) {
+        // the vehicle's calibration of the source: its bias out, its variance as noisy as
+        // it was on this vehicle (none: zero and one)
+        let learner = &self.chain[i].learner;
+        let inflation = learner.inflation();
+        e.v -= learner.bias();
+        e.var = e.var.component_mul(&inflation);
+        if let Some(p) = &mut e.parts {
+            p.aleatoric = p.aleatoric.component_mul(&inflation);
+            p.epistemic = p.epistemic.component_mul(&inflation);
+        }
         let now = self.active();
         if now != self.in_use {
             self.switch_to(now);
@@ -586,6 +663,13 @@ impl Session {
             };
             link.scale.observe(e.t, e.v.x, v_x);
         }
+        if active && with_gnss {
+            // what the vehicle's next session starts from
+            let (residual, var) = f.residual(&measurement(1.0));
+            let (m, m_std) = f.boresight();
+            let states = [f.nominal().s, f.scale_std(), m, m_std];
+            link.learner.observe(e.t, &residual, &var, states);
+        }
         if active {
             // a source the monitor de-weights has larger errors than its model says: the
             // actual noise grows with the design's
@@ -613,18 +697,22 @@ impl Session {
         };
         let link = &self.chain[i];
         let std = (self.config.velocity_scale_std).unwrap_or_else(|| link.source.scale_std());
-        f.reset_scale(link.scale.scale().unwrap_or(0.0), std * std);
-        f.reset_boresight(0.0, link.source.boresight_std().powi(2));
+        let (scale, scale_var, angle, angle_var) =
+            start_states(link, std, self.config.velocity_scale_walk);
+        // what it showed while waiting is of this session: it outranks an earlier one's
+        f.reset_scale(link.scale.scale().unwrap_or(scale), scale_var);
+        f.reset_boresight(angle, angle_var);
         f.forget_correlated_error();
     }
 
     /// A filter from the initializer's navigation state and prior, with the scale
     /// factor's prior put in.
-    fn open_filter(&self, x: Nominal, mut prior: Prior) -> Eskf {
-        let std =
-            (self.config.velocity_scale_std).unwrap_or_else(|| self.chain[0].source.scale_std());
-        prior.scale = std.powi(2);
-        prior.boresight = self.chain[0].source.boresight_std().powi(2);
+    fn open_filter(&self, mut x: Nominal, mut prior: Prior) -> Eskf {
+        let link = &self.chain[0];
+        let std = (self.config.velocity_scale_std).unwrap_or_else(|| link.source.scale_std());
+        let (scale, scale_var, angle, angle_var) =
+            start_states(link, std, self.config.velocity_scale_walk);
+        (x.s, prior.scale, x.m, prior.boresight) = (scale, scale_var, angle, angle_var);
         self.filter_at(x, prior.covariance())
     }
 

@@ -75,6 +75,9 @@ pub struct PoseReport {
     pub velocity_scale_std: f64,
     /// Standard deviation of the velocity source's mounting angle (`pose.state.m`, rad).
     pub velocity_boresight_std: f64,
+    /// The session started from the vehicle's stored calibration
+    /// ([`Session::start_calibrated`]).
+    pub calibrated: bool,
 }
 
 /// One source of a session's chain as its monitor judges it.
@@ -160,6 +163,7 @@ impl PoseReport {
                 .collect(),
             velocity_scale_std,
             velocity_boresight_std,
+            calibrated: session.started_calibrated(),
             pose,
         }
     }

@@ -42,6 +42,9 @@ pub struct SessionSnapshot {
     /// Each source's standby scale, in order.
     #[serde(default)]
     standby_scales: Vec<super::StandbyScale>,
+    /// Each source's calibration learner, in order.
+    #[serde(default)]
+    learners: Vec<super::Learner>,
     /// The link in use.
     #[serde(default)]
     in_use: Option<usize>,
@@ -78,6 +81,7 @@ impl Session {
                 .collect(),
             monitors: self.chain.iter().map(|l| l.monitor.clone()).collect(),
             standby_scales: self.chain.iter().map(|l| l.scale).collect(),
+            learners: self.chain.iter().map(|l| l.learner.clone()).collect(),
             in_use: self.in_use,
             wheels: self.wheels,
             accel: self.accel.clone(),
@@ -87,6 +91,9 @@ impl Session {
 
     /// Continues from a snapshot of a session with the same configuration and source.
     pub fn restore(&mut self, s: &SessionSnapshot) -> Result<(), String> {
+        for (k, l) in s.learners.iter().enumerate() {
+            l.check().map_err(|e| format!("learners[{k}]: {e}"))?;
+        }
         let names: Vec<&str> = std::iter::once(s.source.as_str())
             .chain(s.fallback.iter().map(|(n, _)| n.as_str()))
             .collect();
@@ -108,6 +115,9 @@ impl Session {
         }
         for (link, m) in self.chain.iter_mut().zip(&s.standby_scales) {
             link.scale = *m;
+        }
+        for (link, l) in self.chain.iter_mut().zip(&s.learners) {
+            link.learner = l.clone();
         }
         if !s.monitors.is_empty() {
             self.in_use = s.in_use;

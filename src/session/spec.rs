@@ -41,6 +41,8 @@ pub struct OpenSpec {
     pub output_rate_hz: f64,
     /// A snapshot to continue from (empty: start fresh).
     pub snapshot: Vec<u8>,
+    /// Start without the vehicle's stored calibration (its tyres or sensors changed).
+    pub fresh_calibration: bool,
 }
 
 /// What a server assumes of a vehicle whose open request does not say, and what it
@@ -115,6 +117,7 @@ impl OpenSpec {
             gravity: units::G,
             output_rate_hz: 0.0,
             snapshot: Vec::new(),
+            fresh_calibration: false,
         }
     }
 
