@@ -12,7 +12,7 @@ def _simulate(args) -> int:
 
     summary = simulate_dataset(
         args.out, hours=args.hours, seed=args.seed, drive_minutes=args.drive_minutes, imu_grade=args.imu,
-        jobs=args.jobs, progress=not args.quiet, n_drives=args.drives,
+        jobs=args.jobs, progress=not args.quiet, n_drives=args.drives, fleet=args.fleet,
     )
     print(json.dumps(summary, indent=2))
     return 0
@@ -86,7 +86,11 @@ def main(argv=None) -> int:
                         "standstill and GNSS convergence)")
     s.add_argument("--drives", type=int, default=None,
                    help="number of drives (default: from --hours, at least 20, a multiple of 10)")
-    s.add_argument("--imu", choices=["navigation", "mems", "matched"], default="navigation",
+    s.add_argument("--fleet", type=int, default=None, metavar="N",
+                   help="N vehicles (at least 6): the package's three passenger cars and randomized variants, "
+                        "each with its own mounts, IMU grade and onboard profile; split.json gains test_unseen "
+                        "(a whole make and a variant of each other); --imu is then each vehicle's")
+    s.add_argument("--imu", choices=["navigation", "mems", "consumer", "matched"], default="navigation",
                    help="IMU preset (matched: only the ES-EKF's own error model, with white GNSS noise, "
                         "for consistency tests)")
     s.add_argument("--jobs", type=int, default=None, help="worker processes (default: up to 2)")

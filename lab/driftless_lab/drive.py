@@ -48,7 +48,7 @@ _FMT = {
     "truth_default": "%.6f",
 }
 
-IMU_GRADES = {"navigation", "tactical", "mems", "unknown"}
+IMU_GRADES = {"navigation", "tactical", "mems", "consumer", "unknown"}
 
 #: A plain decimal number, as the format allows (no spaces, underscores, nan or inf).
 _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")

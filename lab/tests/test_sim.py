@@ -7,8 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from driftless_lab.drive import read_drive, write_drive
-from driftless_lab.sim import imu, realism, simulate
+from driftless_lab.drive import OSD_CHANNELS, read_drive, write_drive
+from driftless_lab.sim import imu, realism, sensors, simulate
+from driftless_lab.sim import vehicle as veh_mod
 
 
 def _yaw(truth):
@@ -251,3 +252,56 @@ def test_white_only_gnss_reports_its_true_sigma(test_track_drive):
     err = fixes[:, 1:4] - truth[::10, 1:4]
     np.testing.assert_allclose(err.std(axis=0) / fixes[0, 4:7], 1.0, atol=0.1)
     assert np.abs(err.mean(axis=0)).max() < 3 * fixes[0, 6] / np.sqrt(len(err))
+
+
+def test_a_fleet_has_every_make_variants_and_vehicles_set_aside(tmp_path):
+    """`simulate --fleet`: the three makes, variants within their ranges, each vehicle's profile
+    in every drive of it, and test_unseen: a whole make and a variant of each other make,
+    none of whose drives is in train, validation or test."""
+    vehicles = simulate.fleet_setup(7, 6)
+    assert {v["make"] for v in vehicles} == set(simulate.FLEET_MAKES)
+    assert sum(v["variant"] is None for v in vehicles) == len(simulate.FLEET_MAKES)
+    for v in vehicles:
+        if v["variant"] is not None:
+            c = v["variant"]
+            assert 0.9 <= c["mass_scale"] <= 1.1 and 0.9 <= c["wheelbase_scale"] <= 1.1
+            assert 0.9 <= c["track_scale"] <= 1.1 and 13.0 <= v["steering_ratio"] <= 18.0
+        p = v["profile"]
+        assert 0.010 <= p["can_latency_s"] + sensors.LATENCY["wheel_speed"] <= 0.040
+        assert 0.01 <= p["speedometer_gain"] <= 0.05 and abs(p["yaw_rate_bias_rad_s"]) <= 0.5 * math.pi / 180
+    unseen = {v["vehicle_id"] for v in vehicles if v["unseen"]}
+    makes_unseen = [v["make"] for v in vehicles if v["unseen"]]
+    assert all(v["unseen"] for v in vehicles if v["make"] == simulate.UNSEEN_MAKE)
+    for make in simulate.FLEET_MAKES:
+        assert make in makes_unseen, make
+        assert any(v["make"] == make and not v["unseen"] for v in vehicles) or make == simulate.UNSEEN_MAKE
+    with pytest.raises(ValueError):
+        simulate.fleet_setup(7, 5)
+    # about a third of the drives begin in motion, the vehicle's profile in each
+    drives = [simulate.fleet_drive_settings(simulate.drive_settings(7, i, 12.0, "navigation"), vehicles[i % 6])
+              for i in range(200)]
+    share = sum(d["start_in_motion_s"] is not None for d in drives) / len(drives)
+    assert abs(share - simulate.IN_MOTION_SHARE) < 0.1, share
+    assert all(d["yaw_rate_bias_rad_s"] == vehicles[i % 6]["profile"]["yaw_rate_bias_rad_s"]
+               for i, d in enumerate(drives))
+
+    summary = simulate.simulate_dataset(tmp_path, hours=0.0, seed=7, drive_minutes=1.0, jobs=1,
+                                        progress=False, n_drives=6, fleet=6)
+    split = json.loads((tmp_path / "split.json").read_text())
+    assert summary["drives"] == 6
+    assert sorted(split["test_unseen"]) == sorted(
+        f"sim-s7-{i:03d}" for i, v in enumerate(vehicles) if v["unseen"])
+    for name in split["train"] + split["validation"] + split["test"]:
+        assert read_drive(tmp_path / name).meta["vehicle"]["id"] not in unseen
+    variant = next(i for i, v in enumerate(vehicles) if v["variant"] is not None)
+    d = read_drive(tmp_path / f"sim-s7-{variant:03d}")
+    v = vehicles[variant]
+    base = veh_mod.passenger_car(v["make"]).raw
+    assert d.meta["vehicle"]["model"] == v["make"] and d.meta["vehicle"]["id"] == v["vehicle_id"]
+    assert d.meta["vehicle"]["wheelbase_m"] == pytest.approx((base.a + base.b) * v["variant"]["wheelbase_scale"])
+    assert d.meta["vehicle"]["steering_ratio"] == v["steering_ratio"]
+    assert d.meta["imu_grade"] == v["imu_grade"]
+    # the vehicle's yaw-rate resolution
+    step = v["profile"]["yaw_rate_step_rad_s"]
+    yaw = d.tables["osd"][:, 1 + list(OSD_CHANNELS).index("yaw_rate")]
+    assert np.allclose(yaw / step, np.round(yaw / step), atol=1e-6)

@@ -113,6 +113,31 @@ MEMS = ImuSpec(
     source="automotive MEMS IMU, Bosch SMI/BMI-class datasheet figures",
 )
 
+# Consumer: a phone's 6-axis unit (Bosch BMI160 datasheet: gyro noise 0.007 deg/s/sqrt(Hz),
+# zero-rate offset +-3 deg/s before the phone's own calibration, of which its calibrated
+# output keeps about 0.1 deg/s; accel noise 180 ug/sqrt(Hz), zero-g offset +-40 mg), its
+# in-run instability and random walk those of the MEMS class, doubled.
+CONSUMER = ImuSpec(
+    name="consumer",
+    accel=AxisNoise(
+        white=180.0 * UG,
+        instability=120.0 * UG,
+        random_walk=200.0 * UG / math.sqrt(HOUR),
+        turn_on=40e-3 * G0 / 3.0,
+        scale=5e-3,
+        misalignment=5e-3,
+    ),
+    gyro=AxisNoise(
+        white=0.007 * DEG,
+        instability=10.0 * DEG / HOUR,
+        random_walk=20.0 * DEG / HOUR / math.sqrt(HOUR),
+        turn_on=0.1 * DEG,
+        scale=5e-3,
+        misalignment=5e-3,
+    ),
+    source="phone IMU, Bosch BMI160 datasheet figures (noise, offsets); MEMS-class instability doubled",
+)
+
 # Matched: exactly the error model of the Rust ES-EKF's navigation noise (white noise and
 # bias random walk, a turn-on bias, nothing else), so that the filter's consistency (NEES)
 # can be tested on data whose errors it models. Not a real IMU.
@@ -125,7 +150,7 @@ MATCHED = ImuSpec(
     source="the ES-EKF's own noise model (driftless::filter::ImuNoise::NAVIGATION), for consistency tests",
 )
 
-PRESETS = {"navigation": NAVIGATION, "mems": MEMS, "matched": MATCHED}
+PRESETS = {"navigation": NAVIGATION, "mems": MEMS, "consumer": CONSUMER, "matched": MATCHED}
 
 
 def flicker(rng: np.random.Generator, n: int, fs: float, b: float, axes: int = 3) -> np.ndarray:

@@ -205,6 +205,8 @@ class OsdConfig:
     lat_bias: float
     brake_gain: float  # Pa per m/s^2 of brake deceleration demand
     hold_pressure: float  # Pa while held at standstill
+    latency: float = 0.0  # s added to every channel's LATENCY (a slower gateway)
+    yaw_rate_step: float | None = None  # rad/s, the yaw-rate signal's resolution (None: QUANT's)
 
 
 def osd_samples(trace, k, veh_raw, cfg: OsdConfig, rng, t_start: float, t_end: float):
@@ -216,7 +218,7 @@ def osd_samples(trace, k, veh_raw, cfg: OsdConfig, rng, t_start: float, t_end: f
     t_rx = t_nom + jitter
 
     def at(signal, channel):
-        return np.interp(t_nom - LATENCY[channel], t, signal)
+        return np.interp(t_nom - LATENCY[channel] - cfg.latency, t, signal)
 
     # Wheel speeds. The package's "left" wheels are at y = -T/2 (ISO right), so map:
     # ISO fl <- package RF, fr <- LF, rl <- RR, rr <- LR.
@@ -258,7 +260,8 @@ def osd_samples(trace, k, veh_raw, cfg: OsdConfig, rng, t_start: float, t_end: f
     out["steering_wheel_angle"] = _q(at(sw, "steering_wheel_angle"), QUANT["steering_wheel_angle"])
     # ESC yaw rate and lateral acceleration: a MEMS cluster near the CoG, in the body frame.
     yaw_rate = k["omega"][:, 2]
-    out["yaw_rate"] = _q(at(yaw_rate, "yaw_rate") + cfg.yaw_bias + rng.normal(0.0, 0.1 * DEG, n), QUANT["yaw_rate"])
+    out["yaw_rate"] = _q(at(yaw_rate, "yaw_rate") + cfg.yaw_bias + rng.normal(0.0, 0.1 * DEG, n),
+                         cfg.yaw_rate_step or QUANT["yaw_rate"])
     f_cog = specific_force_body(k, np.zeros(3), earth_rotation=False)[:, 1]
     out["lateral_acceleration"] = _q(at(f_cog, "lateral_acceleration") + cfg.lat_bias + rng.normal(0.0, 0.03, n),
                                      QUANT["lateral_acceleration"])

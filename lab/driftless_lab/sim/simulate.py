@@ -47,6 +47,82 @@ def vehicle_setup(seed: int) -> dict:
     }
 
 
+# A fleet (`simulate --fleet N`): the package's three passenger cars, the first vehicle of
+# each make as the package gives it, the others randomized variants; each vehicle its own
+# sensors' mounts, IMU grade and onboard profile. The whole of UNSEEN_MAKE and the first
+# variant of every other make drive only in `test_unseen`.
+FLEET_MAKES = ("ford-escort", "bmw-320i", "vw-vanagon")
+UNSEEN_MAKE = "vw-vanagon"
+# Yaw-rate resolutions of real cars' CAN: the ReV-StED sample's 1.28 deg/s, the Toyota's 0.244.
+YAW_RATE_STEPS_DEG = (0.244, 1.28)
+# IMU grades of a fleet and their shares.
+FLEET_GRADES = (("navigation", 0.4), ("mems", 0.4), ("consumer", 0.2))
+# Share of a fleet's drives whose recording begins in motion (the vehicle joins mid-drive).
+IN_MOTION_SHARE = 0.3
+FLEET_MIN_VEHICLES = len(FLEET_MAKES) * 2
+
+
+def fleet_setup(seed: int, n_vehicles: int) -> list[dict]:
+    """The vehicles of a fleet data set, each fixed for all its drives."""
+    if n_vehicles < FLEET_MIN_VEHICLES:
+        raise ValueError(f"a fleet needs at least {FLEET_MIN_VEHICLES} vehicles (a stock car and a variant of each make)")
+    rng = np.random.default_rng([seed, 0xF1EE7])
+    vehicles = []
+    for i in range(n_vehicles):
+        make = FLEET_MAKES[i % len(FLEET_MAKES)]
+        stock = i < len(FLEET_MAKES)
+        grade = str(rng.choice([g for g, _ in FLEET_GRADES], p=[p for _, p in FLEET_GRADES]))
+        # a navigation unit is installed with care; a MEMS box or a phone holder anyhow
+        mount_deg = 0.5 if grade == "navigation" else 5.0
+        vehicles.append({
+            "vehicle_id": f"fleet-s{seed}-v{i:02d}",
+            "make": make,
+            "variant": None if stock else veh_mod.variant(rng),
+            "unseen": make == UNSEEN_MAKE or i in (len(FLEET_MAKES), len(FLEET_MAKES) + 1),
+            "imu_grade": grade,
+            "imu_position": [float(rng.uniform(-0.3, 0.5)), float(rng.uniform(-0.2, 0.2)), float(rng.uniform(0.0, 0.3))],
+            "imu_rpy": [float(v) for v in rng.uniform(-mount_deg, mount_deg, 3) * math.pi / 180],
+            "correvit_position": [-1.8, -0.85, -0.3],
+            "antenna_position": [-0.4, 0.0, 0.95],
+            "steering_ratio": 15.5 if stock else float(rng.uniform(13.0, 18.0)),
+            # what the vehicle's onboard network does to every drive of it
+            "profile": {
+                "yaw_rate_step_rad_s": float(rng.choice(YAW_RATE_STEPS_DEG)) * math.pi / 180,
+                # wheel speeds 10-40 ms behind the car, every channel by as much more
+                "can_latency_s": float(rng.uniform(0.010, 0.040)) - sensors.LATENCY["wheel_speed"],
+                "speedometer_gain": float(rng.uniform(0.01, 0.05)),
+                "wheel_radius_error": [float(v) for v in rng.uniform(-0.03, 0.01) + rng.normal(0.0, 0.005, 4)],
+                "yaw_rate_bias_rad_s": float(rng.uniform(-0.5, 0.5)) * math.pi / 180,
+                "steering_offset_rad": float(rng.normal(0.0, 0.5 * math.pi / 180)),
+                "lateral_acceleration_bias_mps2": float(rng.normal(0.0, 0.08)),
+            },
+        })
+    return vehicles
+
+
+def fleet_drive_settings(settings: dict, car: dict) -> dict:
+    """A fleet drive's settings: the vehicle's profile over the drive's own draws, tyre
+    pressure and temperature a little different every drive, and a recording that begins in
+    motion for some drives."""
+    rng = np.random.default_rng([settings["seed"], settings["index"], 0xF1EE7])
+    p = car["profile"]
+    out = dict(settings)
+    out.update(
+        vehicle_id=car["vehicle_id"],
+        imu_grade=car["imu_grade"],
+        steering_offset_rad=p["steering_offset_rad"],
+        speedometer_gain=p["speedometer_gain"],
+        wheel_radius_error=[float(r + e) for r, e in zip(p["wheel_radius_error"], rng.normal(0.0, 0.002, 4))],
+        yaw_rate_bias_rad_s=p["yaw_rate_bias_rad_s"],
+        lateral_acceleration_bias_mps2=p["lateral_acceleration_bias_mps2"],
+        can_latency_s=p["can_latency_s"],
+        yaw_rate_step_rad_s=p["yaw_rate_step_rad_s"],
+        # the recording starts this long after the standstill ends (None: with the standstill)
+        start_in_motion_s=float(rng.uniform(20.0, 60.0)) if rng.random() < IN_MOTION_SHARE else None,
+    )
+    return out
+
+
 def drive_settings(seed: int, index: int, minutes: float, imu_grade: str) -> dict:
     """Every random choice of one drive, drawn from (seed, index) alone."""
     rng = np.random.default_rng([seed, index])
@@ -79,7 +155,8 @@ def drive_settings(seed: int, index: int, minutes: float, imu_grade: str) -> dic
 
 def simulate_drive(settings: dict, car: dict, name: str) -> tuple[Drive, dict]:
     """One drive: route, vehicle dynamics, sensors. Returns the drive and diagnostics."""
-    vehicle = veh_mod.bmw_320i(settings["friction"])
+    make = car.get("make", "bmw-320i")
+    vehicle = veh_mod.passenger_car(make, settings["friction"], car.get("variant"))
     raw = vehicle.raw
     attempts = []
     for attempt in range(6):
@@ -125,6 +202,8 @@ def simulate_drive(settings: dict, car: dict, name: str) -> tuple[Drive, dict]:
         lat_bias=settings["lateral_acceleration_bias_mps2"],
         brake_gain=settings["brake_gain_pa_per_mps2"],
         hold_pressure=settings["brake_hold_pa"],
+        latency=settings.get("can_latency_s", 0.0),
+        yaw_rate_step=settings.get("yaw_rate_step_rad_s"),
     )
     t_end = float(k["t"][-1])
     t_osd, osd = sensors.osd_samples(trace, k, raw, osd_cfg, nrng, 0.03, t_end)
@@ -138,7 +217,8 @@ def simulate_drive(settings: dict, car: dict, name: str) -> tuple[Drive, dict]:
         "source": {
             "kind": "simulator",
             "generator": f"driftless_lab.sim {__version__}",
-            "vehicle_model": "commonroad-vehicle-models 3.0.2, multi-body (vehicle_dynamics_mb), parameters_vehicle2 (BMW 320i)",
+            "vehicle_model": "commonroad-vehicle-models 3.0.2, multi-body (vehicle_dynamics_mb), "
+                             + veh_mod.MAKES[make][1] + (", a variant (car.variant)" if car.get("variant") else ""),
             "seed": settings["seed"],
             "index": settings["index"],
             "settings": settings,
@@ -163,6 +243,7 @@ def simulate_drive(settings: dict, car: dict, name: str) -> tuple[Drive, dict]:
             "steering_ratio": car["steering_ratio"],
             "mass_kg": raw.m,
             "wheel_radius_m": raw.R_w,
+            **({"id": car["vehicle_id"], "model": make} if "vehicle_id" in car else {}),
         },
         "mounts": {
             "imu": {"position_m": car["imu_position"], "rpy_rad": car["imu_rpy"]},
@@ -178,6 +259,13 @@ def simulate_drive(settings: dict, car: dict, name: str) -> tuple[Drive, dict]:
     # Simulator-only ground truth of the IMU's errors (not part of the format): the total bias
     # at 1 Hz in the sensor frame, for filter consistency checks and the realism estimate.
     bias = np.column_stack([t_imu, imu_err["accel"].bias, imu_err["gyro"].bias])[::100]
+    cut = settings["standstill_s"] + (settings.get("start_in_motion_s") or math.inf)
+    # a vehicle that joins mid-drive: its recording begins in motion (unless the rest of
+    # the drive has no fix, as a short drive whose garage follows the cut)
+    if np.count_nonzero(gnss[:, 0] >= cut) >= 100:
+        tables = {name: v[v[:, 0] >= cut] for name, v in tables.items()}
+        bias = bias[bias[:, 0] >= cut]
+        meta["source"]["recording_starts_s"] = cut
     drive_extra = {"imu_bias": bias}
     if correvit.shape[0] == 0:  # never fast enough for the optical sensor
         del tables["correvit"], meta["rates_hz"]["correvit"], meta["mounts"]["correvit"]
@@ -245,17 +333,25 @@ def _one(args):
     seed, index, minutes, imu_grade, out, car = args
     name = f"sim-s{seed}-{index:03d}"
     t0 = time.time()
-    drive, diag = simulate_drive(drive_settings(seed, index, minutes, imu_grade), car, name)
+    settings = drive_settings(seed, index, minutes, imu_grade)
+    if "vehicle_id" in car:
+        settings = fleet_drive_settings(settings, car)
+    drive, diag = simulate_drive(settings, car, name)
     write_drive(Path(out) / name, drive)
     write_sim_extra(Path(out) / name, diag.pop("extra"))
     diag.update(name=name, index=index, wall_s=time.time() - t0)
+    if "vehicle_id" in car:
+        diag.update(vehicle_id=car["vehicle_id"], unseen=bool(car["unseen"]))
     return diag
 
 
 def simulate_dataset(out: str | Path, hours: float, seed: int, drive_minutes: float = 12.0,
                      imu_grade: str = "navigation", jobs: int | None = None, progress: bool = True,
-                     n_drives: int | None = None) -> dict:
-    """A data set of drives with a fixed 70:10:20 split by drive, written to `out/split.json`."""
+                     n_drives: int | None = None, fleet: int | None = None) -> dict:
+    """A data set of drives with a fixed 70:10:20 split by drive, written to `out/split.json`.
+
+    With `fleet` vehicles (`fleet_setup`) drive i is of vehicle i % fleet; the drives of the
+    vehicles set aside (`unseen`) form `test_unseen`, the others split by the same rule."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if n_drives is None:
@@ -264,7 +360,8 @@ def simulate_dataset(out: str | Path, hours: float, seed: int, drive_minutes: fl
     if imu_grade == "matched":
         car["imu_position"] = [0.0, 0.0, 0.0]  # no lever arm: its angular-acceleration noise is unmodelled
     jobs = jobs or min(os.cpu_count() or 1, 2)
-    work = [(seed, i, drive_minutes, imu_grade, str(out), car) for i in range(n_drives)]
+    cars = fleet_setup(seed, fleet) if fleet else [car]
+    work = [(seed, i, drive_minutes, imu_grade, str(out), cars[i % len(cars)]) for i in range(n_drives)]
     t0 = time.time()
     results = []
     bar = None
@@ -285,8 +382,12 @@ def simulate_dataset(out: str | Path, hours: float, seed: int, drive_minutes: fl
         bar.close()
     results.sort(key=lambda r: r["index"])
     split = {"format": "driftless-split/1", "rule": SPLIT_RULE, "train": [], "validation": [], "test": []}
+    if fleet:
+        split["rule"] = SPLIT_RULE + "; every drive of a vehicle set aside (a whole make and a variant of each other) -> test_unseen"
+        split["test_unseen"] = []
+        split["vehicles"] = {c["vehicle_id"]: {k: c[k] for k in ("make", "unseen", "imu_grade")} for c in cars}
     for r in results:
-        split[split_of(r["index"])].append(r["name"])
+        split["test_unseen" if r.get("unseen") else split_of(r["index"])].append(r["name"])
     (out / "split.json").write_text(json.dumps(split, indent=2) + "\n")
     summary = {
         "drives": len(results),
@@ -295,6 +396,7 @@ def simulate_dataset(out: str | Path, hours: float, seed: int, drive_minutes: fl
         "wall_s": time.time() - t0,
         "seed": seed,
         "split": {k: len(v) for k, v in split.items() if isinstance(v, list)},
+        **({"fleet": cars} if fleet else {}),
     }
     # dataset.json depends on the seed alone (no wall-clock times), like the drives
     record = {"summary": {k: v for k, v in summary.items() if k != "wall_s"},

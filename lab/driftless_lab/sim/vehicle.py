@@ -1,4 +1,4 @@
-"""The vehicle: commonroad's multi-body model (BMW 320i parameters), compiled with numba.
+"""The vehicle: commonroad's multi-body model (its three passenger cars and variants of them), compiled with numba.
 
 The dynamics are the package's own functions (`vehicle_dynamics_mb` and the tyre,
 steering and acceleration helpers it calls), unchanged: we only hand them to
@@ -32,7 +32,9 @@ import vehiclemodels.utils.tire_model as _tire
 import vehiclemodels.utils.vehicle_dynamics_ks_cog as _ks
 import vehiclemodels.vehicle_dynamics_mb as _mb
 from vehiclemodels.init_mb import init_mb
+from vehiclemodels.parameters_vehicle1 import parameters_vehicle1
 from vehiclemodels.parameters_vehicle2 import parameters_vehicle2
+from vehiclemodels.parameters_vehicle3 import parameters_vehicle3
 
 G = 9.81  # the package's gravity constant; used for road forces to stay consistent
 
@@ -100,12 +102,57 @@ class Vehicle:
         return self.raw.a + self.raw.b
 
 
-def bmw_320i(friction: float = 1.0) -> Vehicle:
-    """The package's vehicle 2 (BMW 320i); `friction` scales the tyres' peak friction (dry 1.0, wet ~0.7)."""
-    raw = parameters_vehicle2()
+# The package's three passenger cars: make -> (parameter set, what drive.json calls it).
+MAKES = {
+    "ford-escort": (parameters_vehicle1, "parameters_vehicle1 (Ford Escort)"),
+    "bmw-320i": (parameters_vehicle2, "parameters_vehicle2 (BMW 320i)"),
+    "vw-vanagon": (parameters_vehicle3, "parameters_vehicle3 (VW Vanagon)"),
+}
+
+# Masses and inertias a variant's mass factor scales (the yaw and pitch inertias also
+# scale with the wheelbase squared).
+_MASSES = ("m", "m_s", "m_uf", "m_ur", "I_Phi_s", "I_xz_s", "I_uf", "I_ur")
+
+
+def variant(rng: np.random.Generator) -> dict:
+    """A randomized variant of a make: mass and its distribution, wheelbase and track within
+    10 %, tyre stiffness, rolling radius (another trim, load, tyre size)."""
+    return {
+        "mass_scale": float(rng.uniform(0.9, 1.1)),
+        "cog_shift": float(rng.uniform(-0.03, 0.03)),  # of the wheelbase, towards the front axle
+        "wheelbase_scale": float(rng.uniform(0.9, 1.1)),
+        "track_scale": float(rng.uniform(0.9, 1.1)),
+        "tyre_stiffness_scale": float(rng.uniform(0.85, 1.15)),
+        "wheel_radius_scale": float(rng.uniform(0.93, 1.07)),
+    }
+
+
+def passenger_car(make: str = "bmw-320i", friction: float = 1.0, changes: dict | None = None) -> Vehicle:
+    """One of the package's passenger cars (`MAKES`), changed by a `variant` if given;
+    `friction` scales the tyres' peak friction (dry 1.0, wet ~0.7)."""
+    raw = MAKES[make][0]()
+    if changes:
+        ms, ls = changes["mass_scale"], changes["wheelbase_scale"]
+        for name in _MASSES:
+            setattr(raw, name, getattr(raw, name) * ms)
+        raw.I_z = raw.I_z * ms * ls**2
+        raw.I_y_s = raw.I_y_s * ms * ls**2
+        wheelbase = (raw.a + raw.b) * ls
+        front = raw.b / (raw.a + raw.b) + changes["cog_shift"]  # share of the load on the front axle
+        raw.a, raw.b = (1.0 - front) * wheelbase, front * wheelbase
+        raw.T_f = raw.T_f * changes["track_scale"]
+        raw.T_r = raw.T_r * changes["track_scale"]
+        raw.tire.p_kx1 = raw.tire.p_kx1 * changes["tyre_stiffness_scale"]
+        raw.tire.p_ky1 = raw.tire.p_ky1 * changes["tyre_stiffness_scale"]
+        raw.R_w = raw.R_w * changes["wheel_radius_scale"]
     raw.tire.p_dx1 = raw.tire.p_dx1 * friction
     raw.tire.p_dy1 = raw.tire.p_dy1 * friction
     return Vehicle(params=_as_namedtuple(raw, "P"), raw=raw, friction=friction)
+
+
+def bmw_320i(friction: float = 1.0) -> Vehicle:
+    """The package's vehicle 2 (BMW 320i), as it is."""
+    return passenger_car("bmw-320i", friction)
 
 
 def initial_state(vehicle: Vehicle, x: float, y: float, yaw: float) -> np.ndarray:
