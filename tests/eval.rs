@@ -336,6 +336,16 @@ fn learned_methods_run_on_both_backends_with_the_same_numbers() {
         );
         let c = &r["calibration"]["evc-mamba"][axis];
         assert_eq!(c["coverage"].as_array().map(Vec::len), Some(9));
+        // the evidential model's two variances, each a part of the whole: both backends
+        for m in ["evc-mamba", "evc-mamba@onnx"] {
+            let v = &r["velocity"][m][axis];
+            let part = |k: &str| v[k].as_f64().unwrap_or_else(|| panic!("{m} {axis}: {k}"));
+            let (a, e) = (part("mean_aleatoric_var"), part("mean_epistemic_var"));
+            assert!(a > 0.0 && e > 0.0, "{m} {axis}: {a} {e}");
+        }
+        let onnx = r["velocity"]["evc-mamba@onnx"][axis]["mean_epistemic_var"].as_f64();
+        let native = r["velocity"]["evc-mamba"][axis]["mean_epistemic_var"].as_f64();
+        assert!((native.unwrap_or(0.0) / onnx.unwrap_or(1.0) - 1.0).abs() < 1e-3);
     }
     let drift = |m: &str| r["drift"][m]["30"]["mean"].as_f64().expect("drift");
     assert!((drift("evc-mamba") - drift("evc-mamba@onnx")).abs() < 1e-3);

@@ -68,6 +68,14 @@ pub struct ErrorStats {
     pub mae: f64,
     /// RMSE.
     pub rmse: f64,
+    /// For a source that splits its variance (the evidential models): the mean
+    /// aleatoric variance (m²/s²), the noise in the data.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_aleatoric_var: Option<f64>,
+    /// And the mean epistemic variance (m²/s²): the model's own uncertainty, which an
+    /// unseen vehicle should raise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_epistemic_var: Option<f64>,
 }
 
 /// Drift over the windows of one outage duration.
@@ -676,6 +684,8 @@ struct VelocityError {
     sigma: Vector2<f64>,
     /// The true `v_x` (m/s), the regressor of a scale error.
     v_x: f64,
+    /// The aleatoric and epistemic parts of its variance, where it splits them.
+    parts: Option<crate::velocity::Variance>,
 }
 
 fn velocity_errors(
@@ -699,6 +709,7 @@ fn velocity_errors(
             error: e.v - reference,
             sigma: e.var.map(f64::sqrt),
             v_x: reference.x,
+            parts: e.parts,
         });
     };
     for s in drive.onboard.as_deref().unwrap_or(&[]) {
@@ -1098,11 +1109,18 @@ pub fn evaluate(
                 let e: Vec<f64> = errs.iter().map(|v| v.error[axis]).collect();
                 let s: Vec<f64> = errs.iter().map(|v| v.sigma[axis]).collect();
                 let n = e.len() as f64;
+                let parts: Vec<_> = errs.iter().filter_map(|v| v.parts).collect();
+                let mean = |f: &dyn Fn(&crate::velocity::Variance) -> f64| {
+                    (!parts.is_empty())
+                        .then(|| parts.iter().map(f).sum::<f64>() / parts.len() as f64)
+                };
                 per_axis.insert(
                     name.to_string(),
                     ErrorStats {
                         mae: e.iter().map(|x| x.abs()).sum::<f64>() / n,
                         rmse: (e.iter().map(|x| x * x).sum::<f64>() / n).sqrt(),
+                        mean_aleatoric_var: mean(&|p| p.aleatoric[axis]),
+                        mean_epistemic_var: mean(&|p| p.epistemic[axis]),
                     },
                 );
                 calib.insert(name.to_string(), calibration(&e, &s));
@@ -1351,12 +1369,17 @@ impl Report {
     /// Table I and Table II as Markdown.
     pub fn markdown(&self) -> String {
         let mut s = String::from(
-            "| method | v_x MAE | v_x RMSE | v_y MAE | v_y RMSE |\n|---|---|---|---|---|\n",
+            "| method | v_x MAE | v_x RMSE | v_y MAE | v_y RMSE | epistemic sigma v_x / v_y |\n|---|---|---|---|---|---|\n",
         );
         for (m, axes) in &self.velocity {
             let (x, y) = (&axes["vx"], &axes["vy"]);
+            // the root of the mean epistemic variance, for the sources that give one
+            let epistemic = match (x.mean_epistemic_var, y.mean_epistemic_var) {
+                (Some(a), Some(b)) => format!("{:.4} / {:.4}", a.sqrt(), b.sqrt()),
+                _ => "–".into(),
+            };
             s += &format!(
-                "| {m} | {:.3} | {:.3} | {:.3} | {:.3} |\n",
+                "| {m} | {:.3} | {:.3} | {:.3} | {:.3} | {epistemic} |\n",
                 x.mae, x.rmse, y.mae, y.rmse
             );
         }
