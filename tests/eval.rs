@@ -1,6 +1,7 @@
 //! `driftless eval` end to end on the fixture drives: the JSON contract, and the order
 //! of the methods in an outage (Correvit best, no correction worst).
 
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Two 30 s outages after 30 s of GNSS: a short evaluation of the fixture drives.
@@ -560,4 +561,70 @@ fn eval_calibrated_starts_each_joined_session_from_the_drive_before() {
         .expect("run");
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--skip"));
+}
+
+#[test]
+fn eval_calibrated_by_vehicle_starts_a_vehicles_drive_from_its_drive_before() {
+    // the two fixture drives as two drives of one vehicle
+    let dir = tempfile::tempdir().expect("tempdir");
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives");
+    for name in ["sim-s21-000", "sim-s21-001"] {
+        let to = dir.path().join(name);
+        std::fs::create_dir_all(&to).expect("mkdir");
+        for f in std::fs::read_dir(fixtures.join(name)).expect("fixture") {
+            let f = f.expect("entry").path();
+            if f.is_file() {
+                std::fs::copy(&f, to.join(f.file_name().expect("name"))).expect("copy");
+            }
+        }
+        let meta = to.join("drive.json");
+        let mut doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&meta).expect("meta")).expect("json");
+        doc["vehicle"]["id"] = "car-1".into();
+        std::fs::write(&meta, doc.to_string()).expect("write");
+    }
+    std::fs::copy(fixtures.join("split.json"), dir.path().join("split.json")).expect("split");
+    let data = dir.path().to_string_lossy().to_string();
+    let report = |extra: &[&str]| {
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_driftless"));
+        cmd.args([
+            "eval",
+            "--data",
+            &data,
+            "--split",
+            "train",
+            "--methods",
+            "kinematic",
+        ])
+        .args(["--outages", "20", "--converge", "20", "--scenarios", "10"])
+        .args(["--windows-per-drive", "1"])
+        .args(extra);
+        json_output(cmd)
+    };
+    let plain = report(&[]);
+    let calibrated = report(&["--calibrated-by-vehicle"]);
+    // one window per drive, the first after the standstill and 20 s of GNSS
+    assert_eq!(
+        plain["windows"].as_array().map(Vec::len),
+        Some(2),
+        "{}",
+        plain["windows"]
+    );
+    assert!(plain.get("calibrated_from").is_none());
+    assert_eq!(
+        calibrated["calibrated_from"]["sim-s21-000"],
+        serde_json::Value::Null
+    );
+    assert_eq!(calibrated["calibrated_from"]["sim-s21-001"], "sim-s21-000");
+    let drift = |r: &serde_json::Value| {
+        r["drift"]["kinematic"]["20"]["mean"]
+            .as_f64()
+            .expect("drift")
+    };
+    assert!(drift(&calibrated).is_finite());
+    assert_ne!(
+        drift(&plain),
+        drift(&calibrated),
+        "the second drive started calibrated"
+    );
 }

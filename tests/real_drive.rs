@@ -24,6 +24,8 @@ fn eval(outage: f64, converge: f64) -> Report {
         noise_scale: [1.0, 1.0],
         skip: 0.0,
         calibrated: false,
+        calibrated_by_vehicle: false,
+        windows_per_drive: None,
         velocity_scale_std: None,
         errors: Errors::Identified,
         velocity_table: true,

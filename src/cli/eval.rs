@@ -145,6 +145,15 @@ pub struct EvalArgs {
     /// the server starts a vehicle's next session from its last one's.
     #[arg(long, requires = "skip")]
     calibrated: bool,
+    /// Every session starts with the calibration a session over the whole of the
+    /// previous drive of its vehicle (`vehicle.id` in drive.json, the data set's drive
+    /// before it by name) learned: a vehicle's next drive as the server starts it.
+    #[arg(long, conflicts_with = "calibrated")]
+    calibrated_by_vehicle: bool,
+    /// At most this many outage windows per drive and duration (1: only the first,
+    /// after --converge s of GNSS at the drive's start).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    windows_per_drive: Option<u64>,
     /// Factor on the filter's accelerometer white noise (from `driftless tune`).
     #[arg(long, default_value_t = 1.0)]
     accel_noise_scale: f64,
@@ -420,6 +429,8 @@ pub fn tune(args: TuneArgs) -> anyhow::Result<()> {
         noise_scale: [1.0, 1.0],
         skip: 0.0,
         calibrated: false,
+        calibrated_by_vehicle: false,
+        windows_per_drive: None,
         velocity_scale_std: None,
         errors: Errors::Identified,
         velocity_table: true,
@@ -462,6 +473,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<()> {
         noise_scale: [args.accel_noise_scale, args.gyro_noise_scale],
         skip: args.skip,
         calibrated: args.calibrated,
+        calibrated_by_vehicle: args.calibrated_by_vehicle,
+        windows_per_drive: args.windows_per_drive.map(|k| k as usize),
         velocity_scale_std: args.velocity_scale_std,
         errors: args.errors,
         velocity_table: true,

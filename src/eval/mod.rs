@@ -142,6 +142,10 @@ pub struct Report {
     pub skip_s: f64,
     /// Whether they started with the calibration of a session over the drive before.
     pub calibrated: bool,
+    /// With `calibrated_by_vehicle`: each drive and the drive of its vehicle whose
+    /// calibration its sessions started from (none: the vehicle's first drive here).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub calibrated_from: BTreeMap<String, Option<String>>,
     /// `drift_curve.<method>.<seconds>`: the mean horizontal error over the windows at
     /// each whole second into the outage, `[s, m]`.
     pub drift_curve: BTreeMap<String, BTreeMap<String, Vec<[f64; 2]>>>,
@@ -208,6 +212,13 @@ pub struct EvalConfig {
     /// a session over the drive before the skip learned, as the server starts a
     /// vehicle's next session from its last one's.
     pub calibrated: bool,
+    /// Each drive's sessions start with the calibration a session over the whole of
+    /// the previous drive of its vehicle (`vehicle.id`, the data set's drive before it
+    /// by name) learned: the vehicle's second drive as the server would start it.
+    pub calibrated_by_vehicle: bool,
+    /// At most this many outage windows per drive and duration (`None`: as many as fit):
+    /// 1 keeps the outages to the start of each drive.
+    pub windows_per_drive: Option<usize>,
     /// Prior of the velocity scale-factor state (`None`: each source's own; 0: off).
     pub velocity_scale_std: Option<f64>,
     /// How the sources' errors reach the filter.
@@ -278,6 +289,8 @@ impl EvalConfig {
             noise_scale: [1.0, 1.0],
             skip: 0.0,
             calibrated: false,
+            calibrated_by_vehicle: false,
+            windows_per_drive: None,
             velocity_scale_std: None,
             errors: Errors::Identified,
             velocity_table: true,
@@ -571,13 +584,25 @@ fn replay(
     filter: &FilterSettings,
     from: f64,
     (off, until): (f64, f64),
+    before: Option<&Drive>,
 ) -> Result<Run, EvalError> {
     let truth = drive
         .truth
         .as_deref()
         .ok_or_else(|| EvalError::Missing(format!("{}: truth.csv", drive.meta.name)))?;
     let mut session = sources.session(method, drive, filter)?;
-    if filter.calibrated && from > first_time(drive) {
+    if let Some(previous) = before {
+        // the vehicle's drive before: the whole of it, GNSS all along
+        let mut last = sources.session(method, previous, filter)?;
+        stream(
+            &mut last,
+            previous,
+            f64::NEG_INFINITY,
+            |_| false,
+            |_, _| Ok(true),
+        )?;
+        session.start_calibrated(&last.vehicle_calibration());
+    } else if filter.calibrated && from > first_time(drive) {
         // the vehicle's session before: the drive up to `from`, GNSS all along
         let mut before = sources.session(method, drive, filter)?;
         stream(
@@ -663,6 +688,7 @@ pub fn replay_drive(
         &FilterSettings::default(),
         f64::NEG_INFINITY,
         (gnss_off, f64::INFINITY),
+        None,
     )?;
     Ok(applied + run.outage.len())
 }
@@ -1034,6 +1060,7 @@ fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)>
     for &duration in &config.outages {
         let mut n = 0;
         'drives: for (i, d) in drives.iter().enumerate() {
+            let mut in_drive = 0;
             let end = d.imu.as_deref().and_then(|s| s.last()).map_or(0.0, |s| s.t);
             let joined = first_time(d) + config.skip;
             // the session needs GNSS to start: converge counts from its first fix
@@ -1047,13 +1074,58 @@ fn plan_windows(drives: &[Drive], config: &EvalConfig) -> Vec<(usize, f64, f64)>
                 if n >= config.scenarios {
                     break 'drives;
                 }
+                if config.windows_per_drive.is_some_and(|k| in_drive >= k) {
+                    break;
+                }
                 plan.push((i, start, duration));
                 n += 1;
+                in_drive += 1;
                 start = gnss_for(d, start + duration, config.converge);
             }
         }
     }
     plan
+}
+
+/// The drive of `drive`'s vehicle (`vehicle.id`) just before it by name, among the drive
+/// folders beside `dir`; `None` for a drive without a vehicle id or its vehicle's first.
+fn previous_drive_of_vehicle(dir: &Path, drive: &Drive) -> Result<Option<Drive>, EvalError> {
+    let id = |meta: &serde_json::Value| {
+        meta.get("vehicle")
+            .and_then(|v| v.get("id"))
+            .and_then(|v| v.as_str())
+            .map(str::to_string)
+    };
+    let Some(vehicle) = drive.meta.vehicle.extra.get("id").and_then(|v| v.as_str()) else {
+        return Ok(None);
+    };
+    let Some(folder) = dir.parent() else {
+        return Ok(None);
+    };
+    let entries = std::fs::read_dir(folder)
+        .map_err(|e| EvalError::Missing(format!("{}: {e}", folder.display())))?;
+    let mut best: Option<(String, std::path::PathBuf)> = None;
+    for entry in entries.flatten() {
+        let path = entry.path();
+        let Ok(text) = std::fs::read_to_string(path.join("drive.json")) else {
+            continue;
+        };
+        let Ok(meta) = serde_json::from_str::<serde_json::Value>(&text) else {
+            continue;
+        };
+        let name = meta
+            .get("name")
+            .and_then(|n| n.as_str())
+            .unwrap_or_default();
+        if id(&meta).as_deref() == Some(vehicle)
+            && name < drive.meta.name.as_str()
+            && best.as_ref().is_none_or(|(b, _)| name > b.as_str())
+        {
+            best = Some((name.to_string(), path));
+        }
+    }
+    best.map(|(_, p)| Drive::load(&p).map_err(EvalError::from))
+        .transpose()
 }
 
 /// Evaluates `drives` (folders) with `config`; `progress` is told what runs.
@@ -1072,6 +1144,21 @@ pub fn evaluate(
         .map(|d| Drive::load(d))
         .collect::<Result<_, _>>()?;
     report.drives = loaded.iter().map(|d| d.meta.name.clone()).collect();
+    let mut previous: Vec<Option<Drive>> = Vec::new();
+    for (dir, d) in drives.iter().zip(&loaded) {
+        let before = if config.calibrated_by_vehicle {
+            previous_drive_of_vehicle(dir, d)?
+        } else {
+            None
+        };
+        if config.calibrated_by_vehicle {
+            report.calibrated_from.insert(
+                d.meta.name.clone(),
+                before.as_ref().map(|b| b.meta.name.clone()),
+            );
+        }
+        previous.push(before);
+    }
     let plan_index = plan_windows(&loaded, config);
     let plan: Vec<OutageWindow> = plan_index
         .iter()
@@ -1170,12 +1257,28 @@ pub fn evaluate(
                     outage: run,
                     tracking: tracked,
                     suspensions,
-                } = replay(&sources, d, method, &filter, from, span)?;
+                } = replay(
+                    &sources,
+                    d,
+                    method,
+                    &filter,
+                    from,
+                    span,
+                    previous[drive].as_ref(),
+                )?;
                 windows_suspended += usize::from(suspensions > 0);
                 tracking.extend(tracked);
                 let worst = run.iter().map(|r| r.error).fold(0.0, f64::max);
                 if config.skip > 0.0 {
-                    let from_start = replay(&sources, d, method, &filter, f64::NEG_INFINITY, span)?;
+                    let from_start = replay(
+                        &sources,
+                        d,
+                        method,
+                        &filter,
+                        f64::NEG_INFINITY,
+                        span,
+                        previous[drive].as_ref(),
+                    )?;
                     maxima_from_start.push(
                         from_start
                             .outage
