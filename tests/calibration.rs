@@ -296,3 +296,52 @@ fn at_highway_speed_the_filter_keeps_taking_its_velocities() {
         assert!(worst < 3.0, "{method}: {worst} m in a 40 s outage");
     }
 }
+
+/// A stored vehicle calibration moves where the next session's filter starts, and one
+/// beyond three prior sigmas (a session gone astray, a forged one) is not taken.
+#[test]
+fn a_vehicle_calibration_centres_the_next_sessions_scale_within_its_prior() {
+    use driftless::session::{SourceCalibration, VehicleCalibration};
+    let drive = fixture("sim-s21-000");
+    let calibration = |scale: f64| VehicleCalibration {
+        sources: [(
+            "kinematic".to_string(),
+            SourceCalibration {
+                scale,
+                scale_std: 0.001,
+                boresight_rad: 0.0,
+                boresight_std_rad: 0.0,
+                bias_mps: [0.0; 2],
+                bias_std_mps: [0.01; 2],
+                noise_ratio: [0.5; 2],
+                seconds: 100.0,
+            },
+        )]
+        .into(),
+    };
+    // the filter as it starts
+    let start = |c: Option<VehicleCalibration>| {
+        let mut s = session(&drive, "kinematic", false);
+        if let Some(c) = &c {
+            s.start_calibrated(c);
+        }
+        let mut f = Feed::default();
+        for x in drive.samples() {
+            f.take(&mut s, [x], &FeedLimits::default());
+            if s.filter().is_some() {
+                break;
+            }
+        }
+        let f = s.filter().expect("started");
+        (f.nominal().s, f.scale_std(), s.started_calibrated())
+    };
+    let (s0, std0, c0) = start(None);
+    assert_eq!((s0, c0), (0.0, false));
+    let (s1, std1, c1) = start(Some(calibration(0.012)));
+    assert!(c1 && s1 == 0.012, "{s1}");
+    // its sigma: the stored one grown by a day of the walk, below the prior
+    assert!(std1 < std0 && std1 > 0.001, "{std1} vs {std0}");
+    // 0.5 is 25 prior sigmas (2 %) out: not the vehicle's
+    let (s2, _, c2) = start(Some(calibration(0.5)));
+    assert!(c2 && s2 == 0.0, "{s2}");
+}

@@ -210,20 +210,27 @@ impl StandbyScale {
 /// The scale factor and mounting angle a source starts with and their variances: its
 /// priors (`scale_std`: the scale's), centred on the vehicle's calibration where it has
 /// one, the scale's variance then its calibration's grown by
-/// [`BETWEEN_SESSIONS_S`] of the scale's walk (`walk`, 1/√s). Never surer than the prior; a scale
-/// held fixed (`scale_std` 0) or a source without an angle stays so.
+/// [`BETWEEN_SESSIONS_S`] of the scale's walk (`walk`, 1/√s). Never surer than the prior;
+/// a scale held fixed (`scale_std` 0) or a source without an angle stays so, and a value
+/// beyond 3 prior sigmas is not taken.
 fn start_states(link: &Link, scale_std: f64, walk: f64) -> (f64, f64, f64, f64) {
     let (scale_prior, angle_prior) = (scale_std.powi(2), link.source.boresight_std().powi(2));
     match link.learner.start() {
         Some(c) => {
             let between = walk.powi(2) * BETWEEN_SESSIONS_S;
             let scale_var = (c.scale_std.powi(2) + between).min(scale_prior);
-            let scale = if scale_prior > 0.0 { c.scale } else { 0.0 };
-            let angle = if angle_prior > 0.0 {
-                c.boresight_rad
-            } else {
-                0.0
+            // a value beyond 3 sigmas of the prior is a session that went astray (or a
+            // client's doing), not the vehicle: it starts from the prior's centre (and a
+            // state held fixed, prior 0, stays at 0)
+            let within = |v: f64, prior: f64| {
+                if v.abs() <= 3.0 * prior.sqrt() {
+                    v
+                } else {
+                    0.0
+                }
             };
+            let scale = within(c.scale, scale_prior);
+            let angle = within(c.boresight_rad, angle_prior);
             (scale, scale_var, angle, angle_prior)
         }
         None => (0.0, scale_prior, 0.0, angle_prior),
