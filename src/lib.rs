@@ -20,3 +20,6 @@ pub mod server;
 pub mod session;
 pub mod units;
 pub mod velocity;
+
+#[cfg(test)]
+mod testing;
