@@ -20,6 +20,3 @@ pub mod server;
 pub mod session;
 pub mod units;
 pub mod velocity;
-
-#[cfg(test)]
-mod testing;

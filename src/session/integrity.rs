@@ -99,7 +99,13 @@ mod tests {
             alert_limit_m: 1.0,
         };
         let pl = i.protection_level(&cov);
-        let mut uniform = crate::testing::uniform(42);
+        let mut state = 42u64;
+        let mut uniform = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
         let n = 200_000;
         let mut beyond = 0;
         for _ in 0..n {

@@ -280,7 +280,18 @@ mod tests {
     /// A source reading `bias` plus white noise of sigma `sigma`, at 10 Hz for `seconds`,
     /// its variance claimed as `claimed²`.
     fn run(l: &mut Learner, bias: [f64; 2], sigma: f64, claimed: f64, seconds: f64, seed: u64) {
-        let mut noise = crate::testing::normal(seed);
+        let mut state = seed;
+        let mut noise = || {
+            // Box-Muller on a 64-bit LCG: reproducible, no dependency
+            let mut u = || {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+            };
+            let (a, b) = (u(), u());
+            (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+        };
         let applied = l.bias();
         let inflation = l.inflation();
         let n = (seconds * 10.0) as usize;

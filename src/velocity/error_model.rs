@@ -370,7 +370,18 @@ mod tests {
 
     /// A white part and a Gauss-Markov part of known variance and time, at 50 Hz.
     fn series(rho: f64, tau: f64, sigma_claimed: f64, seconds: f64, seed: u64) -> Vec<ErrorSample> {
-        let mut normal = crate::testing::normal(seed);
+        let mut state = seed;
+        let mut normal = move || {
+            // Box-Muller on a 64-bit LCG: deterministic on every machine
+            let mut u = || {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+            };
+            let (a, b) = (u(), u());
+            (-2.0 * a.ln()).sqrt() * (2.0 * std::f64::consts::PI * b).cos()
+        };
         let dt = 0.02;
         let phi = (-dt / tau).exp();
         let mut c = normal() * rho.sqrt();
