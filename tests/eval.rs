@@ -422,6 +422,13 @@ fn eval_skip_starts_the_sessions_in_motion_and_reports_both_starts() {
     assert!(kin < none, "kinematic {kin} vs none {none}");
 }
 
+/// The mean maximum drift of `method` in the outages of `duration` (s) of a report.
+fn mean_drift(report: &serde_json::Value, method: &str, duration: &str) -> f64 {
+    report["drift"][method][duration]["mean"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("drift.{method}.{duration}.mean"))
+}
+
 /// `driftless calibrate` on the fixture drives' train split with `args`, its JSON.
 fn calibrate_fixtures(args: &[&str]) -> serde_json::Value {
     let data = format!("{}/tests/data/drives", env!("CARGO_MANIFEST_DIR"));
@@ -544,11 +551,7 @@ fn eval_calibrated_starts_each_joined_session_from_the_drive_before() {
     let calibrated = report(&["--calibrated"]);
     assert_eq!(plain["calibrated"], false);
     assert_eq!(calibrated["calibrated"], true);
-    let drift = |r: &serde_json::Value| {
-        r["drift"]["kinematic"]["10"]["mean"]
-            .as_f64()
-            .expect("drift")
-    };
+    let drift = |r: &serde_json::Value| mean_drift(r, "kinematic", "10");
     assert!(drift(&calibrated).is_finite());
     assert_ne!(
         drift(&plain),
@@ -616,11 +619,7 @@ fn eval_calibrated_by_vehicle_starts_a_vehicles_drive_from_its_drive_before() {
         serde_json::Value::Null
     );
     assert_eq!(calibrated["calibrated_from"]["sim-s21-001"], "sim-s21-000");
-    let drift = |r: &serde_json::Value| {
-        r["drift"]["kinematic"]["20"]["mean"]
-            .as_f64()
-            .expect("drift")
-    };
+    let drift = |r: &serde_json::Value| mean_drift(r, "kinematic", "20");
     assert!(drift(&calibrated).is_finite());
     assert_ne!(
         drift(&plain),
