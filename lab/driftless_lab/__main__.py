@@ -50,6 +50,13 @@ def _train(args) -> int:
     return 0
 
 
+def _finetune(args) -> int:
+    from .model.finetune import finetune
+
+    finetune(args)
+    return 0
+
+
 def _export(args) -> int:
     from .model.export import export
 
@@ -133,6 +140,32 @@ def main(argv=None) -> int:
     t.add_argument("--test-every", type=int, default=20, help="test windows end every N-th sample")
     t.add_argument("--cache", default="data/train/cache", help="npz cache of the drives' arrays")
     t.set_defaults(fn=_train)
+
+    f = sub.add_parser("finetune", help="adapt a bundle to a vehicle from its own GNSS-good drives, self-supervised "
+                                         "(targets: the GNSS-aided filter's smoothed velocity, no truth)")
+    f.add_argument("--bundle", required=True, help="the bundle to start from, e.g. models/evc-mamba")
+    f.add_argument("--drives", required=True, help="folder of the vehicle's drive folders (or one drive folder)")
+    f.add_argument("--out", required=True, help="the new bundle's folder")
+    f.add_argument("--name", default=None, help="bundle name (default: the folder name)")
+    f.add_argument("--minutes", type=float, default=5.0, help="wall-time budget of the optimization (default 5)")
+    f.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (cosine to 0)")
+    f.add_argument("--batch", type=int, default=16)
+    f.add_argument("--seq-len", type=int, default=400, help="Mamba: training sequence length (from zero state)")
+    f.add_argument("--warmup", type=int, default=50, help="Mamba: first supervised step (1-based)")
+    f.add_argument("--stride", type=int, default=25, help="Mamba: supervise every stride-th step after warm-up")
+    f.add_argument("--lam", type=float, default=4.0, help="evidential regularizer weight lambda")
+    f.add_argument("--clip", type=float, default=1.0, help="gradient-norm clip")
+    f.add_argument("--max-sigma", type=float, default=0.05,
+                   help="supervise only where the smoothed velocity's sigma is at most this (m/s; default 0.05)")
+    f.add_argument("--validation-fraction", type=float, default=0.2,
+                   help="the last part of every drive held out for the checkpoint choice (default 0.2)")
+    f.add_argument("--eval-minutes", type=float, default=1.0, help="held-out evaluation every so many minutes")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--threads", type=int, default=1, help="torch threads")
+    f.add_argument("--driftless", default=None,
+                   help="the driftless binary (default: $DRIFTLESS, target/release, target/debug, PATH)")
+    f.add_argument("--cache", default=None, help="folder for the smoothed targets (default: OUT.smoothed)")
+    f.set_defaults(fn=_finetune)
 
     e = sub.add_parser("export", help="write a model bundle (model.json, weights, ONNX, parity, calibration plot)")
     e.add_argument("checkpoint", help="checkpoint folder written by train")

@@ -27,6 +27,20 @@ pub enum DriveCommand {
         #[command(subcommand)]
         source: ImportSource,
     },
+    /// The GNSS-aided filter's smoothed velocity over a drive (IMU, GNSS and standstills,
+    /// no velocity source; a Rauch-Tung-Striebel pass): the fine-tuning target of the
+    /// learned sources, written as CSV (t, vx_h, vy_h, their sigmas, and the forward
+    /// filter's values).
+    Smooth {
+        /// The drive folder (holding drive.json).
+        dir: PathBuf,
+        /// Output CSV file.
+        #[arg(long)]
+        out: PathBuf,
+        /// Seconds between two rows.
+        #[arg(long, default_value_t = 0.1, value_parser = parse_positive)]
+        every: f64,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -166,6 +180,7 @@ pub struct RevstedArgs {
 pub fn run(command: DriveCommand) -> anyhow::Result<()> {
     match command {
         DriveCommand::Inspect { dir, json } => inspect(&dir, json),
+        DriveCommand::Smooth { dir, out, every } => smooth(&dir, &out, every),
         DriveCommand::Import {
             source: ImportSource::Revsted(args),
         } => import_revsted(*args),
@@ -173,6 +188,47 @@ pub fn run(command: DriveCommand) -> anyhow::Result<()> {
             source: ImportSource::Comma2k19(args),
         } => import_comma2k19(*args),
     }
+}
+
+fn smooth(dir: &Path, out: &Path, every: f64) -> anyhow::Result<()> {
+    let drive = Drive::load(dir).with_context(|| format!("reading {}", dir.display()))?;
+    let rows = driftless::eval::smooth_drive(&drive, every)?;
+    let mut w =
+        csv::Writer::from_path(out).with_context(|| format!("writing {}", out.display()))?;
+    w.write_record([
+        "t",
+        "vx_h",
+        "vy_h",
+        "sigma_vx",
+        "sigma_vy",
+        "filtered_vx_h",
+        "filtered_vy_h",
+        "filtered_sigma_vx",
+        "filtered_sigma_vy",
+    ])?;
+    for r in &rows {
+        let values = [
+            r.t,
+            r.v[0],
+            r.v[1],
+            r.sigma[0],
+            r.sigma[1],
+            r.filtered[0],
+            r.filtered[1],
+            r.filtered_sigma[0],
+            r.filtered_sigma[1],
+        ];
+        w.write_record(values.iter().map(|v| format!("{v:.6}")))?;
+    }
+    w.flush()?;
+    let summary = serde_json::json!({
+        "drive": drive.meta.name,
+        "rows": rows.len(),
+        "out": out.display().to_string(),
+        "against_truth": driftless::eval::check_against_truth(&drive, &rows),
+    });
+    println!("{}", serde_json::to_string_pretty(&summary)?);
+    Ok(())
 }
 
 /// Where an importer writes its drive.

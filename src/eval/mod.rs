@@ -3,6 +3,9 @@
 //! variance (Fig. 2), run through the same [`Session`] and [`Feed`] the service uses.
 
 mod plot;
+mod smooth;
+
+pub use smooth::{SmoothedVelocity, SmootherCheck, check_against_truth, smooth_drive};
 
 pub use plot::write_report;
 

@@ -4,6 +4,7 @@ use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 
 use super::gating::{Gate, Rejections};
 use super::measurement::{self, Linearized, Measurement};
+use super::smoother::{History, navigation_block};
 use super::so3::{exp_m, exp_q, right_jacobian, skew};
 use super::state::{Cov, ErrorIndex as I, ErrorVec, N, Nominal};
 
@@ -185,6 +186,8 @@ pub struct Eskf {
     /// The actual covariance; `None` while it is the design's (no error model has
     /// differed from white yet).
     actual: Option<Box<Cov>>,
+    /// The forward pass for a smoother, when one was asked for ([`Eskf::record_history`]).
+    history: Option<Box<History>>,
 }
 
 /// A first-order Gauss-Markov process per axis, `ċ = -c/τ + w`: correlation time (s)
@@ -257,7 +260,38 @@ impl Eskf {
             correlated: GaussMarkov::WHITE,
             receiver: ReceiverError::WHITE,
             actual: None,
+            history: None,
         }
+    }
+
+    /// Keeps the forward pass from now on for a Rauch-Tung-Striebel smoother of the
+    /// navigation states (offline: it grows with every update and mark).
+    pub fn record_history(&mut self) {
+        self.history = Some(Box::new(History::new(self.x, navigation_block(&self.p))));
+    }
+
+    /// A mark at time `t` in the recorded history (nothing without one).
+    pub fn mark(&mut self, t: f64) {
+        let (x, p) = (self.x, navigation_block(&self.p));
+        if let Some(h) = &mut self.history {
+            h.mark(t, x, p);
+        }
+    }
+
+    /// The recorded forward pass, if one is kept.
+    pub fn history(&self) -> Option<&History> {
+        self.history.as_deref()
+    }
+
+    /// Records a step that changed the state from `prior` to the current one.
+    fn record_step(&mut self, prior: Option<(Nominal, Cov)>) {
+        if let (Some(h), Some((x, p))) = (&mut self.history, prior) {
+            h.step((x, navigation_block(&p)), self.x, navigation_block(&self.p));
+        }
+    }
+
+    fn prior(&self) -> Option<(Nominal, Cov)> {
+        self.history.as_ref().map(|_| (self.x, self.p))
     }
 
     /// The velocity source's correlated error now: its correlation times and stationary
@@ -416,6 +450,7 @@ impl Eskf {
         var_p: Vector3<f64>,
         var_v: Vector3<f64>,
     ) {
+        let prior = self.prior();
         self.x.p = p;
         self.x.v = v;
         self.each_covariance(|cov| {
@@ -430,6 +465,7 @@ impl Eskf {
                 cov[(I::V + k, I::V + k)] = var_v[k].max(1e-6);
             }
         });
+        self.record_step(prior);
     }
 
     /// Puts the velocity source's scale factor at `s` with variance `var`, uncorrelated
@@ -506,6 +542,8 @@ impl Eskf {
         self.x = s.x;
         self.p = p;
         self.actual = actual;
+        // a state from elsewhere: the recorded pass does not lead to it
+        self.history = None;
         // the design never estimates the correlated error (a snapshot of a build whose
         // design did keeps it in the actual covariance only)
         if self.actual.is_none()
@@ -677,6 +715,9 @@ impl Eskf {
     /// One IMU sample: nominal state and covariances forward by `dt`.
     pub fn predict(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>, dt: f64) {
         let f = self.transition_blocks(&self.x, accel, gyro, dt);
+        if let Some(h) = &mut self.history {
+            h.predict(&navigation_block(&f.dense()));
+        }
         self.x = self.propagate_nominal(&self.x, accel, gyro, dt);
         // F P Fᵀ of a symmetric P is symmetric by construction, and so is Q
         let q = self.process_noise(dt);
@@ -790,6 +831,7 @@ impl Eskf {
             .as_ref()
             .map(|a| joseph(a, &(**a * ht), &k, &h, &r_actual));
         let dx: ErrorVec = k * y;
+        let prior = self.prior();
         self.x = self.x.inject(&dx);
         // reset: the error is now about the new nominal (Solà eq. 287)
         let dtheta = Vector3::new(dx[I::THETA], dx[I::THETA + 1], dx[I::THETA + 2]);
@@ -800,6 +842,7 @@ impl Eskf {
             reset_attitude(pa, &g);
             **a = *pa;
         }
+        self.record_step(prior);
         UpdateOutcome::Applied { nis }
     }
 }

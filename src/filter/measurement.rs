@@ -83,6 +83,28 @@ pub fn horizontal_velocity(x: &Nominal) -> Vector2<f64> {
     Vector2::new(c * x.v.x + s * x.v.y, -s * x.v.x + c * x.v.y)
 }
 
+/// `∂[v_x, v_y]/∂δx` of [`horizontal_velocity`]: the true horizontal velocity's Jacobian
+/// (no source's scale, mounting angle or correlated error), for its variance `H P Hᵀ`.
+pub fn horizontal_velocity_jacobian(x: &Nominal) -> SMatrix<f64, 2, N> {
+    let bare = Nominal {
+        s: 0.0,
+        m: 0.0,
+        c: Vector2::zeros(),
+        ..*x
+    };
+    let lin = velocity(&bare, &Vector2::zeros(), &Matrix2::identity(), 1.0);
+    let mut h = lin.h.fixed_rows::<2>(0).into_owned();
+    for k in [
+        ErrorIndex::SCALE,
+        ErrorIndex::C,
+        ErrorIndex::C + 1,
+        ErrorIndex::BORESIGHT,
+    ] {
+        h.column_mut(k).fill(0.0);
+    }
+    h
+}
+
 /// The body-frame vertical velocity.
 pub fn body_vertical_velocity(x: &Nominal) -> f64 {
     (x.q.inverse() * x.v).z
@@ -301,6 +323,14 @@ mod tests {
             &x,
         );
         assert_close(&DMatrix::from_column_slice(3, N, lin.h.as_slice()), &fd);
+    }
+
+    #[test]
+    fn horizontal_velocity_jacobian_matches_finite_differences() {
+        let x = state();
+        let h = horizontal_velocity_jacobian(&x);
+        let fd = numeric(|y| horizontal_velocity(y).as_slice().to_vec(), &x);
+        assert_close(&DMatrix::from_column_slice(2, N, h.as_slice()), &fd);
     }
 
     #[test]

@@ -12,6 +12,7 @@ pub mod gating;
 mod grade;
 pub mod measurement;
 pub mod mount;
+pub mod smoother;
 pub mod so3;
 pub mod state;
 

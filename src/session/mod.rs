@@ -264,6 +264,11 @@ pub struct Session {
     accel: AccelHistory,
     /// The newest onboard sample's stamp.
     last_onboard: Option<f64>,
+    /// Every so many seconds a mark in the filter's recorded history, for a smoother
+    /// ([`Session::record_history`]); `None`: nothing recorded.
+    history_every: Option<f64>,
+    /// The time of the next mark.
+    next_mark: f64,
 }
 
 impl Session {
@@ -289,7 +294,28 @@ impl Session {
             wheels: WheelFreeze::default(),
             accel: AccelHistory::default(),
             last_onboard: None,
+            history_every: None,
+            next_mark: f64::NEG_INFINITY,
         }
+    }
+
+    /// Records the filter's forward pass from its start, with a mark at the first IMU
+    /// sample of every `every` seconds, for [`Session::smoothed`] (offline: the record
+    /// grows with the drive; a few kB per update and mark).
+    pub fn record_history(&mut self, every: f64) {
+        self.history_every = Some(every);
+        if let Some(f) = &mut self.filter {
+            f.record_history();
+        }
+    }
+
+    /// The Rauch-Tung-Striebel smoothed state at each mark so far (empty unless
+    /// [`Session::record_history`] was asked for before the filter started).
+    pub fn smoothed(&self) -> Vec<crate::filter::smoother::Smoothed> {
+        self.filter
+            .as_ref()
+            .and_then(|f| f.history())
+            .map_or_else(Vec::new, |h| h.smooth())
     }
 
     /// Falls back to `sources`, in order, when the ones before are suspended.
@@ -454,10 +480,24 @@ impl Session {
                         };
                     f.update(&Measurement::ZeroVelocity { var, moved });
                 }
+                if let Some(every) = self.history_every
+                    && s.t >= self.next_mark
+                {
+                    f.mark(s.t);
+                    self.next_mark = if s.t - self.next_mark < every {
+                        self.next_mark + every
+                    } else {
+                        s.t + every
+                    };
+                }
             }
             (None, _) => {
                 if let Some((x, prior, start)) = self.init.on_imu(s.t, &accel, &gyro) {
-                    self.filter = Some(self.open_filter(x, prior));
+                    let mut f = self.open_filter(x, prior);
+                    if self.history_every.is_some() {
+                        f.record_history();
+                    }
+                    self.filter = Some(f);
                     self.start = Some(start);
                 }
             }

@@ -26,6 +26,11 @@ def drive_arrays(directory) -> tuple[np.ndarray, np.ndarray]:
     return osd[:, 1:].astype(np.float32), tgt.astype(np.float32)
 
 
+def osd_array(directory) -> np.ndarray:
+    """The OSD [N, 9] float32 raw SI in OSD_CHANNELS order (no truth needed)."""
+    return read_drive(directory).tables["osd"][:, 1:].astype(np.float32)
+
+
 def sha256(path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..drive import OSD_CHANNELS
-from .data import UNITS, TARGET, drive_arrays
+from .data import UNITS, TARGET, osd_array
 from .mamba import StepModule
 from .nig import ORDER
 from .train import RATE_HZ, WINDOW, build_model
@@ -99,7 +99,7 @@ def parity_sequences(drives, window=WINDOW) -> np.ndarray:
     """Two raw OSD sequences of `window` rows taken while driving (moving at > 3 m/s throughout)."""
     seqs = []
     for k, d in enumerate(drives):
-        osd, _ = drive_arrays(d)
+        osd = osd_array(d)
         moving = osd[:, 0] > 3.0
         ok = np.array([moving[s:s + window].all() for s in range(0, len(osd) - window)])
         starts = np.flatnonzero(ok)
