@@ -10,6 +10,7 @@ use driftless::velocity::VelocitySource;
 use driftless::velocity::learned::{
     Bundle, Engine, Learned, Mamba, MambaState, Mode, OnnxRuntime, OnnxStep, OnnxWindow,
 };
+use driftless::velocity::registry::Geometry;
 
 fn bundle_dir(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -31,6 +32,11 @@ fn parity_bundles(shipped: &[&str]) -> Vec<PathBuf> {
         );
     }
     dirs
+}
+
+/// The fixture bundle with channels derived from the vehicle ([`CONDITIONED`]).
+fn conditioned() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(CONDITIONED)
 }
 
 /// A bundle's `parity.json` (`docs/model-bundle.md`): inputs, PyTorch's fp32 outputs on
@@ -156,7 +162,10 @@ fn runtime() -> &'static OnnxRuntime {
 
 #[test]
 fn native_mamba_matches_pytorch_in_window_and_stream_mode() {
-    for dir in parity_bundles(&["evc-mamba"]) {
+    for dir in parity_bundles(&["evc-mamba"])
+        .into_iter()
+        .chain([conditioned()])
+    {
         native_parity(&dir);
     }
 }
@@ -284,7 +293,10 @@ fn a_state_snapshot_restores_the_stream() {
 #[test]
 fn onnx_runtime_matches_pytorch_for_both_bundles() {
     let rt = runtime();
-    for dir in parity_bundles(&["evc-mamba", "transformer"]) {
+    for dir in parity_bundles(&["evc-mamba", "transformer"])
+        .into_iter()
+        .chain([conditioned()])
+    {
         assert!(
             dir.join("model.json").is_file(),
             "{} is missing",
@@ -376,7 +388,10 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
             Mode::Window { stride: 1 },
         ),
     ] {
-        let mut src = Learned::new(bundle.clone(), engine, mode).expect("source");
+        let inputs = bundle
+            .input_map(&Geometry::default())
+            .expect("onboard channels only");
+        let mut src = Learned::new(bundle.clone(), engine, mode, inputs).expect("source");
         let mut last = None;
         for (t, row) in p.inputs[1].iter().enumerate() {
             let e = src.on_onboard(&osd(row, t as f64 * 0.02));
@@ -417,6 +432,96 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
     }
 }
 
+/// A bundle conditioned on the vehicle (lab `train --derived`): a tiny model trained for
+/// seconds on the fixture drives, for the wiring, not the accuracy.
+const CONDITIONED: &str = "tests/data/bundles/evc-mamba-derived-tiny";
+
+fn geometry(v: &driftless::drive::Vehicle) -> Geometry {
+    Geometry {
+        wheelbase_m: v.wheelbase_m,
+        cog_to_front_axle_m: v.cog_to_front_axle_m,
+        steering_ratio: v.steering_ratio,
+        track_rear_m: Some(v.track_rear_m),
+    }
+}
+
+#[test]
+fn a_bundle_conditioned_on_the_vehicle_derives_its_inputs_from_the_drive_as_the_lab_did() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join(CONDITIONED);
+    let bundle = Arc::new(Bundle::load(&dir).expect("bundle"));
+    assert_eq!(
+        bundle.meta.inputs.channels[9..],
+        ["steer_curvature", "wheel_yaw_rate", "kinematic_vy"]
+    );
+    let p = parity_in(&dir);
+    let drive = driftless::drive::Drive::load(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000"),
+    )
+    .expect("fixture drive");
+    let onboard = drive.onboard.as_ref().expect("onboard samples");
+    let g = geometry(&drive.meta.vehicle);
+    let inputs = bundle.input_map(&g).expect("the drive has the geometry");
+    // parity.json's first sequence is 250 consecutive rows of this drive: find them by the
+    // onboard columns, then every derived column must be what the lab computed
+    let seq = &p.inputs[0];
+    let start = onboard
+        .iter()
+        .position(|s| inputs.values(s)[..9] == seq[0][..9])
+        .expect("the parity sequence comes from this drive");
+    for (row, s) in seq.iter().zip(&onboard[start..start + 250]) {
+        let got = inputs.values(s);
+        assert_eq!(got[..9], row[..9]);
+        // both sides evaluate the formula in f64 and round once to f32: a last-bit
+        // difference of the f64 tan can move the rounding by one f32 ulp, no more
+        for (a, b) in got[9..].iter().zip(&row[9..]) {
+            assert!(
+                (a - b).abs() <= b.abs() * f32::EPSILON,
+                "derived input {a} against the lab's {b} at t = {}",
+                s.t
+            );
+        }
+    }
+    // the source on the drive's samples gives the model's output at the sequence's end
+    let steps = p.step.as_ref().expect("steps");
+    let mut src = Learned::new(
+        bundle.clone(),
+        Engine::native(&bundle).expect("native"),
+        Mode::Stream,
+        inputs,
+    )
+    .expect("source");
+    let mut last = None;
+    for s in &onboard[start..start + 250] {
+        last = src.on_onboard(s).or(last);
+    }
+    let e = last.expect("an estimate after a window");
+    let (r, b) = (&steps.reference[0][249], &steps.bound[0][249]);
+    assert!(
+        (e.v.x - r[0]).abs() <= b[0] && (e.v.y - r[1]).abs() <= b[1],
+        "{:?} against {r:?} (bounds {b:?})",
+        e.v
+    );
+
+    // without the geometry it is made of, no source: the error names the field
+    let models = dir.parent().expect("bundles folder").to_path_buf();
+    let registry = driftless::velocity::registry::SourceRegistry::new(
+        driftless::velocity::registry::LearnedOptions {
+            models,
+            ..Default::default()
+        },
+    );
+    let method = "evc-mamba:evc-mamba-derived-tiny";
+    let no_track = Geometry {
+        track_rear_m: None,
+        ..g
+    };
+    match registry.make(method, &no_track) {
+        Err(e) => assert!(e.to_string().contains("track_rear_m"), "{e}"),
+        Ok(_) => panic!("a source without the vehicle's track"),
+    }
+    registry.make(method, &g).expect("a source for the vehicle");
+}
+
 #[test]
 fn stream_mode_needs_a_mamba_bundle() {
     let dir = bundle_dir("transformer");
@@ -426,7 +531,10 @@ fn stream_mode_needs_a_mamba_bundle() {
         "no native Transformer"
     );
     let engine = Engine::onnx(&bundle, Mode::Window { stride: 1 }, runtime()).expect("window");
-    assert!(Learned::new(bundle.clone(), engine, Mode::Stream).is_err());
+    let inputs = bundle
+        .input_map(&Geometry::default())
+        .expect("onboard channels only");
+    assert!(Learned::new(bundle.clone(), engine, Mode::Stream, inputs).is_err());
     assert!(
         OnnxStep::new(&bundle, runtime()).is_err(),
         "a Transformer bundle has no step.onnx"

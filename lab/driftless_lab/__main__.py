@@ -139,6 +139,10 @@ def main(argv=None) -> int:
     t.add_argument("--val-every", type=int, default=50, help="validation windows end every N-th sample")
     t.add_argument("--test-every", type=int, default=20, help="test windows end every N-th sample")
     t.add_argument("--cache", default="data/train/cache", help="npz cache of the drives' arrays")
+    t.add_argument("--derived", default=None, type=lambda s: [c for c in s.split(",") if c],
+                   help="channels derived from the OSD and drive.json's vehicle geometry, after the nine OSD "
+                        "channels (a model conditioned on the vehicle): steer_curvature, wheel_yaw_rate, "
+                        "kinematic_vy")
     t.set_defaults(fn=_train)
 
     f = sub.add_parser("finetune", help="adapt a bundle to a vehicle from its own GNSS-good drives, self-supervised "

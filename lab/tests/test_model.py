@@ -524,6 +524,52 @@ def test_train_and_export_end_to_end(tmp_path):
     assert r > 10, r
 
 
+def test_a_model_conditioned_on_the_vehicle_reads_derived_channels(tmp_path):
+    """train --derived: the channels after the nine OSD ones are the vehicle's geometry formulas,
+    in model.json (names, units) and in parity.json's inputs, which the Rust side recomputes."""
+    from driftless_lab.drive import read_drive
+    from driftless_lab.model.data import DERIVED, derived_channels, drive_arrays
+
+    drv = read_drive(FIXTURES / "sim-s21-000")
+    veh, osd = drv.meta["vehicle"], drv.tables["osd"][:, 1:]
+    x, _ = drive_arrays(FIXTURES / "sim-s21-000", tuple(DERIVED))
+    assert x.shape == (len(osd), 12)
+    lr = veh["wheelbase_m"] - veh["cog_to_front_axle_m"]
+    np.testing.assert_array_equal(x[:, 9], (np.tan(osd[:, 1] / veh["steering_ratio"]) / veh["wheelbase_m"]).astype(np.float32))
+    np.testing.assert_array_equal(x[:, 10], ((osd[:, 8] - osd[:, 7]) / veh["track_rear_m"]).astype(np.float32))
+    np.testing.assert_array_equal(x[:, 11], (osd[:, 2] * lr).astype(np.float32))
+    with pytest.raises(ValueError, match="warp"):
+        derived_channels(osd, veh, ["warp"])
+
+    data = tmp_path / "data"
+    data.mkdir()
+    for d in ("sim-s21-000", "sim-s21-001"):
+        (data / d).symlink_to(FIXTURES / d)
+    (data / "split.json").write_text(json.dumps({"train": ["sim-s21-000"], "validation": ["sim-s21-001"],
+                                                  "test": ["sim-s21-001"]}))
+    args = argparse.Namespace(
+        data=str(data), arch="evc-mamba", out=str(tmp_path / "ck"), d_model=8, layers=1, heads=2, d_ff=None,
+        dropout=0.0, minutes=0.03, batch=4, seq_len=300, warmup=50, stride=50, lr=1e-3, lr_warmup=5, clip=1.0,
+        lam=4.0, seed=0, threads=1, eval_minutes=1.0, val_every=200, test_every=200, cache=None,
+        derived=["kinematic_vy", "wheel_yaw_rate"])
+    ck = train(args)
+    out = ex.export(ck, tmp_path / "bundle", parity_drives=[FIXTURES / "sim-s21-000", FIXTURES / "sim-s21-001"])
+    mj = json.loads((out / "model.json").read_text())
+    assert mj["inputs"]["channels"][9:] == ["kinematic_vy", "wheel_yaw_rate"]
+    assert mj["inputs"]["units"][9:] == ["m/s", "rad/s"] and len(mj["inputs"]["mean"]) == 11
+    par = json.loads((out / "parity.json").read_text())
+    inp = np.asarray(par["inputs"], np.float32)
+    assert inp.shape == (2, 250, 11)
+    # the derived columns of each parity row are its drive's formulas of its own OSD columns
+    for k, d in enumerate(("sim-s21-000", "sim-s21-001")):
+        v = read_drive(FIXTURES / d).meta["vehicle"]
+        lr = v["wheelbase_m"] - v["cog_to_front_axle_m"]
+        np.testing.assert_allclose(inp[k, :, 9], inp[k, :, 2] * lr, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(inp[k, :, 10], (inp[k, :, 8] - inp[k, :, 7]) / v["track_rear_m"],
+                                   rtol=1e-5, atol=1e-6)
+    assert_onnx_matches(out, assert_reproduces_parity(out, mj), inp)
+
+
 BUNDLES = ["evc-mamba", "transformer"]
 
 

@@ -333,6 +333,7 @@ pub fn open_spec(meta: &DriveMeta, vehicle_id: &str, source: &str) -> OpenSpec {
             wheelbase_m: v.wheelbase_m,
             cog_to_front_axle_m: v.cog_to_front_axle_m,
             steering_ratio: v.steering_ratio,
+            track_rear_m: Some(v.track_rear_m),
         },
         origin: meta.origin.as_ref().map(|o| Geodetic {
             lat_deg: o.lat_deg,

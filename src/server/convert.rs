@@ -59,6 +59,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
             wheelbase_m: vehicle.wheelbase_m,
             cog_to_front_axle_m: vehicle.cog_to_front_axle_m,
             steering_ratio: (vehicle.steering_ratio != 0.0).then_some(vehicle.steering_ratio),
+            track_rear_m: (vehicle.track_rear_m != 0.0).then_some(vehicle.track_rear_m),
         },
         origin: o.origin.map(|g| Geodetic {
             lat_deg: g.lat_deg,
@@ -301,6 +302,7 @@ pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
             wheelbase_m: g.wheelbase_m,
             cog_to_front_axle_m: g.cog_to_front_axle_m,
             steering_ratio: g.steering_ratio.unwrap_or(0.0),
+            track_rear_m: g.track_rear_m.unwrap_or(0.0),
         }),
         origin: spec.origin.map(|o| pb::Origin {
             lat_deg: o.lat_deg,

@@ -104,6 +104,9 @@ struct VehicleJson {
     cog_to_front_axle_m: f64,
     #[serde(default)]
     steering_ratio: Option<f64>,
+    /// Rear track width (m), where known (a bundle with derived channels may need it).
+    #[serde(default)]
+    track_rear_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -334,6 +337,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
             wheelbase_m: o.vehicle.wheelbase_m,
             cog_to_front_axle_m: o.vehicle.cog_to_front_axle_m,
             steering_ratio: o.vehicle.steering_ratio,
+            track_rear_m: o.vehicle.track_rear_m,
         },
         origin: o.origin.map(|g| Geodetic {
             lat_deg: g.lat_deg,

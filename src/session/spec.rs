@@ -167,6 +167,7 @@ impl OpenSpec {
                 "a lever arm beyond 20 m is not a car",
             ));
         }
+        self.validate_geometry()?;
         if !(self.gravity > 9.0 && self.gravity < 10.5) {
             return Err(invalid("gravity_mps2", "must be within 9.0 .. 10.5 m/s^2"));
         }
@@ -182,6 +183,36 @@ impl OpenSpec {
             ));
         }
         Ok(())
+    }
+
+    /// The vehicle's geometry: each part unknown (0 or absent) or a car's.
+    fn validate_geometry(&self) -> Result<(), ManagerError> {
+        let g = &self.geometry;
+        let check = |field: &str, v: Option<f64>, range: std::ops::RangeInclusive<f64>| match v {
+            Some(x) if !range.contains(&x) => Err(ManagerError::Invalid {
+                field: field.into(),
+                reason: format!(
+                    "must be within {} .. {} (0 or absent: unknown)",
+                    range.start(),
+                    range.end()
+                ),
+            }),
+            _ => Ok(()),
+        };
+        let known = |v: f64| (v != 0.0).then_some(v);
+        check("vehicle.wheelbase_m", known(g.wheelbase_m), 0.5..=20.0)?;
+        let front = if g.wheelbase_m > 0.0 {
+            g.wheelbase_m
+        } else {
+            20.0
+        };
+        check(
+            "vehicle.cog_to_front_axle_m",
+            known(g.cog_to_front_axle_m),
+            0.0..=front,
+        )?;
+        check("vehicle.steering_ratio", g.steering_ratio, 1.0..=50.0)?;
+        check("vehicle.track_rear_m", g.track_rear_m, 0.3..=5.0)
     }
 }
 
@@ -223,5 +254,18 @@ mod tests {
             alt_m: 0.0,
         });
         assert_eq!(field(s), "origin");
+        let mut s = ok.clone();
+        s.geometry.wheelbase_m = f64::NAN;
+        assert_eq!(field(s), "vehicle.wheelbase_m");
+        let mut s = ok.clone();
+        s.geometry.wheelbase_m = 2.7;
+        s.geometry.cog_to_front_axle_m = 3.0;
+        assert_eq!(field(s), "vehicle.cog_to_front_axle_m");
+        let mut s = ok.clone();
+        s.geometry.steering_ratio = Some(f64::INFINITY);
+        assert_eq!(field(s), "vehicle.steering_ratio");
+        let mut s = ok.clone();
+        s.geometry.track_rear_m = Some(-1.5);
+        assert_eq!(field(s), "vehicle.track_rear_m");
     }
 }

@@ -21,8 +21,9 @@ pub enum SourceError {
         "unknown velocity source {0:?} (none, kinematic, correvit, evc-mamba, transformer; a learned one may end in @native or @onnx)"
     )]
     Unknown(String),
-    /// The vehicle lacks what the source needs.
-    #[error("the kinematic source needs {0}")]
+    /// The vehicle lacks what the source needs (the kinematic source, or a bundle with
+    /// channels derived from the geometry).
+    #[error("the velocity source needs the vehicle's {0}")]
     Geometry(&'static str),
     /// No bundle for a learned source.
     #[error("{0}: no model bundle for {1}")]
@@ -151,8 +152,9 @@ impl Default for LearnedOptions {
     }
 }
 
-/// What the kinematic source needs of the vehicle.
-#[derive(Debug, Clone, Copy, Default)]
+/// What the kinematic source and a model conditioned on the vehicle need of it (0 or
+/// `None`: unknown).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Geometry {
     /// Wheelbase (m).
     pub wheelbase_m: f64,
@@ -160,6 +162,8 @@ pub struct Geometry {
     pub cog_to_front_axle_m: f64,
     /// Steering-wheel to road-wheel ratio, where known.
     pub steering_ratio: Option<f64>,
+    /// Rear track width (m), where known.
+    pub track_rear_m: Option<f64>,
 }
 
 type Loaded = (Arc<Bundle>, Option<Arc<Mamba>>);
@@ -349,9 +353,10 @@ impl SourceRegistry {
                     }
                 };
                 let model = bundle.meta.error_model;
+                let inputs = bundle.input_map(vehicle).map_err(SourceError::Geometry)?;
                 (
                     Box::new(
-                        Learned::new(bundle, engine, mode)?
+                        Learned::new(bundle, engine, mode, inputs)?
                             .with_stream_every(self.options.stream_every),
                     ),
                     model,

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from ..drive import OSD_CHANNELS
-from .data import UNITS, TARGET, osd_array
+from .data import DERIVED as DERIVED_CHANNELS, UNITS, TARGET, derived_channels
 from .mamba import StepModule
 from .nig import ORDER
 from .train import RATE_HZ, WINDOW, build_model
@@ -31,7 +31,7 @@ def load_checkpoint(ckpt, which="best"):
 
 
 def export_window_onnx(model, path, batch: int = 2):
-    x = torch.zeros(batch, WINDOW, len(OSD_CHANNELS))
+    x = torch.zeros(batch, WINDOW, model.up.in_features)
     with torch.no_grad():
         torch.onnx.export(model, (x,), str(path), input_names=["osd"], output_names=["nig"],
                           dynamic_axes={"osd": {0: "batch"}, "nig": {0: "batch"}},
@@ -40,7 +40,7 @@ def export_window_onnx(model, path, batch: int = 2):
 
 def export_step_onnx(model, path, batch: int = 2):
     cs, ss = model.zero_state(batch)
-    x = torch.zeros(batch, len(OSD_CHANNELS))
+    x = torch.zeros(batch, model.up.in_features)
     with torch.no_grad():
         torch.onnx.export(StepModule(model), (x, cs, ss), str(path),
                           input_names=["osd", "conv_state", "ssm_state"],
@@ -95,11 +95,17 @@ def check_onnx(model, bundle: Path, seqs: np.ndarray) -> dict:
     return out
 
 
-def parity_sequences(drives, window=WINDOW) -> np.ndarray:
-    """Two raw OSD sequences of `window` rows taken while driving (moving at > 3 m/s throughout)."""
+def parity_sequences(drives, window=WINDOW, derived=()) -> np.ndarray:
+    """Two raw input sequences of `window` rows taken while driving (moving at > 3 m/s throughout):
+    the OSD channels, then the `derived` ones of each drive's vehicle."""
+    from ..drive import read_drive
+
     seqs = []
     for k, d in enumerate(drives):
-        osd = osd_array(d)
+        drv = read_drive(d)
+        raw = drv.tables["osd"][:, 1:]
+        # derived from the f64 values, as training (data.drive_arrays) and the Rust inputs do
+        osd = np.concatenate([raw, derived_channels(raw, drv.meta["vehicle"], derived)], axis=1).astype(np.float32)
         moving = osd[:, 0] > 3.0
         ok = np.array([moving[s:s + window].all() for s in range(0, len(osd) - window)])
         starts = np.flatnonzero(ok)
@@ -315,7 +321,8 @@ def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") 
     arch = config["architecture"]
     is_mamba = arch == "evc-mamba"
     name = name or out.name
-    seqs = parity_sequences(parity_drives)
+    derived = tuple(config["channels"][len(OSD_CHANNELS):])
+    seqs = parity_sequences(parity_drives, derived=derived)
     precision = {"matrices": weights, "f16_tensors": []}
     quantized = {}
     if weights in ("f16", "int8"):
@@ -361,7 +368,8 @@ def export(ckpt, out, name=None, which="best", parity_drives=(), weights="f32") 
         "name": name,
         "architecture": arch,
         "hyper": config["hyper"],
-        "inputs": {"channels": config["channels"], "units": UNITS, "mean": stats["mean"], "std": stats["std"],
+        "inputs": {"channels": config["channels"], "units": UNITS + [DERIVED_CHANNELS[d] for d in derived],
+                   "mean": stats["mean"], "std": stats["std"],
                    "normalization": "(o - mean) / std, inside the graphs (raw SI values in)"},
         "output": {"frame": "horizontal", "target": TARGET, "head": "nig", "order": ORDER,
                    "scale": [float(v) for v in model.out_scale], "offset": [float(v) for v in model.out_offset],

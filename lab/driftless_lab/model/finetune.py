@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..drive import OSD_CHANNELS, read_drive
-from .data import Sampler, sha256, windows
+from .data import Sampler, derived_channels, sha256, windows
 from .export import export, load_bundle
 from .nig import evidential_loss, nig_from_raw, nig_nll
 from .train import WINDOW, metrics_from
@@ -72,8 +72,9 @@ def smoothed_velocity(drive, binary: str, cache: Path) -> dict:
     return {k: np.atleast_1d(a[k]) for k in a.dtype.names}
 
 
-def drive_targets(drive, binary: str, cache: Path, max_sigma: float):
-    """(osd [N, 9] float32, target [N, 3] float32): the smoothed vx_h, vy_h at each OSD stamp and
+def drive_targets(drive, binary: str, cache: Path, max_sigma: float, derived=()):
+    """(inputs [N, 9 + len(derived)] float32: the OSD channels, then the `derived` ones of the
+    drive's vehicle; target [N, 3] float32): the smoothed vx_h, vy_h at each OSD stamp and
     a mask column (1 where it is supervised: inside the smoothed span, no gap between two smoothed
     rows longer than 3 of their intervals, both sigmas <= max_sigma)."""
     drv = read_drive(drive)
@@ -87,7 +88,10 @@ def drive_targets(drive, binary: str, cache: Path, max_sigma: float):
     gap = ts[i] - ts[i - 1]
     mask = (t >= ts[0]) & (t <= ts[-1]) & (gap <= 3 * SMOOTH_EVERY_S) & (sigma <= max_sigma)
     tgt = np.concatenate([v, mask[:, None].astype(np.float64)], axis=1)
-    return osd[:, 1:].astype(np.float32), tgt.astype(np.float32)
+    x = osd[:, 1:]
+    if derived:
+        x = np.concatenate([x, derived_channels(x, drv.meta["vehicle"], derived)], axis=1)
+    return x.astype(np.float32), tgt.astype(np.float32)
 
 
 def masked_loss(v, nig, mask, lam: float):
@@ -137,8 +141,12 @@ def finetune(args) -> Path:
     cache = Path(args.cache) if args.cache else Path(args.out).with_name(Path(args.out).name + ".smoothed")
     train_items, val_items, drives_info = [], [], []
     t_smooth = time.time()
+    channels = list(mj["inputs"]["channels"])
+    derived = tuple(channels[len(OSD_CHANNELS):])
+    if channels[:len(OSD_CHANNELS)] != OSD_CHANNELS:
+        raise ValueError(f"{args.bundle}: inputs.channels must begin with the nine OSD channels, got {channels}")
     for d in dirs:
-        osd, tgt = drive_targets(d, binary, cache, args.max_sigma)
+        osd, tgt = drive_targets(d, binary, cache, args.max_sigma, derived)
         cut = int(len(osd) * (1.0 - args.validation_fraction))
         if cut < args.seq_len or len(osd) - cut < WINDOW:
             raise ValueError(f"{d}: {len(osd)} OSD samples, too short to hold out {args.validation_fraction:.0%}")
@@ -233,7 +241,7 @@ def finetune(args) -> Path:
         "smooth_wall_s": round(smooth_wall, 1), "train_wall_s": round(train_wall, 1),
         "total_wall_s": round(time.time() - t_start, 1),
     }
-    config = {"architecture": arch, "hyper": mj["hyper"], "window": WINDOW, "channels": OSD_CHANNELS,
+    config = {"architecture": arch, "hyper": mj["hyper"], "window": WINDOW, "channels": channels,
               "parameters": sum(p.numel() for p in model.parameters()), "training": training,
               "dataset": {"path": str(args.drives), "drives": {"finetune": [d.name for d in dirs]}},
               "statistics": stats}

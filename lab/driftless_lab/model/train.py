@@ -28,10 +28,10 @@ RATE_HZ = 50
 
 def build_model(arch: str, hyper: dict):
     if arch == "evc-mamba":
-        keys = ("d_model", "n_layers", "d_state", "d_conv", "expand", "dt_rank")
+        keys = ("d_model", "n_layers", "d_state", "d_conv", "expand", "dt_rank", "n_inputs")
         return EVCMamba(**{k: hyper[k] for k in keys if k in hyper})
     if arch == "transformer":
-        keys = ("d_model", "n_layers", "n_heads", "d_ff", "dropout")
+        keys = ("d_model", "n_layers", "n_heads", "d_ff", "dropout", "n_inputs")
         return TransformerVS(window=WINDOW, **{k: hyper[k] for k in keys if k in hyper})
     raise ValueError(f"unknown architecture {arch!r}")
 
@@ -135,7 +135,8 @@ def train(args) -> Path:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
-    data = load_dataset(args.data, cache_dir=args.cache)
+    derived = tuple(getattr(args, "derived", None) or ())
+    data = load_dataset(args.data, cache_dir=args.cache, derived=derived)
     stats = statistics(data["train"])
     arch = args.arch
     if arch == "evc-mamba":
@@ -145,8 +146,12 @@ def train(args) -> Path:
         hyper = {"d_model": args.d_model, "n_layers": args.layers, "n_heads": args.heads,
                  "d_ff": args.d_ff or 2 * args.d_model, "dropout": args.dropout}
         seq_len = WINDOW
+    if derived:
+        hyper["n_inputs"] = len(OSD_CHANNELS) + len(derived)
     model = build_model(arch, hyper)
     hyper = dict(model.hyper)
+    if derived:
+        hyper["n_inputs"] = len(OSD_CHANNELS) + len(derived)
     set_statistics(model, stats)
     if arch == "evc-mamba":
         sup = list(range(args.warmup - 1, seq_len, args.stride))
@@ -158,7 +163,7 @@ def train(args) -> Path:
     n_params = sum(p.numel() for p in model.parameters())
     config = {
         "architecture": arch, "hyper": hyper, "window": WINDOW, "sample_rate_hz": RATE_HZ,
-        "channels": OSD_CHANNELS, "parameters": n_params,
+        "channels": OSD_CHANNELS + list(derived), "parameters": n_params,
         "training": {
             "budget_minutes": args.minutes, "batch": args.batch, "seq_len": seq_len,
             "supervised_steps": sup if arch == "evc-mamba" else [WINDOW - 1],

@@ -8,8 +8,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::sensors::OnboardSample;
+use super::inputs::{Channel, InputMap};
 use crate::velocity::VelocityFrame;
+use crate::velocity::registry::Geometry;
 
 /// Errors of loading or running a model.
 #[derive(Debug, thiserror::Error)]
@@ -196,12 +197,11 @@ impl ModelMeta {
         if m == 0 {
             return Err(bad("inputs.channels", "empty".into()));
         }
-        let probe = OnboardSample::default();
         for c in &self.inputs.channels {
-            if osd_channel(&probe, c).is_none() {
+            if Channel::from_name(c).is_none() {
                 return Err(bad(
                     "inputs.channels",
-                    format!("unknown onboard channel {c:?}"),
+                    format!("unknown onboard or derived channel {c:?}"),
                 ));
             }
         }
@@ -253,22 +253,6 @@ impl ModelMeta {
         }
         Ok(())
     }
-}
-
-/// One onboard channel of a sample by its column name (SI units).
-pub fn osd_channel(s: &OnboardSample, name: &str) -> Option<f64> {
-    Some(match name {
-        "speedometer" => s.speedometer,
-        "steering_wheel_angle" => s.steering_wheel_angle,
-        "yaw_rate" => s.yaw_rate,
-        "lateral_acceleration" => s.lateral_acceleration,
-        "brake_pressure" => s.brake_pressure,
-        "wheel_speed_fl" => s.wheel_speed_fl,
-        "wheel_speed_fr" => s.wheel_speed_fr,
-        "wheel_speed_rl" => s.wheel_speed_rl,
-        "wheel_speed_rr" => s.wheel_speed_rr,
-        _ => return None,
-    })
 }
 
 /// A loaded bundle.
@@ -356,14 +340,19 @@ impl Bundle {
         })
     }
 
-    /// The inputs of a sample in the bundle's channel order, as the graphs take them (f32).
-    pub fn inputs(&self, s: &OnboardSample) -> Vec<f32> {
-        self.meta
+    /// The bundle's inputs for a vehicle of `geometry`; the error names the geometry a
+    /// derived channel needs and the vehicle lacks.
+    pub fn input_map(&self, geometry: &Geometry) -> Result<InputMap, &'static str> {
+        let channels: Vec<Channel> = self
+            .meta
             .inputs
             .channels
             .iter()
-            .map(|c| osd_channel(s, c).unwrap_or(f64::NAN) as f32)
-            .collect()
+            .filter_map(|c| Channel::from_name(c))
+            .collect();
+        // `check` refused unknown names when the bundle loaded
+        debug_assert_eq!(channels.len(), self.meta.inputs.channels.len());
+        InputMap::new(&channels, geometry)
     }
 }
 
@@ -403,6 +392,23 @@ mod tests {
         let err = Bundle::from_parts(&meta.to_string(), "x".into(), None, None, None)
             .expect_err("format");
         assert!(err.to_string().contains("format"), "{err}");
+    }
+
+    #[test]
+    fn a_bundle_with_derived_channels_needs_the_geometry_they_are_made_of() {
+        let mut meta: serde_json::Value = serde_json::from_str(embedded::MODEL_JSON).expect("json");
+        meta["inputs"]["channels"][8] = "wheel_yaw_rate".into();
+        let b = Bundle::from_parts(&meta.to_string(), "x".into(), None, None, None)
+            .expect("a derived channel is a known input");
+        assert_eq!(
+            b.input_map(&Geometry::default()).expect_err("no track"),
+            "track_rear_m"
+        );
+        let g = Geometry {
+            track_rear_m: Some(1.5),
+            ..Geometry::default()
+        };
+        assert_eq!(b.input_map(&g).expect("track known").len(), 9);
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! inputs to the same physical NIG parameters.
 
 mod bundle;
+mod inputs;
 mod int8;
 mod kernels;
 mod native;
@@ -15,7 +16,8 @@ mod nig;
 mod onnx;
 mod source;
 
-pub use bundle::{Architecture, Bundle, ModelError, ModelMeta, osd_channel};
+pub use bundle::{Architecture, Bundle, ModelError, ModelMeta};
+pub use inputs::{Channel, Derived, InputMap, Onboard};
 pub use native::{Mamba, MambaState};
 pub use nig::Nig;
 pub use onnx::{OnnxRuntime, OnnxStep, OnnxWindow};

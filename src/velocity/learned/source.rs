@@ -4,6 +4,7 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use super::bundle::{Architecture, Bundle, ModelError};
+use super::inputs::InputMap;
 use super::native::{Mamba, MambaState};
 use super::nig::Nig;
 use super::onnx::{OnnxRuntime, OnnxStep, OnnxWindow};
@@ -53,6 +54,8 @@ impl Engine {
 pub struct Learned {
     name: &'static str,
     bundle: Arc<Bundle>,
+    /// The bundle's channels for this vehicle.
+    inputs: InputMap,
     engine: Engine,
     mode: Mode,
     frame: VelocityFrame,
@@ -79,9 +82,25 @@ impl std::fmt::Debug for Learned {
 }
 
 impl Learned {
-    /// A source running `bundle` on `engine` in `mode`. Stream mode needs a Mamba bundle.
-    pub fn new(bundle: Arc<Bundle>, engine: Engine, mode: Mode) -> Result<Learned, ModelError> {
+    /// A source running `bundle` on `engine` in `mode`, fed by `inputs` (the bundle's
+    /// channels for one vehicle, [`Bundle::input_map`]). Stream mode needs a Mamba bundle.
+    pub fn new(
+        bundle: Arc<Bundle>,
+        engine: Engine,
+        mode: Mode,
+        inputs: InputMap,
+    ) -> Result<Learned, ModelError> {
         let meta = &bundle.meta;
+        if inputs.len() != meta.inputs.channels.len() {
+            return Err(ModelError::invalid(
+                "inputs",
+                format!(
+                    "{} inputs for a bundle of {} channels",
+                    inputs.len(),
+                    meta.inputs.channels.len()
+                ),
+            ));
+        }
         let state = match (&engine, mode) {
             (_, Mode::Window { stride: 0 }) => {
                 return Err(ModelError::invalid(
@@ -117,6 +136,7 @@ impl Learned {
             window: meta.window,
             max_gap: 5.0 / meta.sample_rate_hz,
             bundle,
+            inputs,
             engine,
             mode,
             rows: VecDeque::new(),
@@ -183,7 +203,7 @@ impl VelocitySource for Learned {
     }
 
     fn on_onboard(&mut self, s: &OnboardSample) -> Option<VelocityEstimate> {
-        let input = self.bundle.inputs(s);
+        let input = self.inputs.values(s);
         if input.iter().any(|v| !v.is_finite()) {
             return None;
         }
