@@ -160,52 +160,150 @@ impl Sample {
         }
     }
 
-    /// The first non-finite or impossible field, as `(field, reason)`.
+    /// The first non-finite, impossible or physically absurd field, as `(field,
+    /// reason)`. The bounds ([`LIMITS`]) are far beyond any road vehicle and its sensors:
+    /// they keep a hostile or broken client's numbers out of the filter's arithmetic,
+    /// where a finite 1e200 turns into a non-finite covariance.
     pub fn problem(&self) -> Option<(&'static str, &'static str)> {
         const NOT_FINITE: &str = "not a finite number";
         let t = self.t();
         if !t.is_finite() {
             return Some(("t", NOT_FINITE));
         }
-        let bad = |fields: &[(&'static str, f64)]| {
-            fields
-                .iter()
-                .find(|(_, v)| !v.is_finite())
-                .map(|(f, _)| (*f, NOT_FINITE))
+        if t.abs() > MAX_TIME_S {
+            return Some(("t", LIMITS.time));
+        }
+        let check = |fields: &[(&'static str, f64, f64, &'static str)]| {
+            fields.iter().find_map(|&(f, v, max, why)| {
+                if !v.is_finite() {
+                    Some((f, NOT_FINITE))
+                } else if v.abs() > max {
+                    Some((f, why))
+                } else {
+                    None
+                }
+            })
         };
+        let l = &LIMITS;
         match self {
-            Sample::Imu(s) => bad(&[
-                ("accel.x", s.accel.x),
-                ("accel.y", s.accel.y),
-                ("accel.z", s.accel.z),
-                ("gyro.x", s.gyro.x),
-                ("gyro.y", s.gyro.y),
-                ("gyro.z", s.gyro.z),
+            Sample::Imu(s) => check(&[
+                ("accel.x", s.accel.x, l.accel, l.accel_why),
+                ("accel.y", s.accel.y, l.accel, l.accel_why),
+                ("accel.z", s.accel.z, l.accel, l.accel_why),
+                ("gyro.x", s.gyro.x, l.gyro, l.gyro_why),
+                ("gyro.y", s.gyro.y, l.gyro, l.gyro_why),
+                ("gyro.z", s.gyro.z, l.gyro, l.gyro_why),
             ]),
-            Sample::Onboard(s) => bad(&[
-                ("speedometer", s.speedometer),
-                ("steering_wheel_angle", s.steering_wheel_angle),
-                ("yaw_rate", s.yaw_rate),
-                ("lateral_acceleration", s.lateral_acceleration),
-                ("brake_pressure", s.brake_pressure),
-                ("wheel_speed_fl", s.wheel_speed_fl),
-                ("wheel_speed_fr", s.wheel_speed_fr),
-                ("wheel_speed_rl", s.wheel_speed_rl),
-                ("wheel_speed_rr", s.wheel_speed_rr),
+            Sample::Onboard(s) => check(&[
+                ("speedometer", s.speedometer, l.speed, l.speed_why),
+                (
+                    "steering_wheel_angle",
+                    s.steering_wheel_angle,
+                    l.steering,
+                    l.steering_why,
+                ),
+                ("yaw_rate", s.yaw_rate, l.gyro, l.gyro_why),
+                (
+                    "lateral_acceleration",
+                    s.lateral_acceleration,
+                    l.accel,
+                    l.accel_why,
+                ),
+                (
+                    "brake_pressure",
+                    s.brake_pressure,
+                    l.pressure,
+                    l.pressure_why,
+                ),
+                ("wheel_speed_fl", s.wheel_speed_fl, l.speed, l.speed_why),
+                ("wheel_speed_fr", s.wheel_speed_fr, l.speed, l.speed_why),
+                ("wheel_speed_rl", s.wheel_speed_rl, l.speed, l.speed_why),
+                ("wheel_speed_rr", s.wheel_speed_rr, l.speed, l.speed_why),
             ]),
-            Sample::ExternalVelocity(s) => bad(&[("vx", s.velocity.x), ("vy", s.velocity.y)]),
-            Sample::Gnss(s) => bad(&[
-                ("position.x", s.position.x),
-                ("position.y", s.position.y),
-                ("position.z", s.position.z),
-                ("sigma.x", s.sigma.x),
-                ("sigma.y", s.sigma.y),
-                ("sigma.z", s.sigma.z),
+            Sample::ExternalVelocity(s) => check(&[
+                ("vx", s.velocity.x, l.speed, l.speed_why),
+                ("vy", s.velocity.y, l.speed, l.speed_why),
+            ]),
+            Sample::Gnss(s) => check(&[
+                ("position.x", s.position.x, l.position, l.position_why),
+                ("position.y", s.position.y, l.position, l.position_why),
+                ("position.z", s.position.z, l.position, l.position_why),
+                ("sigma.x", s.sigma.x, l.sigma, l.sigma_why),
+                ("sigma.y", s.sigma.y, l.sigma, l.sigma_why),
+                ("sigma.z", s.sigma.z, l.sigma, l.sigma_why),
             ])
-            .or_else(|| (s.sigma.iter().any(|v| *v <= 0.0)).then_some(("sigma", "must be > 0"))),
+            .or_else(|| {
+                (s.sigma.iter().any(|v| *v < l.min_sigma)).then_some(("sigma", l.min_sigma_why))
+            }),
         }
     }
 }
+
+/// The largest time a sample may carry, either side of zero (s): 1e10 s holds a Unix
+/// clock for centuries at a resolution (2 µs) far below the IMU's period; nanosecond
+/// clocks must be scaled. (A recording's first fix may be stamped just before zero.)
+pub const MAX_TIME_S: f64 = 1e10;
+
+/// The bounds of [`Sample::problem`] and the reasons it gives.
+pub struct Limits {
+    /// Why a time is refused.
+    pub time: &'static str,
+    /// Specific force, lateral acceleration (m/s²).
+    pub accel: f64,
+    /// See `accel`.
+    pub accel_why: &'static str,
+    /// Angular rates, yaw rate (rad/s).
+    pub gyro: f64,
+    /// See `gyro`.
+    pub gyro_why: &'static str,
+    /// Speeds (m/s).
+    pub speed: f64,
+    /// See `speed`.
+    pub speed_why: &'static str,
+    /// Steering-wheel angle (rad).
+    pub steering: f64,
+    /// See `steering`.
+    pub steering_why: &'static str,
+    /// Brake pressure (Pa).
+    pub pressure: f64,
+    /// See `pressure`.
+    pub pressure_why: &'static str,
+    /// ENU position of a fix (m).
+    pub position: f64,
+    /// See `position`.
+    pub position_why: &'static str,
+    /// A fix's sigma (m), at most.
+    pub sigma: f64,
+    /// See `sigma`.
+    pub sigma_why: &'static str,
+    /// A fix's sigma (m), at least.
+    pub min_sigma: f64,
+    /// See `min_sigma`.
+    pub min_sigma_why: &'static str,
+}
+
+/// What no road vehicle's sensor reads: a crash sensor's 100 g, a MEMS gyro's 2000 deg/s
+/// range with margin, 150 m/s, twenty radians of steering wheel (three turns lock to
+/// lock is 9.4), 100 MPa of brake line, a fix beyond 10 000 km of the ENU origin.
+pub const LIMITS: Limits = Limits {
+    time: "must be within -1e10 .. 1e10 s (a nanosecond clock must be scaled to seconds)",
+    accel: 1000.0,
+    accel_why: "beyond 1000 m/s², more than any vehicle or IMU gives",
+    gyro: 50.0,
+    gyro_why: "beyond 50 rad/s, more than any vehicle or gyro gives",
+    speed: 150.0,
+    speed_why: "beyond 150 m/s, more than any road vehicle drives",
+    steering: 20.0,
+    steering_why: "beyond 20 rad, more than any steering wheel turns",
+    pressure: 1e8,
+    pressure_why: "beyond 1e8 Pa, more than any brake line holds",
+    position: 1e7,
+    position_why: "beyond 1e7 m of the ENU origin",
+    sigma: 1e4,
+    sigma_why: "beyond 1e4 m: no fix at all",
+    min_sigma: 1e-3,
+    min_sigma_why: "must be at least 1 mm (no receiver is surer)",
+};
 
 /// Sorts samples into the application order (stable: equal keys keep their order).
 pub fn in_order(samples: &mut [Sample]) {
@@ -243,6 +341,35 @@ mod tests {
     use super::*;
 
     use super::samples::{imu, osd};
+
+    #[test]
+    fn absurd_values_are_refused_with_their_field() {
+        let mut s = imu(1.0);
+        assert_eq!(s.problem(), None);
+        if let Sample::Imu(x) = &mut s {
+            x.accel.y = 1e200;
+        }
+        assert_eq!(s.problem().map(|p| p.0), Some("accel.y"));
+        for t in [-2e10, 1e300, MAX_TIME_S * 1.01] {
+            let mut s = osd(t);
+            assert_eq!(s.problem().map(|p| p.0), Some("t"), "{t}");
+            if let Sample::Onboard(o) = &mut s {
+                o.t = 1.7e9; // a Unix clock is fine
+                o.wheel_speed_rr = -200.0;
+            }
+            assert_eq!(s.problem().map(|p| p.0), Some("wheel_speed_rr"));
+        }
+        let fix = |sigma: f64| {
+            Sample::Gnss(GnssSample {
+                t: 1.0,
+                position: Vector3::new(1e3, -2e3, 50.0),
+                sigma: Vector3::new(0.02, sigma, 0.05),
+            })
+        };
+        assert_eq!(fix(0.01).problem(), None);
+        assert_eq!(fix(1e-300).problem().map(|p| p.0), Some("sigma"));
+        assert_eq!(fix(1e5).problem().map(|p| p.0), Some("sigma.y"));
+    }
 
     #[test]
     fn the_application_order_puts_onboard_external_gnss_before_imu_at_one_time() {

@@ -730,7 +730,7 @@ fn a_snapshot_continues_a_session_exactly_on_another_session() {
             .await
             .expect("close");
         // a corrupt snapshot is refused, naming the field
-        let mut open = open_for_drive(&drive.meta, "snap-b", "evc-mamba", 0.0);
+        let mut open = open_for_drive(&drive.meta, "snap-a", "evc-mamba", 0.0);
         open.snapshot = state.snapshot[..state.snapshot.len() / 2].to_vec();
         let e = client
             .create_session(open.clone())
@@ -1243,5 +1243,278 @@ fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
             .await
             .expect_err("another vehicle");
         assert_eq!(e.code(), tonic::Code::NotFound);
+    });
+}
+
+/// A stream opened for `open`, answered message by message.
+struct Live {
+    tx: mpsc::Sender<pb::ClientMessage>,
+    answers: tonic::Streaming<pb::ServerMessage>,
+    opened: pb::SessionInfo,
+}
+
+impl Live {
+    async fn open(url: &str, open: pb::OpenSession) -> Live {
+        let mut client = LocalizationClient::connect(url.to_string())
+            .await
+            .expect("connect");
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open)),
+        })
+        .await
+        .expect("open");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("stream")
+            .into_inner();
+        let Some(server_message::Message::Opened(opened)) = answers
+            .message()
+            .await
+            .expect("opened")
+            .and_then(|m| m.message)
+        else {
+            panic!("not opened")
+        };
+        Live {
+            tx,
+            answers,
+            opened,
+        }
+    }
+
+    /// Sends one batch; its answer.
+    async fn send(&mut self, b: pb::SampleBatch) -> server_message::Message {
+        self.tx.send(samples_msg(b)).await.expect("send");
+        self.answers
+            .message()
+            .await
+            .expect("answer")
+            .and_then(|m| m.message)
+            .expect("a message")
+    }
+}
+
+#[test]
+fn a_clock_that_jumps_is_refused_and_a_vehicle_whose_clock_restarted_opens_fresh() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-001");
+    let all = batches(&drive, (0.0, 0.0));
+    rt().block_on(async {
+        let mut live = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "clock", "kinematic", 0.0),
+        )
+        .await;
+        for b in &all[..300] {
+            live.send(b.clone()).await;
+        }
+        // one sample at t = 1e6 s (an attacker's, or a clock that jumped): refused, naming
+        // the field, and the vehicle's own batches go on being taken
+        let mut jump = all[300].clone();
+        jump.imu.truncate(1);
+        jump.imu[0].t = 1e6;
+        match live.send(jump).await {
+            server_message::Message::Rejected(r) => {
+                assert_eq!(r.field, "samples.imu[0].t", "{r:?}");
+                assert!(r.reason.contains("max_time_jump_s"), "{r:?}");
+            }
+            other => panic!("expected a rejection, got {other:?}"),
+        }
+        for (k, absurd) in [1e300, -2e10].into_iter().enumerate() {
+            let mut b = all[300].clone();
+            b.imu[k].t = absurd;
+            match live.send(b).await {
+                server_message::Message::Rejected(r) => {
+                    assert_eq!(r.field, format!("samples.imu[{k}].t"), "{r:?}")
+                }
+                other => panic!("expected a rejection of t = {absurd}, got {other:?}"),
+            }
+        }
+        let mut last = None;
+        for b in &all[300..600] {
+            match live.send(b.clone()).await {
+                server_message::Message::Poses(p) => last = p.poses.last().cloned(),
+                other => panic!("the vehicle's own batch was refused: {other:?}"),
+            }
+        }
+        let last = last.expect("poses");
+        let p = last.position_enu.expect("position");
+        let truth =
+            driftless::eval::truth_position_at(drive.truth.as_deref().expect("truth"), last.t);
+        let err = ((p.x - truth.x).powi(2) + (p.y - truth.y).powi(2)).sqrt();
+        assert!(err < 5.0, "{err} m off after the refused jump");
+
+        // the ECU reboots: its clock starts again from the drive's beginning. The live
+        // session refuses it as late; an open with `fresh` replaces the session
+        let id = live.opened.session_id.clone();
+        match live.send(all[0].clone()).await {
+            server_message::Message::Rejected(r) => assert!(r.reason.contains("older"), "{r:?}"),
+            other => panic!("expected late, got {other:?}"),
+        }
+        let resumed = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "clock", "kinematic", 0.0),
+        )
+        .await;
+        assert!(resumed.opened.resumed);
+        assert_eq!(resumed.opened.session_id, id);
+        let mut open = open_for_drive(&drive.meta, "clock", "kinematic", 0.0);
+        open.fresh = true;
+        let mut fresh = Live::open(&server.grpc, open).await;
+        assert!(!fresh.opened.resumed);
+        assert_ne!(fresh.opened.session_id, id);
+        for b in &all[..100] {
+            assert!(
+                matches!(
+                    fresh.send(b.clone()).await,
+                    server_message::Message::Poses(_)
+                ),
+                "the restarted clock is taken"
+            );
+        }
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let e = client
+            .get_session(pb::SessionRef { session_id: id })
+            .await
+            .expect_err("the old session is closed");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+    });
+}
+
+#[test]
+fn snapshots_are_signed_bound_to_their_vehicle_and_load_on_a_replica_sharing_the_key() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = dir.path().join("snapshot.keys");
+    std::fs::write(
+        &keys,
+        format!("# rotated\n{}\n{}\n", "5a".repeat(32), "a5".repeat(32)),
+    )
+    .expect("keys");
+    let old_only = dir.path().join("old.keys");
+    std::fs::write(&old_only, "a5".repeat(32)).expect("keys");
+    let key_args = |p: &Path| vec!["--snapshot-keys-file".to_string(), p.display().to_string()];
+    let a = start(
+        &key_args(&keys)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    let b = start(
+        &key_args(&keys)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    let old = start(
+        &key_args(&old_only)
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    let stranger = start(&[]);
+    let drive = fixture("sim-s21-000");
+    let all = batches(&drive, (0.0, 0.0));
+    rt().block_on(async {
+        let first = stream(
+            &a.grpc,
+            open_for_drive(&drive.meta, "snap-1", "kinematic", 0.0),
+            all[..400].to_vec(),
+        )
+        .await;
+        let Some(server_message::Message::Opened(info)) = first.first() else {
+            panic!("not opened")
+        };
+        assert_eq!(
+            info.session_id.len(),
+            33,
+            "128 random bits: {}",
+            info.session_id
+        );
+        let mut client = LocalizationClient::connect(a.grpc.clone())
+            .await
+            .expect("connect");
+        let snapshot = client
+            .get_session(pb::SessionRef {
+                session_id: info.session_id.clone(),
+            })
+            .await
+            .expect("get")
+            .into_inner()
+            .snapshot;
+        let open_with = |vehicle: &str, bytes: Vec<u8>| {
+            let mut o = open_for_drive(&drive.meta, vehicle, "kinematic", 0.0);
+            o.snapshot = bytes;
+            o
+        };
+        let refused = |url: String, open: pb::OpenSession| async move {
+            let mut c = LocalizationClient::connect(url).await.expect("connect");
+            let e = c.create_session(open).await.expect_err("refused");
+            assert_eq!(e.code(), tonic::Code::InvalidArgument);
+            assert!(e.message().starts_with("snapshot: "), "{}", e.message());
+            e.message().to_string()
+        };
+        // another vehicle's snapshot
+        let m = refused(b.grpc.clone(), open_with("snap-2", snapshot.clone())).await;
+        assert!(m.contains("another vehicle"), "{m}");
+        // a server with a key of its own
+        let m = refused(stranger.grpc.clone(), open_with("snap-1", snapshot.clone())).await;
+        assert!(m.contains("signature"), "{m}");
+        // forged: the feed's newest time moved (any byte of the body breaks the MAC)
+        let text = String::from_utf8(snapshot.clone()).expect("utf-8");
+        let forged = text.replacen("\"newest\":", "\"newest\":1", 1);
+        assert_ne!(forged, text);
+        let m = refused(b.grpc.clone(), open_with("snap-1", forged.into_bytes())).await;
+        assert!(m.contains("signature"), "{m}");
+        // a rotation: the new key signs, so a server that holds only the old one
+        // refuses the new snapshots, while the old server's still load on the new ones
+        let m = refused(old.grpc.clone(), open_with("snap-1", snapshot.clone())).await;
+        assert!(m.contains("signature"), "{m}");
+        let before = stream(
+            &old.grpc,
+            open_for_drive(&drive.meta, "snap-old", "kinematic", 0.0),
+            all[..200].to_vec(),
+        )
+        .await;
+        let Some(server_message::Message::Opened(o)) = before.first() else {
+            panic!("not opened")
+        };
+        let old_snapshot = LocalizationClient::connect(old.grpc.clone())
+            .await
+            .expect("connect")
+            .get_session(pb::SessionRef {
+                session_id: o.session_id.clone(),
+            })
+            .await
+            .expect("get")
+            .into_inner()
+            .snapshot;
+        LocalizationClient::connect(b.grpc.clone())
+            .await
+            .expect("connect")
+            .create_session(open_with("snap-old", old_snapshot))
+            .await
+            .expect("the old key is still accepted");
+        // and the replica sharing the key continues the session
+        let rest = stream(
+            &b.grpc,
+            open_with("snap-1", snapshot.clone()),
+            all[400..].to_vec(),
+        )
+        .await;
+        assert!(
+            rest.iter()
+                .any(|m| matches!(m, server_message::Message::Poses(p) if !p.poses.is_empty())),
+            "the replica continues the session"
+        );
+        assert!(
+            !rest
+                .iter()
+                .any(|m| matches!(m, server_message::Message::Rejected(_))),
+            "{rest:?}"
+        );
     });
 }

@@ -61,6 +61,12 @@ pub struct ServeArgs {
     /// Samples may arrive this many seconds late and still be applied in order.
     #[arg(long, env = "DRIFTLESS_REORDER_WINDOW_S")]
     reorder_window_s: Option<f64>,
+    /// A sample more than this far (s) ahead of its session's clock is refused.
+    #[arg(long, env = "DRIFTLESS_MAX_TIME_JUMP_S")]
+    max_time_jump_s: Option<f64>,
+    /// File of the snapshots' HMAC keys (hex, one per line; the first signs).
+    #[arg(long, env = "DRIFTLESS_SNAPSHOT_KEYS_FILE")]
+    snapshot_keys_file: Option<std::path::PathBuf>,
     /// Largest gRPC message and REST body (bytes).
     #[arg(long, env = "DRIFTLESS_MAX_MESSAGE_BYTES")]
     max_message_bytes: Option<usize>,
@@ -87,9 +93,13 @@ impl ServeArgs {
               integrity_risk => integrity_risk, alert_limit_m => alert_limit_m, fallback => fallback,
               backend => backend, max_sessions => max_sessions, max_vehicles => max_vehicles,
               idle_timeout_s => idle_timeout_s,
-              reorder_window_s => reorder_window_s, max_message_bytes => max_message_bytes);
+              reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
+              max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {
             c.onnxruntime = self.onnxruntime.clone();
+        }
+        if self.snapshot_keys_file.is_some() {
+            c.snapshot_keys_file = self.snapshot_keys_file.clone();
         }
         c.check()?;
         Ok(c)

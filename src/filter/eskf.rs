@@ -532,6 +532,9 @@ impl Eskf {
     /// 16x16 of a snapshot of an earlier build (the states it lacks start at zero
     /// variance), and finite.
     pub fn load(&mut self, s: &EskfState) -> Result<(), String> {
+        if let Some(e) = s.x.problem() {
+            return Err(format!("state: {e}"));
+        }
         let p = covariance_from(&s.p).map_err(|e| format!("covariance: {e}"))?;
         let actual = match &s.actual {
             None => None,
@@ -581,6 +584,23 @@ impl Eskf {
             }
         }
         Ok(())
+    }
+
+    /// Whether its state and both covariances are finite: what every step must leave.
+    pub fn is_finite(&self) -> bool {
+        let x = &self.x;
+        let finite = |v: &[f64]| v.iter().all(|v| v.is_finite());
+        finite(x.p.as_slice())
+            && finite(x.v.as_slice())
+            && finite(x.q.coords.as_slice())
+            && finite(x.b_a.as_slice())
+            && finite(x.b_w.as_slice())
+            && x.s.is_finite()
+            && x.m.is_finite()
+            && finite(x.c.as_slice())
+            && finite(x.gnss.as_slice())
+            && finite(self.p.as_slice())
+            && self.actual.as_ref().is_none_or(|a| finite(a.as_slice()))
     }
 
     /// Rejections so far, by reason and kind.
@@ -908,11 +928,20 @@ fn covariance_from(values: &[f64]) -> Result<Cov, String> {
         ));
     };
     let m = nalgebra::DMatrix::from_column_slice(n, n, values);
-    Ok(Cov::from_fn(
-        |i, j| {
-            if i < n && j < n { m[(i, j)] } else { 0.0 }
-        },
-    ))
+    let p = Cov::from_fn(|i, j| if i < n && j < n { m[(i, j)] } else { 0.0 });
+    // what every step keeps: symmetric to rounding, positive definite, and no variance
+    // beyond (1e7 m)² (the bound of any state, crate::sensors::LIMITS)
+    let scale = p.diagonal().amax();
+    if scale > 1e14 {
+        return Err(format!("a variance of {scale:e}, beyond 1e14"));
+    }
+    if (p - p.transpose()).amax() > 1e-9 * scale.max(f64::MIN_POSITIVE) {
+        return Err("not symmetric".into());
+    }
+    if !positive_definite(&p) {
+        return Err("not positive definite".into());
+    }
+    Ok(p)
 }
 
 /// Whether `p` is positive definite over the states that are not held fixed. A state

@@ -124,6 +124,33 @@ pub struct Nominal {
 }
 
 impl Nominal {
+    /// What makes the state impossible, if anything: a non-finite value, an attitude that
+    /// is no rotation (a quaternion off unit length), or values beyond what any road
+    /// vehicle and IMU reach (the samples' own bounds, `sensors::LIMITS`: 1e7 m, 150 m/s;
+    /// biases of 10 m/s² and 1 rad/s, a hundred times a consumer IMU's). A state from
+    /// outside (a snapshot) is checked with it before it is taken.
+    pub fn problem(&self) -> Option<String> {
+        let q = self.q.quaternion();
+        let fields: [(&str, &[f64], f64); 9] = [
+            ("p", self.p.as_slice(), 1e7),
+            ("v", self.v.as_slice(), 150.0),
+            ("q", q.coords.as_slice(), 1.0 + 1e-6),
+            ("b_a", self.b_a.as_slice(), 10.0),
+            ("b_w", self.b_w.as_slice(), 1.0),
+            ("s", std::slice::from_ref(&self.s), 0.5),
+            ("c", self.c.as_slice(), 150.0),
+            ("gnss", self.gnss.as_slice(), 1e4),
+            ("m", std::slice::from_ref(&self.m), std::f64::consts::PI),
+        ];
+        for (name, values, max) in fields {
+            if let Some(v) = values.iter().find(|v| !v.is_finite() || v.abs() > max) {
+                return Some(format!("{name}: {v} is not finite or beyond {max}"));
+            }
+        }
+        let norm = q.norm();
+        ((norm - 1.0).abs() > 1e-6).then(|| format!("q: norm {norm}, not a unit quaternion"))
+    }
+
     /// At rest at the origin, level, facing east, no bias.
     pub fn identity() -> Self {
         Nominal {

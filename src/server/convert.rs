@@ -74,6 +74,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
         output_rate_hz: o.output_rate_hz,
         snapshot: o.snapshot.clone(),
         fresh_calibration: o.fresh_calibration,
+        fresh: o.fresh,
     })
 }
 
@@ -313,6 +314,7 @@ pub fn open_message(spec: &OpenSpec) -> pb::OpenSession {
         gravity_mps2: spec.gravity,
         snapshot: spec.snapshot.clone(),
         fresh_calibration: spec.fresh_calibration,
+        fresh: spec.fresh,
     }
 }
 

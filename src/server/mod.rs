@@ -77,6 +77,14 @@ pub struct ServeConfig {
     pub idle_timeout_s: f64,
     /// Samples may arrive this late (s) and still be applied in order.
     pub reorder_window_s: f64,
+    /// A sample more than this far (s) ahead of its session's clock is refused (a clock
+    /// that jumped); a vehicle whose clock restarted opens with `fresh`.
+    pub max_time_jump_s: f64,
+    /// Keys of the snapshots' HMAC: a file of hex keys (32 bytes or more), one per line,
+    /// the first signs and every one is accepted (a rotation lists the new key first,
+    /// the old after it). Replicas that hand sessions to each other share it; without
+    /// it the server makes a key of its own at start and only its own snapshots load.
+    pub snapshot_keys_file: Option<PathBuf>,
     /// Most samples per batch.
     pub max_batch_samples: usize,
     /// Most samples held back per session.
@@ -120,6 +128,8 @@ impl Default for ServeConfig {
             max_vehicles: 100_000,
             idle_timeout_s: 300.0,
             reorder_window_s: 0.0,
+            max_time_jump_s: crate::session::MAX_TIME_JUMP_S,
+            snapshot_keys_file: None,
             max_batch_samples: 10_000,
             max_pending_samples: 20_000,
             max_message_bytes: 4 << 20,
@@ -165,6 +175,15 @@ impl ServeConfig {
         if !(self.reorder_window_s.is_finite() && (0.0..=10.0).contains(&self.reorder_window_s)) {
             return bad("reorder_window_s", "must be within 0 .. 10 s");
         }
+        if !(self.max_time_jump_s.is_finite()
+            && self.max_time_jump_s > self.reorder_window_s
+            && self.max_time_jump_s <= 3600.0)
+        {
+            return bad(
+                "max_time_jump_s",
+                "must be above reorder_window_s and at most 3600 s",
+            );
+        }
         if self.max_batch_samples == 0 || self.max_pending_samples < self.max_batch_samples {
             return bad(
                 "max_pending_samples",
@@ -195,6 +214,27 @@ impl ServeConfig {
             );
         }
         Ok(())
+    }
+
+    /// The snapshot keys: the configured file's, or a random key of this process.
+    fn snapshot_keys(&self) -> Result<crate::session::SnapshotKeys, ServeError> {
+        use crate::session::SnapshotKeys;
+        match &self.snapshot_keys_file {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| {
+                    ServeError::Config(format!("snapshot_keys_file: cannot read it ({e})"))
+                })?;
+                SnapshotKeys::from_hex_lines(&text)
+                    .map_err(|e| ServeError::Config(format!("snapshot_keys_file: {e}")))
+            }
+            None => {
+                tracing::info!(
+                    "no snapshot_keys_file: snapshots are signed with a key of this process \
+                     and load only here"
+                );
+                SnapshotKeys::random().map_err(ServeError::Config)
+            }
+        }
     }
 
     fn registry(&self) -> SourceRegistry {
@@ -243,6 +283,7 @@ impl Server {
                 max_pending: config.max_pending_samples,
                 max_batch: config.max_batch_samples,
                 output_rate_hz: 0.0,
+                max_time_jump: config.max_time_jump_s,
             },
             defaults: SessionDefaults {
                 imu_grade: config.default_imu_grade,
@@ -251,10 +292,12 @@ impl Server {
                 fallback: config.fallback.clone(),
             },
         };
+        let keys = config.snapshot_keys()?;
         let manager = Arc::new(SessionManager::new(
             registry,
             limits,
             &config.default_source,
+            keys,
         ));
         let grpc = TcpListener::bind(config.grpc_addr)
             .await

@@ -146,6 +146,10 @@ struct OpenJson {
     /// /v1/vehicles/{id}/calibration`): its tyres, sensors or mounts changed.
     #[serde(default)]
     fresh_calibration: bool,
+    /// Replace the vehicle's live session instead of resuming it (a vehicle whose clock
+    /// restarted); the old one is closed.
+    #[serde(default)]
+    fresh: bool,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -348,6 +352,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         output_rate_hz: o.output_rate_hz,
         snapshot: Vec::new(),
         fresh_calibration: o.fresh_calibration,
+        fresh: o.fresh,
     };
     let i = s.manager.open(spec)?;
     let code = if i.resumed {

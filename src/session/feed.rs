@@ -32,6 +32,10 @@ pub struct FeedLimits {
     pub max_batch: usize,
     /// Poses per second in the answers; 0: one per batch.
     pub output_rate_hz: f64,
+    /// A sample more than this (s) ahead of the session's clock (its newest sample, or
+    /// the batch's oldest for a session that has none) is refused: a clock that jumped
+    /// would otherwise refuse every later sample of the vehicle as late.
+    pub max_time_jump: f64,
 }
 
 impl Default for FeedLimits {
@@ -41,9 +45,15 @@ impl Default for FeedLimits {
             max_pending: 20_000,
             max_batch: 10_000,
             output_rate_hz: 0.0,
+            max_time_jump: MAX_TIME_JUMP_S,
         }
     }
 }
+
+/// The default of [`FeedLimits::max_time_jump`] (s): longer than any gap of a live
+/// stream (a 10 Hz GNSS receiver, a CAN bus that pauses), short enough that a jumped
+/// clock is caught at its first sample.
+pub const MAX_TIME_JUMP_S: f64 = 10.0;
 
 /// A session's input side: what is held back, what was applied last.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -79,7 +89,27 @@ impl Feed {
                 kind: "too_many",
             });
         }
-        for (i, s) in batch {
+        // the session's clock: its newest sample, else the batch's oldest; the batch may
+        // advance it, in steps of at most the limit
+        let mut times: Vec<(f64, usize)> = batch
+            .iter()
+            .enumerate()
+            .filter(|(_, (_, s))| s.problem().is_none())
+            .map(|(k, (_, s))| (s.t(), k))
+            .collect();
+        times.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut clock = self.newest.or(times.first().map(|t| t.0));
+        let mut jumped = None;
+        for &(t, k) in &times {
+            if let Some(c) = clock {
+                if t - c > limits.max_time_jump {
+                    jumped = Some((k, c));
+                    break;
+                }
+                clock = Some(c.max(t));
+            }
+        }
+        for (k, (i, s)) in batch.iter().enumerate() {
             let name = format!("samples.{}[{i}]", s.stream());
             if let Some((field, reason)) = s.problem() {
                 return Err(BatchError {
@@ -90,6 +120,22 @@ impl Feed {
                     } else {
                         "invalid"
                     },
+                });
+            }
+            if let Some((bad, clock)) = jumped
+                && bad == k
+            {
+                return Err(BatchError {
+                    field: format!("{name}.t"),
+                    reason: format!(
+                        "{} s is {:.3} s ahead of the session's clock ({clock} s), more than \
+                         max_time_jump_s ({} s): a clock that restarted or jumped needs a \
+                         reset, or an open with fresh",
+                        s.t(),
+                        s.t() - clock,
+                        limits.max_time_jump
+                    ),
+                    kind: "time_jump",
                 });
             }
             if let Some(last) = self.last_applied {
@@ -153,6 +199,44 @@ impl Feed {
             poses.push(p);
         }
         poses
+    }
+
+    /// Checks a feed from elsewhere (a snapshot) against the limits: at most
+    /// `max_pending` held-back samples, each one valid, every time within the bounds of
+    /// [`crate::sensors::MAX_TIME_S`] and in order with the last applied one.
+    pub fn check_state(&self, limits: &FeedLimits) -> Result<(), String> {
+        if self.pending.len() > limits.max_pending {
+            return Err(format!(
+                "feed: {} held-back samples, at most {}",
+                self.pending.len(),
+                limits.max_pending
+            ));
+        }
+        let time = |t: f64| t.abs() <= crate::sensors::MAX_TIME_S;
+        for (name, t) in [
+            ("last_applied", self.last_applied.map(|k| k.0)),
+            ("newest", self.newest),
+            ("last_output", self.last_output),
+        ] {
+            if t.is_some_and(|t| !time(t)) {
+                return Err(format!("feed.{name}: out of range"));
+            }
+        }
+        let (after, before) = (
+            self.last_applied.map_or(f64::NEG_INFINITY, |k| k.0),
+            self.newest.unwrap_or(f64::INFINITY),
+        );
+        for (i, s) in self.pending.iter().enumerate() {
+            if let Some((field, reason)) = s.problem() {
+                return Err(format!("feed.pending[{i}].{field}: {reason}"));
+            }
+            if s.t() < after || s.t() > before {
+                return Err(format!(
+                    "feed.pending[{i}].t: outside last_applied .. newest"
+                ));
+            }
+        }
+        Ok(())
     }
 
     /// Samples held back.
@@ -221,6 +305,33 @@ mod tests {
         feed.take(&mut s, vec![imu(1.20)], &limits);
         assert_eq!(feed.pending(), 1);
         assert_eq!(feed.last_applied, Some((1.10, 3)));
+    }
+
+    #[test]
+    fn a_sample_ahead_of_the_clock_by_more_than_the_jump_limit_is_refused() {
+        let limits = FeedLimits::default();
+        let (mut feed, mut s) = (Feed::default(), session());
+        // a Unix clock is a clock like any other
+        let t0 = 1.7e9;
+        let first = vec![imu(t0), imu(t0 + 0.01), osd(t0 + 9.0)];
+        feed.check(&indexed(first.clone()), &limits)
+            .expect("steps under 10 s");
+        feed.take(&mut s, first, &limits);
+        // within a batch: the step from t0 + 9 to t0 + 25 is the jump
+        let e = feed
+            .check(&indexed(vec![imu(t0 + 10.0), osd(t0 + 25.0)]), &limits)
+            .expect_err("a jump");
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            ("time_jump", "samples.onboard[1].t")
+        );
+        // after a pause of 10 s exactly the stream goes on
+        feed.check(&indexed(vec![imu(t0 + 19.0)]), &limits)
+            .expect("10 s");
+        let e = feed
+            .check(&indexed(vec![imu(1e300)]), &limits)
+            .expect_err("absurd");
+        assert_eq!((e.kind, e.field.as_str()), ("invalid", "samples.imu[0].t"));
     }
 
     #[test]

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use super::{
     BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults,
-    VehicleCalibration, metrics, report, snapshot,
+    SnapshotKeys, VehicleCalibration, metrics, report, snapshot,
 };
 use crate::geo::EnuFrame;
 use crate::sensors::Sample;
@@ -69,6 +69,7 @@ pub struct Managed {
     last_seen: Instant,
     integrity: super::Integrity,
     fallback: Vec<String>,
+    keys: Arc<SnapshotKeys>,
 }
 
 impl std::fmt::Debug for Managed {
@@ -97,7 +98,21 @@ impl Managed {
             .monitors()
             .map(|(_, m)| m.suspensions())
             .collect();
+        let (session_before, feed_before) = (self.session.mark(), self.feed.clone());
         let poses = self.feed.take(&mut self.session, batch, &self.limits);
+        if !self.session.is_finite() {
+            self.session.rewind(session_before);
+            self.feed = feed_before;
+            let e = BatchError {
+                field: "samples".into(),
+                reason: "the batch would leave the filter non-finite; refused, the session \
+                         is as it was"
+                    .into(),
+                kind: "diverged",
+            };
+            *self.rejected.entry(e.kind.to_string()).or_default() += 1;
+            return Err(e);
+        }
         for ((name, m), was) in self.session.monitors().zip(before) {
             metrics::suspended(name, m.suspensions() - was);
         }
@@ -110,11 +125,13 @@ impl Managed {
         self.session.pose().map(|p| self.report(p))
     }
 
-    /// The session as bytes (`driftless-snapshot/1`, JSON): filter, estimator state,
-    /// held-back samples, counters. [`SessionManager::open`] with these bytes continues
-    /// it, on this server or another.
+    /// The session as bytes (`driftless-snapshot/2`, JSON signed with the server's
+    /// key): filter, estimator state, held-back samples, counters.
+    /// [`SessionManager::open`] with these bytes continues it, on this server or another
+    /// that shares its snapshot keys, for the same vehicle.
     pub fn snapshot(&self) -> Vec<u8> {
         snapshot::encode(
+            &self.keys,
             &self.info.vehicle_id,
             &self.session,
             &self.feed,
@@ -127,7 +144,8 @@ impl Managed {
             field: "snapshot".into(),
             reason,
         };
-        let doc = snapshot::decode(bytes).map_err(bad)?;
+        let doc = snapshot::decode(bytes, &self.keys, &self.info.vehicle_id, &self.limits)
+            .map_err(bad)?;
         self.session.restore(&doc.session).map_err(bad)?;
         self.feed = doc.feed;
         self.rejected = doc.rejected;
@@ -242,7 +260,7 @@ pub struct SessionManager {
     registry: SourceRegistry,
     limits: ManagerLimits,
     default_source: String,
-    next: AtomicU64,
+    keys: Arc<SnapshotKeys>,
 }
 
 fn build(
@@ -263,6 +281,29 @@ fn build(
     Ok(Session::new(spec.config(), registry.make(source, &spec.geometry)?).with_fallback(chain))
 }
 
+/// A new session id: 128 random bits from the operating system, in hex, so that ids
+/// neither repeat across restarts and replicas nor tell a client anything about other
+/// sessions. Should the system's generator fail, the time and a process-wide counter
+/// stand in (unique, though guessable), and it says so.
+fn session_id() -> String {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let mut bytes = [0u8; 16];
+    if let Err(e) = getrandom::fill(&mut bytes) {
+        tracing::error!("the system's random generator failed ({e}): session ids are guessable");
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        bytes[..8].copy_from_slice(&(nanos as u64).to_le_bytes());
+        bytes[8..].copy_from_slice(&NEXT.fetch_add(1, Ordering::Relaxed).to_le_bytes());
+    }
+    let mut id = String::with_capacity(33);
+    id.push('s');
+    for b in bytes {
+        id.push_str(&format!("{b:02x}"));
+    }
+    id
+}
+
 /// Locks a session; a session whose lock was poisoned by a panic is still readable
 /// (its own state may be odd, no other session is touched).
 fn lock(s: &Shared) -> MutexGuard<'_, Managed> {
@@ -270,20 +311,22 @@ fn lock(s: &Shared) -> MutexGuard<'_, Managed> {
 }
 
 impl SessionManager {
-    /// A manager making sources from `registry`, `default_source` when an open names none.
+    /// A manager making sources from `registry`, `default_source` when an open names
+    /// none, signing and checking snapshots with `keys`.
     pub fn new(
         registry: SourceRegistry,
         limits: ManagerLimits,
         default_source: &str,
+        keys: SnapshotKeys,
     ) -> SessionManager {
         SessionManager {
+            keys: Arc::new(keys),
             sessions: Mutex::new(HashMap::new()),
             by_vehicle: Mutex::new(HashMap::new()),
             calibrations: Mutex::new(CalibrationStore::default()),
             registry,
             limits,
             default_source: default_source.into(),
-            next: AtomicU64::new(1),
         }
     }
 
@@ -311,8 +354,10 @@ impl SessionManager {
                 None => format!("{}:{}", spec.source, spec.model),
             };
         }
-        if let Some(id) = self.lock_vehicles().get(&spec.vehicle_id).cloned()
-            && let Some(s) = self.lock_sessions().get(&id).cloned()
+        let live = self.lock_vehicles().get(&spec.vehicle_id).cloned();
+        if !spec.fresh
+            && let Some(id) = &live
+            && let Some(s) = self.lock_sessions().get(id).cloned()
         {
             let mut m = lock(&s);
             m.last_seen = Instant::now();
@@ -323,6 +368,12 @@ impl SessionManager {
         self.registry.prepare(&spec.source)?;
         let fallback = self.limits.defaults.fallback.clone();
         let mut session = build(&spec, &self.registry, &spec.source, &fallback)?;
+        if spec.fresh
+            && let Some(id) = &live
+        {
+            // replaced: what it learned is stored, and the new session starts from it
+            let _ = self.close(id);
+        }
         if !spec.fresh_calibration
             && let Some(c) = self.lock_calibrations().get(&spec.vehicle_id)
         {
@@ -333,7 +384,7 @@ impl SessionManager {
         if sessions.len() >= self.limits.max_sessions {
             return Err(ManagerError::Full(self.limits.max_sessions));
         }
-        let id = format!("s{:06}", self.next.fetch_add(1, Ordering::Relaxed));
+        let id = session_id();
         let info = SessionInfo {
             session_id: id.clone(),
             vehicle_id: spec.vehicle_id.clone(),
@@ -355,6 +406,7 @@ impl SessionManager {
             last_seen: Instant::now(),
             integrity: self.limits.defaults.integrity,
             fallback,
+            keys: self.keys.clone(),
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);
@@ -478,8 +530,200 @@ impl SessionManager {
 
 #[cfg(test)]
 mod tests {
+    use nalgebra::Vector3;
+
     use super::*;
-    use crate::session::SourceCalibration;
+    use crate::filter::ImuGrade;
+    use crate::sensors::samples::imu;
+    use crate::sensors::{GnssSample, OnboardSample};
+    use crate::session::{SessionConfig, SourceCalibration};
+    use crate::velocity::NoCorrection;
+
+    /// A managed session of a car filtering with `config`.
+    fn driving(config: SessionConfig) -> Managed {
+        Managed {
+            info: SessionInfo {
+                session_id: session_id(),
+                vehicle_id: "car".into(),
+                source: "none".into(),
+                resumed: false,
+            },
+            spec: OpenSpec::new("car", "none"),
+            session: Session::new(config, Box::new(NoCorrection)),
+            feed: Feed::default(),
+            limits: FeedLimits::default(),
+            frame: None,
+            rejected: BTreeMap::new(),
+            last_seen: Instant::now(),
+            integrity: Default::default(),
+            fallback: Vec::new(),
+            keys: Arc::new(SnapshotKeys::random().expect("key")),
+        }
+    }
+
+    /// 0.1 s from `t0` of a car driving east at 10 m/s, level: IMU at 100 Hz, onboard
+    /// at 50 Hz, a 10 Hz fix.
+    fn tenth(t0: f64) -> Vec<(usize, Sample)> {
+        let mut v: Vec<Sample> = (1..=10).map(|k| imu(t0 + 0.01 * k as f64)).collect();
+        v.extend((1..=5).map(|k| {
+            Sample::Onboard(OnboardSample {
+                t: t0 + 0.02 * k as f64,
+                ..OnboardSample::rolling(10.0, 0.0, 0.0)
+            })
+        }));
+        v.push(Sample::Gnss(GnssSample {
+            t: t0 + 0.1,
+            position: Vector3::new(10.0 * (t0 + 0.1), 0.0, 0.0),
+            sigma: Vector3::new(0.5, 0.5, 1.0),
+        }));
+        v.into_iter().enumerate().collect()
+    }
+
+    fn config() -> SessionConfig {
+        SessionConfig::vehicle(
+            [0.0; 3],
+            [0.0; 3],
+            [0.0; 3],
+            0.8,
+            9.81,
+            ImuGrade::Navigation,
+        )
+    }
+
+    #[test]
+    fn a_batch_that_would_leave_the_filter_non_finite_is_refused_and_changes_nothing() {
+        // the same car filters normally
+        let mut fine = driving(config());
+        for k in 0..50 {
+            fine.push(tenth(0.1 * k as f64)).expect("a standing car");
+        }
+        assert!(fine.session.filter().is_some(), "the filter started");
+        // a process noise that is not a number turns the first prediction's covariance
+        // into NaN: every batch that would start or run the filter is refused whole
+        let mut c = config();
+        c.noise.accel_white = f64::NAN;
+        let mut m = driving(c);
+        let mut refused = 0;
+        for k in 0..50 {
+            let before = m.snapshot();
+            match m.push(tenth(0.1 * k as f64)) {
+                Ok(_) => {}
+                Err(e) => {
+                    assert_eq!((e.kind, e.field.as_str()), ("diverged", "samples"));
+                    refused += 1;
+                    // as it was, but for the refusal's counter
+                    let (mut a, mut b): (serde_json::Value, serde_json::Value) = (
+                        serde_json::from_slice(&before).expect("json"),
+                        serde_json::from_slice(&m.snapshot()).expect("json"),
+                    );
+                    for d in [&mut a, &mut b] {
+                        d["body"]["rejected"] = serde_json::Value::Null;
+                        d["mac"] = serde_json::Value::Null;
+                    }
+                    assert_eq!(a, b, "batch {k} changed the session");
+                }
+            }
+        }
+        assert!(refused > 0, "the filter never ran");
+        assert!(m.session.is_finite());
+        assert_eq!(m.rejected.get("diverged"), Some(&refused));
+    }
+
+    #[test]
+    fn a_clock_that_jumps_is_refused_and_the_vehicles_own_clock_goes_on() {
+        let mut m = driving(config());
+        m.push(tenth(0.0)).expect("first");
+        let mut jumped = tenth(1e6);
+        jumped.truncate(3);
+        let e = m.push(jumped).expect_err("a jump of 1e6 s");
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            ("time_jump", "samples.imu[0].t")
+        );
+        assert!(e.reason.contains("max_time_jump_s"), "{}", e.reason);
+        m.push(tenth(0.1))
+            .expect("the vehicle's own clock still goes on");
+    }
+
+    /// The snapshot's body, changed by `edit` and signed again with the session's key:
+    /// what a server with a bug, or a leaked key, could write.
+    fn resigned(m: &Managed, edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+        let mut doc: serde_json::Value = serde_json::from_slice(&m.snapshot()).expect("json");
+        edit(&mut doc["body"]);
+        let body = serde_json::to_string(&doc["body"]).expect("body");
+        let mac = m.keys.sign(body.as_bytes());
+        format!(
+            "{{\"format\":\"{}\",\"mac\":\"{mac}\",\"body\":{body}}}",
+            crate::session::SNAPSHOT_FORMAT
+        )
+        .into_bytes()
+    }
+
+    #[test]
+    fn a_signed_snapshot_is_still_checked_value_by_value() {
+        let mut m = driving(config());
+        for k in 0..50 {
+            m.push(tenth(0.1 * k as f64)).expect("driving");
+        }
+        let fresh = || driving(config());
+        let load = |bytes: Vec<u8>| {
+            let mut n = fresh();
+            n.keys = m.keys.clone();
+            n.restore(&bytes).map_err(|e| e.to_string())
+        };
+        load(resigned(&m, |_| {})).expect("the snapshot as taken");
+        assert!(
+            m.session.filter().is_some(),
+            "a running filter in the snapshot"
+        );
+        type Edit = Box<dyn FnOnce(&mut serde_json::Value)>;
+        let cases: Vec<(&str, Edit)> = vec![
+            (
+                "not positive definite",
+                Box::new(|b| b["session"]["filter"]["p"][0] = (-1.0).into()),
+            ),
+            (
+                "beyond 1e14",
+                Box::new(|b| b["session"]["filter"]["p"][0] = 1e308.into()),
+            ),
+            (
+                "not a unit quaternion",
+                Box::new(|b| {
+                    b["session"]["filter"]["x"]["q"] = serde_json::json!([0.0, 0.0, 0.0, 0.0])
+                }),
+            ),
+            (
+                "feed: 30000 held-back samples",
+                Box::new(|b| {
+                    let one = serde_json::json!({"imu": {"t": 5.0, "accel": [0.0, 0.0, 9.8], "gyro": [0.0, 0.0, 0.0]}});
+                    b["feed"]["pending"] = serde_json::Value::Array(vec![one; 30_000]);
+                }),
+            ),
+            (
+                "feed.last_applied: out of range",
+                Box::new(|b| b["feed"]["last_applied"] = serde_json::json!([1e300, 3])),
+            ),
+            (
+                "another vehicle",
+                Box::new(|b| b["vehicle_id"] = "car-2".into()),
+            ),
+        ];
+        for (why, edit) in cases {
+            let e = load(resigned(&m, edit)).expect_err(why);
+            assert!(e.starts_with("snapshot: ") && e.contains(why), "{why}: {e}");
+        }
+    }
+
+    #[test]
+    fn session_ids_are_128_random_bits() {
+        let ids: std::collections::HashSet<String> = (0..1000).map(|_| session_id()).collect();
+        assert_eq!(ids.len(), 1000);
+        assert!(ids.iter().all(|i| i.len() == 33 && i.starts_with('s')));
+        assert!(
+            ids.iter()
+                .all(|i| i[1..].chars().all(|c| c.is_ascii_hexdigit()))
+        );
+    }
 
     fn one(source: &str, seconds: f64) -> VehicleCalibration {
         let c = SourceCalibration {

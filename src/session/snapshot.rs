@@ -1,17 +1,20 @@
 //! Snapshots: everything of a session that changes as it runs, as bytes that continue
-//! it on this server or another (`driftless-snapshot/1`, JSON).
+//! it on this server or another (`driftless-snapshot/2`: JSON, signed with an HMAC under
+//! the servers' key, bound to its vehicle, checked on load).
 
 use std::collections::BTreeMap;
 
+use hmac::{Hmac, Mac as Mac_};
 use nalgebra::Vector3;
 use serde::Deserialize;
+use sha2::Sha256;
 
-use super::{Calibration, Feed, GnssMonitor, Initializer, Session, Start};
+use super::{Calibration, Feed, FeedLimits, GnssMonitor, Initializer, Session, Start};
 use crate::filter::{Cov, Eskf, ImuMount};
 use crate::velocity::VelocityEstimate;
 
 /// The snapshot format.
-pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/1";
+pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/2";
 
 /// Everything of a session that changes as it runs, for a snapshot; with the same
 /// configuration and source it continues exactly where it was taken.
@@ -153,37 +156,213 @@ impl Session {
 /// its newest GNSS fix and its rejection counters.
 #[derive(Debug, Deserialize)]
 pub(super) struct Document {
-    format: String,
+    vehicle_id: String,
     pub(super) session: SessionSnapshot,
     pub(super) feed: Feed,
     pub(super) rejected: BTreeMap<String, u64>,
 }
 
-/// The bytes of a managed session's snapshot.
+/// The envelope of the bytes: the body exactly as signed.
+#[derive(Deserialize)]
+struct Envelope<'a> {
+    format: String,
+    mac: String,
+    #[serde(borrow)]
+    body: &'a serde_json::value::RawValue,
+}
+
+type Mac = Hmac<Sha256>;
+
+/// The keys of the snapshots' HMAC-SHA256: the first signs, every one is accepted (a
+/// key rotation lists the new key first and the old one after it until no snapshot
+/// under it is left). A snapshot is the filter state of a vehicle: only a server
+/// holding a key may write one.
+#[derive(Clone)]
+pub struct SnapshotKeys(Vec<Vec<u8>>);
+
+impl std::fmt::Debug for SnapshotKeys {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SnapshotKeys({} keys)", self.0.len())
+    }
+}
+
+impl SnapshotKeys {
+    /// The fewest bytes of a key (HMAC-SHA256's output size).
+    pub const MIN_BYTES: usize = 32;
+
+    /// One random key from the operating system: snapshots of this process only.
+    pub fn random() -> Result<SnapshotKeys, String> {
+        let mut key = vec![0u8; Self::MIN_BYTES];
+        getrandom::fill(&mut key).map_err(|e| format!("no random key: {e}"))?;
+        Ok(SnapshotKeys(vec![key]))
+    }
+
+    /// Keys from text: one hex key per line (blank lines and `#` comments ignored), at
+    /// least [`Self::MIN_BYTES`] bytes each; the error names the line, never the key.
+    pub fn from_hex_lines(text: &str) -> Result<SnapshotKeys, String> {
+        let mut keys = Vec::new();
+        for (n, line) in text.lines().enumerate() {
+            let line = line.trim();
+            if line.is_empty() || line.starts_with('#') {
+                continue;
+            }
+            let key = hex::decode(line).map_err(|_| format!("line {}: not hex", n + 1))?;
+            if key.len() < Self::MIN_BYTES {
+                return Err(format!(
+                    "line {}: {} bytes, at least {} needed",
+                    n + 1,
+                    key.len(),
+                    Self::MIN_BYTES
+                ));
+            }
+            keys.push(key);
+        }
+        if keys.is_empty() {
+            return Err("no key".into());
+        }
+        Ok(SnapshotKeys(keys))
+    }
+
+    fn mac(key: &[u8]) -> Mac {
+        // HMAC takes a key of any length
+        <Mac as Mac_>::new_from_slice(key).unwrap_or_else(|_| unreachable!())
+    }
+
+    pub(super) fn sign(&self, body: &[u8]) -> String {
+        let mut m = Self::mac(&self.0[0]);
+        m.update(body);
+        hex::encode(m.finalize().into_bytes())
+    }
+
+    /// Whether `mac` (hex) is the HMAC of `body` under one of the keys (in constant
+    /// time per key).
+    fn verify(&self, body: &[u8], mac: &str) -> bool {
+        let Ok(tag) = hex::decode(mac) else {
+            return false;
+        };
+        self.0.iter().any(|k| {
+            let mut m = Self::mac(k);
+            m.update(body);
+            m.verify_slice(&tag).is_ok()
+        })
+    }
+}
+
+/// The bytes of a managed session's snapshot, signed with the first key.
 pub(super) fn encode(
+    keys: &SnapshotKeys,
     vehicle_id: &str,
     session: &Session,
     feed: &Feed,
     rejected: &BTreeMap<String, u64>,
 ) -> Vec<u8> {
-    let doc = serde_json::json!({
-        "format": SNAPSHOT_FORMAT,
+    let body = serde_json::json!({
         "vehicle_id": vehicle_id,
         "session": session.snapshot(),
         "feed": feed,
         "rejected": rejected,
     });
-    serde_json::to_vec(&doc).unwrap_or_default()
+    let body = serde_json::to_string(&body).unwrap_or_default();
+    let mac = keys.sign(body.as_bytes());
+    format!("{{\"format\":\"{SNAPSHOT_FORMAT}\",\"mac\":\"{mac}\",\"body\":{body}}}").into_bytes()
 }
 
-/// Reads [`encode`]'s bytes; the error says what is wrong with them.
-pub(super) fn decode(bytes: &[u8]) -> Result<Document, String> {
-    let doc: Document = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
-    if doc.format != SNAPSHOT_FORMAT {
+/// Reads [`encode`]'s bytes for `vehicle_id`: the format, the HMAC under one of `keys`,
+/// the vehicle and the feed's bounds; the error says what is wrong (never echoing the
+/// bytes). The session's own state is checked as it is restored.
+pub(super) fn decode(
+    bytes: &[u8],
+    keys: &SnapshotKeys,
+    vehicle_id: &str,
+    limits: &FeedLimits,
+) -> Result<Document, String> {
+    let env: Envelope = serde_json::from_slice(bytes).map_err(|e| {
+        format!(
+            "not a {SNAPSHOT_FORMAT} document (line {} column {})",
+            e.line(),
+            e.column()
+        )
+    })?;
+    if env.format != SNAPSHOT_FORMAT {
         return Err(format!(
             "format {:?}, expected {SNAPSHOT_FORMAT}",
-            doc.format
+            env.format.chars().take(40).collect::<String>()
         ));
     }
+    if !keys.verify(env.body.get().as_bytes(), &env.mac) {
+        return Err(
+            "its signature does not verify: not taken by this server or one sharing its \
+             snapshot keys, or changed since"
+                .into(),
+        );
+    }
+    let doc: Document = serde_json::from_str(env.body.get()).map_err(|e| {
+        let e = e.to_string();
+        e.chars().take(200).collect::<String>()
+    })?;
+    if doc.vehicle_id != vehicle_id {
+        return Err("it is another vehicle's snapshot".into());
+    }
+    doc.feed.check_state(limits)?;
     Ok(doc)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::filter::ImuGrade;
+    use crate::session::SessionConfig;
+    use crate::velocity::NoCorrection;
+
+    fn session() -> Session {
+        let config = SessionConfig::vehicle(
+            [0.0; 3],
+            [0.0; 3],
+            [0.0; 3],
+            0.8,
+            9.81,
+            ImuGrade::Navigation,
+        );
+        Session::new(config, Box::new(NoCorrection))
+    }
+
+    fn keys(byte: u8) -> SnapshotKeys {
+        SnapshotKeys(vec![vec![byte; 32]])
+    }
+
+    #[test]
+    fn a_snapshot_loads_only_under_its_key_for_its_vehicle() {
+        let (s, feed) = (session(), Feed::default());
+        let limits = FeedLimits::default();
+        let bytes = encode(&keys(1), "car-1", &s, &feed, &BTreeMap::new());
+        decode(&bytes, &keys(1), "car-1", &limits).expect("its own");
+        let e = decode(&bytes, &keys(2), "car-1", &limits).expect_err("another key");
+        assert!(e.contains("signature"), "{e}");
+        // a rotation: the new key signs, the old one still verifies
+        let rotated = SnapshotKeys(vec![vec![2; 32], vec![1; 32]]);
+        decode(&bytes, &rotated, "car-1", &limits).expect("old key during rotation");
+        let e = decode(&bytes, &keys(1), "car-2", &limits).expect_err("another vehicle");
+        assert!(e.contains("another vehicle"), "{e}");
+        // one byte of the body changed
+        let text = String::from_utf8(bytes).expect("utf-8");
+        let forged = text.replacen("\"car-1\"", "\"car-9\"", 1);
+        let e = decode(forged.as_bytes(), &keys(1), "car-9", &limits).expect_err("forged");
+        assert!(e.contains("signature"), "{e}");
+    }
+
+    #[test]
+    fn keys_come_from_hex_lines_and_errors_name_the_line_not_the_key() {
+        let k = SnapshotKeys::from_hex_lines(&format!(
+            "# new\n{}\n\n{}\n",
+            "ab".repeat(32),
+            "cd".repeat(40)
+        ))
+        .expect("two keys");
+        assert_eq!(k.0.len(), 2);
+        let e = SnapshotKeys::from_hex_lines(&"ab".repeat(16)).expect_err("short");
+        assert!(e.starts_with("line 1: 16 bytes"), "{e}");
+        let e = SnapshotKeys::from_hex_lines("secret-zz").expect_err("not hex");
+        assert!(!e.contains("secret"), "{e}");
+        assert!(SnapshotKeys::from_hex_lines("# nothing\n").is_err());
+    }
 }

@@ -43,6 +43,9 @@ pub struct OpenSpec {
     pub snapshot: Vec<u8>,
     /// Start without the vehicle's stored calibration (its tyres or sensors changed).
     pub fresh_calibration: bool,
+    /// Replace the vehicle's live session (closed, its calibration kept) instead of
+    /// resuming it: a vehicle whose clock restarted.
+    pub fresh: bool,
 }
 
 /// What a server assumes of a vehicle whose open request does not say, and what it
@@ -118,6 +121,7 @@ impl OpenSpec {
             output_rate_hz: 0.0,
             snapshot: Vec::new(),
             fresh_calibration: false,
+            fresh: false,
         }
     }
 

@@ -231,6 +231,12 @@ impl VelocitySource for Recalibrated {
     fn load(&mut self, state: &serde_json::Value) -> Result<(), String> {
         self.inner.load(state)
     }
+    fn mark(&self) -> super::Mark {
+        self.inner.mark()
+    }
+    fn rewind(&mut self, mark: super::Mark) {
+        self.inner.rewind(mark);
+    }
 }
 
 /// A source's error against the truth at one estimate: time (s), error (m/s), the sigma

@@ -111,4 +111,33 @@ pub trait VelocitySource: Send {
     fn load(&mut self, _state: &serde_json::Value) -> Result<(), String> {
         Ok(())
     }
+    /// A copy of the changing state that [`VelocitySource::rewind`] puts back: the
+    /// session takes one before every batch and rewinds a batch it refuses. The default
+    /// goes through [`VelocitySource::save`]; a source with a large state copies it.
+    fn mark(&self) -> Mark {
+        Mark::new(self.save())
+    }
+    /// Back to the state of [`VelocitySource::mark`] (a mark of another source is
+    /// ignored).
+    fn rewind(&mut self, mark: Mark) {
+        if let Some(state) = mark.take::<serde_json::Value>() {
+            // the source's own save: it loads
+            let _ = self.load(&state);
+        }
+    }
+}
+
+/// A source's state as [`VelocitySource::mark`] copied it.
+pub struct Mark(Box<dyn std::any::Any + Send>);
+
+impl Mark {
+    /// Wraps a state.
+    pub fn new<T: std::any::Any + Send>(state: T) -> Mark {
+        Mark(Box::new(state))
+    }
+
+    /// The state, if it is a `T`.
+    pub fn take<T: std::any::Any>(self) -> Option<T> {
+        self.0.downcast::<T>().ok().map(|b| *b)
+    }
 }

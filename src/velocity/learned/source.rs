@@ -50,6 +50,15 @@ impl Engine {
     }
 }
 
+/// What of a [`Learned`] changes with each sample, for a mark.
+struct Changing {
+    rows: VecDeque<Vec<f32>>,
+    seen: usize,
+    state: MambaState,
+    last_t: Option<f64>,
+    failures: u64,
+}
+
 /// A learned virtual velocity sensor.
 pub struct Learned {
     name: &'static str,
@@ -277,8 +286,18 @@ impl VelocitySource for Learned {
             || s.ssm.len() != self.state.ssm.len()
             || s.rows.len() > self.window
             || s.rows.iter().any(|r| r.len() != m)
+            || s.seen > 1 << 48
         {
             return Err(format!("{} state: does not fit this model", self.name));
+        }
+        let finite = |v: &[f32]| v.iter().all(|x| x.is_finite());
+        if !finite(&s.conv) || !finite(&s.ssm) || s.rows.iter().any(|r| !finite(r)) {
+            return Err(format!("{} state: not finite", self.name));
+        }
+        if s.last_t
+            .is_some_and(|t| t.abs() > crate::sensors::MAX_TIME_S)
+        {
+            return Err(format!("{} state: last_t out of range", self.name));
         }
         self.state = MambaState {
             conv: s.conv,
@@ -288,6 +307,26 @@ impl VelocitySource for Learned {
         self.seen = s.seen;
         self.last_t = s.last_t;
         Ok(())
+    }
+
+    fn mark(&self) -> crate::velocity::Mark {
+        crate::velocity::Mark::new(Changing {
+            rows: self.rows.clone(),
+            seen: self.seen,
+            state: self.state.clone(),
+            last_t: self.last_t,
+            failures: self.failures,
+        })
+    }
+
+    fn rewind(&mut self, mark: crate::velocity::Mark) {
+        if let Some(c) = mark.take::<Changing>() {
+            self.rows = c.rows;
+            self.seen = c.seen;
+            self.state = c.state;
+            self.last_t = c.last_t;
+            self.failures = c.failures;
+        }
     }
 
     fn reset(&mut self) {
