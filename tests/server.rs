@@ -1518,3 +1518,148 @@ fn snapshots_are_signed_bound_to_their_vehicle_and_load_on_a_replica_sharing_the
         );
     });
 }
+
+#[test]
+fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
+    let server = start(&["--max-message-bytes", "65536"]);
+    let drive = fixture("sim-s21-001");
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let shared = client.clone();
+        let refused = |open: pb::OpenSession| {
+            let mut c = shared.clone();
+            async move {
+                let e = c.create_session(open).await.expect_err("refused");
+                assert_eq!(e.code(), tonic::Code::InvalidArgument, "{}", e.message());
+                e.message().to_string()
+            }
+        };
+        let base = || open_for_drive(&drive.meta, "checked", "kinematic", 0.0);
+        let mut o = base();
+        o.gnss_antenna = Some(pb::Mount {
+            position_m: Some(pb::Vector3 {
+                x: 0.0,
+                y: 0.0,
+                z: 1.0,
+            }),
+            rpy_rad: Some(pb::Vector3 {
+                x: 0.0,
+                y: 3.0,
+                z: 0.0,
+            }),
+            auto: false,
+        });
+        assert!(refused(o).await.starts_with("gnss_antenna.rpy_rad"));
+        let mut o = base();
+        o.gnss_antenna = Some(pb::Mount {
+            position_m: Some(pb::Vector3 {
+                x: 0.0,
+                y: 0.0,
+                z: 25.0,
+            }),
+            ..Default::default()
+        });
+        assert!(refused(o).await.starts_with("gnss_antenna.position_m"));
+        for id in ["car\u{202e}1", "car\n1", "car\0", &"v".repeat(129)] {
+            let mut o = base();
+            o.vehicle_id = id.to_string();
+            assert!(refused(o).await.starts_with("vehicle_id"), "{id:?}");
+        }
+        let mut o = base();
+        o.origin = Some(pb::Origin {
+            lat_deg: 48.0,
+            lon_deg: 11.0,
+            alt_m: 1e300,
+        });
+        assert!(refused(o).await.starts_with("origin"));
+        // an unknown bundle: named, the server's folders not
+        let mut o = open_for_drive(&drive.meta, "checked", "evc-mamba", 0.0);
+        o.model = "nope".into();
+        let m = refused(o).await;
+        assert!(m.contains("\"nope\"") || m.contains("nope"), "{m}");
+        assert!(!m.contains('/'), "a server path in {m}");
+        // ids of any length are not echoed whole
+        let long = "x".repeat(10_000);
+        let e = client
+            .get_session(pb::SessionRef { session_id: long })
+            .await
+            .expect_err("unknown");
+        assert_eq!(e.code(), tonic::Code::NotFound);
+        assert!(e.message().len() < 200, "{} bytes", e.message().len());
+        let mut o = base();
+        o.velocity_source = "y".repeat(10_000);
+        let m = refused(o).await;
+        assert!(m.len() < 400, "{} bytes", m.len());
+    });
+
+    // REST: JSON only, and every 4xx answers the JSON error body
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let send = |method: &str, path: &str, content_type: Option<&str>, body: &str| {
+        let url = format!("{}{path}", server.http);
+        let mut req = ureq::http::Request::builder().method(method).uri(url);
+        if let Some(ct) = content_type {
+            req = req.header("content-type", ct);
+        }
+        let mut r = agent
+            .run(req.body(body.to_string()).expect("request"))
+            .expect("answer");
+        let code = r.status().as_u16();
+        let json: serde_json::Value =
+            serde_json::from_str(&r.body_mut().read_to_string().unwrap_or_default())
+                .unwrap_or(serde_json::Value::Null);
+        (code, json)
+    };
+    let open = r#"{"vehicle_id": "rest-checked"}"#;
+    for ct in [Some("text/plain"), Some("application/xml"), None] {
+        let (code, json) = send("POST", "/v1/sessions", ct, open);
+        assert_eq!(code, 415, "{ct:?}: {json}");
+        assert_eq!(json["error"]["field"], "content-type", "{json}");
+    }
+    let (code, json) = send(
+        "POST",
+        "/v1/sessions",
+        Some("application/json; charset=utf-8"),
+        open,
+    );
+    assert_eq!(code, 201, "{json}");
+    let (code, json) = send("PUT", "/v1/sessions", Some("application/json"), open);
+    assert_eq!(
+        (code, json["error"]["field"].as_str()),
+        (405, Some("method")),
+        "{json}"
+    );
+    let big = format!("{{\"vehicle_id\": \"{}\"}}", "b".repeat(70_000));
+    let (code, json) = send("POST", "/v1/sessions", Some("application/json"), &big);
+    assert_eq!(
+        (code, json["error"]["field"].as_str()),
+        (413, Some("body")),
+        "{json}"
+    );
+    let (code, json) = send(
+        "POST",
+        "/v1/sessions",
+        Some("application/json"),
+        r#"{"vehicle_id": "r", "imu": {"position_m": [1, 2, 3, 4]}}"#,
+    );
+    assert_eq!(code, 400, "{json}");
+    assert_eq!(json["error"]["field"], "imu.position_m", "{json}");
+    assert!(
+        json["error"]["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("expected 3 numbers (x, y, z), got 4")),
+        "{json}"
+    );
+    let (code, json) = send(
+        "POST",
+        "/v1/sessions",
+        Some("application/json"),
+        r#"{"vehicle_id": "r", "gnss_antenna": {"rpy_rad": [0, 1, 0]}}"#,
+    );
+    assert_eq!(code, 400, "{json}");
+}

@@ -34,12 +34,36 @@ pub fn grade(name: &str) -> Result<Option<ImuGrade>, ManagerError> {
     if name.is_empty() {
         return Ok(None);
     }
-    name.parse()
-        .map(Some)
-        .map_err(|reason| ManagerError::Invalid {
-            field: "imu_grade".into(),
-            reason,
-        })
+    name.parse().map(Some).map_err(|_| ManagerError::Invalid {
+        field: "imu_grade".into(),
+        reason: format!(
+            "unknown IMU grade {:?} (navigation, tactical, automotive, consumer)",
+            crate::velocity::registry::shown(name)
+        ),
+    })
+}
+
+/// The GNSS antenna's mount: a position only (an antenna is a point; a rotation or
+/// `auto` for it would be silently meaningless, so it is refused).
+fn antenna(m: Option<&pb::Mount>) -> Result<[f64; 3], ManagerError> {
+    let Some(m) = m else {
+        return Ok([0.0; 3]);
+    };
+    if m.rpy_rad
+        .is_some_and(|r| r.x != 0.0 || r.y != 0.0 || r.z != 0.0)
+    {
+        return Err(ManagerError::Invalid {
+            field: "gnss_antenna.rpy_rad".into(),
+            reason: "an antenna is a point: leave its rotation out".into(),
+        });
+    }
+    if m.auto {
+        return Err(ManagerError::Invalid {
+            field: "gnss_antenna.auto".into(),
+            reason: "only the IMU's mount is estimated".into(),
+        });
+    }
+    Ok(arr(m.position_m.as_ref()))
 }
 
 /// An open request into what the manager needs (absent mounts: at the CoG, unrotated).
@@ -54,7 +78,7 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
         imu_rpy: arr(imu.and_then(|m| m.rpy_rad.as_ref())),
         mount_auto: imu.map(|m| m.auto),
         imu_grade: grade(&o.imu_grade)?,
-        antenna: arr(o.gnss_antenna.as_ref().and_then(|m| m.position_m.as_ref())),
+        antenna: antenna(o.gnss_antenna.as_ref())?,
         geometry: Geometry {
             wheelbase_m: vehicle.wheelbase_m,
             cog_to_front_axle_m: vehicle.cog_to_front_axle_m,

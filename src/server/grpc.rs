@@ -28,7 +28,7 @@ pub fn status(e: ManagerError) -> Status {
             Status::invalid_argument(e.to_string())
         }
         ManagerError::Source(
-            SourceError::Unknown(_) | SourceError::Geometry(_) | SourceError::NoBundle(..),
+            SourceError::Unknown(_) | SourceError::Geometry(_) | SourceError::NoBundle(_),
         ) => Status::invalid_argument(e.to_string()),
         ManagerError::Source(SourceError::Model(_)) => Status::failed_precondition(e.to_string()),
         ManagerError::NotFound(_) | ManagerError::NoCalibration => Status::not_found(e.to_string()),

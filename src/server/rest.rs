@@ -88,13 +88,29 @@ fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct MountJson {
-    #[serde(default)]
+    #[serde(default, deserialize_with = "vec3")]
     position_m: [f64; 3],
-    #[serde(default)]
+    #[serde(default, deserialize_with = "vec3")]
     rpy_rad: [f64; 3],
     /// `mount: auto` (IMU only): the session estimates the rotation; `rpy_rad` is ignored.
     #[serde(default)]
     auto: bool,
+}
+
+/// The GNSS antenna: a point, so a position only.
+#[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+struct AntennaJson {
+    #[serde(default, deserialize_with = "vec3")]
+    position_m: [f64; 3],
+}
+
+/// Three numbers, with a message that says so when there are more or fewer.
+fn vec3<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
+    let v: Vec<f64> = Vec::deserialize(d)?;
+    <[f64; 3]>::try_from(v.as_slice()).map_err(|_| {
+        serde::de::Error::custom(format!("expected 3 numbers (x, y, z), got {}", v.len()))
+    })
 }
 
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
@@ -130,7 +146,7 @@ struct OpenJson {
     #[serde(default)]
     imu: Option<MountJson>,
     #[serde(default)]
-    gnss_antenna: MountJson,
+    gnss_antenna: AntennaJson,
     #[serde(default)]
     vehicle: VehicleJson,
     #[serde(default)]
@@ -156,7 +172,9 @@ struct OpenJson {
 #[serde(deny_unknown_fields)]
 struct ImuJson {
     t: f64,
+    #[serde(deserialize_with = "vec3")]
     accel: [f64; 3],
+    #[serde(deserialize_with = "vec3")]
     gyro: [f64; 3],
 }
 
@@ -179,7 +197,9 @@ struct OnboardJson {
 #[serde(deny_unknown_fields)]
 struct GnssJson {
     t: f64,
+    #[serde(deserialize_with = "vec3")]
     position: [f64; 3],
+    #[serde(deserialize_with = "vec3")]
     sigma: [f64; 3],
 }
 
@@ -453,6 +473,62 @@ async fn metrics(State(s): State<Rest>) -> Response {
     }
 }
 
+/// Request bodies are JSON: a POST that does not say so (`Content-Type:
+/// application/json`, or an `application/*+json` type) is refused with 415 before any
+/// byte of it is parsed.
+async fn json_only(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    if req.method() == axum::http::Method::POST {
+        let json = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .map(|v| {
+                let mime = v
+                    .split(';')
+                    .next()
+                    .unwrap_or("")
+                    .trim()
+                    .to_ascii_lowercase();
+                mime == "application/json"
+                    || (mime.starts_with("application/") && mime.ends_with("+json"))
+            })
+            .unwrap_or(false);
+        if !json {
+            return ApiError(
+                StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                "content-type".into(),
+                "request bodies are JSON: send Content-Type: application/json".into(),
+            )
+            .into_response();
+        }
+    }
+    next.run(req).await
+}
+
+/// Every 4xx carries the JSON error body, those that axum answers itself too (405 for a
+/// wrong method, 413 for a body over the limit, a rejected path).
+async fn json_errors(res: Response) -> Response {
+    let status = res.status();
+    let json = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .is_some_and(|v| v.as_bytes().starts_with(b"application/json"));
+    if !status.is_client_error() || json {
+        return res;
+    }
+    let field = match status {
+        StatusCode::PAYLOAD_TOO_LARGE => "body",
+        StatusCode::METHOD_NOT_ALLOWED => "method",
+        StatusCode::URI_TOO_LONG => "uri",
+        _ => "",
+    };
+    let reason = status
+        .canonical_reason()
+        .unwrap_or("client error")
+        .to_ascii_lowercase();
+    ApiError(status, field.into(), reason).into_response()
+}
+
 async fn not_found() -> ApiError {
     ApiError(
         StatusCode::NOT_FOUND,
@@ -512,5 +588,7 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/openapi.json", get(openapi))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(max_body))
+        .layer(axum::middleware::from_fn(json_only))
+        .layer(axum::middleware::map_response(json_errors))
         .with_state(state)
 }

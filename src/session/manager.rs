@@ -454,7 +454,7 @@ impl SessionManager {
         self.lock_sessions()
             .get(id)
             .cloned()
-            .ok_or_else(|| ManagerError::NotFound(id.into()))
+            .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))
     }
 
     /// Runs `f` on a live session under its lock.
@@ -490,7 +490,7 @@ impl SessionManager {
         let s = self
             .lock_sessions()
             .remove(id)
-            .ok_or_else(|| ManagerError::NotFound(id.into()))?;
+            .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))?;
         let (info, learned) = {
             let m = lock(&s);
             (m.info.clone(), m.session.vehicle_calibration())

@@ -95,6 +95,38 @@ pub fn fallback_chain(source: &str, fallback: &[String]) -> Vec<String> {
     out
 }
 
+/// The most characters of a vehicle id.
+pub const MAX_VEHICLE_ID: usize = 128;
+
+/// A vehicle id: 1 to [`MAX_VEHICLE_ID`] characters, none of them a control character
+/// (NUL, newlines, escapes) or an invisible formatting one (bidirectional overrides and
+/// isolates, zero-width characters, the byte-order mark), which would let one id pass
+/// for another in logs, metrics and the operators' views.
+pub fn check_vehicle_id(id: &str) -> Result<(), ManagerError> {
+    let invalid = |reason: String| ManagerError::Invalid {
+        field: "vehicle_id".into(),
+        reason,
+    };
+    let n = id.chars().count();
+    if n == 0 || n > MAX_VEHICLE_ID {
+        return Err(invalid(format!(
+            "must be 1 to {MAX_VEHICLE_ID} characters, not {n}"
+        )));
+    }
+    let invisible = |c: char| matches!(c, '\u{200b}'..='\u{200f}' | '\u{202a}'..='\u{202e}' | '\u{2060}'..='\u{2069}' | '\u{feff}');
+    if let Some((i, c)) = id
+        .chars()
+        .enumerate()
+        .find(|&(_, c)| c.is_control() || invisible(c))
+    {
+        return Err(invalid(format!(
+            "character {i} is U+{:04X}, a control or invisible formatting character",
+            c as u32
+        )));
+    }
+    Ok(())
+}
+
 impl OpenSpec {
     /// This request with what it leaves open taken from `defaults`.
     pub fn with_defaults(mut self, defaults: &SessionDefaults) -> OpenSpec {
@@ -147,8 +179,9 @@ impl OpenSpec {
             field: field.into(),
             reason: reason.into(),
         };
-        if self.vehicle_id.is_empty() || self.vehicle_id.len() > 128 {
-            return Err(invalid("vehicle_id", "must be 1 to 128 characters"));
+        check_vehicle_id(&self.vehicle_id)?;
+        if self.model.chars().count() > 64 {
+            return Err(invalid("model", "at most 64 characters"));
         }
         let finite = |field: &str, v: &[f64]| {
             if v.iter().all(|x| x.is_finite()) {
@@ -160,16 +193,16 @@ impl OpenSpec {
         finite("imu.position_m", &self.imu_position)?;
         finite("imu.rpy_rad", &self.imu_rpy)?;
         finite("gnss_antenna.position_m", &self.antenna)?;
-        if self
-            .imu_position
-            .iter()
-            .chain(&self.antenna)
-            .any(|v| v.abs() > 20.0)
-        {
-            return Err(invalid(
-                "imu.position_m",
-                "a lever arm beyond 20 m is not a car",
-            ));
+        for (field, arm) in [
+            ("imu.position_m", &self.imu_position),
+            ("gnss_antenna.position_m", &self.antenna),
+        ] {
+            if arm.iter().any(|v| v.abs() > 20.0) {
+                return Err(invalid(field, "a lever arm beyond 20 m is not a car"));
+            }
+        }
+        if self.imu_rpy.iter().any(|a| a.abs() > std::f64::consts::PI) {
+            return Err(invalid("imu.rpy_rad", "each angle within ±π rad"));
         }
         self.validate_geometry()?;
         if !(self.gravity > 9.0 && self.gravity < 10.5) {
@@ -179,11 +212,13 @@ impl OpenSpec {
             return Err(invalid("output_rate_hz", "must be within 0 .. 1000"));
         }
         if let Some(o) = self.origin
-            && !(o.lat_deg.abs() <= 90.0 && o.lon_deg.abs() <= 180.0 && o.alt_m.is_finite())
+            && !(o.lat_deg.abs() <= 90.0
+                && o.lon_deg.abs() <= 180.0
+                && (-1000.0..=10_000.0).contains(&o.alt_m))
         {
             return Err(invalid(
                 "origin",
-                "latitude within ±90°, longitude within ±180°",
+                "latitude within ±90°, longitude within ±180°, altitude within -1000 .. 10000 m",
             ));
         }
         Ok(())
@@ -242,9 +277,34 @@ mod tests {
             Err(ManagerError::Invalid { field, .. }) => field,
             other => panic!("expected an invalid field, got {other:?}"),
         };
+        for id in [
+            String::new(),
+            "é".repeat(129),
+            "car\0".into(),
+            "car\n2".into(),
+            "car\u{202e}1-rac".into(),
+            "\u{200b}car".into(),
+        ] {
+            let mut s = ok.clone();
+            s.vehicle_id = id.clone();
+            assert_eq!(field(s), "vehicle_id", "{id:?}");
+        }
         let mut s = ok.clone();
-        s.vehicle_id = String::new();
-        assert_eq!(field(s), "vehicle_id");
+        s.vehicle_id = "é".repeat(128);
+        s.validate().expect("128 characters, 256 bytes");
+        let mut s = ok.clone();
+        s.antenna[2] = 21.0;
+        assert_eq!(field(s), "gnss_antenna.position_m");
+        let mut s = ok.clone();
+        s.imu_rpy[0] = 1e300;
+        assert_eq!(field(s), "imu.rpy_rad");
+        let mut s = ok.clone();
+        s.origin = Some(Geodetic {
+            lat_deg: 48.0,
+            lon_deg: 11.0,
+            alt_m: 1e300,
+        });
+        assert_eq!(field(s), "origin");
         let mut s = ok.clone();
         s.imu_rpy[1] = f64::NAN;
         assert_eq!(field(s), "imu.rpy_rad");

@@ -25,12 +25,25 @@ pub enum SourceError {
     /// channels derived from the geometry).
     #[error("the velocity source needs the vehicle's {0}")]
     Geometry(&'static str),
-    /// No bundle for a learned source.
-    #[error("{0}: no model bundle for {1}")]
-    NoBundle(String, String),
+    /// No bundle of that name under the models folder (the name only: a client is not
+    /// told the server's paths).
+    #[error("no model bundle for {0} under the models folder")]
+    NoBundle(String),
     /// A learned model could not be loaded or run.
     #[error(transparent)]
     Model(#[from] ModelError),
+}
+
+/// The longest source name, bundle and backend included (bytes).
+const MAX_NAME: usize = 128;
+
+/// A client's string for an error message: at most 64 characters, the rest elided.
+pub fn shown(s: &str) -> String {
+    let mut out: String = s.chars().take(64).collect();
+    if out.len() < s.len() {
+        out.push('…');
+    }
+    out
 }
 
 /// Stream mode's default: a velocity update every 5th onboard sample (10 Hz). Chosen on
@@ -192,6 +205,9 @@ impl SourceRegistry {
     /// `NAME[:BUNDLE][@backend]` into the source name, the bundle folder name (by default
     /// the source's) and the backend.
     fn parse(&self, method: &str) -> Result<(String, String, Backend), SourceError> {
+        if method.len() > MAX_NAME {
+            return Err(SourceError::Unknown(shown(method)));
+        }
         let (rest, backend) = match method.split_once('@') {
             None => (method, self.options.backend),
             Some((rest, backend)) => (
@@ -265,10 +281,8 @@ impl SourceRegistry {
         } else if bundle_name == "evc-mamba" {
             Bundle::embedded()
         } else {
-            return Err(SourceError::NoBundle(
-                dir.display().to_string(),
-                bundle_name.into(),
-            ));
+            tracing::debug!("no bundle at {}", dir.display());
+            return Err(SourceError::NoBundle(bundle_name.into()));
         };
         let native = match bundle.meta.architecture {
             Architecture::EvcMamba => Some(Arc::new(Mamba::from_bundle(&bundle)?)),
