@@ -1663,3 +1663,128 @@ fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
     );
     assert_eq!(code, 400, "{json}");
 }
+
+#[test]
+fn a_fresh_server_lists_every_metric_and_counts_calls_by_status() {
+    let server = start(&[]);
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let metrics = || {
+        agent
+            .get(&format!("{}/metrics", server.http))
+            .call()
+            .expect("metrics")
+            .body_mut()
+            .read_to_string()
+            .expect("text")
+    };
+    let fresh = metrics();
+    for line in [
+        "# HELP driftless_grpc_requests_total",
+        "# HELP driftless_rejected_batches_total",
+        "# HELP driftless_sessions",
+        "driftless_rejected_batches_total{reason=\"time_jump\"} 0",
+        "driftless_grpc_requests_total{method=\"CreateSession\",code=\"Ok\"} 0",
+        "driftless_sessions 0",
+    ] {
+        assert!(fresh.contains(line), "{line} missing from\n{fresh}");
+    }
+    let drive = fixture("sim-s21-001");
+    rt().block_on(async {
+        let mut c = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        c.create_session(open_for_drive(&drive.meta, "m-1", "none", 0.0))
+            .await
+            .expect("open");
+        let _ = c
+            .get_session(pb::SessionRef {
+                session_id: "nope".into(),
+            })
+            .await
+            .expect_err("unknown");
+    });
+    let r = agent
+        .post(&format!("{}/v1/sessions", server.http))
+        .header("content-type", "application/json")
+        .send(r#"{"vehicle_id": "m-2", "velocity_source": "none"}"#)
+        .expect("post");
+    assert_eq!(r.status().as_u16(), 201);
+    let after = metrics();
+    for line in [
+        "driftless_grpc_requests_total{method=\"CreateSession\",code=\"Ok\"} 1",
+        "driftless_grpc_requests_total{method=\"GetSession\",code=\"NotFound\"} 1",
+        "driftless_http_requests_total{route=\"/v1/sessions\",method=\"POST\",status=\"201\"} 1",
+        "driftless_sessions 2",
+    ] {
+        assert!(after.contains(line), "{line} missing from\n{after}");
+    }
+}
+
+#[test]
+fn an_oversize_frame_is_refused_in_band_and_a_silent_stream_is_ended() {
+    let server = start(&["--max-message-bytes", "65536", "--stream-idle-s", "1"]);
+    let drive = fixture("sim-s21-001");
+    let all = batches(&drive, (0.0, 0.0));
+    // a batch of about 90 kB: over the limit, under the transport's
+    let mut big = all[0].clone();
+    let one = big.imu[0];
+    big.imu = (0..1500)
+        .map(|k| pb::ImuSample {
+            t: one.t + 1e-5 * k as f64,
+            ..one
+        })
+        .collect();
+    let size = prost::Message::encoded_len(&big);
+    assert!(size > 65_536 && size < 2 * 65_536, "{size}");
+    rt().block_on(async {
+        let mut live = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "big", "kinematic", 0.0),
+        )
+        .await;
+        match live.send(big.clone()).await {
+            server_message::Message::Rejected(r) => {
+                assert_eq!(r.field, "message", "{r:?}");
+                assert!(r.reason.contains("max_message_bytes"), "{r:?}");
+            }
+            other => panic!("expected an in-band refusal, got {other:?}"),
+        }
+        assert!(
+            matches!(
+                live.send(all[1].clone()).await,
+                server_message::Message::Poses(_)
+            ),
+            "the stream goes on"
+        );
+        // far over: the transport gives up on the stream, and says so
+        let mut huge = big.clone();
+        huge.imu = huge.imu.iter().cycle().take(6000).copied().collect();
+        live.tx.send(samples_msg(huge)).await.expect("send");
+        let e = live.answers.message().await.expect_err("ended");
+        assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+
+        // unary: over the limit is OUT_OF_RANGE too
+        let mut c = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connect");
+        let mut open = open_for_drive(&drive.meta, "big-unary", "kinematic", 0.0);
+        open.snapshot = vec![b'x'; 70_000];
+        let e = c.create_session(open).await.expect_err("too large");
+        assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+
+        // a stream that sends nothing after its open is ended after stream_idle_s
+        let mut silent = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "silent", "kinematic", 0.0),
+        )
+        .await;
+        let started = std::time::Instant::now();
+        let e = silent.answers.message().await.expect_err("ended");
+        assert_eq!(e.code(), tonic::Code::DeadlineExceeded, "{e}");
+        assert!(started.elapsed() < std::time::Duration::from_secs(10));
+    });
+}

@@ -67,6 +67,9 @@ pub struct ServeArgs {
     /// File of the snapshots' HMAC keys (hex, one per line; the first signs).
     #[arg(long, env = "DRIFTLESS_SNAPSHOT_KEYS_FILE")]
     snapshot_keys_file: Option<std::path::PathBuf>,
+    /// A stream that sends nothing this long (s) is ended.
+    #[arg(long, env = "DRIFTLESS_STREAM_IDLE_S")]
+    stream_idle_s: Option<f64>,
     /// Largest gRPC message and REST body (bytes).
     #[arg(long, env = "DRIFTLESS_MAX_MESSAGE_BYTES")]
     max_message_bytes: Option<usize>,
@@ -94,6 +97,7 @@ impl ServeArgs {
               backend => backend, max_sessions => max_sessions, max_vehicles => max_vehicles,
               idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
+              stream_idle_s => stream_idle_s,
               max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {
             c.onnxruntime = self.onnxruntime.clone();

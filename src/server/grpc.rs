@@ -8,15 +8,18 @@
 use std::pin::Pin;
 use std::sync::Arc;
 
+use std::time::{Duration, Instant};
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
+
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::session::{ManagerError, SessionManager};
 use crate::velocity::registry::SourceError;
 
 use super::convert;
+use super::metrics;
 use super::proto as pb;
 use super::proto::client_message::Message as In;
 use super::proto::server_message::Message as Out;
@@ -36,62 +39,135 @@ pub fn status(e: ManagerError) -> Status {
     }
 }
 
+/// What bounds a stream.
+#[derive(Debug, Clone, Copy)]
+pub struct StreamLimits {
+    /// Answers queued per stream before the server stops reading it (backpressure).
+    pub queue: usize,
+    /// A stream that sends nothing this long is ended (`DEADLINE_EXCEEDED`).
+    pub idle: Duration,
+    /// The largest message (bytes): a larger one, up to the transport's decoding limit
+    /// ([`StreamLimits::decoding_limit`]), is refused in band and the stream goes on.
+    pub max_message: usize,
+}
+
+impl StreamLimits {
+    /// What the transport decodes at most: twice `max_message`, so that a frame a
+    /// little over the limit is answered in band; beyond it the transport gives up on
+    /// the stream (`OUT_OF_RANGE`), as it must not buffer without bound.
+    pub fn decoding_limit(&self) -> usize {
+        self.max_message.saturating_mul(2)
+    }
+}
+
 /// The service.
 #[derive(Debug, Clone)]
 pub struct Localization {
     manager: Arc<SessionManager>,
-    /// Answers queued per stream before the server stops reading it (backpressure).
-    queue: usize,
+    limits: StreamLimits,
 }
 
 impl Localization {
     /// A service over `manager`.
-    pub fn new(manager: Arc<SessionManager>, queue: usize) -> Localization {
-        Localization { manager, queue }
+    pub fn new(manager: Arc<SessionManager>, limits: StreamLimits) -> Localization {
+        Localization { manager, limits }
+    }
+
+    /// A unary request's size against the limit (`OUT_OF_RANGE`, as the transport's own
+    /// refusal of larger ones).
+    fn fits(&self, m: &impl prost::Message) -> Result<(), Status> {
+        let n = m.encoded_len();
+        if n > self.limits.max_message {
+            return Err(Status::out_of_range(format!(
+                "message: {n} bytes, more than max_message_bytes ({})",
+                self.limits.max_message
+            )));
+        }
+        Ok(())
     }
 }
 
 type Answers = Pin<Box<dyn Stream<Item = Result<pb::ServerMessage, Status>> + Send>>;
 
+/// Runs a unary call, counting it by its status code and timing it.
+async fn timed<T>(
+    rpc: &'static str,
+    call: impl Future<Output = Result<T, Status>>,
+) -> Result<T, Status> {
+    let started = Instant::now();
+    let out = call.await;
+    let code = out.as_ref().map_or_else(Status::code, |_| tonic::Code::Ok);
+    metrics::rpc(rpc, code, started.elapsed());
+    out
+}
+
 fn answer(m: Out) -> Result<pb::ServerMessage, Status> {
     Ok(pb::ServerMessage { message: Some(m) })
 }
 
-/// One stream's loop: read a message, answer it, until the client ends or goes away.
+/// One stream's loop: read a message, answer it, until the client ends or goes away;
+/// the status it ended with (OK when the client ended it).
 async fn drive_stream(
     manager: Arc<SessionManager>,
     mut inbound: Streaming<pb::ClientMessage>,
     tx: mpsc::Sender<Result<pb::ServerMessage, Status>>,
-) {
+    limits: StreamLimits,
+) -> tonic::Code {
     let mut session: Option<String> = None;
+    let end = |status: Status| {
+        let tx = tx.clone();
+        async move {
+            let code = status.code();
+            let _ = tx.send(Err(status)).await;
+            code
+        }
+    };
     loop {
-        let msg = match inbound.message().await {
-            Ok(Some(m)) => m,
-            Ok(None) => break,
-            Err(status) => {
+        let msg = match tokio::time::timeout(limits.idle, inbound.message()).await {
+            Ok(Ok(Some(m))) => m,
+            Ok(Ok(None)) => return tonic::Code::Ok,
+            Ok(Err(status)) => {
+                // the transport gave up on the stream (a frame over its decoding limit,
+                // a reset): say so rather than end with OK
                 tracing::debug!("stream ended: {status}");
-                break;
+                return end(status).await;
+            }
+            Err(_) => {
+                return end(Status::deadline_exceeded(format!(
+                    "no message for {} s (stream_idle_s)",
+                    limits.idle.as_secs_f64()
+                )))
+                .await;
             }
         };
+        let size = prost::Message::encoded_len(&msg);
+        if size > limits.max_message {
+            let reply = answer(Out::Rejected(pb::Rejection {
+                field: "message".into(),
+                reason: format!(
+                    "{size} bytes, more than max_message_bytes ({}): split the batch",
+                    limits.max_message
+                ),
+            }));
+            if tx.send(reply).await.is_err() {
+                return tonic::Code::Cancelled;
+            }
+            continue;
+        }
         let reply = match msg.message {
             Some(In::Open(o)) => match convert::open_spec(&o).and_then(|spec| manager.open(spec)) {
                 Ok(info) => {
                     session = Some(info.session_id.clone());
                     answer(Out::Opened(convert::info(&info)))
                 }
-                Err(e) => {
-                    let _ = tx.send(Err(status(e))).await;
-                    break;
-                }
+                Err(e) => return end(status(e)).await,
             },
             Some(In::Samples(b)) => {
                 let Some(id) = &session else {
-                    let _ = tx
-                        .send(Err(Status::failed_precondition(
-                            "open the session before sending samples",
-                        )))
-                        .await;
-                    break;
+                    return end(Status::failed_precondition(
+                        "open the session before sending samples",
+                    ))
+                    .await;
                 };
                 match convert::samples(&b).and_then(|s| manager.push(id, s)) {
                     Ok(poses) => answer(Out::Poses(pb::PoseBatch {
@@ -104,10 +180,7 @@ async fn drive_stream(
                     Err(ManagerError::Invalid { field, reason }) => {
                         answer(Out::Rejected(pb::Rejection { field, reason }))
                     }
-                    Err(e) => {
-                        let _ = tx.send(Err(status(e))).await;
-                        break;
-                    }
+                    Err(e) => return end(status(e)).await,
                 }
             }
             None => answer(Out::Rejected(pb::Rejection {
@@ -117,7 +190,7 @@ async fn drive_stream(
         };
         // a full queue waits here: the client is not reading, so stop reading it
         if tx.send(reply).await.is_err() {
-            break;
+            return tonic::Code::Cancelled;
         }
     }
 }
@@ -130,8 +203,13 @@ impl pb::localization_server::Localization for Localization {
         &self,
         request: Request<Streaming<pb::ClientMessage>>,
     ) -> Result<Response<Answers>, Status> {
-        let (tx, rx) = mpsc::channel(self.queue);
-        tokio::spawn(drive_stream(self.manager.clone(), request.into_inner(), tx));
+        let (tx, rx) = mpsc::channel(self.limits.queue);
+        let (manager, limits) = (self.manager.clone(), self.limits);
+        tokio::spawn(async move {
+            let started = Instant::now();
+            let code = drive_stream(manager, request.into_inner(), tx, limits).await;
+            metrics::rpc("Stream", code, started.elapsed());
+        });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }
 
@@ -139,65 +217,84 @@ impl pb::localization_server::Localization for Localization {
         &self,
         request: Request<pb::OpenSession>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
-        let spec = convert::open_spec(request.get_ref()).map_err(status)?;
-        let info = self.manager.open(spec).map_err(status)?;
-        Ok(Response::new(convert::info(&info)))
+        timed("CreateSession", async {
+            self.fits(request.get_ref())?;
+            let spec = convert::open_spec(request.get_ref()).map_err(status)?;
+            let info = self.manager.open(spec).map_err(status)?;
+            Ok(Response::new(convert::info(&info)))
+        })
+        .await
     }
 
     async fn get_session(
         &self,
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionState>, Status> {
-        let id = &request.get_ref().session_id;
-        let state = self
-            .manager
-            .with(id, |m| pb::SessionState {
-                info: Some(convert::info(m.info())),
-                pose: m.current().map(|p| convert::pose(&p)),
-                covariance15: m.covariance15().unwrap_or_default(),
-                snapshot: m.snapshot(),
-            })
-            .map_err(status)?;
-        Ok(Response::new(state))
+        timed("GetSession", async {
+            let id = &request.get_ref().session_id;
+            let state = self
+                .manager
+                .with(id, |m| pb::SessionState {
+                    info: Some(convert::info(m.info())),
+                    pose: m.current().map(|p| convert::pose(&p)),
+                    covariance15: m.covariance15().unwrap_or_default(),
+                    snapshot: m.snapshot(),
+                })
+                .map_err(status)?;
+            Ok(Response::new(state))
+        })
+        .await
     }
 
     async fn reset_session(
         &self,
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
-        let info = self
-            .manager
-            .reset(&request.get_ref().session_id)
-            .map_err(status)?;
-        Ok(Response::new(convert::info(&info)))
+        timed("ResetSession", async {
+            let info = self
+                .manager
+                .reset(&request.get_ref().session_id)
+                .map_err(status)?;
+            Ok(Response::new(convert::info(&info)))
+        })
+        .await
     }
 
     async fn close_session(
         &self,
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
-        let info = self
-            .manager
-            .close(&request.get_ref().session_id)
-            .map_err(status)?;
-        Ok(Response::new(convert::info(&info)))
+        timed("CloseSession", async {
+            let info = self
+                .manager
+                .close(&request.get_ref().session_id)
+                .map_err(status)?;
+            Ok(Response::new(convert::info(&info)))
+        })
+        .await
     }
 
     async fn get_vehicle_calibration(
         &self,
         request: Request<pb::VehicleRef>,
     ) -> Result<Response<pb::VehicleCalibration>, Status> {
-        let id = &request.get_ref().vehicle_id;
-        let c = self.manager.vehicle_calibration(id).map_err(status)?;
-        Ok(Response::new(convert::vehicle_calibration(id, &c)))
+        timed("GetVehicleCalibration", async {
+            let id = &request.get_ref().vehicle_id;
+            let c = self.manager.vehicle_calibration(id).map_err(status)?;
+            Ok(Response::new(convert::vehicle_calibration(id, &c)))
+        })
+        .await
     }
 
     async fn list_sessions(
         &self,
         _request: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
-        Ok(Response::new(pb::ListSessionsResponse {
-            sessions: self.manager.list().iter().map(convert::info).collect(),
-        }))
+        timed("ListSessions", async {
+            Ok(Response::new(pb::ListSessionsResponse {
+                sessions: self.manager.list().iter().map(convert::info).collect(),
+            }))
+        })
+        .await
     }
 }

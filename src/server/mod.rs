@@ -4,6 +4,7 @@
 
 mod convert;
 mod grpc;
+mod metrics;
 pub mod proto;
 mod rest;
 
@@ -93,6 +94,8 @@ pub struct ServeConfig {
     pub max_message_bytes: usize,
     /// Answers queued per stream before the server stops reading it.
     pub stream_queue: usize,
+    /// A stream that sends no message this long is ended with `DEADLINE_EXCEEDED` (s).
+    pub stream_idle_s: f64,
     /// HTTP/2 initial stream window (bytes).
     pub http2_stream_window_bytes: u32,
     /// HTTP/2 initial connection window (bytes).
@@ -134,6 +137,7 @@ impl Default for ServeConfig {
             max_pending_samples: 20_000,
             max_message_bytes: 4 << 20,
             stream_queue: 32,
+            stream_idle_s: 60.0,
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
             max_concurrent_streams: 10_000,
@@ -198,6 +202,9 @@ impl ServeConfig {
         }
         if self.stream_queue == 0 {
             return bad("stream_queue", "must be at least 1");
+        }
+        if !(self.stream_idle_s.is_finite() && (1.0..=3600.0).contains(&self.stream_idle_s)) {
+            return bad("stream_idle_s", "must be within 1 .. 3600 s");
         }
         if !(self.shutdown_delay_s.is_finite() && (0.0..=60.0).contains(&self.shutdown_delay_s)) {
             return bad("shutdown_delay_s", "must be within 0 .. 60 s");
@@ -335,6 +342,9 @@ impl Server {
             .set_buckets(&[1e-5, 3e-5, 1e-4, 3e-4, 1e-3, 3e-3, 1e-2, 3e-2, 0.1])
             .ok()
             .and_then(|b| b.install_recorder().ok());
+        if metrics.is_some() {
+            self::metrics::describe();
+        }
         let (health, health_service) = tonic_health::server::health_reporter();
         health
             .set_serving::<LocalizationServer<Localization>>()
@@ -349,12 +359,14 @@ impl Server {
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
             .build_v1alpha()
             .map_err(|e| ServeError::Io(format!("reflection: {e}")))?;
-        let service = LocalizationServer::new(Localization::new(
-            self.manager.clone(),
-            self.config.stream_queue,
-        ))
-        .max_decoding_message_size(self.config.max_message_bytes)
-        .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
+        let limits = grpc::StreamLimits {
+            queue: self.config.stream_queue,
+            idle: Duration::from_secs_f64(self.config.stream_idle_s),
+            max_message: self.config.max_message_bytes,
+        };
+        let service = LocalizationServer::new(Localization::new(self.manager.clone(), limits))
+            .max_decoding_message_size(limits.decoding_limit())
+            .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
 
         // one signal, three listeners: the gRPC and HTTP servers and the evictor
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);

@@ -473,6 +473,21 @@ async fn metrics(State(s): State<Rest>) -> Response {
     }
 }
 
+/// Counts and times every request by its route (the matched pattern, not the path: ids
+/// stay out of the labels) and status.
+async fn timed(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<axum::extract::MatchedPath>()
+        .map_or("unmatched", |p| p.as_str())
+        .to_string();
+    let method = req.method().to_string();
+    let started = std::time::Instant::now();
+    let res = next.run(req).await;
+    super::metrics::http(route, method, res.status().as_u16(), started.elapsed());
+    res
+}
+
 /// Request bodies are JSON: a POST that does not say so (`Content-Type:
 /// application/json`, or an `application/*+json` type) is refused with 415 before any
 /// byte of it is parsed.
@@ -590,5 +605,6 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .layer(DefaultBodyLimit::max(max_body))
         .layer(axum::middleware::from_fn(json_only))
         .layer(axum::middleware::map_response(json_errors))
+        .route_layer(axum::middleware::from_fn(timed))
         .with_state(state)
 }

@@ -4,6 +4,44 @@ use std::time::Duration;
 
 use super::BatchError;
 
+/// The reasons a batch is refused for (`BatchError::kind`).
+const REFUSALS: [&str; 6] = [
+    "not_finite",
+    "invalid",
+    "late",
+    "too_many",
+    "time_jump",
+    "diverged",
+];
+
+/// Describes the session metrics and registers them at zero.
+pub fn describe() {
+    metrics::describe_gauge!("driftless_sessions", "Live sessions");
+    metrics::describe_histogram!(
+        "driftless_batch_seconds",
+        metrics::Unit::Seconds,
+        "Time of one batch under its session's lock"
+    );
+    metrics::describe_counter!("driftless_samples_total", "Samples applied");
+    metrics::describe_counter!(
+        "driftless_rejected_batches_total",
+        "Batches refused, by reason (the session unchanged)"
+    );
+    metrics::describe_counter!(
+        "driftless_source_suspensions_total",
+        "Velocity sources suspended by the source monitor, by source"
+    );
+    metrics::describe_counter!(
+        "driftless_poses_total",
+        "Poses answered, by the velocity source in use"
+    );
+    metrics::gauge!("driftless_sessions").set(0.0);
+    metrics::counter!("driftless_samples_total").absolute(0);
+    for reason in REFUSALS {
+        metrics::counter!("driftless_rejected_batches_total", "reason" => reason).absolute(0);
+    }
+}
+
 /// Live sessions.
 pub(super) fn sessions(n: usize) {
     metrics::gauge!("driftless_sessions").set(n as f64);

@@ -36,6 +36,7 @@ pub use gnss::{GNSS_ERRORS, GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFT
 pub use init::{Initializer, Start};
 pub use integrity::{Integrity, exceeds};
 pub use manager::{Managed, ManagerError, ManagerLimits, SessionInfo, SessionManager};
+pub use metrics::describe as describe_metrics;
 pub use monitor::{SourceMonitor, SourceState};
 pub use report::{Health, MonitorReport, PoseReport};
 pub use rollback::SessionMark;
