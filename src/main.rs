@@ -9,6 +9,12 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+/// mimalloc gives freed memory back to the system (it purges unused pages after a short
+/// delay), where glibc's malloc kept a server's arenas at their peak after every burst
+/// of vehicles (`scripts/bench-memory`, `docs/service.md`).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> ExitCode {
     let args = cli::Cli::parse();
     // Warnings (e.g. an importer leaving a file out) go to stderr; RUST_LOG

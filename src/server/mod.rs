@@ -392,6 +392,7 @@ impl Server {
         {
             let manager = self.manager.clone();
             let mut rx = stop_rx.clone();
+            let exporter = metrics.clone();
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(Duration::from_secs(5));
                 loop {
@@ -400,6 +401,11 @@ impl Server {
                             let n = manager.evict_idle();
                             if n > 0 {
                                 tracing::info!("evicted {n} idle sessions");
+                            }
+                            // the exporter holds every histogram sample until it folds
+                            // them in: without a scrape they would pile up unbounded
+                            if let Some(h) = &exporter {
+                                h.run_upkeep();
                             }
                         }
                         _ = rx.wait_for(|s| *s) => break,

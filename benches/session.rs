@@ -1,0 +1,55 @@
+//! What a batch costs a session, and the share of it that the rollback mark takes
+//! (`session/rollback.rs`: every batch is marked so that one that would leave the filter
+//! non-finite can be undone). A fixture drive is fed to 60 s (the filter running with
+//! the default learned model), then side by side: the mark alone, and a 100 ms batch
+//! applied and rewound (mark, apply, rewind: the steady-state work of a pushed batch).
+
+use std::hint::black_box;
+use std::path::Path;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+
+use driftless::drive::Drive;
+use driftless::eval::open_spec;
+use driftless::sensors::{Sample, in_order};
+use driftless::session::{Feed, FeedLimits, Session};
+use driftless::velocity::registry::{LearnedOptions, SourceRegistry};
+
+fn bench(c: &mut Criterion) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let drive = Drive::load(&root.join("tests/data/drives/sim-s21-000")).expect("fixture drive");
+    let registry = SourceRegistry::new(LearnedOptions {
+        models: root.join("models"),
+        ..Default::default()
+    });
+    let mut samples = drive.samples();
+    in_order(&mut samples);
+    let (before, rest): (Vec<Sample>, Vec<Sample>) =
+        samples.into_iter().partition(|s| s.t() < 60.0);
+    let batch: Vec<Sample> = rest.into_iter().filter(|s| s.t() < 60.1).collect();
+    let limits = FeedLimits::default();
+    let mut g = c.benchmark_group("session");
+    for source in ["kinematic", "evc-mamba"] {
+        let spec = open_spec(&drive.meta, "bench", source);
+        let made = registry.make(source, &spec.geometry).expect("source");
+        let mut session = Session::new(spec.config(), made);
+        let mut feed = Feed::default();
+        feed.take(&mut session, before.clone(), &limits);
+        assert!(session.filter().is_some(), "the filter runs at 60 s");
+        g.bench_function(format!("{source}: rollback mark"), |b| {
+            b.iter(|| black_box(session.mark()))
+        });
+        g.bench_function(format!("{source}: 100 ms batch, marked and rewound"), |b| {
+            b.iter(|| {
+                let (mark, f) = (session.mark(), feed.clone());
+                black_box(feed.take(&mut session, batch.iter().copied(), &limits));
+                session.rewind(mark);
+                feed = f;
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
