@@ -519,7 +519,24 @@ fn the_rest_flow_end_to_end() {
         .get(&format!("{http}/v1/sessions/{id}"))
         .call()
         .expect("get");
-    assert_eq!(json(&mut r)["pose"]["t"].as_f64(), Some(t));
+    // driftless.v1.SessionState: info, pose, the 15x15 covariance, the snapshot
+    let state = json(&mut r);
+    assert_eq!(state["pose"]["t"].as_f64(), Some(t));
+    assert_eq!(state["info"]["session_id"], id.as_str(), "{state}");
+    let cov = state["covariance15"].as_array().expect("covariance15");
+    assert_eq!(cov.len(), 225);
+    assert!(cov[0].as_f64().is_some_and(|v| v > 0.0));
+    let snapshot = state["snapshot"].as_str().expect("snapshot").to_string();
+    // a second session of another vehicle from this one's snapshot: refused
+    let mut other = open.clone();
+    other["vehicle_id"] = "rest-2".into();
+    other["snapshot"] = snapshot.clone().into();
+    let mut r = agent
+        .post(&format!("{http}/v1/sessions"))
+        .send_json(&other)
+        .expect("create");
+    assert_eq!(r.status().as_u16(), 400);
+    assert_eq!(json(&mut r)["error"]["field"], "snapshot");
     let mut r = agent
         .get(&format!("{http}/v1/sessions"))
         .call()
@@ -539,6 +556,34 @@ fn the_rest_flow_end_to_end() {
         .call()
         .expect("get closed");
     assert_eq!(r.status().as_u16(), 404);
+    // the vehicle's snapshot continues it: the same pose
+    let mut again = open.clone();
+    again["snapshot"] = snapshot.into();
+    let mut r = agent
+        .post(&format!("{http}/v1/sessions"))
+        .send_json(&again)
+        .expect("create from the snapshot");
+    assert_eq!(r.status().as_u16(), 201);
+    let id = json(&mut r)["session_id"].as_str().expect("id").to_string();
+    let mut r = agent
+        .get(&format!("{http}/v1/sessions/{id}"))
+        .call()
+        .expect("get");
+    assert_eq!(json(&mut r)["pose"]["t"].as_f64(), Some(t), "continued");
+    // reset: back to uninitialised
+    let mut r = agent
+        .post(&format!("{http}/v1/sessions/{id}/reset"))
+        .send_empty()
+        .expect("reset");
+    assert_eq!(r.status().as_u16(), 200);
+    assert_eq!(json(&mut r)["session_id"], id.as_str());
+    let mut r = agent
+        .get(&format!("{http}/v1/sessions/{id}"))
+        .call()
+        .expect("get");
+    let state = json(&mut r);
+    assert!(state["pose"].is_null(), "{state}");
+    assert_eq!(state["covariance15"].as_array().map(Vec::len), Some(0));
     for path in ["/healthz", "/readyz"] {
         assert_eq!(
             agent

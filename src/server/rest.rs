@@ -166,6 +166,9 @@ struct OpenJson {
     /// restarted); the old one is closed.
     #[serde(default)]
     fresh: bool,
+    /// A snapshot from `GET /v1/sessions/{id}` to continue from (base64).
+    #[serde(default)]
+    snapshot: String,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
@@ -370,7 +373,18 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         }),
         gravity: o.gravity_mps2.unwrap_or(crate::units::G),
         output_rate_hz: o.output_rate_hz,
-        snapshot: Vec::new(),
+        snapshot: {
+            use base64::Engine;
+            base64::engine::general_purpose::STANDARD
+                .decode(o.snapshot.as_bytes())
+                .map_err(|_| {
+                    ApiError(
+                        StatusCode::BAD_REQUEST,
+                        "snapshot".into(),
+                        "not base64".into(),
+                    )
+                })?
+        },
         fresh_calibration: o.fresh_calibration,
         fresh: o.fresh,
     };
@@ -402,15 +416,29 @@ async fn push(
     )
 }
 
-/// The session and its current pose.
+/// The session as `driftless.v1.SessionState`: its info, current pose, the 15x15
+/// navigation covariance (row-major; empty before the filter starts) and its snapshot
+/// (base64, as proto3's JSON mapping writes bytes).
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"session\": SessionInfo, \"pose\": Pose | null}`"), (status = 404, description = "unknown session")))]
+    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session")))]
 async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
-    let v = s.manager.with(
-        &id,
-        |m| json!({"session": info(m.info()), "pose": m.current().map(|p| pose_json(&p))}),
-    )?;
+    use base64::Engine;
+    let v = s.manager.with(&id, |m| {
+        json!({
+            "info": info(m.info()),
+            "pose": m.current().map(|p| pose_json(&p)),
+            "covariance15": m.covariance15().unwrap_or_default(),
+            "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
+        })
+    })?;
     Ok(axum::Json(v).into_response())
+}
+
+/// Back to uninitialised with the same configuration (`ResetSession`).
+#[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
+    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session")))]
+async fn reset(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    Ok(axum::Json(info(&s.manager.reset(&id)?)).into_response())
 }
 
 /// Closes a session.
@@ -488,11 +516,16 @@ async fn timed(req: axum::extract::Request, next: axum::middleware::Next) -> Res
     res
 }
 
-/// Request bodies are JSON: a POST that does not say so (`Content-Type:
+/// Request bodies are JSON: a POST with a body that does not say so (`Content-Type:
 /// application/json`, or an `application/*+json` type) is refused with 415 before any
-/// byte of it is parsed.
+/// byte of it is parsed. A POST without a body (a reset) needs no type.
 async fn json_only(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
-    if req.method() == axum::http::Method::POST {
+    let headers = req.headers();
+    let empty = headers.get(header::TRANSFER_ENCODING).is_none()
+        && headers
+            .get(header::CONTENT_LENGTH)
+            .is_none_or(|v| v.as_bytes() == b"0");
+    if req.method() == axum::http::Method::POST && !empty {
         let json = req
             .headers()
             .get(header::CONTENT_TYPE)
@@ -563,6 +596,7 @@ async fn not_found() -> ApiError {
         create,
         push,
         get_one,
+        reset,
         delete,
         list,
         vehicle_calibration,
@@ -596,6 +630,7 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/v1/sessions", get(list).post(create))
         .route("/v1/sessions/{id}", get(get_one).delete(delete))
         .route("/v1/sessions/{id}/samples", axum::routing::post(push))
+        .route("/v1/sessions/{id}/reset", axum::routing::post(reset))
         .route("/v1/vehicles/{id}/calibration", get(vehicle_calibration))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
