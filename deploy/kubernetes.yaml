@@ -19,6 +19,9 @@ data:
     max_sessions = 500
     idle_timeout_s = 120.0
     shutdown_grace_s = 20.0
+    # the replicas share the snapshots' HMAC keys, so that a vehicle's snapshot taken
+    # on one continues on another (the Secret: deploy/README.md)
+    snapshot_keys_file = "/etc/driftless-keys/snapshot.keys"
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -87,10 +90,16 @@ spec:
             - name: config
               mountPath: /etc/driftless
               readOnly: true
+            - name: snapshot-keys
+              mountPath: /etc/driftless-keys
+              readOnly: true
       volumes:
         - name: config
           configMap:
             name: driftless
+        - name: snapshot-keys
+          secret:
+            secretName: driftless-snapshot-keys
 ---
 apiVersion: v1
 kind: Service

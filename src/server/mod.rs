@@ -24,8 +24,12 @@ use crate::velocity::learned::Mode;
 use crate::velocity::registry::{Backend, LearnedOptions, SourceRegistry};
 
 pub use convert::{batch as wire_batch, open_message};
+/// The decoders of what a client sends (wire messages into the session's types), public
+/// for the fuzz tests (`tests/fuzz.rs`).
+pub use convert::{open_spec as open_from_wire, samples as samples_from_wire};
 pub use grpc::Localization;
 pub use rest::pose_json;
+pub use rest::{Rest, router as rest_router};
 
 /// Errors starting or running the server.
 #[derive(Debug, thiserror::Error)]

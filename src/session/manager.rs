@@ -715,6 +715,75 @@ mod tests {
     }
 
     #[test]
+    fn mutated_snapshots_signed_with_the_key_never_panic_or_load_a_broken_session() {
+        // what a leaked key or a buggy server could write: the body mutated byte by
+        // byte (the fuzz tests' mutations, tests/fuzz.rs), then signed again
+        let mut m = driving(config());
+        for k in 0..50 {
+            m.push(tenth(0.1 * k as f64)).expect("driving");
+        }
+        let body: serde_json::Value = serde_json::from_slice(&m.snapshot()).expect("json");
+        let body = serde_json::to_vec(&body["body"]).expect("body");
+        let mut x: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let execs = std::env::var("DRIFTLESS_FUZZ_EXECS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(200usize);
+        let edges: [&[u8]; 6] = [b"1e308", b"-1", b"NaN", b"null", b"0", b"[]"];
+        let (mut loaded, mut refused) = (0, 0);
+        for _ in 0..execs {
+            let mut b = body.clone();
+            for _ in 0..=(next() % 3) {
+                let at = (next() as usize) % b.len();
+                match next() % 4 {
+                    0 => b[at] = next() as u8,
+                    1 => {
+                        // a number's digit made another digit
+                        if b[at].is_ascii_digit() {
+                            b[at] = b'0' + (next() % 10) as u8;
+                        }
+                    }
+                    2 => {
+                        let e = edges[(next() as usize) % edges.len()];
+                        let end = (at + e.len()).min(b.len());
+                        b.splice(at..end, e.iter().copied());
+                    }
+                    _ => b.truncate(at.max(1)),
+                }
+            }
+            let Ok(text) = String::from_utf8(b) else {
+                continue;
+            };
+            let mac = m.keys.sign(text.as_bytes());
+            let bytes = format!(
+                "{{\"format\":\"{}\",\"mac\":\"{mac}\",\"body\":{text}}}",
+                crate::session::SNAPSHOT_FORMAT
+            );
+            let mut n = driving(config());
+            n.keys = m.keys.clone();
+            match n.restore(bytes.as_bytes()) {
+                Ok(()) => {
+                    loaded += 1;
+                    assert!(n.session.is_finite(), "a loaded snapshot is finite");
+                    let _ = n.push(tenth(5.0));
+                    assert!(n.session.is_finite());
+                }
+                Err(_) => refused += 1,
+            }
+        }
+        assert!(
+            loaded > 0 && refused > 0,
+            "{loaded} loaded, {refused} refused"
+        );
+    }
+
+    #[test]
     fn session_ids_are_128_random_bits() {
         let ids: std::collections::HashSet<String> = (0..1000).map(|_| session_id()).collect();
         assert_eq!(ids.len(), 1000);
