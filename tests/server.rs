@@ -1833,3 +1833,35 @@ fn an_oversize_frame_is_refused_in_band_and_a_silent_stream_is_ended() {
         assert!(started.elapsed() < std::time::Duration::from_secs(10));
     });
 }
+
+#[test]
+fn a_client_that_never_finishes_its_headers_is_dropped() {
+    use std::io::{Read, Write};
+    let server = start(&["--http-header-timeout-s", "1"]);
+    let addr = server.http.trim_start_matches("http://").to_string();
+    let mut c = std::net::TcpStream::connect(&addr).expect("connect");
+    c.set_read_timeout(Some(std::time::Duration::from_secs(20)))
+        .expect("timeout");
+    c.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        .expect("half a request");
+    let started = std::time::Instant::now();
+    let mut buf = [0u8; 256];
+    // the server closes it (with or without a 408) instead of waiting for the rest
+    let closed = loop {
+        match c.read(&mut buf) {
+            Ok(0) => break true,
+            Ok(_) => continue,
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => break true,
+            Err(_) => break false,
+        }
+    };
+    assert!(closed, "the connection was held");
+    assert!(started.elapsed() < std::time::Duration::from_secs(15));
+    // a whole request still works
+    let mut c = std::net::TcpStream::connect(&addr).expect("connect");
+    c.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        .expect("request");
+    let mut text = String::new();
+    c.read_to_string(&mut text).expect("answer");
+    assert!(text.starts_with("HTTP/1.1 200"), "{text}");
+}

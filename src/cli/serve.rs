@@ -67,6 +67,9 @@ pub struct ServeArgs {
     /// File of the snapshots' HMAC keys (hex, one per line; the first signs).
     #[arg(long, env = "DRIFTLESS_SNAPSHOT_KEYS_FILE")]
     snapshot_keys_file: Option<std::path::PathBuf>,
+    /// An HTTP client that has not sent its headers this long (s) is dropped.
+    #[arg(long, env = "DRIFTLESS_HTTP_HEADER_TIMEOUT_S")]
+    http_header_timeout_s: Option<f64>,
     /// A stream that sends nothing this long (s) is ended.
     #[arg(long, env = "DRIFTLESS_STREAM_IDLE_S")]
     stream_idle_s: Option<f64>,
@@ -97,7 +100,7 @@ impl ServeArgs {
               backend => backend, max_sessions => max_sessions, max_vehicles => max_vehicles,
               idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
-              stream_idle_s => stream_idle_s,
+              stream_idle_s => stream_idle_s, http_header_timeout_s => http_header_timeout_s,
               max_message_bytes => max_message_bytes);
         if self.onnxruntime.is_some() {
             c.onnxruntime = self.onnxruntime.clone();

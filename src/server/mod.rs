@@ -100,6 +100,8 @@ pub struct ServeConfig {
     pub stream_queue: usize,
     /// A stream that sends no message this long is ended with `DEADLINE_EXCEEDED` (s).
     pub stream_idle_s: f64,
+    /// An HTTP client that has not sent its request headers this long is dropped (s).
+    pub http_header_timeout_s: f64,
     /// HTTP/2 initial stream window (bytes).
     pub http2_stream_window_bytes: u32,
     /// HTTP/2 initial connection window (bytes).
@@ -142,6 +144,7 @@ impl Default for ServeConfig {
             max_message_bytes: 4 << 20,
             stream_queue: 32,
             stream_idle_s: 60.0,
+            http_header_timeout_s: 10.0,
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
             max_concurrent_streams: 10_000,
@@ -210,6 +213,11 @@ impl ServeConfig {
         if !(self.stream_idle_s.is_finite() && (1.0..=3600.0).contains(&self.stream_idle_s)) {
             return bad("stream_idle_s", "must be within 1 .. 3600 s");
         }
+        if !(self.http_header_timeout_s.is_finite()
+            && (0.1..=300.0).contains(&self.http_header_timeout_s))
+        {
+            return bad("http_header_timeout_s", "must be within 0.1 .. 300 s");
+        }
         if !(self.shutdown_delay_s.is_finite() && (0.0..=60.0).contains(&self.shutdown_delay_s)) {
             return bad("shutdown_delay_s", "must be within 0 .. 60 s");
         }
@@ -261,6 +269,60 @@ impl ServeConfig {
             gnss_error_model: None,
         })
     }
+}
+
+/// Serves the HTTP port: HTTP/1.1 and h2c, upgrades, a bound on how long a client may
+/// take to send its request headers (a half-sent request is dropped after it, not held),
+/// and on `stop` no new connections while the open ones finish.
+async fn serve_http(
+    listener: TcpListener,
+    app: axum::Router,
+    header_timeout: Duration,
+    stop: impl Future<Output = ()>,
+) -> std::io::Result<()> {
+    use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
+    use hyper_util::server::conn::auto::Builder;
+    use hyper_util::server::graceful::GracefulShutdown;
+    use hyper_util::service::TowerToHyperService;
+
+    let mut builder = Builder::new(TokioExecutor::new());
+    builder
+        .http1()
+        .timer(TokioTimer::new())
+        .header_read_timeout(header_timeout);
+    builder.http2().timer(TokioTimer::new());
+    let graceful = GracefulShutdown::new();
+    tokio::pin!(stop);
+    loop {
+        tokio::select! {
+            accepted = listener.accept() => {
+                let stream = match accepted {
+                    Ok((stream, _)) => stream,
+                    Err(e) => {
+                        // out of descriptors and the like: let them drain
+                        tracing::warn!("HTTP accept: {e}");
+                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        continue;
+                    }
+                };
+                let _ = stream.set_nodelay(true);
+                let service = TowerToHyperService::new(app.clone());
+                let conn = builder
+                    .serve_connection_with_upgrades(TokioIo::new(stream), service)
+                    .into_owned();
+                let conn = graceful.watch(conn);
+                tokio::spawn(async move {
+                    if let Err(e) = conn.await {
+                        tracing::debug!("HTTP connection: {e}");
+                    }
+                });
+            }
+            _ = &mut stop => break,
+        }
+    }
+    drop(listener);
+    graceful.shutdown().await;
+    Ok(())
 }
 
 /// A bound, not yet serving server.
@@ -438,9 +500,14 @@ impl Server {
             },
             self.config.max_message_bytes,
         );
-        let http = axum::serve(self.http, app).with_graceful_shutdown(wait(stop_rx.clone()));
+        let http = serve_http(
+            self.http,
+            app,
+            Duration::from_secs_f64(self.config.http_header_timeout_s),
+            wait(stop_rx.clone()),
+        );
         let grpc = tokio::spawn(grpc);
-        let http = tokio::spawn(async move { http.await });
+        let http = tokio::spawn(http);
         let mut rx = stop_rx;
         let drained = async {
             let g = grpc.await;
