@@ -315,29 +315,14 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
         assert_eq!(e.code(), tonic::Code::NotFound);
 
         // a stream: good batches, then NaN, a batch from the past, an empty message
-        let open = open_for_drive(&drive.meta, "careful", "kinematic", 0.0);
-        let (tx, rx) = mpsc::channel(4);
-        tx.send(pb::ClientMessage {
-            message: Some(client_message::Message::Open(open)),
-        })
-        .await
-        .expect("open");
-        let mut answers = client
-            .stream(ReceiverStream::new(rx))
-            .await
-            .expect("stream")
-            .into_inner();
-        let Some(server_message::Message::Opened(info)) = answers
-            .message()
-            .await
-            .expect("opened")
-            .and_then(|m| m.message)
-        else {
-            panic!("not opened")
-        };
+        let mut live = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "careful", "kinematic", 0.0),
+        )
+        .await;
+        let info = live.opened.clone();
         for b in &all[..300] {
-            tx.send(samples_msg(b.clone())).await.expect("send");
-            answers.message().await.expect("answer");
+            live.send(b.clone()).await;
         }
         let state = |c: &mut LocalizationClient<tonic::transport::Channel>| {
             let id = info.session_id.clone();
@@ -359,8 +344,9 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
             (samples_msg(past), "samples.imu[0].t"),
             (pb::ClientMessage { message: None }, "message"),
         ] {
-            tx.send(msg).await.expect("send");
-            match answers
+            live.tx.send(msg).await.expect("send");
+            match live
+                .answers
                 .message()
                 .await
                 .expect("answer")
@@ -377,14 +363,9 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
         );
         assert_eq!(before.covariance15, after.covariance15);
         // and the stream goes on
-        tx.send(samples_msg(all[300].clone())).await.expect("send");
         assert!(matches!(
-            answers
-                .message()
-                .await
-                .expect("answer")
-                .and_then(|m| m.message),
-            Some(server_message::Message::Poses(_))
+            live.send(all[300].clone()).await,
+            server_message::Message::Poses(_)
         ));
     });
 
