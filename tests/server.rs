@@ -130,20 +130,11 @@ async fn stream(
     open: pb::OpenSession,
     batches: Vec<pb::SampleBatch>,
 ) -> Vec<server_message::Message> {
-    let mut client = LocalizationClient::connect(url.to_string())
-        .await
-        .expect("connect");
-    let (tx, rx) = mpsc::channel(8);
-    tx.send(pb::ClientMessage {
-        message: Some(client_message::Message::Open(open)),
-    })
-    .await
-    .expect("send open");
-    let mut answers = client
-        .stream(ReceiverStream::new(rx))
-        .await
-        .expect("stream")
-        .into_inner();
+    let Live {
+        tx,
+        mut answers,
+        opened,
+    } = Live::open(url, open).await;
     let sender = tokio::spawn(async move {
         for b in batches {
             if tx.send(samples_msg(b)).await.is_err() {
@@ -151,7 +142,7 @@ async fn stream(
             }
         }
     });
-    let mut out = Vec::new();
+    let mut out = vec![server_message::Message::Opened(opened)];
     while let Some(m) = answers.message().await.expect("answer") {
         out.extend(m.message);
     }
