@@ -255,22 +255,12 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
-    use crate::filter::ImuGrade;
     use crate::sensors::GnssSample;
     use crate::sensors::samples::{imu, osd};
-    use crate::session::SessionConfig;
     use crate::velocity::NoCorrection;
 
     fn session() -> Session {
-        let config = SessionConfig::vehicle(
-            [0.0; 3],
-            [0.0; 3],
-            [0.0; 3],
-            0.8,
-            9.81,
-            ImuGrade::Navigation,
-        );
-        Session::new(config, Box::new(NoCorrection))
+        Session::new(crate::session::test_config(), Box::new(NoCorrection))
     }
 
     fn indexed(v: Vec<Sample>) -> Vec<(usize, Sample)> {

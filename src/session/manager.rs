@@ -533,7 +533,6 @@ mod tests {
     use nalgebra::Vector3;
 
     use super::*;
-    use crate::filter::ImuGrade;
     use crate::sensors::samples::imu;
     use crate::sensors::{GnssSample, OnboardSample};
     use crate::session::{SessionConfig, SourceCalibration};
@@ -580,14 +579,7 @@ mod tests {
     }
 
     fn config() -> SessionConfig {
-        SessionConfig::vehicle(
-            [0.0; 3],
-            [0.0; 3],
-            [0.0; 3],
-            0.8,
-            9.81,
-            ImuGrade::Navigation,
-        )
+        crate::session::test_config()
     }
 
     #[test]

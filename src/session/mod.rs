@@ -127,6 +127,20 @@ impl SessionConfig {
     }
 }
 
+/// A navigation-grade vehicle with everything at the CoG, for the tests of the session's
+/// parts.
+#[cfg(test)]
+pub(crate) fn test_config() -> SessionConfig {
+    SessionConfig::vehicle(
+        [0.0; 3],
+        [0.0; 3],
+        [0.0; 3],
+        0.8,
+        9.81,
+        ImuGrade::Navigation,
+    )
+}
+
 /// The body's pitch against its velocity that the `v_z = 0` constraint allows (rad): a
 /// car pitches by about a degree on its suspension when braking or accelerating hard, and
 /// a mount estimated from gravity carries the road's mean grade (half a degree on the

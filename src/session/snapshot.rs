@@ -310,20 +310,10 @@ pub(super) fn decode(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::filter::ImuGrade;
-    use crate::session::SessionConfig;
     use crate::velocity::NoCorrection;
 
     fn session() -> Session {
-        let config = SessionConfig::vehicle(
-            [0.0; 3],
-            [0.0; 3],
-            [0.0; 3],
-            0.8,
-            9.81,
-            ImuGrade::Navigation,
-        );
-        Session::new(config, Box::new(NoCorrection))
+        Session::new(crate::session::test_config(), Box::new(NoCorrection))
     }
 
     fn keys(byte: u8) -> SnapshotKeys {
