@@ -10,6 +10,8 @@ pub struct HealthArgs {
     /// here (`DRIFTLESS_GRPC_ADDR`, a wildcard host read as 127.0.0.1, else :50051).
     #[arg(long)]
     grpc: Option<String>,
+    #[command(flatten)]
+    client: super::client::ClientArgs,
     /// The service to ask about ("" for the server as a whole).
     #[arg(long, default_value = "driftless.v1.Localization")]
     service: String,
@@ -33,10 +35,7 @@ pub fn run(args: HealthArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     let status = rt.block_on(async {
-        let channel = tonic::transport::Channel::from_shared(url.clone())?
-            .connect_timeout(std::time::Duration::from_secs(2))
-            .connect()
-            .await?;
+        let channel = args.client.channel(&url).await?;
         let reply = HealthClient::new(channel)
             .check(HealthCheckRequest {
                 service: args.service.clone(),

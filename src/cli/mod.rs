@@ -1,9 +1,11 @@
 //! Command-line definitions and dispatch.
 
 mod bench;
+mod client;
 mod drive;
 mod eval;
 mod health;
+mod keys;
 mod replay;
 mod serve;
 
@@ -38,6 +40,14 @@ enum Command {
     Replay(replay::ReplayArgs),
     /// Ask a server's gRPC health service; exit 0 when it is serving.
     Health(health::HealthArgs),
+    /// Make TLS certificates or a token-signing key with its JWKS.
+    Keys {
+        #[command(subcommand)]
+        command: keys::KeysCommand,
+    },
+    /// Print a bearer token for a vehicle (or an operator), signed with a key of
+    /// `driftless keys token`.
+    Token(keys::TokenArgs),
     /// Throughput figures (not tests): offline replay speed.
     Bench {
         #[command(subcommand)]
@@ -56,5 +66,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Serve(args) => serve::run(args),
         Command::Replay(args) => replay::run(args),
         Command::Health(args) => health::run(args),
+        Command::Keys { command } => keys::run(command),
+        Command::Token(args) => keys::token(args),
     }
 }

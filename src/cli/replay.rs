@@ -16,7 +16,6 @@ use tokio_stream::wrappers::ReceiverStream;
 use driftless::drive::Drive;
 use driftless::eval::{open_spec, truth_position_at};
 use driftless::sensors::Sample;
-use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
 use driftless::server::{open_message, wire_batch};
 use driftless::session::OpenSpec;
@@ -24,9 +23,19 @@ use driftless::session::OpenSpec;
 /// Arguments of `driftless replay`.
 #[derive(Debug, Args)]
 pub struct ReplayArgs {
-    /// The server's gRPC address.
+    /// The server's gRPC address (`https://` for a server with TLS).
     #[arg(long, default_value = "http://127.0.0.1:50051")]
     server: String,
+    #[command(flatten)]
+    client: super::client::ClientArgs,
+    /// Sign each vehicle a token of its own with this Ed25519 key (PKCS#8 PEM, as
+    /// `driftless keys token` writes), its subject the vehicle id: a fleet of
+    /// vehicles each with its credentials, instead of one `--token` for all.
+    #[arg(long, conflicts_with = "token")]
+    token_key: Option<PathBuf>,
+    /// The key id (`kid`) of `--token-key`'s tokens.
+    #[arg(long, requires = "token_key")]
+    token_kid: Option<String>,
     /// The drive folder to stream.
     #[arg(long)]
     drive: PathBuf,
@@ -146,9 +155,27 @@ async fn vehicle(
     id: String,
     offset: Duration,
 ) -> anyhow::Result<VehicleResult> {
-    let mut client = LocalizationClient::connect(args.server.clone())
-        .await
-        .with_context(|| format!("connecting to {}", args.server))?
+    let token = match &args.token_key {
+        Some(path) => {
+            let pem = std::fs::read_to_string(path)
+                .with_context(|| format!("--token-key {}", path.display()))?;
+            let spec = driftless::server::auth::issue::TokenSpec {
+                subject: &id,
+                ttl_s: 3600,
+                kid: args.token_kid.as_deref(),
+                ..Default::default()
+            };
+            Some(
+                driftless::server::auth::issue::token(&pem, &spec)
+                    .map_err(|e| anyhow::anyhow!("--token-key: {e}"))?,
+            )
+        }
+        None => None,
+    };
+    let mut client = args
+        .client
+        .client(&args.server, token.as_deref())
+        .await?
         .max_decoding_message_size(64 << 20);
     let (tx, rx) = mpsc::channel(16);
     let open = open_message(&OpenSpec {

@@ -76,6 +76,41 @@ pub struct ServeArgs {
     /// Largest gRPC message and REST body (bytes).
     #[arg(long, env = "DRIFTLESS_MAX_MESSAGE_BYTES")]
     max_message_bytes: Option<usize>,
+    /// `/metrics` on a port of its own as well.
+    #[arg(long, env = "DRIFTLESS_METRICS_ADDR")]
+    metrics: Option<SocketAddr>,
+    /// The server's TLS certificate chain (PEM); with --tls-key both ports speak TLS.
+    #[arg(long, env = "DRIFTLESS_TLS_CERT_FILE", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// Its private key (PEM).
+    #[arg(long, env = "DRIFTLESS_TLS_KEY_FILE", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// A CA (PEM) whose client certificates are required (mTLS).
+    #[arg(long, env = "DRIFTLESS_TLS_CLIENT_CA_FILE")]
+    tls_client_ca: Option<PathBuf>,
+    /// The JWKS of the bearer tokens' keys: callers must present a token.
+    #[arg(long, env = "DRIFTLESS_JWKS_FILE")]
+    jwks: Option<PathBuf>,
+    /// Tokens must carry this issuer (`iss`).
+    #[arg(long, env = "DRIFTLESS_JWT_ISSUER")]
+    jwt_issuer: Option<String>,
+    /// Tokens must carry this audience (`aud`).
+    #[arg(long, env = "DRIFTLESS_JWT_AUDIENCE")]
+    jwt_audience: Option<String>,
+    /// Listen beyond loopback without TLS or tokens (behind a proxy that does both).
+    #[arg(long, env = "DRIFTLESS_INSECURE_PLAINTEXT")]
+    insecure_plaintext: bool,
+    /// Requests per second of one caller (0: unlimited; default 200 with --jwks, else
+    /// unlimited).
+    #[arg(long, env = "DRIFTLESS_REQUESTS_PER_IDENTITY_S")]
+    requests_per_identity_s: Option<u32>,
+    /// Requests above the rate a burst may take.
+    #[arg(long, env = "DRIFTLESS_REQUEST_BURST")]
+    request_burst: Option<u32>,
+    /// Live sessions one caller may have opened (operators are exempt; default 100 with
+    /// --jwks, else unlimited).
+    #[arg(long, env = "DRIFTLESS_MAX_SESSIONS_PER_IDENTITY")]
+    max_sessions_per_identity: Option<usize>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -102,8 +137,20 @@ impl ServeArgs {
               reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
               stream_idle_s => stream_idle_s, http_header_timeout_s => http_header_timeout_s,
               max_message_bytes => max_message_bytes);
-        if self.onnxruntime.is_some() {
-            c.onnxruntime = self.onnxruntime.clone();
+        macro_rules! some {
+            ($($field:ident => $key:ident),*) => {$(
+                if self.$field.is_some() {
+                    c.$key = self.$field.clone();
+                }
+            )*};
+        }
+        some!(onnxruntime => onnxruntime, metrics => metrics_addr, tls_cert => tls_cert_file,
+              tls_key => tls_key_file, tls_client_ca => tls_client_ca_file, jwks => jwks_file,
+              jwt_issuer => jwt_issuer, jwt_audience => jwt_audience,
+              requests_per_identity_s => requests_per_identity_s, request_burst => request_burst,
+              max_sessions_per_identity => max_sessions_per_identity);
+        if self.insecure_plaintext {
+            c.insecure_plaintext = true;
         }
         if self.snapshot_keys_file.is_some() {
             c.snapshot_keys_file = self.snapshot_keys_file.clone();
@@ -152,6 +199,13 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             "driftless: serving gRPC on {}, HTTP on {}",
             g.map_or("?".into(), |a| a.to_string()),
             h.map_or("?".into(), |a| a.to_string())
+        );
+        eprintln!(
+            "driftless: {}{}",
+            server.security(),
+            server
+                .metrics_addr()
+                .map_or(String::new(), |a| format!("; metrics on {a}"))
         );
         server.run(signal()).await?;
         anyhow::Ok(())

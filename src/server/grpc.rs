@@ -18,7 +18,9 @@ use tonic::{Request, Response, Status, Streaming};
 use crate::session::{ManagerError, SessionManager};
 use crate::velocity::registry::SourceError;
 
+use super::auth::{AuthError, Caller};
 use super::convert;
+use super::guard::{Guard, Refusal};
 use super::metrics;
 use super::proto as pb;
 use super::proto::client_message::Message as In;
@@ -35,7 +37,30 @@ pub fn status(e: ManagerError) -> Status {
         ) => Status::invalid_argument(e.to_string()),
         ManagerError::Source(SourceError::Model(_)) => Status::failed_precondition(e.to_string()),
         ManagerError::NotFound(_) | ManagerError::NoCalibration => Status::not_found(e.to_string()),
-        ManagerError::Full(_) => Status::resource_exhausted(e.to_string()),
+        ManagerError::Full(_) => {
+            metrics::refusal("server_full");
+            Status::resource_exhausted(e.to_string())
+        }
+        ManagerError::Quota(_) => {
+            metrics::refusal("session_quota");
+            Status::resource_exhausted(e.to_string())
+        }
+    }
+}
+
+/// Maps a refusal at the door to a gRPC status.
+pub fn refused(r: Refusal) -> Status {
+    match r {
+        Refusal::Auth(e) => denied(e),
+        Refusal::Rate { .. } => Status::resource_exhausted(r.to_string()),
+    }
+}
+
+fn denied(e: AuthError) -> Status {
+    if e.unauthenticated() {
+        Status::unauthenticated(e.to_string())
+    } else {
+        Status::permission_denied(e.to_string())
     }
 }
 
@@ -64,13 +89,47 @@ impl StreamLimits {
 #[derive(Debug, Clone)]
 pub struct Localization {
     manager: Arc<SessionManager>,
+    guard: Arc<Guard>,
     limits: StreamLimits,
 }
 
 impl Localization {
-    /// A service over `manager`.
-    pub fn new(manager: Arc<SessionManager>, limits: StreamLimits) -> Localization {
-        Localization { manager, limits }
+    /// A service over `manager`, its callers let in by `guard`.
+    pub fn new(
+        manager: Arc<SessionManager>,
+        guard: Arc<Guard>,
+        limits: StreamLimits,
+    ) -> Localization {
+        Localization {
+            manager,
+            guard,
+            limits,
+        }
+    }
+
+    /// The caller of a request (its bearer token, or its address without authentication),
+    /// within its rate.
+    fn admit<T>(&self, request: &Request<T>) -> Result<Caller, Status> {
+        let token = request
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok());
+        let peer = request.remote_addr().map(|a| a.ip());
+        self.guard.admit(token, peer).map_err(refused)
+    }
+
+    /// May `caller` act on session `id` (its vehicle's)?
+    fn may_touch(&self, caller: &Caller, id: &str) -> Result<(), Status> {
+        if caller.sees_all() {
+            return Ok(());
+        }
+        let vehicle = self
+            .manager
+            .with(id, |m| m.info().vehicle_id.clone())
+            .map_err(status)?;
+        caller
+            .may_act_for(&vehicle, "session_id")
+            .map_err(|e| denied(self.guard.forbidden(e)))
     }
 
     /// A unary request's size against the limit (`OUT_OF_RANGE`, as the transport's own
@@ -109,6 +168,8 @@ fn answer(m: Out) -> Result<pb::ServerMessage, Status> {
 /// the status it ended with (OK when the client ended it).
 async fn drive_stream(
     manager: Arc<SessionManager>,
+    guard: Arc<Guard>,
+    caller: Caller,
     mut inbound: Streaming<pb::ClientMessage>,
     tx: mpsc::Sender<Result<pb::ServerMessage, Status>>,
     limits: StreamLimits,
@@ -140,6 +201,21 @@ async fn drive_stream(
                 .await;
             }
         };
+        match guard.within_rate(&caller) {
+            Ok(()) => {}
+            Err(Refusal::Auth(e)) => return end(denied(e)).await,
+            Err(r @ Refusal::Rate { .. }) => {
+                // in band: the vehicle slows down and keeps its stream
+                let reply = answer(Out::Rejected(pb::Rejection {
+                    field: "rate".into(),
+                    reason: r.to_string(),
+                }));
+                if tx.send(reply).await.is_err() {
+                    return tonic::Code::Cancelled;
+                }
+                continue;
+            }
+        }
         let size = prost::Message::encoded_len(&msg);
         if size > limits.max_message {
             let reply = answer(Out::Rejected(pb::Rejection {
@@ -155,13 +231,22 @@ async fn drive_stream(
             continue;
         }
         let reply = match msg.message {
-            Some(In::Open(o)) => match convert::open_spec(&o).and_then(|spec| manager.open(spec)) {
-                Ok(info) => {
-                    session = Some(info.session_id.clone());
-                    answer(Out::Opened(convert::info(&info)))
+            Some(In::Open(o)) => {
+                let spec = match convert::open_spec(&o) {
+                    Ok(spec) => spec,
+                    Err(e) => return end(status(e)).await,
+                };
+                if let Err(e) = caller.may_act_for(&spec.vehicle_id, "open.vehicle_id") {
+                    return end(denied(guard.forbidden(e))).await;
                 }
-                Err(e) => return end(status(e)).await,
-            },
+                match manager.open_as(spec, guard.session_quota(&caller)) {
+                    Ok(info) => {
+                        session = Some(info.session_id.clone());
+                        answer(Out::Opened(convert::info(&info)))
+                    }
+                    Err(e) => return end(status(e)).await,
+                }
+            }
             Some(In::Samples(b)) => {
                 let Some(id) = &session else {
                     return end(Status::failed_precondition(
@@ -203,11 +288,18 @@ impl pb::localization_server::Localization for Localization {
         &self,
         request: Request<Streaming<pb::ClientMessage>>,
     ) -> Result<Response<Answers>, Status> {
+        let caller = match self.admit(&request) {
+            Ok(c) => c,
+            Err(s) => {
+                metrics::rpc("Stream", s.code(), Duration::ZERO);
+                return Err(s);
+            }
+        };
         let (tx, rx) = mpsc::channel(self.limits.queue);
-        let (manager, limits) = (self.manager.clone(), self.limits);
+        let (manager, guard, limits) = (self.manager.clone(), self.guard.clone(), self.limits);
         tokio::spawn(async move {
             let started = Instant::now();
-            let code = drive_stream(manager, request.into_inner(), tx, limits).await;
+            let code = drive_stream(manager, guard, caller, request.into_inner(), tx, limits).await;
             metrics::rpc("Stream", code, started.elapsed());
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -218,9 +310,16 @@ impl pb::localization_server::Localization for Localization {
         request: Request<pb::OpenSession>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("CreateSession", async {
+            let caller = self.admit(&request)?;
             self.fits(request.get_ref())?;
             let spec = convert::open_spec(request.get_ref()).map_err(status)?;
-            let info = self.manager.open(spec).map_err(status)?;
+            caller
+                .may_act_for(&spec.vehicle_id, "vehicle_id")
+                .map_err(|e| denied(self.guard.forbidden(e)))?;
+            let info = self
+                .manager
+                .open_as(spec, self.guard.session_quota(&caller))
+                .map_err(status)?;
             Ok(Response::new(convert::info(&info)))
         })
         .await
@@ -231,7 +330,9 @@ impl pb::localization_server::Localization for Localization {
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionState>, Status> {
         timed("GetSession", async {
+            let caller = self.admit(&request)?;
             let id = &request.get_ref().session_id;
+            self.may_touch(&caller, id)?;
             let state = self
                 .manager
                 .with(id, |m| pb::SessionState {
@@ -251,6 +352,8 @@ impl pb::localization_server::Localization for Localization {
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("ResetSession", async {
+            let caller = self.admit(&request)?;
+            self.may_touch(&caller, &request.get_ref().session_id)?;
             let info = self
                 .manager
                 .reset(&request.get_ref().session_id)
@@ -265,6 +368,8 @@ impl pb::localization_server::Localization for Localization {
         request: Request<pb::SessionRef>,
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("CloseSession", async {
+            let caller = self.admit(&request)?;
+            self.may_touch(&caller, &request.get_ref().session_id)?;
             let info = self
                 .manager
                 .close(&request.get_ref().session_id)
@@ -279,7 +384,11 @@ impl pb::localization_server::Localization for Localization {
         request: Request<pb::VehicleRef>,
     ) -> Result<Response<pb::VehicleCalibration>, Status> {
         timed("GetVehicleCalibration", async {
+            let caller = self.admit(&request)?;
             let id = &request.get_ref().vehicle_id;
+            caller
+                .may_act_for(id, "vehicle_id")
+                .map_err(|e| denied(self.guard.forbidden(e)))?;
             let c = self.manager.vehicle_calibration(id).map_err(status)?;
             Ok(Response::new(convert::vehicle_calibration(id, &c)))
         })
@@ -288,12 +397,19 @@ impl pb::localization_server::Localization for Localization {
 
     async fn list_sessions(
         &self,
-        _request: Request<pb::ListSessionsRequest>,
+        request: Request<pb::ListSessionsRequest>,
     ) -> Result<Response<pb::ListSessionsResponse>, Status> {
         timed("ListSessions", async {
-            Ok(Response::new(pb::ListSessionsResponse {
-                sessions: self.manager.list().iter().map(convert::info).collect(),
-            }))
+            // a vehicle sees its own sessions; operators every vehicle's
+            let caller = self.admit(&request)?;
+            let sessions = self
+                .manager
+                .list()
+                .iter()
+                .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
+                .map(convert::info)
+                .collect();
+            Ok(Response::new(pb::ListSessionsResponse { sessions }))
         })
         .await
     }

@@ -37,6 +37,22 @@ pub fn http(route: String, method: String, status: u16, took: Duration) {
         .record(took.as_secs_f64());
 }
 
+/// The reasons a request is refused at the door, as counted.
+pub const REFUSALS: [&str; 7] = [
+    "auth_missing",
+    "auth_invalid",
+    "auth_expired",
+    "forbidden",
+    "rate",
+    "session_quota",
+    "server_full",
+];
+
+/// A request refused for `reason` (one of [`REFUSALS`]).
+pub fn refusal(reason: &'static str) {
+    metrics::counter!("driftless_refusals_total", "reason" => reason).increment(1);
+}
+
 /// Describes every metric and registers those that count from zero.
 pub fn describe() {
     metrics::describe_counter!(
@@ -57,6 +73,14 @@ pub fn describe() {
         metrics::Unit::Seconds,
         "HTTP request time by route"
     );
+    metrics::describe_counter!(
+        "driftless_refusals_total",
+        "requests refused by authentication (auth_*), authorization (forbidden) and limits \
+         (rate, session_quota, server_full)"
+    );
+    for reason in REFUSALS {
+        metrics::counter!("driftless_refusals_total", "reason" => reason).absolute(0);
+    }
     for method in RPCS {
         metrics::counter!("driftless_grpc_requests_total", "method" => method, "code" => "Ok")
             .absolute(0);

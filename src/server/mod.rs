@@ -2,11 +2,14 @@
 //! [`SessionManager`]; configuration; start and graceful shutdown. Nothing below this
 //! module knows a transport.
 
+pub mod auth;
 mod convert;
 mod grpc;
+mod guard;
 mod metrics;
 pub mod proto;
 mod rest;
+pub mod tls;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -28,6 +31,7 @@ pub use convert::{batch as wire_batch, open_message};
 /// for the fuzz tests (`tests/fuzz.rs`).
 pub use convert::{open_spec as open_from_wire, samples as samples_from_wire};
 pub use grpc::Localization;
+pub use guard::{Guard, IdentityLimits, Refusal};
 pub use rest::pose_json;
 pub use rest::{Rest, router as rest_router};
 
@@ -51,6 +55,34 @@ pub struct ServeConfig {
     pub grpc_addr: SocketAddr,
     /// REST, health and metrics listen address.
     pub http_addr: SocketAddr,
+    /// `/metrics` on a port of its own as well (`/metrics` stays on `http_addr`).
+    pub metrics_addr: Option<SocketAddr>,
+    /// The server's TLS certificate chain (PEM): with `tls_key_file`, both ports speak
+    /// TLS only.
+    pub tls_cert_file: Option<PathBuf>,
+    /// Its private key (PEM).
+    pub tls_key_file: Option<PathBuf>,
+    /// A CA (PEM) whose client certificates every connection must present (mTLS).
+    pub tls_client_ca_file: Option<PathBuf>,
+    /// The public keys (a JWKS) of the vehicles' and operators' bearer tokens; without it
+    /// the server does not authenticate.
+    pub jwks_file: Option<PathBuf>,
+    /// Tokens must carry this `iss`.
+    pub jwt_issuer: Option<String>,
+    /// Tokens must carry this `aud`.
+    pub jwt_audience: Option<String>,
+    /// Listen beyond loopback without TLS or without tokens (behind a mesh or proxy that
+    /// does both); without it such an address is a configuration error.
+    pub insecure_plaintext: bool,
+    /// Requests per second of one caller (a token's subject, or an address without
+    /// authentication): calls, stream messages, HTTP requests; 0: unlimited. Unset: 200
+    /// with tokens, unlimited without (a loopback test bench streams as fast as it can).
+    pub requests_per_identity_s: Option<u32>,
+    /// Requests above that rate that a burst may take (unset: twice the rate).
+    pub request_burst: Option<u32>,
+    /// Live sessions one caller may have opened (operators are exempt; a vehicle's
+    /// token opens its one session). Unset: 100 with tokens, unlimited without.
+    pub max_sessions_per_identity: Option<usize>,
     /// Velocity source of sessions that name none.
     pub default_source: String,
     /// IMU grade of sessions that name none: navigation, tactical, automotive, consumer.
@@ -118,8 +150,19 @@ pub struct ServeConfig {
 impl Default for ServeConfig {
     fn default() -> Self {
         ServeConfig {
-            grpc_addr: SocketAddr::from(([0, 0, 0, 0], 50051)),
-            http_addr: SocketAddr::from(([0, 0, 0, 0], 8080)),
+            grpc_addr: SocketAddr::from(([127, 0, 0, 1], 50051)),
+            http_addr: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            metrics_addr: None,
+            tls_cert_file: None,
+            tls_key_file: None,
+            tls_client_ca_file: None,
+            jwks_file: None,
+            jwt_issuer: None,
+            jwt_audience: None,
+            insecure_plaintext: false,
+            requests_per_identity_s: None,
+            request_burst: None,
+            max_sessions_per_identity: None,
             default_source: "evc-mamba".into(),
             default_imu_grade: crate::filter::ImuGrade::Navigation,
             default_imu_mount_auto: false,
@@ -147,7 +190,7 @@ impl Default for ServeConfig {
             http_header_timeout_s: 10.0,
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
-            max_concurrent_streams: 10_000,
+            max_concurrent_streams: 2048,
             shutdown_delay_s: 2.0,
             shutdown_grace_s: 10.0,
         }
@@ -176,6 +219,49 @@ impl ServeConfig {
         self.integrity().check().map_err(ServeError::Config)?;
         if self.max_sessions == 0 {
             return bad("max_sessions", "must be at least 1");
+        }
+        if self.max_sessions_per_identity == Some(0) {
+            return bad("max_sessions_per_identity", "must be at least 1");
+        }
+        if self.requests_per_identity_s.unwrap_or(0) > 1_000_000 {
+            return bad("requests_per_identity_s", "must be at most 1000000");
+        }
+        if self.request_burst.unwrap_or(0) > 2_000_000 {
+            return bad("request_burst", "must be at most 2000000");
+        }
+        if self.tls_cert_file.is_some() != self.tls_key_file.is_some() {
+            return bad(
+                "tls_key_file",
+                "give tls_cert_file and tls_key_file together",
+            );
+        }
+        if self.tls_client_ca_file.is_some() && self.tls_cert_file.is_none() {
+            return bad("tls_client_ca_file", "needs tls_cert_file and tls_key_file");
+        }
+        let tls = self.tls_cert_file.is_some();
+        let tokens = self.jwks_file.is_some();
+        let ports = [
+            ("grpc_addr", Some(self.grpc_addr)),
+            ("http_addr", Some(self.http_addr)),
+            ("metrics_addr", self.metrics_addr),
+        ];
+        for (key, addr) in ports {
+            let Some(addr) = addr else { continue };
+            if addr.ip().is_loopback() || self.insecure_plaintext {
+                continue;
+            }
+            if !tls {
+                return Err(ServeError::Config(format!(
+                    "{key}: {addr} is beyond loopback: serve it with TLS (tls_cert_file, \
+                     tls_key_file), or set insecure_plaintext behind a proxy that does TLS"
+                )));
+            }
+            if !tokens {
+                return Err(ServeError::Config(format!(
+                    "{key}: {addr} is beyond loopback: authenticate callers (jwks_file), or \
+                     set insecure_plaintext behind a proxy that does"
+                )));
+            }
         }
         if self.max_vehicles == 0 {
             return bad("max_vehicles", "must be at least 1");
@@ -224,6 +310,9 @@ impl ServeConfig {
         if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
             return bad("shutdown_grace_s", "must be >= 0");
         }
+        if self.max_concurrent_streams == 0 {
+            return bad("max_concurrent_streams", "must be at least 1");
+        }
         if self.http2_stream_window_bytes < 65_535
             || self.http2_connection_window_bytes < self.http2_stream_window_bytes
         {
@@ -233,6 +322,49 @@ impl ServeConfig {
             );
         }
         Ok(())
+    }
+
+    /// What one caller may ask for, the defaults resolved.
+    pub fn identity_limits(&self) -> IdentityLimits {
+        let tokens = self.jwks_file.is_some();
+        let per_s = self
+            .requests_per_identity_s
+            .unwrap_or(if tokens { 200 } else { 0 });
+        IdentityLimits {
+            requests_per_s: per_s,
+            burst: self.request_burst.unwrap_or(per_s.saturating_mul(2)),
+            max_sessions: self.max_sessions_per_identity.unwrap_or(if tokens {
+                100
+            } else {
+                usize::MAX
+            }),
+        }
+    }
+
+    /// The token verifier of `jwks_file`, if any.
+    fn authenticator(&self) -> Result<Option<auth::Authenticator>, ServeError> {
+        let Some(path) = &self.jwks_file else {
+            return Ok(None);
+        };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| ServeError::Config(format!("jwks_file: cannot read it ({e})")))?;
+        auth::Authenticator::from_jwks(
+            &text,
+            self.jwt_issuer.as_deref(),
+            self.jwt_audience.as_deref(),
+        )
+        .map(Some)
+        .map_err(|e| ServeError::Config(format!("jwks_file: {e}")))
+    }
+
+    /// The TLS files, if any.
+    fn tls(&self) -> Result<Option<tls::TlsFiles>, ServeError> {
+        match (&self.tls_cert_file, &self.tls_key_file) {
+            (Some(cert), Some(key)) => {
+                tls::TlsFiles::load(cert, key, self.tls_client_ca_file.as_deref()).map(Some)
+            }
+            _ => Ok(None),
+        }
     }
 
     /// The snapshot keys: the configured file's, or a random key of this process.
@@ -271,12 +403,14 @@ impl ServeConfig {
     }
 }
 
-/// Serves the HTTP port: HTTP/1.1 and h2c, upgrades, a bound on how long a client may
-/// take to send its request headers (a half-sent request is dropped after it, not held),
-/// and on `stop` no new connections while the open ones finish.
+/// Serves the HTTP port: HTTP/1.1 and h2c (h2 by ALPN under TLS), upgrades, a bound on
+/// how long a client may take to finish the TLS handshake and send its request headers
+/// (a half-sent request is dropped after it, not held), the peer's address for the
+/// handlers (`ConnectInfo`), and on `stop` no new connections while the open ones finish.
 async fn serve_http(
     listener: TcpListener,
     app: axum::Router,
+    tls: Option<tokio_rustls::TlsAcceptor>,
     header_timeout: Duration,
     stop: impl Future<Output = ()>,
 ) -> std::io::Result<()> {
@@ -291,13 +425,14 @@ async fn serve_http(
         .timer(TokioTimer::new())
         .header_read_timeout(header_timeout);
     builder.http2().timer(TokioTimer::new());
+    let builder = Arc::new(builder);
     let graceful = GracefulShutdown::new();
     tokio::pin!(stop);
     loop {
         tokio::select! {
             accepted = listener.accept() => {
-                let stream = match accepted {
-                    Ok((stream, _)) => stream,
+                let (stream, peer) = match accepted {
+                    Ok(s) => s,
                     Err(e) => {
                         // out of descriptors and the like: let them drain
                         tracing::warn!("HTTP accept: {e}");
@@ -306,13 +441,35 @@ async fn serve_http(
                     }
                 };
                 let _ = stream.set_nodelay(true);
-                let service = TowerToHyperService::new(app.clone());
-                let conn = builder
-                    .serve_connection_with_upgrades(TokioIo::new(stream), service)
-                    .into_owned();
-                let conn = graceful.watch(conn);
+                let app = app.clone();
+                let service = TowerToHyperService::new(tower::util::MapRequest::new(
+                    app,
+                    move |mut req: axum::extract::Request<hyper::body::Incoming>| {
+                        req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+                        req
+                    },
+                ));
+                let (builder, watcher, tls) = (builder.clone(), graceful.watcher(), tls.clone());
                 tokio::spawn(async move {
-                    if let Err(e) = conn.await {
+                    let done = match tls {
+                        None => {
+                            let conn = builder
+                                .serve_connection_with_upgrades(TokioIo::new(stream), service);
+                            watcher.watch(conn.into_owned()).await
+                        }
+                        Some(acceptor) => {
+                            let Ok(Ok(tls)) =
+                                tokio::time::timeout(header_timeout, acceptor.accept(stream)).await
+                            else {
+                                tracing::debug!("HTTP TLS handshake from {peer} failed or timed out");
+                                return;
+                            };
+                            let conn = builder
+                                .serve_connection_with_upgrades(TokioIo::new(tls), service);
+                            watcher.watch(conn.into_owned()).await
+                        }
+                    };
+                    if let Err(e) = done {
                         tracing::debug!("HTTP connection: {e}");
                     }
                 });
@@ -330,7 +487,10 @@ pub struct Server {
     config: ServeConfig,
     grpc: TcpListener,
     http: TcpListener,
+    metrics: Option<TcpListener>,
     manager: Arc<SessionManager>,
+    guard: Arc<Guard>,
+    tls: Option<tls::TlsFiles>,
 }
 
 impl Server {
@@ -366,6 +526,11 @@ impl Server {
             },
         };
         let keys = config.snapshot_keys()?;
+        let tls = config.tls()?;
+        let guard = Arc::new(Guard::new(
+            config.authenticator()?,
+            config.identity_limits(),
+        ));
         let manager = Arc::new(SessionManager::new(
             registry,
             limits,
@@ -378,11 +543,22 @@ impl Server {
         let http = TcpListener::bind(config.http_addr)
             .await
             .map_err(|e| ServeError::Io(format!("binding HTTP {}: {e}", config.http_addr)))?;
+        let metrics = match config.metrics_addr {
+            Some(addr) => Some(
+                TcpListener::bind(addr)
+                    .await
+                    .map_err(|e| ServeError::Io(format!("binding metrics {addr}: {e}")))?,
+            ),
+            None => None,
+        };
         Ok(Server {
             config,
             grpc,
             http,
+            metrics,
             manager,
+            guard,
+            tls,
         })
     }
 
@@ -394,6 +570,27 @@ impl Server {
     /// The bound HTTP address.
     pub fn http_addr(&self) -> Option<SocketAddr> {
         self.http.local_addr().ok()
+    }
+
+    /// The bound metrics address, if `/metrics` has a port of its own.
+    pub fn metrics_addr(&self) -> Option<SocketAddr> {
+        self.metrics.as_ref().and_then(|l| l.local_addr().ok())
+    }
+
+    /// How the server meets its callers, for its start line: `TLS`, `mTLS` or
+    /// `plaintext`, and `tokens` or `no authentication`.
+    pub fn security(&self) -> String {
+        let transport = match &self.tls {
+            Some(t) if t.mutual() => "mTLS",
+            Some(_) => "TLS",
+            None => "plaintext",
+        };
+        let auth = if self.guard.authenticates() {
+            "tokens"
+        } else {
+            "no authentication"
+        };
+        format!("{transport}, {auth}")
     }
 
     /// Serves until `shutdown` resolves; then health turns NOT_SERVING, readiness off,
@@ -430,9 +627,13 @@ impl Server {
             idle: Duration::from_secs_f64(self.config.stream_idle_s),
             max_message: self.config.max_message_bytes,
         };
-        let service = LocalizationServer::new(Localization::new(self.manager.clone(), limits))
-            .max_decoding_message_size(limits.decoding_limit())
-            .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
+        let service = LocalizationServer::new(Localization::new(
+            self.manager.clone(),
+            self.guard.clone(),
+            limits,
+        ))
+        .max_decoding_message_size(limits.decoding_limit())
+        .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
 
         // one signal, three listeners: the gRPC and HTTP servers and the evictor
         let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
@@ -459,6 +660,7 @@ impl Server {
             let manager = self.manager.clone();
             let mut rx = stop_rx.clone();
             let exporter = metrics.clone();
+            let guard = self.guard.clone();
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(Duration::from_secs(5));
                 loop {
@@ -473,6 +675,7 @@ impl Server {
                             if let Some(h) = &exporter {
                                 h.run_upkeep();
                             }
+                            guard.upkeep();
                         }
                         _ = rx.wait_for(|s| *s) => break,
                     }
@@ -480,7 +683,15 @@ impl Server {
             });
         }
         let grace = Duration::from_secs_f64(self.config.shutdown_grace_s);
-        let grpc = tonic::transport::Server::builder()
+        let handshake = Duration::from_secs_f64(self.config.http_header_timeout_s);
+        let mut builder = tonic::transport::Server::builder();
+        if let Some(t) = &self.tls {
+            builder = builder
+                .tls_config(t.grpc(handshake))
+                .map_err(|e| ServeError::Config(format!("TLS: {e}")))?;
+        }
+        let http_tls = self.tls.as_ref().map(tls::TlsFiles::http).transpose()?;
+        let grpc = builder
             .initial_stream_window_size(self.config.http2_stream_window_bytes)
             .initial_connection_window_size(self.config.http2_connection_window_bytes)
             .max_concurrent_streams(self.config.max_concurrent_streams)
@@ -492,20 +703,24 @@ impl Server {
             .add_service(reflection_v1alpha)
             .add_service(service)
             .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), wait(stop_rx.clone()));
-        let app = rest::router(
-            rest::Rest {
-                manager: self.manager.clone(),
-                metrics,
-                ready,
-            },
-            self.config.max_message_bytes,
-        );
-        let http = serve_http(
-            self.http,
-            app,
-            Duration::from_secs_f64(self.config.http_header_timeout_s),
-            wait(stop_rx.clone()),
-        );
+        let state = rest::Rest {
+            manager: self.manager.clone(),
+            guard: self.guard.clone(),
+            metrics,
+            ready,
+        };
+        if let Some(listener) = self.metrics {
+            let app = rest::metrics_router(state.clone());
+            tokio::spawn(serve_http(
+                listener,
+                app,
+                http_tls.clone(),
+                handshake,
+                wait(stop_rx.clone()),
+            ));
+        }
+        let app = rest::router(state, self.config.max_message_bytes);
+        let http = serve_http(self.http, app, http_tls, handshake, wait(stop_rx.clone()));
         let grpc = tokio::spawn(grpc);
         let http = tokio::spawn(http);
         let mut rx = stop_rx;

@@ -20,11 +20,16 @@ use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSampl
 use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, SessionManager, Start};
 use crate::velocity::registry::{Geometry, SourceError};
 
+use super::auth::{AuthError, Caller};
+use super::guard::{Guard, Refusal};
+
 /// What the handlers share.
 #[derive(Clone)]
 pub struct Rest {
     /// The sessions.
     pub manager: Arc<SessionManager>,
+    /// Who may call, and how much.
+    pub guard: Arc<Guard>,
     /// Prometheus text for `/metrics`.
     pub metrics: Option<PrometheusHandle>,
     /// Set while serving; cleared on shutdown (`/readyz`).
@@ -43,11 +48,24 @@ impl IntoResponse for ApiError {
     }
 }
 
+impl From<ApiError> for Response {
+    fn from(e: ApiError) -> Response {
+        e.into_response()
+    }
+}
+
 impl From<ManagerError> for ApiError {
     fn from(e: ManagerError) -> Self {
         let code = match &e {
             ManagerError::NotFound(_) | ManagerError::NoCalibration => StatusCode::NOT_FOUND,
-            ManagerError::Full(_) => StatusCode::TOO_MANY_REQUESTS,
+            ManagerError::Full(_) => {
+                super::metrics::refusal("server_full");
+                StatusCode::TOO_MANY_REQUESTS
+            }
+            ManagerError::Quota(_) => {
+                super::metrics::refusal("session_quota");
+                StatusCode::TOO_MANY_REQUESTS
+            }
             ManagerError::Source(SourceError::Model(_)) => StatusCode::FAILED_DEPENDENCY,
             _ => StatusCode::BAD_REQUEST,
         };
@@ -70,6 +88,74 @@ impl From<ManagerError> for ApiError {
             other => ApiError(code, String::new(), other.to_string()),
         }
     }
+}
+
+/// `"field: reason"` as the JSON error's two parts.
+fn split(text: &str) -> (String, String) {
+    match text.split_once(": ") {
+        Some((f, r)) => (f.to_string(), r.to_string()),
+        None => (String::new(), text.to_string()),
+    }
+}
+
+/// A refusal at the door: 401 (with `WWW-Authenticate`), 403, or 429 (with
+/// `Retry-After`).
+fn refusal(r: Refusal) -> Response {
+    let (field, reason) = split(&r.to_string());
+    match &r {
+        Refusal::Auth(e) if e.unauthenticated() => (
+            [(header::WWW_AUTHENTICATE, "Bearer")],
+            ApiError(StatusCode::UNAUTHORIZED, field, reason),
+        )
+            .into_response(),
+        Refusal::Auth(_) => ApiError(StatusCode::FORBIDDEN, field, reason).into_response(),
+        Refusal::Rate { retry_ms, .. } => (
+            [(header::RETRY_AFTER, retry_ms.div_ceil(1000).to_string())],
+            ApiError(StatusCode::TOO_MANY_REQUESTS, field, reason),
+        )
+            .into_response(),
+    }
+}
+
+/// The caller of a request, let in by the guard (its `Authorization: Bearer` token, or
+/// its address without authentication).
+struct Admitted(Caller);
+
+impl axum::extract::FromRequestParts<Rest> for Admitted {
+    type Rejection = Response;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        s: &Rest,
+    ) -> Result<Self, Response> {
+        let token = parts
+            .headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        let peer = parts
+            .extensions
+            .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+            .map(|c| c.0.ip());
+        s.guard.admit(token, peer).map(Admitted).map_err(refusal)
+    }
+}
+
+fn forbidden(s: &Rest, e: AuthError) -> Response {
+    refusal(Refusal::Auth(s.guard.forbidden(e)))
+}
+
+/// May `caller` act on session `id` (its vehicle's)? An unknown session is 404.
+fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Response> {
+    if caller.sees_all() {
+        return Ok(());
+    }
+    let vehicle = s
+        .manager
+        .with(id, |m| m.info().vehicle_id.clone())
+        .map_err(|e| ApiError::from(e).into_response())?;
+    caller
+        .may_act_for(&vehicle, "session_id")
+        .map_err(|e| forbidden(s, e))
 }
 
 /// Parses a JSON body, naming the path of a bad field (`imu[2].accel`).
@@ -349,7 +435,11 @@ pub fn pose_json(r: &PoseReport) -> Value {
 #[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
     responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
               (status = 400, description = "a field is wrong (the body names it)"), (status = 429, description = "at max_sessions")))]
-async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError> {
+async fn create(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    body: Bytes,
+) -> Result<Response, Response> {
     let o: OpenJson = parse(&body)?;
     let spec = OpenSpec {
         vehicle_id: o.vehicle_id,
@@ -358,7 +448,7 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         imu_position: o.imu.as_ref().map_or([0.0; 3], |m| m.position_m),
         imu_rpy: o.imu.as_ref().map_or([0.0; 3], |m| m.rpy_rad),
         mount_auto: o.imu.as_ref().map(|m| m.auto),
-        imu_grade: crate::server::convert::grade(&o.imu_grade)?,
+        imu_grade: crate::server::convert::grade(&o.imu_grade).map_err(ApiError::from)?,
         antenna: o.gnss_antenna.position_m,
         geometry: Geometry {
             wheelbase_m: o.vehicle.wheelbase_m,
@@ -388,7 +478,14 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
         fresh_calibration: o.fresh_calibration,
         fresh: o.fresh,
     };
-    let i = s.manager.open(spec)?;
+    crate::session::check_vehicle_id(&spec.vehicle_id).map_err(ApiError::from)?;
+    caller
+        .may_act_for(&spec.vehicle_id, "vehicle_id")
+        .map_err(|e| forbidden(&s, e))?;
+    let i = s
+        .manager
+        .open_as(spec, s.guard.session_quota(&caller))
+        .map_err(ApiError::from)?;
     let code = if i.resumed {
         StatusCode::OK
     } else {
@@ -403,13 +500,18 @@ async fn create(State(s): State<Rest>, body: Bytes) -> Result<Response, ApiError
               (status = 404, description = "unknown session"), (status = 413, description = "body over max_message_bytes")))]
 async fn push(
     State(s): State<Rest>,
+    Admitted(caller): Admitted,
     Path(id): Path<String>,
     body: Bytes,
-) -> Result<Response, ApiError> {
+) -> Result<Response, Response> {
     // unknown sessions before body errors: the session is what the client got wrong
-    s.manager.get(&id)?;
+    may_touch(&s, &caller, &id)?;
+    s.manager.get(&id).map_err(ApiError::from)?;
     let batch: BatchJson = parse(&body)?;
-    let poses = s.manager.push(&id, batch.samples())?;
+    let poses = s
+        .manager
+        .push(&id, batch.samples())
+        .map_err(ApiError::from)?;
     Ok(
         axum::Json(json!({"poses": poses.iter().map(pose_json).collect::<Vec<_>>()}))
             .into_response(),
@@ -421,31 +523,51 @@ async fn push(
 /// (base64, as proto3's JSON mapping writes bytes).
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
     responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session")))]
-async fn get_one(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
+async fn get_one(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    Path(id): Path<String>,
+) -> Result<Response, Response> {
     use base64::Engine;
-    let v = s.manager.with(&id, |m| {
-        json!({
-            "info": info(m.info()),
-            "pose": m.current().map(|p| pose_json(&p)),
-            "covariance15": m.covariance15().unwrap_or_default(),
-            "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
+    may_touch(&s, &caller, &id)?;
+    let v = s
+        .manager
+        .with(&id, |m| {
+            json!({
+                "info": info(m.info()),
+                "pose": m.current().map(|p| pose_json(&p)),
+                "covariance15": m.covariance15().unwrap_or_default(),
+                "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
+            })
         })
-    })?;
+        .map_err(ApiError::from)?;
     Ok(axum::Json(v).into_response())
 }
 
 /// Back to uninitialised with the same configuration (`ResetSession`).
 #[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
     responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session")))]
-async fn reset(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
-    Ok(axum::Json(info(&s.manager.reset(&id)?)).into_response())
+async fn reset(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    Path(id): Path<String>,
+) -> Result<Response, Response> {
+    may_touch(&s, &caller, &id)?;
+    let i = s.manager.reset(&id).map_err(ApiError::from)?;
+    Ok(axum::Json(info(&i)).into_response())
 }
 
 /// Closes a session.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
     responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session")))]
-async fn delete(State(s): State<Rest>, Path(id): Path<String>) -> Result<Response, ApiError> {
-    Ok(axum::Json(info(&s.manager.close(&id)?)).into_response())
+async fn delete(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    Path(id): Path<String>,
+) -> Result<Response, Response> {
+    may_touch(&s, &caller, &id)?;
+    let i = s.manager.close(&id).map_err(ApiError::from)?;
+    Ok(axum::Json(info(&i)).into_response())
 }
 
 /// What a vehicle's sessions learned about its velocity sources while GNSS was good
@@ -455,17 +577,28 @@ async fn delete(State(s): State<Rest>, Path(id): Path<String>) -> Result<Respons
               (status = 404, description = "no calibration for this vehicle")))]
 async fn vehicle_calibration(
     State(s): State<Rest>,
+    Admitted(caller): Admitted,
     Path(id): Path<String>,
-) -> Result<Response, ApiError> {
-    let c = s.manager.vehicle_calibration(&id)?;
+) -> Result<Response, Response> {
+    caller
+        .may_act_for(&id, "vehicle_id")
+        .map_err(|e| forbidden(&s, e))?;
+    let c = s.manager.vehicle_calibration(&id).map_err(ApiError::from)?;
     Ok(axum::Json(json!({"vehicle_id": id, "sources": c.sources})).into_response())
 }
 
 /// The live sessions.
 #[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`")))]
-async fn list(State(s): State<Rest>) -> Response {
-    axum::Json(json!({"sessions": s.manager.list().iter().map(info).collect::<Vec<_>>()}))
-        .into_response()
+async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
+    // a vehicle sees its own sessions; operators every vehicle's
+    let sessions: Vec<Value> = s
+        .manager
+        .list()
+        .iter()
+        .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
+        .map(info)
+        .collect();
+    axum::Json(json!({ "sessions": sessions })).into_response()
 }
 
 /// Liveness.
@@ -622,6 +755,15 @@ struct ApiDoc;
 /// `GET /openapi.json`.
 async fn openapi() -> Response {
     axum::Json(<ApiDoc as utoipa::OpenApi>::openapi()).into_response()
+}
+
+/// `/metrics` alone, for a port of its own.
+pub fn metrics_router(state: Rest) -> Router {
+    Router::new()
+        .route("/metrics", get(metrics))
+        .fallback(not_found)
+        .layer(axum::middleware::map_response(json_errors))
+        .with_state(state)
 }
 
 /// The router; `max_body` bounds a request body (bytes).

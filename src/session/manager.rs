@@ -36,6 +36,9 @@ pub enum ManagerError {
     /// The server holds its maximum of sessions.
     #[error("the server holds its maximum of {0} sessions")]
     Full(usize),
+    /// The caller holds its maximum of sessions.
+    #[error("this caller holds its maximum of {0} live sessions: close one first")]
+    Quota(usize),
     /// The velocity source could not be made.
     #[error("velocity_source: {0}")]
     Source(#[from] SourceError),
@@ -70,6 +73,8 @@ pub struct Managed {
     integrity: super::Integrity,
     fallback: Vec<String>,
     keys: Arc<SnapshotKeys>,
+    /// Whose session quota it counts against.
+    owner: Option<String>,
 }
 
 impl std::fmt::Debug for Managed {
@@ -256,6 +261,8 @@ impl CalibrationStore {
 pub struct SessionManager {
     sessions: Mutex<HashMap<String, Shared>>,
     by_vehicle: Mutex<HashMap<String, String>>,
+    /// Live sessions by the identity that opened them, for the per-caller quota.
+    owners: Mutex<HashMap<String, usize>>,
     calibrations: Mutex<CalibrationStore>,
     registry: SourceRegistry,
     limits: ManagerLimits,
@@ -323,6 +330,7 @@ impl SessionManager {
             keys: Arc::new(keys),
             sessions: Mutex::new(HashMap::new()),
             by_vehicle: Mutex::new(HashMap::new()),
+            owners: Mutex::new(HashMap::new()),
             calibrations: Mutex::new(CalibrationStore::default()),
             registry,
             limits,
@@ -337,6 +345,16 @@ impl SessionManager {
 
     /// Opens a session for a vehicle, or resumes the vehicle's live one.
     pub fn open(&self, spec: OpenSpec) -> Result<SessionInfo, ManagerError> {
+        self.open_as(spec, None)
+    }
+
+    /// [`SessionManager::open`] for a caller `(identity, quota)` that may hold at most
+    /// `quota` live sessions (a resumed one is not a new one).
+    pub fn open_as(
+        &self,
+        spec: OpenSpec,
+        owner: Option<(String, usize)>,
+    ) -> Result<SessionInfo, ManagerError> {
         let mut spec = spec.with_defaults(&self.limits.defaults);
         spec.validate()?;
         if spec.source.is_empty() {
@@ -384,6 +402,11 @@ impl SessionManager {
         if sessions.len() >= self.limits.max_sessions {
             return Err(ManagerError::Full(self.limits.max_sessions));
         }
+        if let Some((who, quota)) = &owner
+            && self.lock_owners().get(who).copied().unwrap_or(0) >= *quota
+        {
+            return Err(ManagerError::Quota(*quota));
+        }
         let id = session_id();
         let info = SessionInfo {
             session_id: id.clone(),
@@ -407,10 +430,14 @@ impl SessionManager {
             integrity: self.limits.defaults.integrity,
             fallback,
             keys: self.keys.clone(),
+            owner: owner.map(|(who, _)| who),
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);
             managed.restore(&bytes)?;
+        }
+        if let Some(who) = &managed.owner {
+            *self.lock_owners().entry(who.clone()).or_insert(0) += 1;
         }
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
@@ -421,6 +448,10 @@ impl SessionManager {
 
     fn lock_sessions(&self) -> MutexGuard<'_, HashMap<String, Shared>> {
         self.sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn lock_owners(&self) -> MutexGuard<'_, HashMap<String, usize>> {
+        self.owners.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     fn lock_vehicles(&self) -> MutexGuard<'_, HashMap<String, String>> {
@@ -491,10 +522,23 @@ impl SessionManager {
             .lock_sessions()
             .remove(id)
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))?;
-        let (info, learned) = {
+        let (info, learned, owner) = {
             let m = lock(&s);
-            (m.info.clone(), m.session.vehicle_calibration())
+            (
+                m.info.clone(),
+                m.session.vehicle_calibration(),
+                m.owner.clone(),
+            )
         };
+        if let Some(who) = owner {
+            let mut owners = self.lock_owners();
+            if let Some(n) = owners.get_mut(&who) {
+                *n = n.saturating_sub(1);
+                if *n == 0 {
+                    owners.remove(&who);
+                }
+            }
+        }
         self.lock_calibrations()
             .put(&info.vehicle_id, learned, self.limits.max_vehicles);
         let mut vehicles = self.lock_vehicles();
@@ -557,6 +601,7 @@ mod tests {
             integrity: Default::default(),
             fallback: Vec::new(),
             keys: Arc::new(SnapshotKeys::random().expect("key")),
+            owner: None,
         }
     }
 
@@ -773,6 +818,49 @@ mod tests {
             loaded > 0 && refused > 0,
             "{loaded} loaded, {refused} refused"
         );
+    }
+
+    #[test]
+    fn a_callers_quota_counts_its_live_sessions_and_frees_on_close() {
+        let manager = SessionManager::new(
+            SourceRegistry::new(Default::default()),
+            ManagerLimits::default(),
+            "none",
+            SnapshotKeys::random().expect("key"),
+        );
+        let me = || Some(("addr:10.0.0.1".to_string(), 2));
+        let a = manager
+            .open_as(OpenSpec::new("a", "none"), me())
+            .expect("a");
+        manager
+            .open_as(OpenSpec::new("b", "none"), me())
+            .expect("b");
+        // resuming a live one is not a new session
+        let again = manager
+            .open_as(OpenSpec::new("a", "none"), me())
+            .expect("resumed");
+        assert!(again.resumed);
+        assert!(matches!(
+            manager.open_as(OpenSpec::new("c", "none"), me()),
+            Err(ManagerError::Quota(2))
+        ));
+        // another caller, and callers without a quota, are not touched
+        manager
+            .open_as(
+                OpenSpec::new("c", "none"),
+                Some(("addr:10.0.0.2".into(), 2)),
+            )
+            .expect("another caller");
+        manager.open(OpenSpec::new("d", "none")).expect("no quota");
+        manager.close(&a.session_id).expect("closed");
+        manager
+            .open_as(OpenSpec::new("e", "none"), me())
+            .expect("a slot again");
+        let mut fresh = OpenSpec::new("e", "none");
+        fresh.fresh = true;
+        manager
+            .open_as(fresh, me())
+            .expect("replacing its own session frees the old one first");
     }
 
     #[test]
