@@ -1,5 +1,6 @@
-# driftless on Kubernetes: a ConfigMap with the server's TOML, a Deployment whose
-# probes use the gRPC health service and /readyz, and a Service for gRPC and HTTP.
+# driftless on Kubernetes: a ConfigMap with the server's TOML, a Deployment that serves
+# TLS and checks vehicle tokens itself (the Secrets: deploy/README.md), whose probes use
+# /healthz and /readyz over HTTPS, and a Service for gRPC and HTTP.
 # A vehicle's session lives in one replica: route each vehicle's streams to the same
 # pod (deploy/README.md).
 apiVersion: v1
@@ -22,6 +23,12 @@ data:
     # the replicas share the snapshots' HMAC keys, so that a vehicle's snapshot taken
     # on one continues on another (the Secret: deploy/README.md)
     snapshot_keys_file = "/etc/driftless-keys/snapshot.keys"
+    # TLS on both ports, and a token per vehicle (deploy/README.md, "TLS and tokens")
+    tls_cert_file = "/etc/driftless-tls/tls.crt"
+    tls_key_file = "/etc/driftless-tls/tls.key"
+    jwks_file = "/etc/driftless-jwks/jwks.json"
+    requests_per_identity_s = 200
+    request_burst = 400
 ---
 apiVersion: apps/v1
 kind: Deployment
@@ -58,20 +65,25 @@ spec:
           env:
             - name: RUST_LOG
               value: info
+          # the kubelet's gRPC probes speak no TLS: the HTTP port's health over HTTPS
           readinessProbe:
             httpGet:
               path: /readyz
               port: http
+              scheme: HTTPS
             periodSeconds: 5
           livenessProbe:
-            grpc:
-              port: 50051
-              service: driftless.v1.Localization
+            httpGet:
+              path: /healthz
+              port: http
+              scheme: HTTPS
             initialDelaySeconds: 5
             periodSeconds: 10
           startupProbe:
-            grpc:
-              port: 50051
+            httpGet:
+              path: /readyz
+              port: http
+              scheme: HTTPS
             failureThreshold: 30
             periodSeconds: 2
           resources:
@@ -93,6 +105,12 @@ spec:
             - name: snapshot-keys
               mountPath: /etc/driftless-keys
               readOnly: true
+            - name: tls
+              mountPath: /etc/driftless-tls
+              readOnly: true
+            - name: jwks
+              mountPath: /etc/driftless-jwks
+              readOnly: true
       volumes:
         - name: config
           configMap:
@@ -100,6 +118,12 @@ spec:
         - name: snapshot-keys
           secret:
             secretName: driftless-snapshot-keys
+        - name: tls
+          secret:
+            secretName: driftless-tls
+        - name: jwks
+          secret:
+            secretName: driftless-jwks
 ---
 apiVersion: v1
 kind: Service
@@ -114,7 +138,6 @@ spec:
     - name: grpc
       port: 50051
       targetPort: grpc
-      appProtocol: kubernetes.io/h2c
     - name: http
       port: 8080
       targetPort: http

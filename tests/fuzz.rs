@@ -229,6 +229,14 @@ fn mutated_rest_bodies_never_panic_the_router() {
     let app = driftless::server::rest_router(
         driftless::server::Rest {
             manager: m.clone(),
+            guard: Arc::new(driftless::server::Guard::new(
+                None,
+                driftless::server::IdentityLimits {
+                    requests_per_s: 0,
+                    burst: 0,
+                    max_sessions: usize::MAX,
+                },
+            )),
             metrics: None,
             ready: Arc::new(std::sync::atomic::AtomicBool::new(true)),
         },

@@ -2,9 +2,8 @@
 //! drive over gRPC gives exactly `driftless eval`'s poses; the REST flow; bad input is
 //! refused naming the field and changes nothing; many vehicles at once.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -17,6 +16,9 @@ use driftless::server::proto::{self as pb, client_message, server_message};
 use driftless::server::{open_message, wire_batch};
 use driftless::session::{Integrity, OpenSpec};
 
+mod common;
+use common::start;
+
 /// The open request for a drive's vehicle, as `driftless replay` sends it.
 fn open_for_drive(
     meta: &DriveMeta,
@@ -28,55 +30,6 @@ fn open_for_drive(
         output_rate_hz,
         ..open_spec(meta, vehicle_id, source)
     })
-}
-
-/// A running server, killed on drop.
-struct Server {
-    child: Child,
-    grpc: String,
-    http: String,
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start(extra: &[&str]) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args(["serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
-        .args(["--models", concat!(env!("CARGO_MANIFEST_DIR"), "/models")])
-        .args(extra)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start driftless serve");
-    let stdout = child.stdout.take().expect("stdout");
-    let mut line = String::new();
-    BufReader::new(stdout)
-        .read_line(&mut line)
-        .expect("the serving line");
-    // "driftless: serving gRPC on A, HTTP on B"
-    let grpc = line
-        .split("gRPC on ")
-        .nth(1)
-        .and_then(|s| s.split(',').next())
-        .expect("gRPC address")
-        .trim()
-        .to_string();
-    let http = line
-        .split("HTTP on ")
-        .nth(1)
-        .expect("HTTP address")
-        .trim()
-        .to_string();
-    Server {
-        child,
-        grpc: format!("http://{grpc}"),
-        http: format!("http://{http}"),
-    }
 }
 
 fn fixture(name: &str) -> Drive {

@@ -35,7 +35,7 @@ enum Command {
     /// scales and correlated parts, for model.json and the built-in sources.
     Calibrate(eval::CalibrateArgs),
     /// The localization service: gRPC streaming and REST over per-vehicle sessions.
-    Serve(serve::ServeArgs),
+    Serve(Box<serve::ServeArgs>),
     /// Stream a recorded drive to a server over gRPC and report drift and latency.
     Replay(replay::ReplayArgs),
     /// Ask a server's gRPC health service; exit 0 when it is serving.
@@ -63,7 +63,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Tune(args) => eval::tune(args),
         Command::Calibrate(args) => eval::calibrate(args),
         Command::Bench { command } => bench::run(command),
-        Command::Serve(args) => serve::run(args),
+        Command::Serve(args) => serve::run(*args),
         Command::Replay(args) => replay::run(args),
         Command::Health(args) => health::run(args),
         Command::Keys { command } => keys::run(command),
