@@ -64,6 +64,16 @@ pub struct ReplayArgs {
     /// Poses per second asked for.
     #[arg(long, default_value_t = 10.0)]
     output_rate: f64,
+    /// Leave each vehicle's first this many drive seconds out of the latency
+    /// percentiles (`latency_ms`; `latency_all_ms` keeps them): its connection, its open
+    /// and a fleet's simultaneous start are not its steady pose latency.
+    #[arg(long, default_value_t = 0.0)]
+    warmup_s: f64,
+    /// Vehicles start spread over this many seconds (default: one batch): a fleet's
+    /// vehicles are not in step, so the work that comes every few seconds of a drive
+    /// (the onboard delay's estimate) does not come for all of them at once.
+    #[arg(long)]
+    stagger_s: Option<f64>,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -75,6 +85,8 @@ struct VehicleResult {
     poses: usize,
     rejected_batches: usize,
     latencies_ms: Vec<f64>,
+    /// Every batch's latency, the warm-up's too.
+    latencies_all_ms: Vec<f64>,
     /// Per outage, the maximum horizontal error (m).
     outage_max_error_m: Vec<f64>,
     /// Horizontal RMS error over all poses (m).
@@ -92,7 +104,11 @@ struct Report {
     speed: f64,
     poses: usize,
     rejected_batches: usize,
+    /// After each vehicle's first `warmup_s`.
     latency_ms: Percentiles,
+    warmup_s: f64,
+    /// Every batch.
+    latency_all_ms: Percentiles,
     outages: Vec<OutageReport>,
     rms_error_m: f64,
     /// Horizontal error while GNSS was sent (m): RMS over every vehicle's poses, maximum.
@@ -193,7 +209,9 @@ async fn vehicle(
         }) => info.session_id,
         other => anyhow::bail!("{id}: the server did not open the session: {other:?}"),
     };
-    let sent: Arc<Mutex<VecDeque<Instant>>> = Arc::default();
+    // when each batch went, and its drive time from the stream's start
+    let sent: Arc<Mutex<VecDeque<(Instant, f64)>>> = Arc::default();
+    let warmup = args.warmup_s;
     let reader = {
         let sent = sent.clone();
         let drive = drive.clone();
@@ -210,8 +228,12 @@ async fn vehicle(
             let (mut track_sq, mut track_n) = (0.0, 0usize);
             while let Some(msg) = answers.message().await? {
                 let at = sent.lock().await.pop_front();
-                if let Some(at) = at {
-                    r.latencies_ms.push(at.elapsed().as_secs_f64() * 1e3);
+                if let Some((at, since_start)) = at {
+                    let ms = at.elapsed().as_secs_f64() * 1e3;
+                    r.latencies_all_ms.push(ms);
+                    if since_start >= warmup {
+                        r.latencies_ms.push(ms);
+                    }
                 }
                 match msg.message {
                     Some(server_message::Message::Poses(p)) => {
@@ -265,7 +287,7 @@ async fn vehicle(
             let due = start + Duration::from_secs_f64(((t_end - t0) / args.speed).max(0.0));
             tokio::time::sleep_until(due.into()).await;
         }
-        sent.lock().await.push_back(Instant::now());
+        sent.lock().await.push_back((Instant::now(), t_end - t0));
         if tx
             .send(pb::ClientMessage {
                 message: Some(client_message::Message::Samples(batch.clone())),
@@ -290,6 +312,10 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.vehicles >= 1, "--vehicles must be at least 1");
     anyhow::ensure!(args.batch_ms > 0.0, "--batch-ms must be > 0");
     anyhow::ensure!(args.speed >= 0.0, "--speed must be >= 0");
+    anyhow::ensure!(
+        args.warmup_s.is_finite() && args.warmup_s >= 0.0,
+        "--warmup-s must be >= 0"
+    );
     let drive = Drive::load(&args.drive)?;
     let samples = drive.samples();
     let t0 = samples.first().map_or(0.0, Sample::t);
@@ -333,6 +359,11 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let drive = Arc::new(drive);
     let batches = Arc::new(batches);
     let outage_windows = Arc::new(outages.clone());
+    let stagger = args.stagger_s.unwrap_or(args.batch_ms / 1e3);
+    anyhow::ensure!(
+        stagger.is_finite() && stagger >= 0.0,
+        "--stagger-s must be >= 0"
+    );
     let started = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -346,7 +377,7 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
                 batches.clone(),
                 outage_windows.clone(),
                 format!("{}-{k}", drive.meta.name),
-                Duration::from_secs_f64(args.batch_ms / 1e3 * k as f64 / args.vehicles as f64),
+                Duration::from_secs_f64(stagger * k as f64 / args.vehicles as f64),
             )));
         }
         let mut out = Vec::new();
@@ -355,11 +386,19 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         }
         anyhow::Ok(out)
     })?;
-    let mut lat: Vec<f64> = results
-        .iter()
-        .flat_map(|r| r.latencies_ms.iter().copied())
-        .collect();
-    lat.sort_by(f64::total_cmp);
+    let percentiles = |pick: fn(&VehicleResult) -> &Vec<f64>| {
+        let mut lat: Vec<f64> = results
+            .iter()
+            .flat_map(|r| pick(r).iter().copied())
+            .collect();
+        lat.sort_by(f64::total_cmp);
+        Percentiles {
+            p50: percentile(&lat, 0.5),
+            p90: percentile(&lat, 0.9),
+            p99: percentile(&lat, 0.99),
+            max: lat.last().copied().unwrap_or(0.0),
+        }
+    };
     let report = Report {
         drive: drive.meta.name.clone(),
         vehicles: args.vehicles,
@@ -367,12 +406,9 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         speed: args.speed,
         poses: results.iter().map(|r| r.poses).sum(),
         rejected_batches: results.iter().map(|r| r.rejected_batches).sum(),
-        latency_ms: Percentiles {
-            p50: percentile(&lat, 0.5),
-            p90: percentile(&lat, 0.9),
-            p99: percentile(&lat, 0.99),
-            max: lat.last().copied().unwrap_or(0.0),
-        },
+        latency_ms: percentiles(|r| &r.latencies_ms),
+        warmup_s: args.warmup_s,
+        latency_all_ms: percentiles(|r| &r.latencies_all_ms),
         outages: outages
             .iter()
             .enumerate()

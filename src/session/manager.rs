@@ -559,11 +559,25 @@ impl SessionManager {
 
     /// Closes sessions idle longer than the limit; returns how many.
     pub fn evict_idle(&self) -> usize {
-        let idle: Vec<String> = self
+        // the map's lock only to copy it: every batch of every vehicle goes through it,
+        // so it must not wait here on a session busy with a batch (a busy session is not
+        // idle anyway, and is skipped)
+        let all: Vec<(String, Shared)> = self
             .lock_sessions()
             .iter()
-            .filter(|(_, s)| lock(s).last_seen.elapsed() > self.limits.idle_timeout)
-            .map(|(id, _)| id.clone())
+            .map(|(id, s)| (id.clone(), s.clone()))
+            .collect();
+        let idle: Vec<String> = all
+            .into_iter()
+            .filter(|(_, s)| {
+                let idle = |m: &Managed| m.last_seen.elapsed() > self.limits.idle_timeout;
+                match s.try_lock() {
+                    Ok(m) => idle(&m),
+                    Err(std::sync::TryLockError::Poisoned(p)) => idle(&p.into_inner()),
+                    Err(std::sync::TryLockError::WouldBlock) => false,
+                }
+            })
+            .map(|(id, _)| id)
             .collect();
         for id in &idle {
             let _ = self.close(id);
