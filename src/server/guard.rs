@@ -168,6 +168,36 @@ mod tests {
     }
 
     #[test]
+    fn a_stream_whose_token_expired_is_refused_at_its_next_message() {
+        let g = Guard::new(
+            None,
+            IdentityLimits {
+                requests_per_s: 0,
+                burst: 0,
+                max_sessions: 1,
+            },
+        );
+        let now = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .expect("clock")
+            .as_secs();
+        let live = Caller::Vehicle {
+            id: "car".into(),
+            expires: now + 600,
+        };
+        assert!(g.within_rate(&live).is_ok());
+        // past its exp and the clock skew allowed
+        let expired = Caller::Vehicle {
+            id: "car".into(),
+            expires: now - 120,
+        };
+        assert_eq!(
+            g.within_rate(&expired),
+            Err(Refusal::Auth(AuthError::Expired))
+        );
+    }
+
+    #[test]
     fn unlimited_rate_and_operators_without_quota() {
         let g = Guard::new(
             None,

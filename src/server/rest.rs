@@ -38,13 +38,31 @@ pub struct Rest {
 
 struct ApiError(StatusCode, String, String);
 
+/// The body of every 4xx: `{"error": {"field", "reason"}}`.
+#[derive(Serialize, utoipa::ToSchema)]
+struct ErrorJson {
+    error: ErrorDetailJson,
+}
+
+/// What was wrong.
+#[derive(Serialize, utoipa::ToSchema)]
+struct ErrorDetailJson {
+    /// The field (a JSON path such as `imu[2].accel`, or `authorization`, `rate`, ...);
+    /// empty for the body as a whole.
+    field: String,
+    /// What is wrong with it.
+    reason: String,
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        (
-            self.0,
-            axum::Json(json!({"error": {"field": self.1, "reason": self.2}})),
-        )
-            .into_response()
+        let body = ErrorJson {
+            error: ErrorDetailJson {
+                field: self.1,
+                reason: self.2,
+            },
+        };
+        (self.0, axum::Json(body)).into_response()
     }
 }
 
@@ -175,8 +193,10 @@ fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
 #[serde(deny_unknown_fields)]
 struct MountJson {
     #[serde(default, deserialize_with = "vec3")]
+    #[schema(schema_with = lever_arm)]
     position_m: [f64; 3],
     #[serde(default, deserialize_with = "vec3")]
+    #[schema(schema_with = angles)]
     rpy_rad: [f64; 3],
     /// `mount: auto` (IMU only): the session estimates the rotation; `rpy_rad` is ignored.
     #[serde(default)]
@@ -188,7 +208,53 @@ struct MountJson {
 #[serde(deny_unknown_fields)]
 struct AntennaJson {
     #[serde(default, deserialize_with = "vec3")]
+    #[schema(schema_with = lever_arm)]
     position_m: [f64; 3],
+}
+
+/// The schema of three numbers within ±`max` (`min_abs`: each at least that).
+fn vec3_schema(min: f64, max: f64, what: &str) -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, Type};
+    ArrayBuilder::new()
+        .items(
+            ObjectBuilder::new()
+                .schema_type(Type::Number)
+                .minimum(Some(min))
+                .maximum(Some(max)),
+        )
+        .min_items(Some(3))
+        .max_items(Some(3))
+        .description(Some(what))
+        .build()
+}
+
+fn lever_arm() -> utoipa::openapi::schema::Array {
+    vec3_schema(-20.0, 20.0, "x, y, z (m) in the vehicle frame; within 20 m")
+}
+
+fn angles() -> utoipa::openapi::schema::Array {
+    use std::f64::consts::PI;
+    vec3_schema(-PI, PI, "roll, pitch, yaw (rad)")
+}
+
+fn accel3() -> utoipa::openapi::schema::Array {
+    let l = crate::sensors::LIMITS.accel;
+    vec3_schema(-l, l, "specific force x, y, z (m/s²), sensor frame")
+}
+
+fn gyro3() -> utoipa::openapi::schema::Array {
+    let l = crate::sensors::LIMITS.gyro;
+    vec3_schema(-l, l, "angular rate x, y, z (rad/s), sensor frame")
+}
+
+fn position3() -> utoipa::openapi::schema::Array {
+    let l = crate::sensors::LIMITS.position;
+    vec3_schema(-l, l, "east, north, up (m) of the session's ENU origin")
+}
+
+fn sigma3() -> utoipa::openapi::schema::Array {
+    let l = &crate::sensors::LIMITS;
+    vec3_schema(l.min_sigma, l.sigma, "one-sigma east, north, up (m)")
 }
 
 /// Three numbers, with a message that says so when there are more or fewer.
@@ -202,21 +268,30 @@ fn vec3<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct VehicleJson {
+    /// 0 (unknown) or 0.5 .. 20 m.
+    #[schema(minimum = 0.0, maximum = 20.0)]
     wheelbase_m: f64,
+    /// 0 (unknown) or up to the wheelbase.
+    #[schema(minimum = 0.0, maximum = 20.0)]
     cog_to_front_axle_m: f64,
     #[serde(default)]
+    #[schema(minimum = 1.0, maximum = 50.0)]
     steering_ratio: Option<f64>,
     /// Rear track width (m), where known (a bundle with derived channels may need it).
     #[serde(default)]
+    #[schema(minimum = 0.3, maximum = 5.0)]
     track_rear_m: Option<f64>,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OriginJson {
+    #[schema(minimum = -90.0, maximum = 90.0)]
     lat_deg: f64,
+    #[schema(minimum = -180.0, maximum = 180.0)]
     lon_deg: f64,
     #[serde(default)]
+    #[schema(minimum = -1000.0, maximum = 10000.0)]
     alt_m: f64,
 }
 
@@ -224,10 +299,13 @@ struct OriginJson {
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OpenJson {
+    /// 1 to 128 characters, no control or invisible formatting characters.
+    #[schema(min_length = 1, max_length = 128)]
     vehicle_id: String,
     #[serde(default)]
     velocity_source: String,
     #[serde(default)]
+    #[schema(max_length = 64)]
     model: String,
     #[serde(default)]
     imu: Option<MountJson>,
@@ -238,8 +316,10 @@ struct OpenJson {
     #[serde(default)]
     origin: Option<OriginJson>,
     #[serde(default)]
+    #[schema(minimum = 0.0, maximum = 1000.0)]
     output_rate_hz: f64,
     #[serde(default)]
+    #[schema(exclusive_minimum = 9.0, exclusive_maximum = 10.5)]
     gravity_mps2: Option<f64>,
     /// navigation (default), tactical, automotive, consumer.
     #[serde(default)]
@@ -254,49 +334,69 @@ struct OpenJson {
     fresh: bool,
     /// A snapshot from `GET /v1/sessions/{id}` to continue from (base64).
     #[serde(default)]
+    #[schema(format = Byte)]
     snapshot: String,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct ImuJson {
+    #[schema(minimum = -1e10, maximum = 1e10)]
     t: f64,
     #[serde(deserialize_with = "vec3")]
+    #[schema(schema_with = accel3)]
     accel: [f64; 3],
     #[serde(deserialize_with = "vec3")]
+    #[schema(schema_with = gyro3)]
     gyro: [f64; 3],
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct OnboardJson {
+    #[schema(minimum = -1e10, maximum = 1e10)]
     t: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     speedometer: f64,
+    #[schema(minimum = -20.0, maximum = 20.0)]
     steering_wheel_angle: f64,
+    #[schema(minimum = -50.0, maximum = 50.0)]
     yaw_rate: f64,
+    #[schema(minimum = -1000.0, maximum = 1000.0)]
     lateral_acceleration: f64,
+    #[schema(minimum = -1e8, maximum = 1e8)]
     brake_pressure: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     wheel_speed_fl: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     wheel_speed_fr: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     wheel_speed_rl: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     wheel_speed_rr: f64,
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct GnssJson {
+    #[schema(minimum = -1e10, maximum = 1e10)]
     t: f64,
     #[serde(deserialize_with = "vec3")]
+    #[schema(schema_with = position3)]
     position: [f64; 3],
     #[serde(deserialize_with = "vec3")]
+    #[schema(schema_with = sigma3)]
     sigma: [f64; 3],
 }
 
 #[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct ExternalJson {
+    #[schema(minimum = -1e10, maximum = 1e10)]
     t: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     vx: f64,
+    #[schema(minimum = -150.0, maximum = 150.0)]
     vy: f64,
 }
 
@@ -434,7 +534,7 @@ pub fn pose_json(r: &PoseReport) -> Value {
 /// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
 #[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
     responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
-              (status = 400, description = "a field is wrong (the body names it)"), (status = 429, description = "at max_sessions")))]
+              (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 429, description = "at max_sessions", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn create(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -496,8 +596,8 @@ async fn create(
 
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"poses\": [Pose]}`"), (status = 400, description = "refused; the session is unchanged"),
-              (status = 404, description = "unknown session"), (status = 413, description = "body over max_message_bytes")))]
+    responses((status = 200, description = "`{\"poses\": [Pose]}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
+              (status = 404, description = "unknown session", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -522,7 +622,7 @@ async fn push(
 /// navigation covariance (row-major; empty before the filter starts) and its snapshot
 /// (base64, as proto3's JSON mapping writes bytes).
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session")))]
+    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
 async fn get_one(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -546,7 +646,7 @@ async fn get_one(
 
 /// Back to uninitialised with the same configuration (`ResetSession`).
 #[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session")))]
+    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
 async fn reset(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -559,7 +659,7 @@ async fn reset(
 
 /// Closes a session.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session")))]
+    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
 async fn delete(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -574,7 +674,7 @@ async fn delete(
 /// (its live session's over its last closed one's): its next session starts from it.
 #[utoipa::path(get, path = "/v1/vehicles/{id}/calibration", params(("id" = String, Path, description = "vehicle id")),
     responses((status = 200, description = "`{\"vehicle_id\": String, \"sources\": {name: SourceCalibration}}`"),
-              (status = 404, description = "no calibration for this vehicle")))]
+              (status = 404, description = "no calibration for this vehicle", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
 async fn vehicle_calibration(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -588,7 +688,7 @@ async fn vehicle_calibration(
 }
 
 /// The live sessions.
-#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`")))]
+#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`"), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
 async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     // a vehicle sees its own sessions; operators every vehicle's
     let sessions: Vec<Value> = s
@@ -707,7 +807,14 @@ async fn json_errors(res: Response) -> Response {
         .canonical_reason()
         .unwrap_or("client error")
         .to_ascii_lowercase();
-    ApiError(status, field.into(), reason).into_response()
+    // the JSON body, with the headers that say more (405's Allow, 429's Retry-After)
+    let mut out = ApiError(status, field.into(), reason).into_response();
+    for (name, value) in res.headers() {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            out.headers_mut().insert(name.clone(), value.clone());
+        }
+    }
+    out
 }
 
 async fn not_found() -> ApiError {
@@ -747,7 +854,9 @@ async fn not_found() -> ApiError {
         OnboardJson,
         GnssJson,
         ExternalJson,
-        InfoJson
+        InfoJson,
+        ErrorJson,
+        ErrorDetailJson
     ))
 )]
 struct ApiDoc;
@@ -784,4 +893,81 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .layer(axum::middleware::map_response(json_errors))
         .route_layer(axum::middleware::from_fn(timed))
         .with_state(state)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The OpenAPI document's bounds are the ones the server checks (`sensors::LIMITS`,
+    /// `OpenSpec::validate`): written twice, they are kept equal here, so that a
+    /// schema-invalid request is refused and the schema promises nothing it refuses.
+    #[test]
+    fn the_documents_bounds_are_the_servers() {
+        let doc = serde_json::to_value(<ApiDoc as utoipa::OpenApi>::openapi()).expect("json");
+        let s = &doc["components"]["schemas"];
+        let bound = |schema: &str, field: &str| {
+            let f = &s[schema]["properties"][field];
+            let f = if f["type"] == "array" { &f["items"] } else { f };
+            (
+                f["minimum"].as_f64().expect("minimum"),
+                f["maximum"].as_f64().expect("maximum"),
+            )
+        };
+        let l = &crate::sensors::LIMITS;
+        let t = crate::sensors::MAX_TIME_S;
+        for schema in ["ImuJson", "OnboardJson", "GnssJson", "ExternalJson"] {
+            assert_eq!(bound(schema, "t"), (-t, t), "{schema}.t");
+        }
+        assert_eq!(bound("ImuJson", "accel"), (-l.accel, l.accel));
+        assert_eq!(bound("ImuJson", "gyro"), (-l.gyro, l.gyro));
+        for f in [
+            "speedometer",
+            "wheel_speed_fl",
+            "wheel_speed_fr",
+            "wheel_speed_rl",
+            "wheel_speed_rr",
+        ] {
+            assert_eq!(bound("OnboardJson", f), (-l.speed, l.speed), "{f}");
+        }
+        assert_eq!(
+            bound("OnboardJson", "steering_wheel_angle"),
+            (-l.steering, l.steering)
+        );
+        assert_eq!(bound("OnboardJson", "yaw_rate"), (-l.gyro, l.gyro));
+        assert_eq!(
+            bound("OnboardJson", "lateral_acceleration"),
+            (-l.accel, l.accel)
+        );
+        assert_eq!(
+            bound("OnboardJson", "brake_pressure"),
+            (-l.pressure, l.pressure)
+        );
+        assert_eq!(bound("ExternalJson", "vx"), (-l.speed, l.speed));
+        assert_eq!(bound("GnssJson", "position"), (-l.position, l.position));
+        assert_eq!(bound("GnssJson", "sigma"), (l.min_sigma, l.sigma));
+        // and the open request's, against what OpenSpec::validate refuses
+        let refused = |edit: &dyn Fn(&mut OpenSpec)| {
+            let mut spec = OpenSpec::new("car", "none");
+            edit(&mut spec);
+            spec.validate().is_err()
+        };
+        let (lo, hi) = bound("MountJson", "position_m");
+        assert!(
+            !refused(&|s| s.imu_position[0] = hi) && refused(&|s| s.imu_position[0] = hi + 1e-9)
+        );
+        assert!(
+            !refused(&|s| s.imu_position[0] = lo) && refused(&|s| s.imu_position[0] = lo - 1e-9)
+        );
+        let (lo, hi) = bound("MountJson", "rpy_rad");
+        assert!(!refused(&|s| s.imu_rpy[2] = hi) && refused(&|s| s.imu_rpy[2] = hi + 1e-9));
+        assert!(!refused(&|s| s.imu_rpy[2] = lo) && refused(&|s| s.imu_rpy[2] = lo - 1e-9));
+        let (lo, hi) = bound("OpenJson", "output_rate_hz");
+        assert!(!refused(&|s| s.output_rate_hz = hi) && refused(&|s| s.output_rate_hz = hi + 1e-9));
+        assert!(!refused(&|s| s.output_rate_hz = lo) && refused(&|s| s.output_rate_hz = lo - 1e-9));
+        let id = &s["OpenJson"]["properties"]["vehicle_id"];
+        let max = id["maxLength"].as_u64().expect("maxLength") as usize;
+        assert_eq!(max, crate::session::MAX_VEHICLE_ID);
+        assert_eq!(id["minLength"], 1);
+    }
 }

@@ -41,7 +41,9 @@ pub use monitor::{SourceMonitor, SourceState};
 pub use report::{Health, MonitorReport, PoseReport};
 pub use rollback::SessionMark;
 pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot, SnapshotKeys};
-pub use spec::{DEFAULT_FALLBACK, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain};
+pub use spec::{
+    DEFAULT_FALLBACK, MAX_VEHICLE_ID, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain,
+};
 use vehicle::Learner;
 pub use vehicle::{BETWEEN_SESSIONS_S, MIN_SECONDS, SourceCalibration, VehicleCalibration};
 
