@@ -283,3 +283,43 @@ fn mutated_rest_bodies_never_panic_the_router() {
         }
     }
 }
+
+/// The coverage-guided targets' seeds and the corpus their runs kept (`fuzz/seeds`,
+/// `fuzz/corpus`, `fuzz/README.md`), replayed through the targets: the suite's short run
+/// of them, which keeps every finding that was fixed.
+#[test]
+fn the_coverage_guided_targets_inputs_replay_without_a_panic() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz");
+    let mut ran = 0;
+    for (target, run) in [
+        ("grpc", driftless::server::fuzz::grpc as fn(&[u8])),
+        ("rest", driftless::server::fuzz::rest),
+        ("snapshot", driftless::server::fuzz::snapshot),
+    ] {
+        let mut here = 0;
+        for dir in ["seeds", "corpus"] {
+            let Ok(entries) = std::fs::read_dir(root.join(dir).join(target)) else {
+                continue;
+            };
+            for e in entries.flatten() {
+                let bytes = std::fs::read(e.path()).unwrap_or_else(|err| panic!("{err}"));
+                run(&bytes);
+                here += 1;
+            }
+        }
+        assert!(here > 0, "no inputs for the {target} target");
+        ran += here;
+    }
+    // the committed seeds are the ones the library makes
+    let made = driftless::server::fuzz::seeds();
+    for (target, name, bytes) in &made {
+        let path = root.join("seeds").join(target).join(name);
+        let committed = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(
+            committed == *bytes || *target == "snapshot",
+            "{} is stale: cargo run --bin write-seeds in fuzz/",
+            path.display()
+        );
+    }
+    assert!(ran >= made.len());
+}

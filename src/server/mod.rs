@@ -4,6 +4,7 @@
 
 pub mod auth;
 mod convert;
+pub mod fuzz;
 mod grpc;
 mod guard;
 mod metrics;

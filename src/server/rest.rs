@@ -531,17 +531,9 @@ pub fn pose_json(r: &PoseReport) -> Value {
     })
 }
 
-/// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
-#[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
-    responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
-              (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 429, description = "at max_sessions", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
-async fn create(
-    State(s): State<Rest>,
-    Admitted(caller): Admitted,
-    body: Bytes,
-) -> Result<Response, Response> {
-    let o: OpenJson = parse(&body)?;
-    let spec = OpenSpec {
+/// The session an open request asks for.
+fn open_spec(o: OpenJson) -> Result<OpenSpec, ApiError> {
+    Ok(OpenSpec {
         vehicle_id: o.vehicle_id,
         source: o.velocity_source,
         model: o.model,
@@ -577,7 +569,52 @@ async fn create(
         },
         fresh_calibration: o.fresh_calibration,
         fresh: o.fresh,
-    };
+    })
+}
+
+/// The fuzz targets' way in (`server::fuzz`): an open request's body as the session it
+/// asks for.
+pub(super) fn fuzz_open(body: &[u8]) -> Option<OpenSpec> {
+    open_spec(parse(&Bytes::copy_from_slice(body)).ok()?).ok()
+}
+
+/// A batch's body as its samples.
+pub(super) fn fuzz_batch(body: &[u8]) -> Option<Vec<(usize, Sample)>> {
+    parse::<BatchJson>(&Bytes::copy_from_slice(body))
+        .ok()
+        .map(BatchJson::samples)
+}
+
+/// The body of `POST /v1/sessions/{id}/samples` carrying `samples` (the fuzz seeds).
+pub(super) fn fuzz_batch_json(samples: &[Sample]) -> String {
+    let (mut imu, mut onboard, mut gnss, mut external) = (vec![], vec![], vec![], vec![]);
+    for s in samples {
+        match s {
+            Sample::Imu(s) => imu.push(json!({"t": s.t, "accel": s.accel.as_slice(), "gyro": s.gyro.as_slice()})),
+            Sample::Onboard(s) => onboard.push(json!({
+                "t": s.t, "speedometer": s.speedometer, "steering_wheel_angle": s.steering_wheel_angle,
+                "yaw_rate": s.yaw_rate, "lateral_acceleration": s.lateral_acceleration,
+                "brake_pressure": s.brake_pressure, "wheel_speed_fl": s.wheel_speed_fl,
+                "wheel_speed_fr": s.wheel_speed_fr, "wheel_speed_rl": s.wheel_speed_rl,
+                "wheel_speed_rr": s.wheel_speed_rr,
+            })),
+            Sample::Gnss(s) => gnss.push(json!({"t": s.t, "position": s.position.as_slice(), "sigma": s.sigma.as_slice()})),
+            Sample::ExternalVelocity(s) => external.push(json!({"t": s.t, "vx": s.velocity.x, "vy": s.velocity.y})),
+        }
+    }
+    json!({"imu": imu, "onboard": onboard, "gnss": gnss, "external_velocity": external}).to_string()
+}
+
+/// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
+#[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
+    responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
+              (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
+async fn create(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    body: Bytes,
+) -> Result<Response, Response> {
+    let spec = open_spec(parse(&body)?)?;
     crate::session::check_vehicle_id(&spec.vehicle_id).map_err(ApiError::from)?;
     caller
         .may_act_for(&spec.vehicle_id, "vehicle_id")
@@ -597,7 +634,7 @@ async fn create(
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
     responses((status = 200, description = "`{\"poses\": [Pose]}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
-              (status = 404, description = "unknown session", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
+              (status = 404, description = "unknown session", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -622,7 +659,7 @@ async fn push(
 /// navigation covariance (row-major; empty before the filter starts) and its snapshot
 /// (base64, as proto3's JSON mapping writes bytes).
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn get_one(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -646,7 +683,7 @@ async fn get_one(
 
 /// Back to uninitialised with the same configuration (`ResetSession`).
 #[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn reset(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -659,7 +696,7 @@ async fn reset(
 
 /// Closes a session.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn delete(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -674,7 +711,7 @@ async fn delete(
 /// (its live session's over its last closed one's): its next session starts from it.
 #[utoipa::path(get, path = "/v1/vehicles/{id}/calibration", params(("id" = String, Path, description = "vehicle id")),
     responses((status = 200, description = "`{\"vehicle_id\": String, \"sources\": {name: SourceCalibration}}`"),
-              (status = 404, description = "no calibration for this vehicle", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
+              (status = 404, description = "no calibration for this vehicle", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn vehicle_calibration(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -688,7 +725,7 @@ async fn vehicle_calibration(
 }
 
 /// The live sessions.
-#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`"), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "over the caller's rate, or its session quota", body = ErrorJson)))]
+#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`"), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     // a vehicle sees its own sessions; operators every vehicle's
     let sessions: Vec<Value> = s

@@ -228,7 +228,8 @@ impl SnapshotKeys {
         <Mac as Mac_>::new_from_slice(key).unwrap_or_else(|_| unreachable!())
     }
 
-    pub(super) fn sign(&self, body: &[u8]) -> String {
+    /// The MAC of `body` under the signing key (hex).
+    pub fn sign(&self, body: &[u8]) -> String {
         let mut m = Self::mac(&self.0[0]);
         m.update(body);
         hex::encode(m.finalize().into_bytes())

@@ -1,0 +1,7 @@
+//! AFL target: `driftless::server::fuzz::grpc`.
+
+fn main() {
+    afl::fuzz!(|data: &[u8]| {
+        driftless::server::fuzz::grpc(data);
+    });
+}
