@@ -254,8 +254,13 @@ mod tests {
                 _ => snapshot(bytes),
             }
         }
-        // and the warm snapshot's body opens a session
+        // the session the batches go into has its filter running
         let h = harness();
-        assert!(h.manager.list().iter().any(|i| i.vehicle_id == "fuzz"));
+        let live = h.live.lock().expect("lock").0.clone();
+        let running = h
+            .manager
+            .with(&live, |m| m.covariance15().is_some())
+            .expect("live session");
+        assert!(running, "the warm session's filter does not run");
     }
 }
