@@ -24,7 +24,8 @@ const REFRESH: u32 = 256;
 
 struct Harness {
     manager: SessionManager,
-    /// A session of a car standing 20 s, its filter running: where each round starts.
+    /// A session 20 s into the harness's drive, its filter running: where each round
+    /// starts.
     warm: Vec<u8>,
     live: Mutex<(String, u32)>,
 }
@@ -42,36 +43,49 @@ fn spec(snapshot: Vec<u8>) -> OpenSpec {
     s
 }
 
-/// `seconds` of a car standing level, from `t0`: IMU at 100 Hz, onboard at 50 Hz, a fix
-/// at 10 Hz.
-pub fn standing(t0: f64, seconds: f64) -> Vec<Sample> {
+/// The harness's drive at `t` (s): standing until 5 s, 2 m/s² east until 10 s, then
+/// 10 m/s east: (east position, speed, forward acceleration).
+fn kinematics(t: f64) -> (f64, f64, f64) {
+    match t {
+        t if t < 5.0 => (0.0, 0.0, 0.0),
+        t if t < 10.0 => ((t - 5.0).powi(2), 2.0 * (t - 5.0), 2.0),
+        t => (25.0 + 10.0 * (t - 10.0), 10.0, 0.0),
+    }
+}
+
+/// `seconds` of the harness's drive from `t0`: a car standing, moving off east and
+/// driving straight (the filter starts from the standstill and the GNSS course): IMU at
+/// 100 Hz, onboard at 50 Hz, a fix at 10 Hz.
+pub fn drive(t0: f64, seconds: f64) -> Vec<Sample> {
     let mut v = Vec::new();
     let n = (seconds * 100.0).round() as usize;
-    for k in 1..=n {
-        let t = t0 + k as f64 * 0.01;
+    let k0 = (t0 * 100.0).round() as usize;
+    for k in k0 + 1..=k0 + n {
+        let t = k as f64 * 0.01;
+        let (east, speed, accel) = kinematics(t);
         v.push(Sample::Imu(ImuSample {
             t,
-            accel: Vector3::new(0.0, 0.0, crate::units::G),
+            accel: Vector3::new(accel, 0.0, crate::units::G),
             gyro: Vector3::zeros(),
         }));
         if k % 2 == 0 {
             v.push(Sample::Onboard(OnboardSample {
                 t,
-                speedometer: 0.0,
+                speedometer: speed,
                 steering_wheel_angle: 0.0,
                 yaw_rate: 0.0,
                 lateral_acceleration: 0.0,
-                brake_pressure: 2e6,
-                wheel_speed_fl: 0.0,
-                wheel_speed_fr: 0.0,
-                wheel_speed_rl: 0.0,
-                wheel_speed_rr: 0.0,
+                brake_pressure: if speed == 0.0 { 2e6 } else { 0.0 },
+                wheel_speed_fl: speed,
+                wheel_speed_fr: speed,
+                wheel_speed_rl: speed,
+                wheel_speed_rr: speed,
             }));
         }
         if k % 10 == 0 {
             v.push(Sample::Gnss(GnssSample {
                 t,
-                position: Vector3::new(1.0, 2.0, 0.5),
+                position: Vector3::new(east, 0.0, 0.0),
                 sigma: Vector3::new(0.5, 0.5, 1.0),
             }));
         }
@@ -92,7 +106,7 @@ fn harness() -> &'static Harness {
         let info = manager
             .open(spec(Vec::new()))
             .unwrap_or_else(|e| panic!("{e}"));
-        for chunk in standing(0.0, 20.0).chunks(160) {
+        for chunk in drive(0.0, 20.0).chunks(16) {
             let batch: Vec<(usize, Sample)> = chunk.iter().copied().enumerate().collect();
             manager
                 .push(&info.session_id, batch)
@@ -194,13 +208,13 @@ pub fn snapshot(data: &[u8]) {
             .manager
             .with(&info.session_id, |m| m.current().map_or(0.0, |p| p.pose.t))
             .unwrap_or(0.0);
-        let next: Vec<(usize, Sample)> = standing(t, 0.1).into_iter().enumerate().collect();
+        let next: Vec<(usize, Sample)> = drive(t, 0.1).into_iter().enumerate().collect();
         let _ = h.manager.push(&info.session_id, next);
         let _ = h.manager.close(&info.session_id);
     }
 }
 
-/// The seeds the targets start from, by target: real messages of a standing car.
+/// The seeds the targets start from, by target: real messages of the harness's drive.
 pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
     let mut out = Vec::new();
     let open = convert::open_message(&spec(Vec::new()));
@@ -209,7 +223,7 @@ pub fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
         "open".into(),
         [&[0u8][..], &open.encode_to_vec()].concat(),
     ));
-    let later = standing(20.0, 0.3);
+    let later = drive(20.0, 0.3);
     for (k, chunk) in later.chunks(16).enumerate() {
         let b = convert::batch(chunk);
         out.push((
