@@ -789,7 +789,11 @@ async fn timed(req: axum::extract::Request, next: axum::middleware::Next) -> Res
 /// Request bodies are JSON: a POST with a body that does not say so (`Content-Type:
 /// application/json`, or an `application/*+json` type) is refused with 415 before any
 /// byte of it is parsed. A POST without a body (a reset) needs no type.
-async fn json_only(req: axum::extract::Request, next: axum::middleware::Next) -> Response {
+async fn json_only(
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+    max: usize,
+) -> Response {
     let headers = req.headers();
     let empty = headers.get(header::TRANSFER_ENCODING).is_none()
         && headers
@@ -812,6 +816,9 @@ async fn json_only(req: axum::extract::Request, next: axum::middleware::Next) ->
             })
             .unwrap_or(false);
         if !json {
+            // read the body first (bounded): answering over an unread body makes hyper
+            // drop the connection, and a client that pools it sees the next call fail
+            let _ = axum::body::to_bytes(req.into_body(), max).await;
             return ApiError(
                 StatusCode::UNSUPPORTED_MEDIA_TYPE,
                 "content-type".into(),
@@ -819,6 +826,36 @@ async fn json_only(req: axum::extract::Request, next: axum::middleware::Next) ->
             )
             .into_response();
         }
+    }
+    next.run(req).await
+}
+
+/// A body declared larger than the limit is answered 413 at once, after reading what the
+/// client sends of it (up to a bound): closing on unread bytes would reset the
+/// connection, and the client would see a broken pipe instead of the answer.
+async fn too_large(
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+    max: usize,
+) -> Response {
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if let Some(n) = declared
+        && n > max as u64
+    {
+        let bound = (max as u64).saturating_mul(4).max(1 << 20);
+        if n <= bound {
+            let _ = axum::body::to_bytes(req.into_body(), n as usize).await;
+        }
+        return ApiError(
+            StatusCode::PAYLOAD_TOO_LARGE,
+            "body".into(),
+            format!("{n} bytes, more than max_message_bytes ({max})"),
+        )
+        .into_response();
     }
     next.run(req).await
 }
@@ -846,9 +883,9 @@ async fn json_errors(res: Response) -> Response {
         .to_ascii_lowercase();
     // the JSON body, with the headers that say more (405's Allow, 429's Retry-After)
     let mut out = ApiError(status, field.into(), reason).into_response();
-    for (name, value) in res.headers() {
-        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
-            out.headers_mut().insert(name.clone(), value.clone());
+    for name in [header::ALLOW, header::RETRY_AFTER, header::WWW_AUTHENTICATE] {
+        if let Some(value) = res.headers().get(&name) {
+            out.headers_mut().insert(name, value.clone());
         }
     }
     out
@@ -926,7 +963,12 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/openapi.json", get(openapi))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(max_body))
-        .layer(axum::middleware::from_fn(json_only))
+        .layer(axum::middleware::from_fn(move |req, next| {
+            json_only(req, next, max_body)
+        }))
+        .layer(axum::middleware::from_fn(move |req, next| {
+            too_large(req, next, max_body)
+        }))
         .layer(axum::middleware::map_response(json_errors))
         .route_layer(axum::middleware::from_fn(timed))
         .with_state(state)
