@@ -20,20 +20,6 @@ DRIVE = ROOT / "tests" / "data" / "drives" / "sim-s21-000"
 
 
 @pytest.fixture(scope="module")
-def server():
-    if not BIN.is_file():
-        pytest.fail(f"{BIN} is missing: run cargo build first")
-    p = subprocess.Popen([str(BIN), "serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0",
-                          "--models", str(ROOT / "models")], stdout=subprocess.PIPE, text=True)
-    line = p.stdout.readline()
-    grpc = line.split("gRPC on ")[1].split(",")[0].strip()
-    http = line.split("HTTP on ")[1].strip()
-    yield {"grpc": grpc, "http": http}
-    p.terminate()
-    p.wait(timeout=30)
-
-
-@pytest.fixture(scope="module")
 def stubs(tmp_path_factory):
     from grpc_tools import protoc
 

@@ -13,31 +13,16 @@ Needs the debug binary (`cargo build`, which `cargo test` in scripts/test has do
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
-BIN = Path(os.environ.get("DRIFTLESS_BIN", ROOT / "target" / "debug" / "driftless"))
 ST = Path(sys.executable).parent / "st"
 
 
-@pytest.fixture(scope="module")
-def http():
-    if not BIN.is_file():
-        pytest.fail(f"{BIN} is missing: run cargo build first")
-    p = subprocess.Popen([str(BIN), "serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0",
-                          "--models", str(ROOT / "models")], stdout=subprocess.PIPE, text=True)
-    line = p.stdout.readline()
-    yield "http://" + line.split("HTTP on ")[1].strip()
-    p.terminate()
-    p.wait(timeout=30)
-
-
-def test_schemathesis_finds_nothing(http):
+def test_schemathesis_finds_nothing(server):
+    http = "http://" + server["http"]
     out = subprocess.run(
         [str(ST), "run", f"{http}/openapi.json", "--checks", "all",
          "--exclude-checks", "positive_data_acceptance", "--max-examples", "50",
