@@ -585,26 +585,36 @@ fn replay_streams_over_tls_with_a_token_of_its_own_per_vehicle() {
         .iter()
         .collect();
     let report = keys.dir.path().join("replay.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args([
-            "replay",
-            "--server",
-            &server.grpc,
-            "--ca",
-            &keys.path("ca.pem"),
-        ])
-        .args([
-            "--token-key",
-            &keys.path("signing.pem"),
-            "--token-kid",
-            "k1",
-        ])
-        .args(["--drive", &drive.display().to_string(), "--vehicles", "3"])
-        // 10x real time: 100 batches a second per vehicle, within the default rate of a token
-        .args(["--speed", "10", "--seconds", "120", "--source", "none"])
-        .args(["--json", &report.display().to_string()])
-        .output()
-        .expect("replay");
+    let replay = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_driftless"))
+            .args([
+                "replay",
+                "--server",
+                &server.grpc,
+                "--ca",
+                &keys.path("ca.pem"),
+            ])
+            .args(["--drive", &drive.display().to_string(), "--source", "none"])
+            .args(args)
+            .output()
+            .expect("replay")
+    };
+    let (key, report_path) = (keys.path("signing.pem"), report.display().to_string());
+    // 10x real time: 100 batches a second per vehicle, within the default rate of a token
+    let out = replay(&[
+        "--token-key",
+        &key,
+        "--token-kid",
+        "k1",
+        "--vehicles",
+        "3",
+        "--speed",
+        "10",
+        "--seconds",
+        "120",
+        "--json",
+        &report_path,
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -617,27 +627,16 @@ fn replay_streams_over_tls_with_a_token_of_its_own_per_vehicle() {
     assert_eq!(r["rejected_batches"], 0, "{r}");
     // one --token for every vehicle is another vehicle's token for all but one
     let one = keys.token(&format!("{}-0", "sim-s21-001"), false, 600);
-    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args([
-            "replay",
-            "--server",
-            &server.grpc,
-            "--ca",
-            &keys.path("ca.pem"),
-        ])
-        .args(["--token", &one, "--drive", &drive.display().to_string()])
-        .args([
-            "--vehicles",
-            "2",
-            "--speed",
-            "0",
-            "--seconds",
-            "5",
-            "--source",
-            "none",
-        ])
-        .output()
-        .expect("replay");
+    let out = replay(&[
+        "--token",
+        &one,
+        "--vehicles",
+        "2",
+        "--speed",
+        "0",
+        "--seconds",
+        "5",
+    ]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
