@@ -18,8 +18,12 @@ const STEP: f64 = 0.002;
 const MIN_EXCITATION: f64 = 0.005;
 /// Correlation the peak must reach to be believed.
 const MIN_CORRELATION: f64 = 0.8;
-/// Seconds between two estimates.
+/// Seconds between two estimates while there is none yet.
 const EVERY: f64 = 2.0;
+/// Seconds between two estimates once there is one: the delay is the CAN path's, a
+/// constant of the car, and each estimate runs 40 correlations over 20 s of samples (on
+/// a server, a few percent of a vehicle's CPU at the faster rate).
+const EVERY_FOUND: f64 = 10.0;
 
 /// An estimate of the delay.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -32,12 +36,38 @@ pub struct DelayEstimate {
 }
 
 /// Keeps the recent gyro and onboard yaw rates; re-estimates the delay every few seconds.
+///
+/// Between [`DelayEstimator::mark`] and [`DelayEstimator::commit`] nothing is dropped
+/// from the histories (samples older than the history are skipped instead), so that
+/// [`DelayEstimator::rewind`] undoes the samples since the mark by truncating: a mark
+/// costs a few numbers, not a copy of 20 s of samples.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct DelayEstimator {
     gyro: VecDeque<(f64, f64)>,
     onboard: VecDeque<(f64, f64)>,
     last_run: Option<f64>,
     estimate: Option<DelayEstimate>,
+    /// Marked: keep everything until the commit.
+    #[serde(skip)]
+    holding: bool,
+}
+
+/// What [`DelayEstimator::rewind`] goes back to.
+#[derive(Debug, Clone, Copy)]
+pub struct DelayMark {
+    gyro: usize,
+    onboard: usize,
+    last_run: Option<f64>,
+    estimate: Option<DelayEstimate>,
+}
+
+/// The index of the first sample of `h` within `span` of its newest: the samples before
+/// it are out of the history (dropped at once, or at the commit when marked).
+fn front(h: &VecDeque<(f64, f64)>, span: f64) -> usize {
+    match h.back() {
+        Some(&(newest, _)) => h.partition_point(|(t, _)| newest - t > span),
+        None => 0,
+    }
 }
 
 impl DelayEstimator {
@@ -52,12 +82,8 @@ impl DelayEstimator {
             return;
         }
         self.gyro.push_back((t, yaw_rate));
-        while self
-            .gyro
-            .front()
-            .is_some_and(|(t0, _)| t - t0 > HISTORY + MAX_DELAY)
-        {
-            self.gyro.pop_front();
+        if !self.holding {
+            self.trim();
         }
     }
 
@@ -67,10 +93,15 @@ impl DelayEstimator {
             return;
         }
         self.onboard.push_back((t, yaw_rate));
-        while self.onboard.front().is_some_and(|(t0, _)| t - t0 > HISTORY) {
-            self.onboard.pop_front();
+        if !self.holding {
+            self.trim();
         }
-        if self.last_run.is_none_or(|t0| t - t0 >= EVERY) {
+        let every = if self.estimate.is_some() {
+            EVERY_FOUND
+        } else {
+            EVERY
+        };
+        if self.last_run.is_none_or(|t0| t - t0 >= every) {
             self.last_run = Some(t);
             if let Some(e) = self.solve() {
                 self.estimate = Some(e);
@@ -83,17 +114,62 @@ impl DelayEstimator {
         self.estimate
     }
 
-    fn correlation(&self, lag: f64) -> Option<f64> {
+    /// From here on nothing is dropped until [`DelayEstimator::commit`], so that
+    /// [`DelayEstimator::rewind`] can go back here. Commits an earlier mark.
+    pub fn mark(&mut self) -> DelayMark {
+        self.commit();
+        self.holding = true;
+        DelayMark {
+            gyro: self.gyro.len(),
+            onboard: self.onboard.len(),
+            last_run: self.last_run,
+            estimate: self.estimate,
+        }
+    }
+
+    /// Back to the state at `m`, a mark of this estimator not committed since.
+    pub fn rewind(&mut self, m: DelayMark) {
+        self.gyro.truncate(m.gyro);
+        self.onboard.truncate(m.onboard);
+        self.last_run = m.last_run;
+        self.estimate = m.estimate;
+        self.holding = false;
+    }
+
+    /// Keeps the samples since the mark and drops what has left the history.
+    pub fn commit(&mut self) {
+        self.holding = false;
+        self.trim();
+    }
+
+    fn trim(&mut self) {
+        // from the front, which is all it touches (a search would miss the cache)
+        for (h, span) in [
+            (&mut self.gyro, HISTORY + MAX_DELAY),
+            (&mut self.onboard, HISTORY),
+        ] {
+            let Some(&(newest, _)) = h.back() else {
+                continue;
+            };
+            while h.front().is_some_and(|(t, _)| newest - t > span) {
+                h.pop_front();
+            }
+        }
+    }
+
+    /// The correlation at `lag`, over the samples from the fronts `(gyro, onboard)` of
+    /// the histories on.
+    fn correlation(&self, lag: f64, (g0, o0): (usize, usize)) -> Option<f64> {
         let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
         // both histories are in time order: one pass with a cursor into the gyro's
         // (the estimator runs every EVERY seconds over 20 s of both, at 151 lags)
-        let mut i = 0;
-        for &(t, b) in &self.onboard {
+        let mut i = g0;
+        for &(t, b) in self.onboard.range(o0..) {
             let at = t - lag;
             while i < self.gyro.len() && self.gyro[i].0 < at {
                 i += 1;
             }
-            if i == 0 || i >= self.gyro.len() {
+            if i == g0 || i >= self.gyro.len() {
                 continue;
             }
             let ((t0, r0), (t1, r1)) = (self.gyro[i - 1], self.gyro[i]);
@@ -121,9 +197,14 @@ impl DelayEstimator {
         // every COARSE-th lag, then every lag around the best of those: the correlation
         // of two yaw rates is smooth over tens of milliseconds
         const COARSE: usize = 5;
+        // from the fronts of the histories: a marked estimator keeps older samples
+        let fronts = (
+            front(&self.gyro, HISTORY + MAX_DELAY),
+            front(&self.onboard, HISTORY),
+        );
         let mut c: Vec<Option<f64>> = vec![None; steps + 1];
         for k in (0..=steps).step_by(COARSE) {
-            c[k] = self.correlation(k as f64 * STEP);
+            c[k] = self.correlation(k as f64 * STEP, fronts);
         }
         let (coarse, _) = c
             .iter()
@@ -133,7 +214,7 @@ impl DelayEstimator {
         let around = coarse.saturating_sub(COARSE)..=(coarse + COARSE).min(steps);
         for (k, v) in c.iter_mut().enumerate().filter(|(k, _)| around.contains(k)) {
             if v.is_none() {
-                *v = self.correlation(k as f64 * STEP);
+                *v = self.correlation(k as f64 * STEP, fronts);
             }
         }
         let (k, best) = c
@@ -180,6 +261,38 @@ mod tests {
         }
         let e = est.estimate().expect("an estimate");
         assert!((e.delay - delay).abs() < 0.004, "{e:?}");
+    }
+
+    #[test]
+    fn a_rewound_mark_leaves_it_as_it_was_and_a_committed_one_as_if_unmarked() {
+        let rate = |t: f64| 0.1 * (0.9 * t).sin() + 0.04 * (2.3 * t).sin();
+        let feed = |e: &mut DelayEstimator, ks: std::ops::Range<u32>| {
+            for k in ks {
+                let t = f64::from(k) * 0.01;
+                e.on_gyro(t, rate(t));
+                if k % 2 == 1 {
+                    e.on_onboard(t + 0.003, rate(t - 0.05));
+                }
+            }
+        };
+        let json = |e: &DelayEstimator| serde_json::to_string(e).expect("json");
+        let mut plain = DelayEstimator::new();
+        feed(&mut plain, 0..4000);
+        let mut marked = DelayEstimator::new();
+        feed(&mut marked, 0..2500);
+        let before = json(&marked);
+        // 15 s in one marked stretch: samples that left the history are kept until the
+        // commit, and must not count in the estimate meanwhile
+        let m = marked.mark();
+        feed(&mut marked, 2500..4000);
+        marked.rewind(m);
+        assert_eq!(json(&marked), before);
+        marked.mark();
+        feed(&mut marked, 2500..4000);
+        assert!(plain.estimate().is_some());
+        assert_eq!(marked.estimate(), plain.estimate());
+        marked.commit();
+        assert_eq!(json(&marked), json(&plain));
     }
 
     #[test]

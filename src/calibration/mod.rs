@@ -10,5 +10,5 @@
 mod delay;
 mod mount;
 
-pub use delay::{DelayEstimate, DelayEstimator};
+pub use delay::{DelayEstimate, DelayEstimator, DelayMark};
 pub use mount::{MountEstimate, MountEstimator};

@@ -60,35 +60,70 @@ impl Transition {
         ]
     }
 
-    /// `E M` for the rows of `E` that are not zero (the other rows of `E M` are zero).
-    fn left(&self, m: &Cov) -> Cov {
-        let mut out = Cov::zeros();
-        for (row, blocks, cols) in self.rows() {
-            let mut acc = SMatrix::<f64, 3, N>::zeros();
-            for (b, &c) in blocks.iter().zip(cols) {
-                acc += b * m.fixed_rows::<3>(c);
-            }
-            out.fixed_rows_mut::<3>(row).copy_from(&acc);
+    /// `F P Fᵀ = P + E P + (E P)ᵀ + E P Eᵀ` with `E` sparse, for a symmetric `P`; the
+    /// result is exactly symmetric. `M = E P` has only the 9 rows of δp, δv, δθ, and
+    /// `E P Eᵀ = M Eᵀ` only their 9x9 block, so that is all that is computed: about
+    /// 3 000 multiply-adds against 20 000 for the dense product (this runs twice per
+    /// IMU sample, for the design and the actual covariance).
+    fn propagate(&self, p: &mut Cov) {
+        const K: usize = 9;
+        // the blocks of E: first row, first column, values (column-major 3x3)
+        let mut blocks = [(0usize, 0usize, [0.0f64; 9]); 10];
+        for (slot, (row, c, b)) in blocks.iter_mut().zip(
+            self.rows()
+                .into_iter()
+                .flat_map(|(row, bs, cols)| bs.iter().zip(cols).map(move |(b, &c)| (row, c, b))),
+        ) {
+            slot.0 = row;
+            slot.1 = c;
+            slot.2.copy_from_slice(b.as_slice());
         }
-        out
-    }
-
-    /// `F P Fᵀ = P + E P + (E P)ᵀ + E P Eᵀ`, with `E` sparse; symmetric for a symmetric `P`.
-    fn propagate(&self, p: &Cov) -> Cov {
-        let ep = self.left(p);
-        let ept = ep.transpose();
-        let epet = self.left(&ept);
-        let mut out = p + ep + ept + epet;
+        // P is column-major: (i, j) is at j N + i, and each column is contiguous
+        let ps = p.as_mut_slice();
+        let mut m = [[0.0f64; K]; N];
+        for (j, mj) in m.iter_mut().enumerate() {
+            let col = &ps[j * N..(j + 1) * N];
+            for &(row, c, b) in &blocks {
+                let (x0, x1, x2) = (col[c], col[c + 1], col[c + 2]);
+                for r in 0..3 {
+                    mj[row + r] += b[r] * x0 + b[3 + r] * x1 + b[6 + r] * x2;
+                }
+            }
+        }
+        // + E P in rows 0..9 and + (E P)ᵀ in columns 0..9
+        for (j, mj) in m.iter().enumerate() {
+            for (i, v) in mj.iter().enumerate() {
+                ps[j * N + i] += v;
+                ps[i * N + j] += v;
+            }
+        }
+        // + M Eᵀ in the 9x9 block: column (row + k) of it is Σ_b M[:, c..c+3] B_b[k, :]ᵀ
+        let mut mee = [[0.0f64; K]; K];
+        for &(row, c, b) in &blocks {
+            for k in 0..3 {
+                let (b0, b1, b2) = (b[k], b[3 + k], b[6 + k]);
+                for (a, v) in mee[row + k].iter_mut().enumerate() {
+                    *v += m[c][a] * b0 + m[c + 1][a] * b1 + m[c + 2][a] * b2;
+                }
+            }
+        }
+        // computed from one side: mirror it so that the result is exactly symmetric
+        for j in 0..K {
+            for i in 0..=j {
+                let v = 0.5 * (mee[j][i] + mee[i][j]);
+                ps[j * N + i] += v;
+                if i != j {
+                    ps[i * N + j] += v;
+                }
+            }
+        }
         // E has no c or r rows or columns: F = F' ⊕ Φ, so Φ scales their rows and columns
         for (i, phi) in self.decays() {
             for j in 0..N {
-                out[(i, j)] *= phi;
-                out[(j, i)] *= phi;
+                ps[j * N + i] *= phi;
+                ps[i * N + j] *= phi;
             }
         }
-        // E P Eᵀ is computed from one side: mirror it so the result is exactly symmetric
-        symmetrize(&mut out);
-        out
     }
 
     /// The diagonal decays: index and factor.
@@ -741,11 +776,12 @@ impl Eskf {
         self.x = self.propagate_nominal(&self.x, accel, gyro, dt);
         // F P Fᵀ of a symmetric P is symmetric by construction, and so is Q
         let q = self.process_noise(dt);
-        self.p = f.propagate(&self.p);
-        self.p += q;
+        f.propagate(&mut self.p);
+        add_process_noise(&mut self.p, &q);
         let (qc, qr) = self.correlated_noise(dt);
         if let Some(a) = &mut self.actual {
-            **a = f.propagate(a) + q;
+            f.propagate(a);
+            add_process_noise(a, &q);
             for k in 0..2 {
                 a[(I::C + k, I::C + k)] += qc[k];
             }
@@ -886,6 +922,14 @@ fn joseph<const M: usize>(
 
 /// Mirrors the mean of each off-diagonal pair, so that a covariance computed from one
 /// side is exactly symmetric.
+/// `P += Q` for a [`Eskf::process_noise`], which is zero outside the block of δv to δs.
+fn add_process_noise(p: &mut Cov, q: &Cov) {
+    const FIRST: usize = I::V;
+    const LEN: usize = I::SCALE + 1 - I::V;
+    let mut block = p.fixed_view_mut::<LEN, LEN>(FIRST, FIRST);
+    block += q.fixed_view::<LEN, LEN>(FIRST, FIRST);
+}
+
 fn symmetrize(p: &mut Cov) {
     for i in 0..N {
         for j in 0..i {
@@ -1049,7 +1093,10 @@ mod tests {
         });
         let dense = t.dense();
         let expected = dense * p * dense.transpose();
-        assert!((t.propagate(&p) - expected).abs().max() < 1e-12);
+        let mut sparse = p;
+        t.propagate(&mut sparse);
+        assert!((sparse - expected).abs().max() < 1e-12);
+        assert_eq!(sparse, sparse.transpose());
     }
 
     #[test]
@@ -1396,6 +1443,12 @@ mod tests {
         let (a, g) = (Vector3::new(0.01, 0.0, 0.0), Vector3::new(0.0, 0.0, 1e-4));
         f.set_measured_noise(&a, &g);
         let q = f.process_noise(dt);
+        // what `add_process_noise` relies on: nothing outside the block of δv to δs
+        let mut outside = q;
+        outside
+            .fixed_view_mut::<{ I::SCALE + 1 - I::V }, { I::SCALE + 1 - I::V }>(I::V, I::V)
+            .fill(0.0);
+        assert_eq!(outside, Cov::zeros());
         let extra = q - base;
         let r = f.nominal().q.to_rotation_matrix().into_inner();
         let n = f.noise;

@@ -4,7 +4,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::calibration::{DelayEstimator, MountEstimator};
+use crate::calibration::{DelayEstimator, DelayMark, MountEstimator};
 use crate::sensors::{ImuSample, OnboardSample};
 
 /// 1-sigma (rad) the mount's roll and pitch need before the filter starts on it.
@@ -73,6 +73,14 @@ impl NoiseMonitor {
     }
 }
 
+/// A [`Calibration`] as it was at [`Calibration::mark`].
+pub struct CalibrationMark {
+    aligner: Option<MountEstimator>,
+    mount: Option<MountFit>,
+    delay: DelayMark,
+    noise: NoiseMonitor,
+}
+
 /// What a session learns about its sensors as it runs.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Calibration {
@@ -92,6 +100,30 @@ impl Calibration {
             delay: DelayEstimator::new(),
             noise: NoiseMonitor::default(),
         }
+    }
+
+    /// What [`Calibration::rewind`] goes back to; the delay's histories are not copied
+    /// (see [`DelayEstimator::mark`]).
+    pub fn mark(&mut self) -> CalibrationMark {
+        CalibrationMark {
+            aligner: self.aligner.clone(),
+            mount: self.mount,
+            delay: self.delay.mark(),
+            noise: self.noise.clone(),
+        }
+    }
+
+    /// Back to the state of `m`, a mark of this calibration not committed since.
+    pub fn rewind(&mut self, m: CalibrationMark) {
+        self.aligner = m.aligner;
+        self.mount = m.mount;
+        self.delay.rewind(m.delay);
+        self.noise = m.noise;
+    }
+
+    /// Keeps what came since the mark.
+    pub fn commit(&mut self) {
+        self.delay.commit();
     }
 
     /// True while the mount is estimated and not yet good enough to start the filter on.

@@ -110,10 +110,11 @@ impl Feed {
             }
         }
         for (k, (i, s)) in batch.iter().enumerate() {
-            let name = format!("samples.{}[{i}]", s.stream());
+            // made only for an error: this loop runs over every sample of every batch
+            let name = || format!("samples.{}[{i}]", s.stream());
             if let Some((field, reason)) = s.problem() {
                 return Err(BatchError {
-                    field: format!("{name}.{field}"),
+                    field: format!("{}.{field}", name()),
                     reason: reason.into(),
                     kind: if reason.starts_with("not a finite") {
                         "not_finite"
@@ -126,7 +127,7 @@ impl Feed {
                 && bad == k
             {
                 return Err(BatchError {
-                    field: format!("{name}.t"),
+                    field: format!("{}.t", name()),
                     reason: format!(
                         "{} s is {:.3} s ahead of the session's clock ({clock} s), more than \
                          max_time_jump_s ({} s): a clock that restarted or jumped needs a \
@@ -142,7 +143,7 @@ impl Feed {
                 let k = s.key();
                 if k.0 < last.0 || (k.0 == last.0 && k.1 < last.1) {
                     return Err(BatchError {
-                        field: format!("{name}.t"),
+                        field: format!("{}.t", name()),
                         reason: format!(
                             "{} s is older than the last applied sample ({} s) by more than the reorder window ({} s)",
                             k.0, last.0, limits.reorder_window

@@ -118,6 +118,7 @@ impl Managed {
             *self.rejected.entry(e.kind.to_string()).or_default() += 1;
             return Err(e);
         }
+        self.session.commit();
         for ((name, m), was) in self.session.monitors().zip(before) {
             metrics::suspended(name, m.suspensions() - was);
         }

@@ -5,9 +5,10 @@
 
 use nalgebra::Vector3;
 
+use super::calibrate::CalibrationMark;
 use super::{
-    AccelHistory, Calibration, GnssMonitor, Initializer, Session, SourceMonitor, StandbyScale,
-    Start, WheelFreeze, vehicle::Learner,
+    AccelHistory, GnssMonitor, Initializer, Session, SourceMonitor, StandbyScale, Start,
+    WheelFreeze, vehicle::Learner,
 };
 use crate::filter::{Eskf, ImuMount};
 use crate::velocity::{Mark, VelocityEstimate};
@@ -25,7 +26,7 @@ pub struct SessionMark {
     standstill: bool,
     last_velocity: Option<VelocityEstimate>,
     gnss: GnssMonitor,
-    calibration: Calibration,
+    calibration: CalibrationMark,
     wheels: WheelFreeze,
     accel: AccelHistory,
     last_onboard: Option<f64>,
@@ -33,8 +34,9 @@ pub struct SessionMark {
 }
 
 impl Session {
-    /// The state a batch may change, to [`Session::rewind`] to.
-    pub fn mark(&self) -> SessionMark {
+    /// The state a batch may change, to [`Session::rewind`] to, or to
+    /// [`Session::commit`] once the batch is taken.
+    pub fn mark(&mut self) -> SessionMark {
         SessionMark {
             mount: self.mount.clone(),
             links: self
@@ -58,7 +60,7 @@ impl Session {
             standstill: self.standstill,
             last_velocity: self.last_velocity,
             gnss: self.gnss.clone(),
-            calibration: self.calibration.clone(),
+            calibration: self.calibration.mark(),
             wheels: self.wheels,
             accel: self.accel.clone(),
             last_onboard: self.last_onboard,
@@ -84,11 +86,17 @@ impl Session {
         self.standstill = m.standstill;
         self.last_velocity = m.last_velocity;
         self.gnss = m.gnss;
-        self.calibration = m.calibration;
+        self.calibration.rewind(m.calibration);
         self.wheels = m.wheels;
         self.accel = m.accel;
         self.last_onboard = m.last_onboard;
         self.next_mark = m.next_mark;
+    }
+
+    /// Keeps what came since the mark: what the mark did not copy, and held back for
+    /// a rewind, is let go.
+    pub fn commit(&mut self) {
+        self.calibration.commit();
     }
 
     /// Whether the filter (once started) and the last velocity are finite.

@@ -16,6 +16,12 @@ use super::kernels::{self, Matrix, exp, layer_norm, portable, silu, softplus};
 /// LayerNorm epsilon (PyTorch's default, used in training).
 const LN_EPS: f32 = 1e-5;
 
+thread_local! {
+    /// [`Mamba::step`]'s vectors, kept between steps: a server steps each vehicle 50
+    /// times a second, and zeroed allocations showed at 2 % of a loaded server's CPU.
+    static STEP_SCRATCH: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 /// One Mamba block's weights.
 #[derive(Debug, Clone)]
 struct Layer {
@@ -112,11 +118,9 @@ impl MambaState {
     }
 }
 
-/// Scratch vectors of one step.
+/// Scratch vectors of a batched step (per vehicle: `xz`, `y`, `out`).
 struct Scratch {
     xz: Vec<f32>,
-    u: Vec<f32>,
-    dbc: Vec<f32>,
     y: Vec<f32>,
     out: Vec<f32>,
 }
@@ -333,8 +337,6 @@ impl Mamba {
     fn scratch(&self, batch: usize) -> Scratch {
         Scratch {
             xz: vec![0.0; batch * 2 * self.di],
-            u: vec![0.0; batch * self.di],
-            dbc: vec![0.0; batch * (self.r + 2 * self.n)],
             y: vec![0.0; batch * self.di],
             out: vec![0.0; batch * self.d],
         }
@@ -342,13 +344,22 @@ impl Mamba {
 
     /// Normalization and up-projection of one raw input row into `h` (`[d]`).
     fn embed(&self, input: &[f32], h: &mut [f32]) {
-        let x: Vec<f32> = input
-            .iter()
+        let (mut small, mut large) = ([0.0f32; 16], Vec::new());
+        let x = if self.m <= small.len() {
+            &mut small[..self.m]
+        } else {
+            large.resize(self.m, 0.0);
+            &mut large[..]
+        };
+        for (((x, v), m), s) in x
+            .iter_mut()
+            .zip(input)
             .zip(&self.norm_mean)
             .zip(&self.norm_std)
-            .map(|((v, m), s)| (v - m) / s)
-            .collect();
-        self.up_w.matvec(&x, h);
+        {
+            *x = (v - m) / s;
+        }
+        self.up_w.matvec(x, h);
         for (v, b) in h.iter_mut().zip(&self.up_b) {
             *v += b;
         }
@@ -465,30 +476,38 @@ impl Mamba {
 
     /// Advances one vehicle by one raw input row; the NIG parameters at this sample.
     pub fn step(&self, state: &mut MambaState, input: &[f32]) -> [f32; 8] {
-        let mut h = vec![0.0; self.d];
-        self.embed(input, &mut h);
-        let mut sc = self.scratch(1);
-        let (cw, sw) = (self.di * (self.k - 1), self.di * self.n);
-        let mut delta = vec![0.0; self.di];
-        for (l, layer) in self.layers.iter().enumerate() {
-            layer.in_w.matvec(&h, &mut sc.xz);
-            let mut one = ScratchOne {
-                u: &mut sc.u,
-                delta: &mut delta,
-                dbc: &mut sc.dbc,
-                y: &mut sc.y,
-            };
-            self.mix(
-                layer,
-                &sc.xz,
-                &mut state.conv[l * cw..(l + 1) * cw],
-                &mut state.ssm[l * sw..(l + 1) * sw],
-                &mut one,
-            );
-            layer.out_w.matvec(&sc.y, &mut sc.out);
-            Self::residual(layer, &mut h, &sc.out);
-        }
-        self.head(&h)
+        STEP_SCRATCH.with_borrow_mut(|buf| {
+            let (d, di) = (self.d, self.di);
+            buf.clear();
+            buf.resize(2 * d + 5 * di + self.r + 2 * self.n, 0.0);
+            let (h, rest) = buf.split_at_mut(d);
+            let (xz, rest) = rest.split_at_mut(2 * di);
+            let (u, rest) = rest.split_at_mut(di);
+            let (delta, rest) = rest.split_at_mut(di);
+            let (y, rest) = rest.split_at_mut(di);
+            let (out, dbc) = rest.split_at_mut(d);
+            self.embed(input, h);
+            let (cw, sw) = (di * (self.k - 1), di * self.n);
+            for (l, layer) in self.layers.iter().enumerate() {
+                layer.in_w.matvec(h, xz);
+                let mut one = ScratchOne {
+                    u: &mut *u,
+                    delta: &mut *delta,
+                    dbc: &mut *dbc,
+                    y: &mut *y,
+                };
+                self.mix(
+                    layer,
+                    xz,
+                    &mut state.conv[l * cw..(l + 1) * cw],
+                    &mut state.ssm[l * sw..(l + 1) * sw],
+                    &mut one,
+                );
+                layer.out_w.matvec(y, out);
+                Self::residual(layer, h, out);
+            }
+            self.head(h)
+        })
     }
 
     /// Advances many vehicles by one sample each (`inputs` holds one raw row per state),
