@@ -18,12 +18,10 @@ const STEP: f64 = 0.002;
 const MIN_EXCITATION: f64 = 0.005;
 /// Correlation the peak must reach to be believed.
 const MIN_CORRELATION: f64 = 0.8;
-/// Seconds between two estimates while there is none yet.
+/// Seconds between two estimates. (Every 10 s once an estimate exists would save a
+/// loaded server about 4 % of its CPU, but the first estimates of a real drive are not
+/// its best: the comma2k19 minute then ends at 6 ms instead of 28 ms.)
 const EVERY: f64 = 2.0;
-/// Seconds between two estimates once there is one: the delay is the CAN path's, a
-/// constant of the car, and each estimate runs 40 correlations over 20 s of samples (on
-/// a server, a few percent of a vehicle's CPU at the faster rate).
-const EVERY_FOUND: f64 = 10.0;
 
 /// An estimate of the delay.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -96,12 +94,7 @@ impl DelayEstimator {
         if !self.holding {
             self.trim();
         }
-        let every = if self.estimate.is_some() {
-            EVERY_FOUND
-        } else {
-            EVERY
-        };
-        if self.last_run.is_none_or(|t0| t - t0 >= every) {
+        if self.last_run.is_none_or(|t0| t - t0 >= EVERY) {
             self.last_run = Some(t);
             if let Some(e) = self.solve() {
                 self.estimate = Some(e);
