@@ -374,6 +374,64 @@ fn over_tls_a_vehicles_token_reaches_its_own_sessions_only() {
 }
 
 #[test]
+fn a_stream_that_outlives_its_token_is_ended_unauthenticated_at_its_next_message() {
+    let keys = Keys::new();
+    let mut flags = keys.tls_and_tokens();
+    flags.extend(["--jwt-leeway-s".to_string(), "0".to_string()]);
+    let server = start_tls(&flags.iter().map(String::as_str).collect::<Vec<_>>());
+    rt().block_on(async {
+        let channel = keys.channel(&server.grpc, false).await.expect("TLS");
+        // `exp` is in whole seconds: 3 s from now is 2-3 s of validity
+        let mut client = with_token(channel, Some(keys.token("car-e", false, 3)));
+        let (tx, rx) = mpsc::channel(8);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open("car-e"))),
+        })
+        .await
+        .expect("send");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("a stream with a valid token")
+            .into_inner();
+        match answers
+            .message()
+            .await
+            .expect("opened")
+            .and_then(|m| m.message)
+        {
+            Some(server_message::Message::Opened(_)) => {}
+            other => panic!("{other:?}"),
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(4200)).await;
+        tx.send(pb::ClientMessage { message: None })
+            .await
+            .expect("send");
+        let e = answers.message().await.expect_err("the token has expired");
+        assert_eq!(e.code(), Code::Unauthenticated, "{e}");
+        assert!(e.message().contains("expired"), "{e}");
+    });
+    // the default skew of 30 s still takes a token a few seconds past its `exp`
+    let server = start_tls(
+        &keys
+            .tls_and_tokens()
+            .iter()
+            .map(String::as_str)
+            .collect::<Vec<_>>(),
+    );
+    rt().block_on(async {
+        let channel = keys.channel(&server.grpc, false).await.expect("TLS");
+        with_token(channel, Some(keys.token("car-e", false, -5)))
+            .list_sessions(pb::ListSessionsRequest {})
+            .await
+            .expect("within the default leeway");
+    });
+    let e = serve_outcome(&["--jwks", &keys.path("jwks.json"), "--jwt-leeway-s", "7200"])
+        .expect_err("a day of skew");
+    assert!(e.contains("jwt_leeway_s"), "{e}");
+}
+
+#[test]
 fn with_mutual_tls_a_client_without_a_certificate_is_turned_away() {
     let keys = Keys::new();
     let (cert, key, ca) = (

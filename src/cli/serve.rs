@@ -97,6 +97,9 @@ pub struct ServeArgs {
     /// Tokens must carry this audience (`aud`).
     #[arg(long, env = "DRIFTLESS_JWT_AUDIENCE")]
     jwt_audience: Option<String>,
+    /// Clock skew allowed on a token's `exp` and `nbf` (s; default 30).
+    #[arg(long, env = "DRIFTLESS_JWT_LEEWAY_S")]
+    jwt_leeway_s: Option<u64>,
     /// Listen beyond loopback without TLS or tokens (behind a proxy that does both).
     #[arg(long, env = "DRIFTLESS_INSECURE_PLAINTEXT")]
     insecure_plaintext: bool,
@@ -149,6 +152,9 @@ impl ServeArgs {
               jwt_issuer => jwt_issuer, jwt_audience => jwt_audience,
               requests_per_identity_s => requests_per_identity_s, request_burst => request_burst,
               max_sessions_per_identity => max_sessions_per_identity);
+        if let Some(s) = self.jwt_leeway_s {
+            c.jwt_leeway_s = s;
+        }
         if self.insecure_plaintext {
             c.insecure_plaintext = true;
         }

@@ -16,8 +16,8 @@ pub const OPERATOR_SCOPE: &str = "operator";
 /// Longest bearer token looked at (bytes); a longer one is refused unread.
 const MAX_TOKEN_BYTES: usize = 8 << 10;
 
-/// Clock skew allowed on `exp` and `nbf` (s).
-const LEEWAY_S: u64 = 30;
+/// Clock skew allowed on `exp` and `nbf` (s) unless configured (`jwt_leeway_s`).
+pub const DEFAULT_LEEWAY_S: u64 = 30;
 
 /// A caller the server let in.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -28,14 +28,16 @@ pub enum Caller {
     Vehicle {
         /// The token's subject, a vehicle id.
         id: String,
-        /// When the token expires (s since the Unix epoch).
+        /// When the token stops being accepted: its `exp` plus the clock skew allowed
+        /// (s since the Unix epoch).
         expires: u64,
     },
     /// An operator's token: every vehicle's sessions.
     Operator {
         /// The token's subject.
         id: String,
-        /// When the token expires (s since the Unix epoch).
+        /// When the token stops being accepted: its `exp` plus the clock skew allowed
+        /// (s since the Unix epoch).
         expires: u64,
     },
 }
@@ -111,7 +113,7 @@ impl Caller {
         match self {
             Caller::Anonymous(_) => false,
             Caller::Vehicle { expires, .. } | Caller::Operator { expires, .. } => {
-                now_s() > expires.saturating_add(LEEWAY_S)
+                now_s() > *expires
             }
         }
     }
@@ -148,6 +150,8 @@ pub struct Authenticator {
     keys: Vec<Key>,
     issuer: Option<String>,
     audience: Option<String>,
+    /// Clock skew allowed on `exp` and `nbf` (s).
+    leeway: u64,
 }
 
 impl std::fmt::Debug for Authenticator {
@@ -200,7 +204,15 @@ impl Authenticator {
             keys,
             issuer: issuer.map(str::to_string),
             audience: audience.map(str::to_string),
+            leeway: DEFAULT_LEEWAY_S,
         })
+    }
+
+    /// Allows `seconds` of clock skew on `exp` and `nbf` (a token is taken until `exp`
+    /// plus that, and a stream ended at its next message after).
+    pub fn with_leeway(mut self, seconds: u64) -> Authenticator {
+        self.leeway = seconds;
+        self
     }
 
     /// The caller of a request whose `authorization` header (if any) is `header`.
@@ -221,7 +233,7 @@ impl Authenticator {
         let mut last = AuthError::Invalid("no key of the token's kid and alg");
         for k in candidates {
             let mut v = Validation::new(k.alg);
-            v.leeway = LEEWAY_S;
+            v.leeway = self.leeway;
             // an issuer or audience configured is required, not only checked if present
             let mut required = vec!["exp", "sub"];
             required.extend(self.issuer.as_ref().map(|_| "iss"));
@@ -236,7 +248,7 @@ impl Authenticator {
                 v.set_issuer(&[i]);
             }
             match jsonwebtoken::decode::<Claims>(token, &k.key, &v) {
-                Ok(data) => return caller(data.claims),
+                Ok(data) => return caller(data.claims, self.leeway),
                 Err(e) => {
                     use jsonwebtoken::errors::ErrorKind as K;
                     last = match e.kind() {
@@ -257,20 +269,15 @@ impl Authenticator {
     }
 }
 
-fn caller(c: Claims) -> Result<Caller, AuthError> {
+fn caller(c: Claims, leeway: u64) -> Result<Caller, AuthError> {
+    let expires = c.exp.saturating_add(leeway);
     if crate::session::check_vehicle_id(&c.sub).is_err() {
         return Err(AuthError::Invalid("subject"));
     }
     if c.scope.split(' ').any(|s| s == OPERATOR_SCOPE) {
-        Ok(Caller::Operator {
-            id: c.sub,
-            expires: c.exp,
-        })
+        Ok(Caller::Operator { id: c.sub, expires })
     } else {
-        Ok(Caller::Vehicle {
-            id: c.sub,
-            expires: c.exp,
-        })
+        Ok(Caller::Vehicle { id: c.sub, expires })
     }
 }
 

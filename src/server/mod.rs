@@ -72,6 +72,9 @@ pub struct ServeConfig {
     pub jwt_issuer: Option<String>,
     /// Tokens must carry this `aud`.
     pub jwt_audience: Option<String>,
+    /// Clock skew allowed on a token's `exp` and `nbf` (s): a token is taken until its
+    /// `exp` plus this, and a stream that outlives it is ended at its next message.
+    pub jwt_leeway_s: u64,
     /// Listen beyond loopback without TLS or without tokens (behind a mesh or proxy that
     /// does both); without it such an address is a configuration error.
     pub insecure_plaintext: bool,
@@ -160,6 +163,7 @@ impl Default for ServeConfig {
             jwks_file: None,
             jwt_issuer: None,
             jwt_audience: None,
+            jwt_leeway_s: auth::DEFAULT_LEEWAY_S,
             insecure_plaintext: false,
             requests_per_identity_s: None,
             request_burst: None,
@@ -229,6 +233,12 @@ impl ServeConfig {
         }
         if self.request_burst.unwrap_or(0) > 2_000_000 {
             return bad("request_burst", "must be at most 2000000");
+        }
+        if self.jwt_leeway_s > 3600 {
+            return bad(
+                "jwt_leeway_s",
+                "must be at most 3600 (an hour of clock skew)",
+            );
         }
         if self.tls_cert_file.is_some() != self.tls_key_file.is_some() {
             return bad(
@@ -354,7 +364,7 @@ impl ServeConfig {
             self.jwt_issuer.as_deref(),
             self.jwt_audience.as_deref(),
         )
-        .map(Some)
+        .map(|a| Some(a.with_leeway(self.jwt_leeway_s)))
         .map_err(|e| ServeError::Config(format!("jwks_file: {e}")))
     }
 
