@@ -2,6 +2,10 @@
 //! the filter non-finite is refused with the session exactly as it was. The samples'
 //! bounds ([`crate::sensors::LIMITS`]) keep absurd numbers out; this is the guard behind
 //! them, for arithmetic that fails on numbers that pass.
+//!
+//! The onboard delay's 20 s of history is not copied: it is marked
+//! ([`crate::calibration::DelayEstimator::mark`]) and keeps everything until
+//! [`Session::commit`], so a rewind truncates it.
 
 use nalgebra::Vector3;
 
