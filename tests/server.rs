@@ -765,7 +765,7 @@ fn idle_sessions_are_evicted() {
 }
 
 #[test]
-fn sigterm_turns_health_off_and_lets_open_streams_finish() {
+fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused() {
     let mut server = start(&["--idle-timeout-s", "60"]);
     let drive = fixture("sim-s21-000");
     let all = batches(&drive, (0.0, 0.0));
@@ -796,41 +796,59 @@ fn sigterm_turns_health_off_and_lets_open_streams_finish() {
             .into_inner();
         answers.message().await.expect("opened");
         tx.send(samples_msg(all[0].clone())).await.expect("send");
-        answers.message().await.expect("answer");
+        let Some(server_message::Message::Poses(first)) =
+            answers.message().await.expect("answer").and_then(|m| m.message)
+        else {
+            panic!("poses");
+        };
+        let last_t = all[0]
+            .imu
+            .iter()
+            .map(|s| s.t)
+            .chain(all[0].onboard.iter().map(|s| s.t))
+            .chain(all[0].gnss.iter().map(|s| s.t))
+            .fold(f64::NEG_INFINITY, f64::max);
+        assert_eq!(first.acknowledged_t, Some(last_t), "the batch is acknowledged");
 
         let killed = Command::new("kill")
             .args(["-TERM", &pid])
             .status()
             .expect("kill");
         assert!(killed.success());
-        tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-        let status = health
-            .check(tonic_health::pb::HealthCheckRequest {
-                service: "driftless.v1.Localization".into(),
-            })
-            .await
-            .expect("check")
-            .into_inner();
-        assert_eq!(
-            status.status,
-            tonic_health::pb::health_check_response::ServingStatus::NotServing as i32
-        );
-        // the open stream is still served
-        for b in &all[1..20] {
-            tx.send(samples_msg(b.clone()))
+        // the open stream ends at once, UNAVAILABLE: the vehicle reconnects elsewhere
+        let e = tokio::time::timeout(std::time::Duration::from_secs(2), async {
+            loop {
+                match answers.message().await {
+                    Ok(Some(_)) => continue,
+                    Ok(None) => panic!("the stream ended without a status"),
+                    Err(e) => break e,
+                }
+            }
+        })
+        .await
+        .expect("the stream is ended within 2 s of SIGTERM");
+        assert_eq!(e.code(), tonic::Code::Unavailable, "{e}");
+        assert!(e.message().contains("acknowledged_t"), "{e}");
+        for service in ["", "driftless.v1.Localization"] {
+            let status = health
+                .check(tonic_health::pb::HealthCheckRequest {
+                    service: service.into(),
+                })
                 .await
-                .expect("send while draining");
-            assert!(matches!(
-                answers
-                    .message()
-                    .await
-                    .expect("answer while draining")
-                    .and_then(|m| m.message),
-                Some(server_message::Message::Poses(_))
-            ));
+                .expect("check")
+                .into_inner();
+            assert_eq!(
+                status.status,
+                tonic_health::pb::health_check_response::ServingStatus::NotServing as i32,
+                "health of {service:?}"
+            );
         }
-        drop(tx);
-        while answers.message().await.ok().flatten().is_some() {}
+        // and no new session starts here
+        let e = client
+            .create_session(open_for_drive(&drive.meta, "late-comer", "none", 0.0))
+            .await
+            .expect_err("draining");
+        assert_eq!(e.code(), tonic::Code::Unavailable, "{e}");
     });
     let status = server.child.wait().expect("exit");
     assert!(status.success(), "a clean exit after draining: {status:?}");

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use serde::Serialize;
-use tokio::sync::{Mutex, mpsc};
+use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
 use driftless::drive::Drive;
@@ -77,6 +77,18 @@ pub struct ReplayArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Write every pose's ENU position here (CSV: vehicle, t, x, y, z), to compare a run
+    /// with another (`scripts/cluster`).
+    #[arg(long)]
+    poses: Option<PathBuf>,
+    /// Keep sent batches this long (drive seconds) behind what the server acknowledged,
+    /// to resend after a reconnect, where the server does not say what it stored
+    /// (`PoseBatch.stored_t`).
+    #[arg(long, default_value_t = 30.0)]
+    resend_buffer_s: f64,
+    /// Give up on a vehicle that no server took back within this long (s).
+    #[arg(long, default_value_t = 60.0)]
+    reconnect_timeout_s: f64,
 }
 
 #[derive(Debug, Default, Serialize)]
@@ -94,6 +106,19 @@ struct VehicleResult {
     /// Horizontal RMS and maximum error of the poses outside the outages (m).
     tracking_rms_m: f64,
     tracking_max_m: f64,
+    /// Streams opened again after the stream failed or the server drained it.
+    reconnects: usize,
+    /// Each reconnect's time from the failure to the session's answer (s).
+    reconnect_s: Vec<f64>,
+    /// Samples resent after reconnecting.
+    resent_samples: usize,
+    /// Samples the server answered as duplicates.
+    duplicates: usize,
+    /// Samples neither the session it got back had nor this client could resend.
+    samples_lost: usize,
+    /// The poses' ENU positions `(t, x, y, z)`, for `--poses`.
+    #[serde(skip)]
+    track: Option<Vec<(f64, f64, f64, f64)>>,
 }
 
 #[derive(Debug, Serialize)]
@@ -114,6 +139,13 @@ struct Report {
     /// Horizontal error while GNSS was sent (m): RMS over every vehicle's poses, maximum.
     tracking_rms_m: f64,
     tracking_max_m: f64,
+    /// Streams opened again (a failed stream, a draining server), over all vehicles.
+    reconnects: usize,
+    /// Time from a stream's failure to its session's answer (s).
+    reconnect_s: Percentiles,
+    resent_samples: usize,
+    duplicates: usize,
+    samples_lost: usize,
     wall_s: f64,
 }
 
@@ -163,6 +195,101 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
+/// A batch's samples after `t` (what a reconnected session has not had).
+fn after(batch: &pb::SampleBatch, t: f64) -> pb::SampleBatch {
+    pb::SampleBatch {
+        imu: batch.imu.iter().filter(|s| s.t > t).cloned().collect(),
+        onboard: batch.onboard.iter().filter(|s| s.t > t).cloned().collect(),
+        gnss: batch.gnss.iter().filter(|s| s.t > t).cloned().collect(),
+        external_velocity: batch
+            .external_velocity
+            .iter()
+            .filter(|s| s.t > t)
+            .cloned()
+            .collect(),
+    }
+}
+
+fn samples_in(b: &pb::SampleBatch) -> usize {
+    b.imu.len() + b.onboard.len() + b.gnss.len() + b.external_velocity.len()
+}
+
+/// One vehicle's open stream.
+struct Link {
+    tx: mpsc::Sender<pb::ClientMessage>,
+    answers: tonic::Streaming<pb::ServerMessage>,
+}
+
+/// Opens the vehicle's stream: its session (resumed here, or loaded from the session
+/// store by another replica) and the time it acknowledges.
+async fn connect(
+    client: &mut super::client::Client,
+    open: &pb::OpenSession,
+    id: &str,
+) -> anyhow::Result<(Link, pb::SessionInfo)> {
+    let (tx, rx) = mpsc::channel(16);
+    tx.send(pb::ClientMessage {
+        message: Some(client_message::Message::Open(open.clone())),
+    })
+    .await?;
+    let mut request = tonic::Request::new(ReceiverStream::new(rx));
+    // a gateway routes a vehicle's streams by it (consistent hashing, deploy/haproxy.cfg)
+    request.metadata_mut().insert(
+        "x-vehicle-id",
+        id.parse().context("the vehicle id is not a header value")?,
+    );
+    let mut answers = client.stream(request).await?.into_inner();
+    match answers.message().await? {
+        Some(pb::ServerMessage {
+            message: Some(server_message::Message::Opened(info)),
+        }) => Ok((Link { tx, answers }, info)),
+        other => anyhow::bail!("{id}: the server did not open the session: {other:?}"),
+    }
+}
+
+/// What a vehicle keeps of its poses for the report.
+struct Scoring<'a> {
+    truth: &'a [driftless::drive::TruthSample],
+    outages: &'a [(f64, f64)],
+    sq: f64,
+    track_sq: f64,
+    track_n: usize,
+}
+
+impl Scoring<'_> {
+    fn pose(&mut self, r: &mut VehicleResult, pose: &pb::Pose) {
+        r.poses += 1;
+        let Some(pos) = &pose.position_enu else {
+            return;
+        };
+        if let Some(out) = &mut r.track {
+            out.push((pose.t, pos.x, pos.y, pos.z));
+        }
+        if self.truth.is_empty() {
+            return;
+        }
+        let tr = truth_position_at(self.truth, pose.t);
+        let e = (pos.x - tr.x).hypot(pos.y - tr.y);
+        self.sq += e * e;
+        let mut in_outage = false;
+        for (k, (a, b)) in self.outages.iter().enumerate() {
+            if pose.t >= *a && pose.t <= *b {
+                in_outage = true;
+                r.outage_max_error_m[k] = r.outage_max_error_m[k].max(e);
+            }
+        }
+        if !in_outage {
+            self.track_sq += e * e;
+            self.track_n += 1;
+            r.tracking_max_m = r.tracking_max_m.max(e);
+        }
+    }
+}
+
+/// Streams one vehicle's batches in real time (or faster). When its stream fails or the
+/// server drains it, it opens the session again with backoff and resends, from the
+/// batches it keeps, every sample after the time the session it gets back acknowledges
+/// (the resume protocol, `docs/service.md`).
 async fn vehicle(
     args: Arc<ReplayArgs>,
     drive: Arc<Drive>,
@@ -171,6 +298,7 @@ async fn vehicle(
     id: String,
     offset: Duration,
 ) -> anyhow::Result<VehicleResult> {
+    use tokio_stream::StreamExt;
     let token = match &args.token_key {
         Some(path) => {
             let pem = std::fs::read_to_string(path)
@@ -193,118 +321,180 @@ async fn vehicle(
         .client(&args.server, token.as_deref())
         .await?
         .max_decoding_message_size(64 << 20);
-    let (tx, rx) = mpsc::channel(16);
     let open = open_message(&OpenSpec {
         output_rate_hz: args.output_rate,
         ..open_spec(&drive.meta, &id, &args.source)
     });
-    tx.send(pb::ClientMessage {
-        message: Some(client_message::Message::Open(open)),
-    })
-    .await?;
-    let mut answers = client.stream(ReceiverStream::new(rx)).await?.into_inner();
-    let session_id = match answers.message().await? {
-        Some(pb::ServerMessage {
-            message: Some(server_message::Message::Opened(info)),
-        }) => info.session_id,
-        other => anyhow::bail!("{id}: the server did not open the session: {other:?}"),
+    let (mut link, info) = connect(&mut client, &open, &id).await?;
+    let mut session_id = info.session_id;
+    let mut r = VehicleResult {
+        vehicle: id.clone(),
+        outage_max_error_m: vec![0.0; outages.len()],
+        track: args.poses.as_ref().map(|_| Vec::new()),
+        ..Default::default()
     };
-    // when each batch went, and its drive time from the stream's start
-    let sent: Arc<Mutex<VecDeque<(Instant, f64)>>> = Arc::default();
-    let warmup = args.warmup_s;
-    let reader = {
-        let sent = sent.clone();
-        let drive = drive.clone();
-        let outages = outages.clone();
-        let id = id.clone();
-        tokio::spawn(async move {
-            let truth = drive.truth.as_deref().unwrap_or(&[]);
-            let mut r = VehicleResult {
-                vehicle: id,
-                outage_max_error_m: vec![0.0; outages.len()],
-                ..Default::default()
-            };
-            let mut sq = 0.0;
-            let (mut track_sq, mut track_n) = (0.0, 0usize);
-            while let Some(msg) = answers.message().await? {
-                let at = sent.lock().await.pop_front();
-                if let Some((at, since_start)) = at {
+    let mut score = Scoring {
+        truth: drive.truth.as_deref().unwrap_or(&[]),
+        outages: &outages,
+        sq: 0.0,
+        track_sq: 0.0,
+        track_n: 0,
+    };
+    // sent, not yet answered: when, its drive time from the start, resent or not
+    let mut inflight: VecDeque<(Instant, f64, bool)> = VecDeque::new();
+    // sent and not yet safe (stored by the server, or within --resend-buffer-s of what
+    // it acknowledged): what a reconnect resends from; by index into `batches`
+    let mut kept: VecDeque<usize> = VecDeque::new();
+    // the newest drive time this vehicle can no longer resend
+    let mut forgotten: Option<f64> = None;
+    let mut acknowledged: Option<f64> = None;
+    let start = Instant::now() + offset;
+    let t0 = batches.first().map_or(0.0, |b| b.0);
+    let mut next = 0;
+    loop {
+        let done_sending = next >= batches.len();
+        if done_sending && inflight.is_empty() {
+            // everything answered: the session has it all
+            break;
+        }
+        let due = if done_sending || args.speed <= 0.0 {
+            None
+        } else {
+            Some(start + Duration::from_secs_f64(((batches[next].0 - t0) / args.speed).max(0.0)))
+        };
+        // an answer, or the time to send the next batch
+        let answer = tokio::select! {
+            biased;
+            a = link.answers.next() => Some(a),
+            () = async {
+                match due {
+                    Some(d) => tokio::time::sleep_until(d.into()).await,
+                    None if !done_sending => {}
+                    None => std::future::pending().await,
+                }
+            } => None,
+        };
+        let failed = match answer {
+            None => {
+                let (t_end, batch) = &batches[next];
+                inflight.push_back((Instant::now(), t_end - t0, false));
+                kept.push_back(next);
+                next += 1;
+                link.tx
+                    .send(pb::ClientMessage {
+                        message: Some(client_message::Message::Samples(batch.clone())),
+                    })
+                    .await
+                    .err()
+                    .map(|_| "the stream closed".to_string())
+            }
+            Some(Some(Ok(msg))) => {
+                if let Some((at, since_start, resent)) = inflight.pop_front()
+                    && !resent
+                {
                     let ms = at.elapsed().as_secs_f64() * 1e3;
                     r.latencies_all_ms.push(ms);
-                    if since_start >= warmup {
+                    if since_start >= args.warmup_s {
                         r.latencies_ms.push(ms);
                     }
                 }
                 match msg.message {
                     Some(server_message::Message::Poses(p)) => {
-                        for pose in p.poses {
-                            r.poses += 1;
-                            let Some(pos) = pose.position_enu else {
-                                continue;
-                            };
-                            if truth.is_empty() {
-                                continue;
-                            }
-                            let tr = truth_position_at(truth, pose.t);
-                            let e = (pos.x - tr.x).hypot(pos.y - tr.y);
-                            sq += e * e;
-                            let mut in_outage = false;
-                            for (k, (a, b)) in outages.iter().enumerate() {
-                                if pose.t >= *a && pose.t <= *b {
-                                    in_outage = true;
-                                    r.outage_max_error_m[k] = r.outage_max_error_m[k].max(e);
-                                }
-                            }
-                            if !in_outage {
-                                track_sq += e * e;
-                                track_n += 1;
-                                r.tracking_max_m = r.tracking_max_m.max(e);
+                        for pose in &p.poses {
+                            score.pose(&mut r, pose);
+                        }
+                        r.duplicates += p.duplicates as usize;
+                        acknowledged = p.acknowledged_t.or(acknowledged);
+                        // what the server keeps safe need not be kept here
+                        let safe = p.stored_t.or_else(|| {
+                            acknowledged.map(|a| a - args.resend_buffer_s)
+                        });
+                        while let Some(&k) = kept.front() {
+                            if safe.is_some_and(|s| batches[k].0 <= s) {
+                                forgotten = Some(batches[k].0);
+                                kept.pop_front();
+                            } else {
+                                break;
                             }
                         }
                     }
                     Some(server_message::Message::Rejected(rej)) => {
                         r.rejected_batches += 1;
-                        tracing::warn!(
-                            "{}: batch rejected: {}: {}",
-                            r.vehicle,
-                            rej.field,
-                            rej.reason
-                        );
+                        tracing::warn!("{}: batch rejected: {}: {}", id, rej.field, rej.reason);
                     }
                     _ => {}
                 }
+                None
             }
-            r.rms_error_m = (sq / r.poses.max(1) as f64).sqrt();
-            r.tracking_rms_m = (track_sq / track_n.max(1) as f64).sqrt();
-            anyhow::Ok(r)
-        })
-    };
-    // vehicles of a fleet do not send in step: each starts at its own offset in the period
-    let start = Instant::now() + offset;
-    let t0 = batches.first().map_or(0.0, |b| b.0);
-    for (t_end, batch) in batches.iter() {
-        if args.speed > 0.0 {
-            let due = start + Duration::from_secs_f64(((t_end - t0) / args.speed).max(0.0));
-            tokio::time::sleep_until(due.into()).await;
-        }
-        sent.lock().await.push_back((Instant::now(), t_end - t0));
-        if tx
-            .send(pb::ClientMessage {
-                message: Some(client_message::Message::Samples(batch.clone())),
-            })
-            .await
-            .is_err()
+            Some(Some(Err(status))) => Some(format!("{}: {}", status.code(), status.message())),
+            Some(None) => Some("the stream ended".to_string()),
+        };
+        let Some(why) = failed else { continue };
+        // reconnect with backoff, then resend what the session does not have
+        let lost_at = Instant::now();
+        tracing::info!("{id}: {why}: reconnecting");
+        let mut wait = Duration::from_millis(50);
+        let ack = loop {
+            match connect(&mut client, &open, &id).await {
+                Ok((l, info)) => {
+                    link = l;
+                    session_id = info.session_id;
+                    break info.acknowledged_t;
+                }
+                Err(e) => {
+                    tracing::debug!("{id}: reconnect: {e:#}");
+                    if lost_at.elapsed() > Duration::from_secs_f64(args.reconnect_timeout_s) {
+                        anyhow::bail!(
+                            "{id}: no server took the session back in {} s: {e:#}",
+                            args.reconnect_timeout_s
+                        );
+                    }
+                    tokio::time::sleep(wait).await;
+                    wait = (wait * 2).min(Duration::from_secs(1));
+                }
+            }
+        };
+        r.reconnects += 1;
+        r.reconnect_s.push(lost_at.elapsed().as_secs_f64());
+        // what the session lacks and this vehicle can no longer send
+        let from = ack.unwrap_or(f64::NEG_INFINITY);
+        if let Some(f) = forgotten
+            && from < f
         {
-            break;
+            r.samples_lost += batches
+                .iter()
+                .map(|(_, b)| samples_in(&after(b, from)) - samples_in(&after(b, f)))
+                .sum::<usize>();
+        }
+        acknowledged = ack;
+        inflight.clear();
+        for &k in &kept {
+            let b = after(&batches[k].1, from);
+            if samples_in(&b) == 0 {
+                continue;
+            }
+            r.resent_samples += samples_in(&b);
+            inflight.push_back((Instant::now(), batches[k].0 - t0, true));
+            if link
+                .tx
+                .send(pb::ClientMessage {
+                    message: Some(client_message::Message::Samples(b)),
+                })
+                .await
+                .is_err()
+            {
+                break;
+            }
         }
     }
-    drop(tx);
-    let result = reader.await??;
+    drop(link.tx);
+    r.rms_error_m = (score.sq / r.poses.max(1) as f64).sqrt();
+    r.tracking_rms_m = (score.track_sq / score.track_n.max(1) as f64).sqrt();
     client
         .close_session(pb::SessionRef { session_id })
         .await
         .with_context(|| format!("{id}: closing the session"))?;
-    Ok(result)
+    Ok(r)
 }
 
 /// Streams the drive and prints the report.
@@ -432,6 +622,11 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             / results.len() as f64)
             .sqrt(),
         tracking_max_m: results.iter().map(|r| r.tracking_max_m).fold(0.0, f64::max),
+        reconnects: results.iter().map(|r| r.reconnects).sum(),
+        reconnect_s: percentiles(|r| &r.reconnect_s),
+        resent_samples: results.iter().map(|r| r.resent_samples).sum(),
+        duplicates: results.iter().map(|r| r.duplicates).sum(),
+        samples_lost: results.iter().map(|r| r.samples_lost).sum(),
         wall_s: started.elapsed().as_secs_f64(),
     };
     println!(
@@ -453,6 +648,28 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
             "outage {:.0} s from {:.0} s: max horizontal error {:.2} m (mean over vehicles), {:.2} m (worst)",
             o.duration_s, o.start_s, o.max_error_mean_m, o.max_error_max_m
         );
+    }
+    if report.reconnects > 0 {
+        println!(
+            "{} reconnects (p99 {:.2} s, max {:.2} s), {} samples resent, {} duplicates, {} lost",
+            report.reconnects,
+            report.reconnect_s.p99,
+            report.reconnect_s.max,
+            report.resent_samples,
+            report.duplicates,
+            report.samples_lost
+        );
+    }
+    if let Some(path) = &args.poses {
+        let mut w = csv::Writer::from_path(path)
+            .with_context(|| format!("--poses {}", path.display()))?;
+        w.write_record(["vehicle", "t", "x", "y", "z"])?;
+        for r in &results {
+            for (t, x, y, z) in r.track.iter().flatten() {
+                w.serialize((&r.vehicle, t, x, y, z))?;
+            }
+        }
+        w.flush()?;
     }
     if let Some(path) = &args.json {
         std::fs::write(path, serde_json::to_string_pretty(&report)?)

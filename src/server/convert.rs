@@ -207,6 +207,7 @@ pub fn info(i: &SessionInfo) -> pb::SessionInfo {
         vehicle_id: i.vehicle_id.clone(),
         velocity_source: i.source.clone(),
         resumed: i.resumed,
+        acknowledged_t: i.acknowledged_t,
     }
 }
 

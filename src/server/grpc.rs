@@ -9,7 +9,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use std::time::{Duration, Instant};
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -85,12 +85,19 @@ impl StreamLimits {
     }
 }
 
+/// What a stream or an open is told while the server drains.
+const DRAINING: &str = "the server is draining: open the session again (another replica \
+                        takes it) and resend the samples after its acknowledged_t";
+
 /// The service.
 #[derive(Debug, Clone)]
 pub struct Localization {
     manager: Arc<SessionManager>,
     guard: Arc<Guard>,
     limits: StreamLimits,
+    /// Turns true when the server drains (SIGTERM): open streams end `UNAVAILABLE` and
+    /// new ones are refused, so that vehicles reconnect to another replica at once.
+    drain: watch::Receiver<bool>,
 }
 
 impl Localization {
@@ -104,7 +111,22 @@ impl Localization {
             manager,
             guard,
             limits,
+            drain: watch::channel(false).1,
         }
+    }
+
+    /// The service drains when `drain` turns true.
+    pub fn with_drain(mut self, drain: watch::Receiver<bool>) -> Localization {
+        self.drain = drain;
+        self
+    }
+
+    /// Refuses an open while the server drains.
+    fn open_allowed(&self) -> Result<(), Status> {
+        if *self.drain.borrow() {
+            return Err(Status::unavailable(DRAINING));
+        }
+        Ok(())
     }
 
     /// The caller of a request (its bearer token, or its address without authentication),
@@ -173,6 +195,7 @@ async fn drive_stream(
     mut inbound: Streaming<pb::ClientMessage>,
     tx: mpsc::Sender<Result<pb::ServerMessage, Status>>,
     limits: StreamLimits,
+    mut drain: watch::Receiver<bool>,
 ) -> tonic::Code {
     let mut session: Option<String> = None;
     let end = |status: Status| {
@@ -183,8 +206,22 @@ async fn drive_stream(
             code
         }
     };
+    let draining = async move {
+        // a server without a drain signal (its sender gone) never drains
+        if drain.wait_for(|d| *d).await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    tokio::pin!(draining);
     loop {
-        let msg = match tokio::time::timeout(limits.idle, inbound.message()).await {
+        let next = tokio::select! {
+            biased;
+            () = &mut draining => {
+                return end(Status::unavailable(DRAINING)).await;
+            }
+            next = tokio::time::timeout(limits.idle, inbound.message()) => next,
+        };
+        let msg = match next {
             Ok(Ok(Some(m))) => m,
             Ok(Ok(None)) => return tonic::Code::Ok,
             Ok(Err(status)) => {
@@ -255,8 +292,11 @@ async fn drive_stream(
                     .await;
                 };
                 match convert::samples(&b).and_then(|s| manager.push(id, s)) {
-                    Ok(poses) => answer(Out::Poses(pb::PoseBatch {
-                        poses: poses.iter().map(convert::pose).collect(),
+                    Ok(pushed) => answer(Out::Poses(pb::PoseBatch {
+                        poses: pushed.poses.iter().map(convert::pose).collect(),
+                        acknowledged_t: pushed.acknowledged_t,
+                        duplicates: u32::try_from(pushed.duplicates).unwrap_or(u32::MAX),
+                        stored_t: None,
                     })),
                     Err(ManagerError::Batch(e)) => answer(Out::Rejected(pb::Rejection {
                         field: e.field,
@@ -295,11 +335,25 @@ impl pb::localization_server::Localization for Localization {
                 return Err(s);
             }
         };
+        if let Err(s) = self.open_allowed() {
+            metrics::rpc("Stream", s.code(), Duration::ZERO);
+            return Err(s);
+        }
         let (tx, rx) = mpsc::channel(self.limits.queue);
         let (manager, guard, limits) = (self.manager.clone(), self.guard.clone(), self.limits);
+        let drain = self.drain.clone();
         tokio::spawn(async move {
             let started = Instant::now();
-            let code = drive_stream(manager, guard, caller, request.into_inner(), tx, limits).await;
+            let code = drive_stream(
+                manager,
+                guard,
+                caller,
+                request.into_inner(),
+                tx,
+                limits,
+                drain,
+            )
+            .await;
             metrics::rpc("Stream", code, started.elapsed());
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -311,6 +365,7 @@ impl pb::localization_server::Localization for Localization {
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("CreateSession", async {
             let caller = self.admit(&request)?;
+            self.open_allowed()?;
             self.fits(request.get_ref())?;
             let spec = convert::open_spec(request.get_ref()).map_err(status)?;
             caller
@@ -336,7 +391,7 @@ impl pb::localization_server::Localization for Localization {
             let state = self
                 .manager
                 .with(id, |m| pb::SessionState {
-                    info: Some(convert::info(m.info())),
+                    info: Some(convert::info(&m.info())),
                     pose: m.current().map(|p| convert::pose(&p)),
                     covariance15: m.covariance15().unwrap_or_default(),
                     snapshot: m.snapshot(),

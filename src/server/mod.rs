@@ -638,11 +638,11 @@ impl Server {
             idle: Duration::from_secs_f64(self.config.stream_idle_s),
             max_message: self.config.max_message_bytes,
         };
-        let service = LocalizationServer::new(Localization::new(
-            self.manager.clone(),
-            self.guard.clone(),
-            limits,
-        ))
+        let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
+        let service = LocalizationServer::new(
+            Localization::new(self.manager.clone(), self.guard.clone(), limits)
+                .with_drain(drain_rx),
+        )
         .max_decoding_message_size(limits.decoding_limit())
         .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
 
@@ -655,13 +655,24 @@ impl Server {
             let delay = Duration::from_secs_f64(self.config.shutdown_delay_s);
             tokio::spawn(async move {
                 shutdown.await;
-                tracing::info!("shutting down: NOT_SERVING for {delay:?}, then draining streams");
+                tracing::info!(
+                    "draining: NOT_SERVING, open streams ended UNAVAILABLE, new ones refused; \
+                     stopping in {delay:?}"
+                );
                 ready.store(false, Ordering::SeqCst);
+                // the overall health (the empty service name) too: that is what load
+                // balancers and Kubernetes ask
+                health
+                    .set_service_status("", tonic_health::ServingStatus::NotServing)
+                    .await;
                 health
                     .set_not_serving::<LocalizationServer<Localization>>()
                     .await;
+                let _ = drain_tx.send(true);
                 tokio::time::sleep(delay).await;
                 let _ = stop_tx.send(true);
+                // the streams have ended: nothing is left for the drain's receivers
+                drop(drain_tx);
             });
         }
         let wait = |mut rx: tokio::sync::watch::Receiver<bool>| async move {

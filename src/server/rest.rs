@@ -478,6 +478,10 @@ struct InfoJson<'a> {
     vehicle_id: &'a str,
     velocity_source: &'a str,
     resumed: bool,
+    /// The newest sample time the session has taken (resume protocol); absent before
+    /// its first sample.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    acknowledged_t: Option<f64>,
 }
 
 fn info(i: &SessionInfo) -> Value {
@@ -485,7 +489,8 @@ fn info(i: &SessionInfo) -> Value {
         session_id: &i.session_id,
         vehicle_id: &i.vehicle_id,
         velocity_source: &i.source,
-        resumed: i.resumed
+        resumed: i.resumed,
+        acknowledged_t: i.acknowledged_t,
     })
 }
 
@@ -633,7 +638,7 @@ async fn create(
 
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"poses\": [Pose]}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
+    responses((status = 200, description = "`{\"poses\": [Pose], \"duplicates\": samples dropped as already had, \"acknowledged_t\": newest sample time taken (resume protocol)}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
               (status = 404, description = "unknown session", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
@@ -645,14 +650,18 @@ async fn push(
     may_touch(&s, &caller, &id)?;
     s.manager.get(&id).map_err(ApiError::from)?;
     let batch: BatchJson = parse(&body)?;
-    let poses = s
+    let pushed = s
         .manager
         .push(&id, batch.samples())
         .map_err(ApiError::from)?;
-    Ok(
-        axum::Json(json!({"poses": poses.iter().map(pose_json).collect::<Vec<_>>()}))
-            .into_response(),
-    )
+    let mut out = json!({
+        "poses": pushed.poses.iter().map(pose_json).collect::<Vec<_>>(),
+        "duplicates": pushed.duplicates,
+    });
+    if let Some(t) = pushed.acknowledged_t {
+        out["acknowledged_t"] = json!(t);
+    }
+    Ok(axum::Json(out).into_response())
 }
 
 /// The session as `driftless.v1.SessionState`: its info, current pose, the 15x15
@@ -671,7 +680,7 @@ async fn get_one(
         .manager
         .with(&id, |m| {
             json!({
-                "info": info(m.info()),
+                "info": info(&m.info()),
                 "pose": m.current().map(|p| pose_json(&p)),
                 "covariance15": m.covariance15().unwrap_or_default(),
                 "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),

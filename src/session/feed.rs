@@ -55,6 +55,11 @@ impl Default for FeedLimits {
 /// clock is caught at its first sample.
 pub const MAX_TIME_JUMP_S: f64 = 10.0;
 
+/// `a` applies before `b`.
+fn before(a: (f64, u8), b: (f64, u8)) -> bool {
+    a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).is_lt()
+}
+
 /// A session's input side: what is held back, what was applied last.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct Feed {
@@ -139,21 +144,51 @@ impl Feed {
                     kind: "time_jump",
                 });
             }
-            if let Some(last) = self.last_applied {
-                let k = s.key();
-                if k.0 < last.0 || (k.0 == last.0 && k.1 < last.1) {
-                    return Err(BatchError {
-                        field: format!("{}.t", name()),
-                        reason: format!(
-                            "{} s is older than the last applied sample ({} s) by more than the reorder window ({} s)",
-                            k.0, last.0, limits.reorder_window
-                        ),
-                        kind: "late",
-                    });
-                }
+            if let Some(last) = self.last_applied
+                && s.t() <= last.0
+                && last.0 - s.t() > limits.max_time_jump
+            {
+                return Err(BatchError {
+                    field: format!("{}.t", name()),
+                    reason: format!(
+                        "{} s is {:.3} s before the last applied sample ({} s), more than \
+                         max_time_jump_s ({} s): a clock that went back needs a reset, or an \
+                         open with fresh",
+                        s.t(),
+                        last.0 - s.t(),
+                        last.0,
+                        limits.max_time_jump
+                    ),
+                    kind: "late",
+                });
             }
         }
         Ok(())
+    }
+
+    /// The time of the newest sample the feed has taken (applied or held back): what a
+    /// client that reconnects need not send again (`docs/service.md`, resume protocol).
+    pub fn acknowledged(&self) -> Option<f64> {
+        self.newest
+    }
+
+    /// Is `s` one the feed already has: at or before the last applied sample (in the
+    /// order samples are applied), or equal to one held back? A client that reconnects
+    /// resends what came after the acknowledged time, and may resend a little more.
+    pub fn has(&self, s: &Sample) -> bool {
+        let k = s.key();
+        if self
+            .last_applied
+            .is_some_and(|last| k.0 < last.0 || (k.0 == last.0 && k.1 <= last.1))
+        {
+            return true;
+        }
+        // held back in the order they apply: the ones of the same key, found by bisection
+        let from = self.pending.partition_point(|p| before(p.key(), k));
+        self.pending[from..]
+            .iter()
+            .take_while(|p| p.key() == k)
+            .any(|p| p == s)
     }
 
     /// Takes a checked batch: holds it back, applies what is older than the newest time
@@ -284,10 +319,14 @@ mod tests {
         let late = vec![osd(1.06)];
         feed.check(&indexed(late.clone()), &limits)
             .expect("inside the window");
-        // one from before the last applied sample (1.02) is refused, and changes nothing
-        let too_late = vec![osd(1.015)];
-        let e = feed.check(&indexed(too_late), &limits).expect_err("late");
-        assert_eq!((e.kind, e.field.as_str()), ("late", "samples.onboard[0].t"));
+        // one from before the last applied sample (1.02) is one the feed takes as had
+        // (a resend), as are the applied and held-back samples themselves
+        let too_late = osd(1.015);
+        feed.check(&indexed(vec![too_late]), &limits)
+            .expect("a duplicate is no error");
+        assert!(feed.has(&too_late) && feed.has(&imu(1.02)) && feed.has(&imu(1.10)));
+        assert!(!feed.has(&late[0]) && !feed.has(&imu(1.11)));
+        assert_eq!(feed.acknowledged(), Some(1.10));
         let before = feed.clone();
         feed.take(&mut s, late, &limits);
         assert_eq!(feed.pending(), 2, "1.06 and 1.10 wait for newer data");
@@ -296,6 +335,22 @@ mod tests {
         feed.take(&mut s, vec![imu(1.20)], &limits);
         assert_eq!(feed.pending(), 1);
         assert_eq!(feed.last_applied, Some((1.10, 3)));
+    }
+
+    #[test]
+    fn a_sample_further_back_than_the_jump_limit_is_refused_as_late() {
+        let limits = FeedLimits::default();
+        let (mut feed, mut s) = (Feed::default(), session());
+        let batch = vec![imu(100.0), imu(100.01)];
+        feed.take(&mut s, batch, &limits);
+        // a resend from 9 s back is a duplicate; a clock that restarted at 0 is not
+        feed.check(&indexed(vec![imu(91.02)]), &limits)
+            .expect("a resend");
+        assert!(feed.has(&imu(91.02)));
+        let e = feed
+            .check(&indexed(vec![imu(100.02), imu(0.5)]), &limits)
+            .expect_err("a clock that went back");
+        assert_eq!((e.kind, e.field.as_str()), ("late", "samples.imu[1].t"));
     }
 
     #[test]

@@ -58,6 +58,9 @@ pub struct SessionInfo {
     pub source: String,
     /// True when an open found the vehicle's session alive.
     pub resumed: bool,
+    /// The newest sample the session has taken (none yet: `None`); a client that
+    /// reconnects resends what came after it.
+    pub acknowledged_t: Option<f64>,
 }
 
 /// One vehicle's session and its feed.
@@ -84,20 +87,30 @@ impl std::fmt::Debug for Managed {
 }
 
 impl Managed {
-    /// The session's identity.
-    pub fn info(&self) -> &SessionInfo {
-        &self.info
+    /// The session's identity, with the time it acknowledges now.
+    pub fn info(&self) -> SessionInfo {
+        SessionInfo {
+            acknowledged_t: self.feed.acknowledged(),
+            ..self.info.clone()
+        }
     }
 
     /// Applies a batch whole or refuses it whole (the session unchanged); the poses to
-    /// answer with.
-    pub fn push(&mut self, samples: Vec<(usize, Sample)>) -> Result<Vec<PoseReport>, BatchError> {
+    /// answer with. Samples the session already has (a client's resend after it
+    /// reconnected: at or before the acknowledged time) are dropped and counted.
+    pub fn push(&mut self, samples: Vec<(usize, Sample)>) -> Result<Pushed, BatchError> {
         self.last_seen = Instant::now();
         if let Err(e) = self.feed.check(&samples, &self.limits) {
             *self.rejected.entry(e.kind.to_string()).or_default() += 1;
             return Err(e);
         }
-        let batch = samples.into_iter().map(|(_, s)| s);
+        let n = samples.len();
+        let batch: Vec<Sample> = samples
+            .into_iter()
+            .map(|(_, s)| s)
+            .filter(|s| !self.feed.has(s))
+            .collect();
+        let duplicates = n - batch.len();
         let before: Vec<u32> = self
             .session
             .monitors()
@@ -123,7 +136,12 @@ impl Managed {
             metrics::suspended(name, m.suspensions() - was);
         }
         metrics::in_use(self.session.source_in_use(), poses.len());
-        Ok(poses.into_iter().map(|p| self.report(p)).collect())
+        metrics::duplicates(duplicates);
+        Ok(Pushed {
+            poses: poses.into_iter().map(|p| self.report(p)).collect(),
+            duplicates,
+            acknowledged_t: self.feed.acknowledged(),
+        })
     }
 
     /// The current pose report, once initialised.
@@ -184,6 +202,17 @@ impl Managed {
         };
         PoseReport::new(pose, &self.session, &cx)
     }
+}
+
+/// What a batch did.
+#[derive(Debug, Clone)]
+pub struct Pushed {
+    /// The poses to answer with.
+    pub poses: Vec<PoseReport>,
+    /// Samples dropped as ones the session already had.
+    pub duplicates: usize,
+    /// The newest sample the session has taken ([`Feed::acknowledged`]).
+    pub acknowledged_t: Option<f64>,
 }
 
 /// Limits of the manager.
@@ -380,7 +409,7 @@ impl SessionManager {
         {
             let mut m = lock(&s);
             m.last_seen = Instant::now();
-            let mut info = m.info.clone();
+            let mut info = m.info();
             info.resumed = true;
             return Ok(info);
         }
@@ -414,6 +443,7 @@ impl SessionManager {
             vehicle_id: spec.vehicle_id.clone(),
             source: spec.source.clone(),
             resumed: false,
+            acknowledged_t: None,
         };
         let limits = FeedLimits {
             output_rate_hz: spec.output_rate_hz,
@@ -440,6 +470,7 @@ impl SessionManager {
         if let Some(who) = &managed.owner {
             *self.lock_owners().entry(who.clone()).or_insert(0) += 1;
         }
+        let info = managed.info();
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
         sessions.insert(id, Arc::new(Mutex::new(managed)));
@@ -501,7 +532,7 @@ impl SessionManager {
         &self,
         id: &str,
         samples: Vec<(usize, Sample)>,
-    ) -> Result<Vec<PoseReport>, ManagerError> {
+    ) -> Result<Pushed, ManagerError> {
         let started = Instant::now();
         let n = samples.len();
         let out = self.with(id, |m| m.push(samples))?;
@@ -514,7 +545,7 @@ impl SessionManager {
         let s = self.get(id)?;
         let mut m = lock(&s);
         m.reset(&self.registry)?;
-        Ok(m.info.clone())
+        Ok(m.info())
     }
 
     /// Closes a session.
@@ -526,7 +557,7 @@ impl SessionManager {
         let (info, learned, owner) = {
             let m = lock(&s);
             (
-                m.info.clone(),
+                m.info(),
                 m.session.vehicle_calibration(),
                 m.owner.clone(),
             )
@@ -553,7 +584,7 @@ impl SessionManager {
     /// All live sessions.
     pub fn list(&self) -> Vec<SessionInfo> {
         let sessions: Vec<Shared> = self.lock_sessions().values().cloned().collect();
-        let mut v: Vec<SessionInfo> = sessions.iter().map(|s| lock(s).info.clone()).collect();
+        let mut v: Vec<SessionInfo> = sessions.iter().map(|s| lock(s).info()).collect();
         v.sort_by(|a, b| a.session_id.cmp(&b.session_id));
         v
     }

@@ -35,8 +35,13 @@ pub fn describe() {
         "driftless_poses_total",
         "Poses answered, by the velocity source in use"
     );
+    metrics::describe_counter!(
+        "driftless_duplicate_samples_total",
+        "Samples dropped as ones their session already had (resends after a reconnect)"
+    );
     metrics::gauge!("driftless_sessions").set(0.0);
     metrics::counter!("driftless_samples_total").absolute(0);
+    metrics::counter!("driftless_duplicate_samples_total").absolute(0);
     for reason in REFUSALS {
         metrics::counter!("driftless_rejected_batches_total", "reason" => reason).absolute(0);
     }
@@ -55,6 +60,13 @@ pub(super) fn batch(samples: usize, took: Duration, outcome: Result<(), &BatchEr
         Err(e) => {
             metrics::counter!("driftless_rejected_batches_total", "reason" => e.kind).increment(1)
         }
+    }
+}
+
+/// Samples of one batch dropped as duplicates.
+pub(super) fn duplicates(n: usize) {
+    if n > 0 {
+        metrics::counter!("driftless_duplicate_samples_total").increment(n as u64);
     }
 }
 
