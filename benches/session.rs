@@ -3,6 +3,8 @@
 //! non-finite can be undone). A fixture drive is fed to 60 s (the filter running with
 //! the default learned model), then side by side: the mark alone, and a 100 ms batch
 //! applied and rewound (mark, apply, rewind: the steady-state work of a pushed batch).
+//! Then what a session store costs per write and per failover: a session's snapshot
+//! taken (encoded and signed) and a session opened from it.
 
 use std::hint::black_box;
 use std::path::Path;
@@ -12,7 +14,7 @@ use criterion::{Criterion, criterion_group, criterion_main};
 use driftless::drive::Drive;
 use driftless::eval::open_spec;
 use driftless::sensors::{Sample, in_order};
-use driftless::session::{Feed, FeedLimits, Session};
+use driftless::session::{Feed, FeedLimits, ManagerLimits, Session, SessionManager, SnapshotKeys};
 use driftless::velocity::registry::{LearnedOptions, SourceRegistry};
 
 fn bench(c: &mut Criterion) {
@@ -48,6 +50,39 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    g.finish();
+
+    let mut g = c.benchmark_group("snapshot");
+    let manager = SessionManager::new(
+        registry,
+        ManagerLimits::default(),
+        "evc-mamba",
+        SnapshotKeys::random().expect("a key"),
+    );
+    let spec = open_spec(&drive.meta, "bench", "evc-mamba");
+    let id = manager.open(spec.clone()).expect("open").session_id;
+    for chunk in before.chunks(1000) {
+        manager
+            .push(&id, chunk.iter().copied().enumerate().collect())
+            .expect("a good batch");
+    }
+    let bytes = manager.with(&id, |m| m.snapshot()).expect("live");
+    println!(
+        "snapshot of the evc-mamba session at 60 s: {} bytes",
+        bytes.len()
+    );
+    g.bench_function("evc-mamba: take", |b| {
+        b.iter(|| black_box(manager.with(&id, |m| m.snapshot()).expect("live")))
+    });
+    g.bench_function("evc-mamba: open from it", |b| {
+        b.iter(|| {
+            let mut spec = spec.clone();
+            spec.vehicle_id = "bench".into();
+            spec.snapshot = bytes.clone();
+            spec.fresh = true;
+            black_box(manager.open(spec).expect("restored"))
+        })
+    });
     g.finish();
 }
 

@@ -238,6 +238,11 @@ fn mutated_rest_bodies_never_panic_the_router() {
                 },
             )),
             metrics: None,
+            persist: driftless::server::Persist::new(
+                m.clone(),
+                None,
+                std::time::Duration::from_secs(1),
+            ),
             ready: Arc::new(std::sync::atomic::AtomicBool::new(true)),
         },
         1 << 20,

@@ -796,8 +796,11 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
             .into_inner();
         answers.message().await.expect("opened");
         tx.send(samples_msg(all[0].clone())).await.expect("send");
-        let Some(server_message::Message::Poses(first)) =
-            answers.message().await.expect("answer").and_then(|m| m.message)
+        let Some(server_message::Message::Poses(first)) = answers
+            .message()
+            .await
+            .expect("answer")
+            .and_then(|m| m.message)
         else {
             panic!("poses");
         };
@@ -808,7 +811,11 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
             .chain(all[0].onboard.iter().map(|s| s.t))
             .chain(all[0].gnss.iter().map(|s| s.t))
             .fold(f64::NEG_INFINITY, f64::max);
-        assert_eq!(first.acknowledged_t, Some(last_t), "the batch is acknowledged");
+        assert_eq!(
+            first.acknowledged_t,
+            Some(last_t),
+            "the batch is acknowledged"
+        );
 
         let killed = Command::new("kill")
             .args(["-TERM", &pid])

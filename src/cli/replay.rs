@@ -406,9 +406,9 @@ async fn vehicle(
                         r.duplicates += p.duplicates as usize;
                         acknowledged = p.acknowledged_t.or(acknowledged);
                         // what the server keeps safe need not be kept here
-                        let safe = p.stored_t.or_else(|| {
-                            acknowledged.map(|a| a - args.resend_buffer_s)
-                        });
+                        let safe = p
+                            .stored_t
+                            .or_else(|| acknowledged.map(|a| a - args.resend_buffer_s));
                         while let Some(&k) = kept.front() {
                             if safe.is_some_and(|s| batches[k].0 <= s) {
                                 forgotten = Some(batches[k].0);
@@ -661,8 +661,8 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(path) = &args.poses {
-        let mut w = csv::Writer::from_path(path)
-            .with_context(|| format!("--poses {}", path.display()))?;
+        let mut w =
+            csv::Writer::from_path(path).with_context(|| format!("--poses {}", path.display()))?;
         w.write_record(["vehicle", "t", "x", "y", "z"])?;
         for r in &results {
             for (t, x, y, z) in r.track.iter().flatten() {

@@ -114,6 +114,16 @@ pub struct ServeArgs {
     /// --jwks, else unlimited).
     #[arg(long, env = "DRIFTLESS_MAX_SESSIONS_PER_IDENTITY")]
     max_sessions_per_identity: Option<usize>,
+    /// The session store (`redis://HOST:PORT/DB`): replicas that share it (and
+    /// `--snapshot-keys-file`) continue each other's vehicles.
+    #[arg(long, env = "DRIFTLESS_STORE_URL", hide_env_values = true)]
+    store_url: Option<String>,
+    /// A session that took samples is written to the store this often (s; default 1).
+    #[arg(long, env = "DRIFTLESS_SNAPSHOT_EVERY_S")]
+    snapshot_every_s: Option<f64>,
+    /// On SIGTERM the server drains, then stays up NOT_SERVING this long (s; default 2).
+    #[arg(long, env = "DRIFTLESS_SHUTDOWN_DELAY_S")]
+    shutdown_delay_s: Option<f64>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -139,7 +149,8 @@ impl ServeArgs {
               idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
               stream_idle_s => stream_idle_s, http_header_timeout_s => http_header_timeout_s,
-              max_message_bytes => max_message_bytes);
+              max_message_bytes => max_message_bytes, snapshot_every_s => snapshot_every_s,
+              shutdown_delay_s => shutdown_delay_s);
         macro_rules! some {
             ($($field:ident => $key:ident),*) => {$(
                 if self.$field.is_some() {
@@ -151,7 +162,7 @@ impl ServeArgs {
               tls_key => tls_key_file, tls_client_ca => tls_client_ca_file, jwks => jwks_file,
               jwt_issuer => jwt_issuer, jwt_audience => jwt_audience,
               requests_per_identity_s => requests_per_identity_s, request_burst => request_burst,
-              max_sessions_per_identity => max_sessions_per_identity);
+              max_sessions_per_identity => max_sessions_per_identity, store_url => store_url);
         if let Some(s) = self.jwt_leeway_s {
             c.jwt_leeway_s = s;
         }

@@ -22,6 +22,7 @@ use super::auth::{AuthError, Caller};
 use super::convert;
 use super::guard::{Guard, Refusal};
 use super::metrics;
+use super::persist::Persist;
 use super::proto as pb;
 use super::proto::client_message::Message as In;
 use super::proto::server_message::Message as Out;
@@ -98,6 +99,8 @@ pub struct Localization {
     /// Turns true when the server drains (SIGTERM): open streams end `UNAVAILABLE` and
     /// new ones are refused, so that vehicles reconnect to another replica at once.
     drain: watch::Receiver<bool>,
+    /// The session store's side of opens, batches, closes and the drain.
+    persist: Persist,
 }
 
 impl Localization {
@@ -108,11 +111,18 @@ impl Localization {
         limits: StreamLimits,
     ) -> Localization {
         Localization {
-            manager,
             guard,
             limits,
             drain: watch::channel(false).1,
+            persist: Persist::new(manager.clone(), None, Duration::from_secs(1)),
+            manager,
         }
+    }
+
+    /// Sessions kept in `persist`'s store.
+    pub fn with_persist(mut self, persist: Persist) -> Localization {
+        self.persist = persist;
+        self
     }
 
     /// The service drains when `drain` turns true.
@@ -189,14 +199,18 @@ fn answer(m: Out) -> Result<pb::ServerMessage, Status> {
 /// One stream's loop: read a message, answer it, until the client ends or goes away;
 /// the status it ended with (OK when the client ended it).
 async fn drive_stream(
-    manager: Arc<SessionManager>,
-    guard: Arc<Guard>,
+    service: Localization,
     caller: Caller,
     mut inbound: Streaming<pb::ClientMessage>,
     tx: mpsc::Sender<Result<pb::ServerMessage, Status>>,
-    limits: StreamLimits,
-    mut drain: watch::Receiver<bool>,
 ) -> tonic::Code {
+    let Localization {
+        manager,
+        guard,
+        limits,
+        mut drain,
+        persist,
+    } = service;
     let mut session: Option<String> = None;
     let end = |status: Status| {
         let tx = tx.clone();
@@ -217,6 +231,10 @@ async fn drive_stream(
         let next = tokio::select! {
             biased;
             () = &mut draining => {
+                // the session's last state where another replica finds it, then away
+                if let Some(id) = &session {
+                    persist.flush(id).await;
+                }
                 return end(Status::unavailable(DRAINING)).await;
             }
             next = tokio::time::timeout(limits.idle, inbound.message()) => next,
@@ -276,7 +294,7 @@ async fn drive_stream(
                 if let Err(e) = caller.may_act_for(&spec.vehicle_id, "open.vehicle_id") {
                     return end(denied(guard.forbidden(e))).await;
                 }
-                match manager.open_as(spec, guard.session_quota(&caller)) {
+                match persist.open(spec, guard.session_quota(&caller)).await {
                     Ok(info) => {
                         session = Some(info.session_id.clone());
                         answer(Out::Opened(convert::info(&info)))
@@ -296,7 +314,7 @@ async fn drive_stream(
                         poses: pushed.poses.iter().map(convert::pose).collect(),
                         acknowledged_t: pushed.acknowledged_t,
                         duplicates: u32::try_from(pushed.duplicates).unwrap_or(u32::MAX),
-                        stored_t: None,
+                        stored_t: persist.after_push(id),
                     })),
                     Err(ManagerError::Batch(e)) => answer(Out::Rejected(pb::Rejection {
                         field: e.field,
@@ -340,20 +358,10 @@ impl pb::localization_server::Localization for Localization {
             return Err(s);
         }
         let (tx, rx) = mpsc::channel(self.limits.queue);
-        let (manager, guard, limits) = (self.manager.clone(), self.guard.clone(), self.limits);
-        let drain = self.drain.clone();
+        let service = self.clone();
         tokio::spawn(async move {
             let started = Instant::now();
-            let code = drive_stream(
-                manager,
-                guard,
-                caller,
-                request.into_inner(),
-                tx,
-                limits,
-                drain,
-            )
-            .await;
+            let code = drive_stream(service, caller, request.into_inner(), tx).await;
             metrics::rpc("Stream", code, started.elapsed());
         });
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
@@ -372,8 +380,9 @@ impl pb::localization_server::Localization for Localization {
                 .may_act_for(&spec.vehicle_id, "vehicle_id")
                 .map_err(|e| denied(self.guard.forbidden(e)))?;
             let info = self
-                .manager
-                .open_as(spec, self.guard.session_quota(&caller))
+                .persist
+                .open(spec, self.guard.session_quota(&caller))
+                .await
                 .map_err(status)?;
             Ok(Response::new(convert::info(&info)))
         })
@@ -429,6 +438,7 @@ impl pb::localization_server::Localization for Localization {
                 .manager
                 .close(&request.get_ref().session_id)
                 .map_err(status)?;
+            self.persist.closed(&info).await;
             Ok(Response::new(convert::info(&info)))
         })
         .await

@@ -53,6 +53,24 @@ pub fn refusal(reason: &'static str) {
     metrics::counter!("driftless_refusals_total", "reason" => reason).increment(1);
 }
 
+/// One snapshot written to the session store (or not).
+pub fn store_write(bytes: usize, took: Duration, ok: bool) {
+    let outcome = if ok { "ok" } else { "failed" };
+    metrics::counter!("driftless_store_writes_total", "outcome" => outcome).increment(1);
+    if ok {
+        metrics::counter!("driftless_store_written_bytes_total").increment(bytes as u64);
+    }
+    metrics::histogram!("driftless_store_write_seconds").record(took.as_secs_f64());
+}
+
+/// What an open of a vehicle not held here found in the session store.
+pub const STORE_LOADS: [&str; 4] = ["loaded", "none", "unusable", "failed"];
+
+/// An open looked the vehicle up in the store: one of [`STORE_LOADS`].
+pub fn store_load(outcome: &'static str) {
+    metrics::counter!("driftless_store_loads_total", "outcome" => outcome).increment(1);
+}
+
 /// Describes every metric and registers those that count from zero.
 pub fn describe() {
     metrics::describe_counter!(
@@ -80,6 +98,31 @@ pub fn describe() {
     );
     for reason in REFUSALS {
         metrics::counter!("driftless_refusals_total", "reason" => reason).absolute(0);
+    }
+    metrics::describe_counter!(
+        "driftless_store_writes_total",
+        "Session snapshots written to the session store, by outcome (ok, failed)"
+    );
+    metrics::describe_counter!(
+        "driftless_store_written_bytes_total",
+        metrics::Unit::Bytes,
+        "Bytes of the snapshots written to the session store"
+    );
+    metrics::describe_histogram!(
+        "driftless_store_write_seconds",
+        metrics::Unit::Seconds,
+        "Time of one snapshot write to the session store"
+    );
+    metrics::describe_counter!(
+        "driftless_store_loads_total",
+        "Opens of a vehicle not held here, by what the session store had: loaded, none, \
+         unusable (did not load here: opened anew), failed (the store did not answer)"
+    );
+    for outcome in ["ok", "failed"] {
+        metrics::counter!("driftless_store_writes_total", "outcome" => outcome).absolute(0);
+    }
+    for outcome in STORE_LOADS {
+        metrics::counter!("driftless_store_loads_total", "outcome" => outcome).absolute(0);
     }
     for method in RPCS {
         metrics::counter!("driftless_grpc_requests_total", "method" => method, "code" => "Ok")

@@ -8,8 +8,10 @@ pub mod fuzz;
 mod grpc;
 mod guard;
 mod metrics;
+mod persist;
 pub mod proto;
 mod rest;
+pub mod store;
 pub mod tls;
 
 use std::future::Future;
@@ -33,6 +35,7 @@ pub use convert::{batch as wire_batch, open_message};
 pub use convert::{open_spec as open_from_wire, samples as samples_from_wire};
 pub use grpc::Localization;
 pub use guard::{Guard, IdentityLimits, Refusal};
+pub use persist::Persist;
 pub use rest::pose_json;
 pub use rest::{Rest, router as rest_router};
 
@@ -149,6 +152,14 @@ pub struct ServeConfig {
     pub shutdown_delay_s: f64,
     /// Then open streams get this long to finish (s).
     pub shutdown_grace_s: f64,
+    /// The session store (`redis://HOST:PORT/DB`, `rediss://` with TLS): replicas that
+    /// share it and `snapshot_keys_file` continue each other's vehicles. Unset: sessions
+    /// live in this process's memory only.
+    pub store_url: Option<String>,
+    /// A session that took samples is written to the store this often (s).
+    pub snapshot_every_s: f64,
+    /// A store command that takes longer fails (s): a session goes on without its write.
+    pub store_timeout_s: f64,
 }
 
 impl Default for ServeConfig {
@@ -198,6 +209,9 @@ impl Default for ServeConfig {
             max_concurrent_streams: 2048,
             shutdown_delay_s: 2.0,
             shutdown_grace_s: 10.0,
+            store_url: None,
+            snapshot_every_s: 1.0,
+            store_timeout_s: 1.0,
         }
     }
 }
@@ -320,6 +334,22 @@ impl ServeConfig {
         }
         if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
             return bad("shutdown_grace_s", "must be >= 0");
+        }
+        if !(self.snapshot_every_s.is_finite() && (0.05..=3600.0).contains(&self.snapshot_every_s))
+        {
+            return bad("snapshot_every_s", "must be within 0.05 .. 3600 s");
+        }
+        if !(self.store_timeout_s.is_finite() && (0.01..=60.0).contains(&self.store_timeout_s)) {
+            return bad("store_timeout_s", "must be within 0.01 .. 60 s");
+        }
+        if let Some(url) = &self.store_url
+            && let Err(e) = redis::Client::open(url.as_str())
+        {
+            // the URL may hold a password: name the problem, not the URL
+            return bad(
+                "store_url",
+                &format!("not a Redis URL (redis://HOST:PORT/DB): {:?}", e.kind()),
+            );
         }
         if self.max_concurrent_streams == 0 {
             return bad("max_concurrent_streams", "must be at least 1");
@@ -502,6 +532,7 @@ pub struct Server {
     manager: Arc<SessionManager>,
     guard: Arc<Guard>,
     tls: Option<tls::TlsFiles>,
+    persist: persist::Persist,
 }
 
 impl Server {
@@ -548,6 +579,23 @@ impl Server {
             &config.default_source,
             keys,
         ));
+        let store = match &config.store_url {
+            Some(url) => Some(
+                store::Store::connect(
+                    url,
+                    Duration::from_secs_f64(config.idle_timeout_s),
+                    Duration::from_secs_f64(config.store_timeout_s),
+                )
+                .await
+                .map_err(|e| ServeError::Config(format!("store_url: {e}")))?,
+            ),
+            None => None,
+        };
+        let persist = persist::Persist::new(
+            manager.clone(),
+            store,
+            Duration::from_secs_f64(config.snapshot_every_s),
+        );
         let grpc = TcpListener::bind(config.grpc_addr)
             .await
             .map_err(|e| ServeError::Io(format!("binding gRPC {}: {e}", config.grpc_addr)))?;
@@ -570,6 +618,7 @@ impl Server {
             manager,
             guard,
             tls,
+            persist,
         })
     }
 
@@ -641,7 +690,8 @@ impl Server {
         let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
         let service = LocalizationServer::new(
             Localization::new(self.manager.clone(), self.guard.clone(), limits)
-                .with_drain(drain_rx),
+                .with_drain(drain_rx)
+                .with_persist(self.persist.clone()),
         )
         .max_decoding_message_size(limits.decoding_limit())
         .max_encoding_message_size(self.config.max_message_bytes.max(16 << 20));
@@ -652,6 +702,7 @@ impl Server {
         {
             let ready = ready.clone();
             let health = health.clone();
+            let persist = self.persist.clone();
             let delay = Duration::from_secs_f64(self.config.shutdown_delay_s);
             tokio::spawn(async move {
                 shutdown.await;
@@ -668,8 +719,11 @@ impl Server {
                 health
                     .set_not_serving::<LocalizationServer<Localization>>()
                     .await;
+                let drained = std::time::Instant::now();
                 let _ = drain_tx.send(true);
-                tokio::time::sleep(delay).await;
+                // each stream writes its own session before it ends; then the rest
+                persist.flush_all(drained).await;
+                tokio::time::sleep(delay.saturating_sub(drained.elapsed())).await;
                 let _ = stop_tx.send(true);
                 // the streams have ended: nothing is left for the drain's receivers
                 drop(drain_tx);
@@ -683,6 +737,7 @@ impl Server {
             let mut rx = stop_rx.clone();
             let exporter = metrics.clone();
             let guard = self.guard.clone();
+            let persist = self.persist.clone();
             tokio::spawn(async move {
                 let mut tick = tokio::time::interval(Duration::from_secs(5));
                 loop {
@@ -698,6 +753,7 @@ impl Server {
                                 h.run_upkeep();
                             }
                             guard.upkeep();
+                            persist.prune();
                         }
                         _ = rx.wait_for(|s| *s) => break,
                     }
@@ -730,6 +786,7 @@ impl Server {
             guard: self.guard.clone(),
             metrics,
             ready,
+            persist: self.persist.clone(),
         };
         if let Some(listener) = self.metrics {
             let app = rest::metrics_router(state.clone());

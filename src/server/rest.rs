@@ -34,6 +34,8 @@ pub struct Rest {
     pub metrics: Option<PrometheusHandle>,
     /// Set while serving; cleared on shutdown (`/readyz`).
     pub ready: Arc<std::sync::atomic::AtomicBool>,
+    /// The session store's side of opens, batches and closes.
+    pub persist: super::persist::Persist,
 }
 
 struct ApiError(StatusCode, String, String);
@@ -613,7 +615,7 @@ pub(super) fn fuzz_batch_json(samples: &[Sample]) -> String {
 /// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
 #[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
     responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
-              (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
+              (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson), (status = 503, description = "the server is draining: open again (another replica takes the session)", body = ErrorJson)))]
 async fn create(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -624,9 +626,18 @@ async fn create(
     caller
         .may_act_for(&spec.vehicle_id, "vehicle_id")
         .map_err(|e| forbidden(&s, e))?;
+    if !s.ready.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError(
+            StatusCode::SERVICE_UNAVAILABLE,
+            String::new(),
+            "the server is draining: open the session again (another replica takes it)".into(),
+        )
+        .into());
+    }
     let i = s
-        .manager
-        .open_as(spec, s.guard.session_quota(&caller))
+        .persist
+        .open(spec, s.guard.session_quota(&caller))
+        .await
         .map_err(ApiError::from)?;
     let code = if i.resumed {
         StatusCode::OK
@@ -660,6 +671,9 @@ async fn push(
     });
     if let Some(t) = pushed.acknowledged_t {
         out["acknowledged_t"] = json!(t);
+    }
+    if let Some(t) = s.persist.after_push(&id) {
+        out["stored_t"] = json!(t);
     }
     Ok(axum::Json(out).into_response())
 }
@@ -713,6 +727,7 @@ async fn delete(
 ) -> Result<Response, Response> {
     may_touch(&s, &caller, &id)?;
     let i = s.manager.close(&id).map_err(ApiError::from)?;
+    s.persist.closed(&i).await;
     Ok(axum::Json(info(&i)).into_response())
 }
 

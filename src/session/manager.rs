@@ -512,6 +512,31 @@ impl SessionManager {
         out.ok_or(ManagerError::NoCalibration)
     }
 
+    /// The ids of the live sessions.
+    pub fn live_ids(&self) -> std::collections::HashSet<String> {
+        self.lock_sessions().keys().cloned().collect()
+    }
+
+    /// Has the vehicle a live session here?
+    pub fn is_live(&self, vehicle_id: &str) -> bool {
+        self.lock_vehicles().contains_key(vehicle_id)
+    }
+
+    /// The calibration kept here of a vehicle whose sessions closed (its live session's
+    /// learning left out).
+    pub fn kept_calibration(&self, vehicle_id: &str) -> Option<VehicleCalibration> {
+        self.lock_calibrations().get(vehicle_id).cloned()
+    }
+
+    /// Keeps a vehicle's calibration learned elsewhere (another replica's, through the
+    /// session store) where this server keeps none of its own.
+    pub fn remember_calibration(&self, vehicle_id: &str, calibration: VehicleCalibration) {
+        let mut kept = self.lock_calibrations();
+        if kept.get(vehicle_id).is_none() {
+            kept.put(vehicle_id, calibration, self.limits.max_vehicles);
+        }
+    }
+
     /// A live session.
     pub fn get(&self, id: &str) -> Result<Shared, ManagerError> {
         self.lock_sessions()
@@ -528,11 +553,7 @@ impl SessionManager {
     }
 
     /// Applies a batch to a session.
-    pub fn push(
-        &self,
-        id: &str,
-        samples: Vec<(usize, Sample)>,
-    ) -> Result<Pushed, ManagerError> {
+    pub fn push(&self, id: &str, samples: Vec<(usize, Sample)>) -> Result<Pushed, ManagerError> {
         let started = Instant::now();
         let n = samples.len();
         let out = self.with(id, |m| m.push(samples))?;
@@ -556,11 +577,7 @@ impl SessionManager {
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))?;
         let (info, learned, owner) = {
             let m = lock(&s);
-            (
-                m.info(),
-                m.session.vehicle_calibration(),
-                m.owner.clone(),
-            )
+            (m.info(), m.session.vehicle_calibration(), m.owner.clone())
         };
         if let Some(who) = owner {
             let mut owners = self.lock_owners();
@@ -636,6 +653,7 @@ mod tests {
                 vehicle_id: "car".into(),
                 source: "none".into(),
                 resumed: false,
+                acknowledged_t: None,
             },
             spec: OpenSpec::new("car", "none"),
             session: Session::new(config, Box::new(NoCorrection)),

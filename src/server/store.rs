@@ -1,0 +1,221 @@
+//! The session store: Redis, where replicas keep each vehicle's latest snapshot and its
+//! learned calibration, so that a vehicle whose replica died or drained continues on
+//! another one. The snapshots are the servers' own signed bytes (`session/snapshot.rs`):
+//! the store holds them and checks nothing; the replica that loads one checks it.
+//!
+//! Keys carry the vehicle id in a hash tag (`driftless:{VEHICLE}:snapshot`), so that
+//! a vehicle's keys share a slot of a Redis Cluster. A snapshot lives as long as an idle
+//! session would (`idle_timeout_s`); a calibration lives until Redis evicts it.
+
+use std::collections::HashMap;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use redis::AsyncCommands;
+use redis::aio::{ConnectionManager, ConnectionManagerConfig};
+
+/// A store that did not answer, or answered wrong.
+#[derive(Debug, thiserror::Error)]
+#[error("session store: {0}")]
+pub struct StoreError(String);
+
+impl From<redis::RedisError> for StoreError {
+    fn from(e: redis::RedisError) -> Self {
+        StoreError(e.to_string())
+    }
+}
+
+/// The Redis session store.
+#[derive(Clone)]
+pub struct Store {
+    con: ConnectionManager,
+    /// A stored snapshot's lifetime.
+    ttl: Duration,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store").field("ttl", &self.ttl).finish()
+    }
+}
+
+fn snapshot_key(vehicle: &str) -> String {
+    format!("driftless:{{{vehicle}}}:snapshot")
+}
+
+fn calibration_key(vehicle: &str) -> String {
+    format!("driftless:{{{vehicle}}}:calibration")
+}
+
+impl Store {
+    /// Connects to `url` (`redis://HOST:PORT/DB`, `rediss://` for TLS); commands that
+    /// take longer than `timeout` fail (a session goes on without its write), and the
+    /// connection is made again in the background when it breaks.
+    pub async fn connect(url: &str, ttl: Duration, timeout: Duration) -> Result<Store, StoreError> {
+        let client = redis::Client::open(url).map_err(|e| StoreError(format!("store_url: {e}")))?;
+        let config = ConnectionManagerConfig::new()
+            .set_response_timeout(Some(timeout))
+            .set_connection_timeout(Some(timeout))
+            .set_min_delay(Duration::from_millis(50))
+            .set_max_delay(Duration::from_secs(2));
+        let con = client.get_connection_manager_with_config(config).await?;
+        Ok(Store { con, ttl })
+    }
+
+    /// Stores a vehicle's snapshot over its previous one.
+    pub async fn put_snapshot(&self, vehicle: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let mut con = self.con.clone();
+        let ms = u64::try_from(self.ttl.as_millis())
+            .unwrap_or(u64::MAX)
+            .max(1);
+        let () = redis::cmd("SET")
+            .arg(snapshot_key(vehicle))
+            .arg(bytes)
+            .arg("PX")
+            .arg(ms)
+            .query_async(&mut con)
+            .await?;
+        Ok(())
+    }
+
+    /// A vehicle's latest snapshot, if the store has one.
+    pub async fn snapshot(&self, vehicle: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let mut con = self.con.clone();
+        Ok(con.get(snapshot_key(vehicle)).await?)
+    }
+
+    /// Forgets a vehicle's snapshot (its session was closed: the next one starts anew).
+    pub async fn remove_snapshot(&self, vehicle: &str) -> Result<(), StoreError> {
+        let mut con = self.con.clone();
+        let _: usize = con.del(snapshot_key(vehicle)).await?;
+        Ok(())
+    }
+
+    /// Stores a vehicle's calibration (JSON).
+    pub async fn put_calibration(&self, vehicle: &str, json: &[u8]) -> Result<(), StoreError> {
+        let mut con = self.con.clone();
+        let () = con.set(calibration_key(vehicle), json).await?;
+        Ok(())
+    }
+
+    /// A vehicle's stored calibration (JSON), if any.
+    pub async fn calibration(&self, vehicle: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let mut con = self.con.clone();
+        Ok(con.get(calibration_key(vehicle)).await?)
+    }
+}
+
+/// When each session was last written to the store, and what that write held: a session
+/// is written at most every `every`, and only when it took samples since.
+#[derive(Debug)]
+pub struct Cadence {
+    every: Duration,
+    by_session: Mutex<HashMap<String, Written>>,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Written {
+    /// When the last write began (`None`: never).
+    at: Option<Instant>,
+    /// The newest sample time in the last stored snapshot.
+    stored_t: Option<f64>,
+    /// A write is under way.
+    busy: bool,
+}
+
+impl Cadence {
+    /// Writes every `every`.
+    pub fn new(every: Duration) -> Cadence {
+        Cadence {
+            every,
+            by_session: Mutex::new(HashMap::new()),
+        }
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, HashMap<String, Written>> {
+        self.by_session.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Is a write of `session` due now (and none under way)? If so it is taken as begun.
+    pub fn begin(&self, session: &str, now: Instant) -> bool {
+        let mut all = self.lock();
+        let w = all.entry(session.to_string()).or_default();
+        let due = !w.busy && w.at.is_none_or(|at| now.duration_since(at) >= self.every);
+        if due {
+            w.busy = true;
+            w.at = Some(now);
+        }
+        due
+    }
+
+    /// Begins a write of `session` now, due or not, unless one is under way.
+    pub fn begin_now(&self, session: &str) -> bool {
+        let mut all = self.lock();
+        let w = all.entry(session.to_string()).or_default();
+        if w.busy {
+            return false;
+        }
+        w.busy = true;
+        w.at = Some(Instant::now());
+        true
+    }
+
+    /// When the last write of `session` began.
+    pub fn written_at(&self, session: &str) -> Option<Instant> {
+        self.lock().get(session).and_then(|w| w.at)
+    }
+
+    /// A write begun by [`Cadence::begin`] ended; `stored_t` where it succeeded.
+    pub fn end(&self, session: &str, stored_t: Option<Option<f64>>) {
+        if let Some(w) = self.lock().get_mut(session) {
+            w.busy = false;
+            if let Some(t) = stored_t {
+                w.stored_t = t;
+            }
+        }
+    }
+
+    /// The newest sample time the store holds of `session`.
+    pub fn stored_t(&self, session: &str) -> Option<f64> {
+        self.lock().get(session).and_then(|w| w.stored_t)
+    }
+
+    /// Forgets every session but `live`.
+    pub fn retain(&self, live: &std::collections::HashSet<String>) {
+        self.lock().retain(|id, _| live.contains(id));
+    }
+
+    /// Forgets a session that ended here.
+    pub fn forget(&self, session: &str) {
+        self.lock().remove(session);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_session_is_written_once_per_period_and_never_twice_at_once() {
+        let c = Cadence::new(Duration::from_secs(1));
+        let t0 = Instant::now();
+        assert!(c.begin("a", t0), "never written: due");
+        assert!(!c.begin("a", t0 + Duration::from_secs(2)), "one under way");
+        c.end("a", Some(Some(12.5)));
+        assert_eq!(c.stored_t("a"), Some(12.5));
+        assert!(!c.begin("a", t0 + Duration::from_millis(900)), "not yet");
+        assert!(c.begin("a", t0 + Duration::from_secs(1)));
+        // a failed write keeps what the store had
+        c.end("a", None);
+        assert_eq!(c.stored_t("a"), Some(12.5));
+        assert!(c.begin("b", t0), "sessions are their own");
+        c.forget("a");
+        assert_eq!(c.stored_t("a"), None);
+    }
+
+    #[test]
+    fn keys_put_a_vehicles_keys_in_one_cluster_slot() {
+        assert_eq!(snapshot_key("car-7"), "driftless:{car-7}:snapshot");
+        assert_eq!(calibration_key("car-7"), "driftless:{car-7}:calibration");
+    }
+}

@@ -1,0 +1,356 @@
+//! Replicas that share a Redis session store (a real `redis-server` on an ephemeral
+//! port, real `driftless serve` processes): a vehicle whose replica is killed, or
+//! drained, opens again on another replica and continues exactly where the store left
+//! it, resending what came after the time its session acknowledges; a closed session is
+//! forgotten by the store.
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use driftless::drive::Drive;
+use driftless::eval::open_spec;
+use driftless::sensors::Sample;
+use driftless::server::proto::localization_client::LocalizationClient;
+use driftless::server::proto::{self as pb, client_message, server_message};
+use driftless::server::{open_message, wire_batch};
+use driftless::session::OpenSpec;
+
+mod common;
+use common::{Server, start};
+
+/// A `redis-server` of its own, on a free port, killed on drop.
+struct Redis {
+    child: Child,
+    url: String,
+    _dir: tempfile::TempDir,
+}
+
+impl Drop for Redis {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn redis() -> Redis {
+    let port = TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let child = Command::new("redis-server")
+        .args(["--port", &port.to_string(), "--bind", "127.0.0.1"])
+        .args(["--save", "", "--appendonly", "no"])
+        .arg("--dir")
+        .arg(dir.path())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("redis-server (Debian's redis-server; scripts/test installs it)");
+    let url = format!("redis://127.0.0.1:{port}/0");
+    // up when it answers
+    for _ in 0..100 {
+        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+            return Redis {
+                child,
+                url,
+                _dir: dir,
+            };
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!("redis-server did not come up on port {port}");
+}
+
+/// A snapshot key file that the replicas share.
+fn keys(dir: &Path) -> PathBuf {
+    let path = dir.join("snapshot-keys");
+    std::fs::write(&path, format!("{}\n", "7e".repeat(32))).expect("keys");
+    path
+}
+
+fn replica(store: &Redis, keys: &Path) -> Server {
+    start(&[
+        "--store-url",
+        &store.url,
+        "--snapshot-keys-file",
+        keys.to_str().expect("utf-8 path"),
+        "--snapshot-every-s",
+        "0.5",
+        "--shutdown-delay-s",
+        "0",
+    ])
+}
+
+fn drive() -> Drive {
+    Drive::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000"))
+        .expect("fixture drive")
+}
+
+/// 100 ms batches of the drive's first `seconds`, with their last sample time.
+fn batches(drive: &Drive, seconds: f64) -> Vec<(f64, pb::SampleBatch)> {
+    let mut samples = drive.samples();
+    driftless::sensors::in_order(&mut samples);
+    let t0 = samples[0].t();
+    let mut out: Vec<(f64, pb::SampleBatch)> = Vec::new();
+    let mut current: Vec<Sample> = Vec::new();
+    let mut end = t0 + 0.1;
+    for s in samples.into_iter().take_while(|s| s.t() < t0 + seconds) {
+        while s.t() > end {
+            if let Some(last) = current.last() {
+                out.push((last.t(), wire_batch(&current)));
+                current.clear();
+            }
+            end += 0.1;
+        }
+        current.push(s);
+    }
+    if let Some(last) = current.last() {
+        out.push((last.t(), wire_batch(&current)));
+    }
+    out
+}
+
+/// A batch's samples after `t`.
+fn after(b: &pb::SampleBatch, t: f64) -> pb::SampleBatch {
+    pb::SampleBatch {
+        imu: b.imu.iter().filter(|s| s.t > t).cloned().collect(),
+        onboard: b.onboard.iter().filter(|s| s.t > t).cloned().collect(),
+        gnss: b.gnss.iter().filter(|s| s.t > t).cloned().collect(),
+        external_velocity: b
+            .external_velocity
+            .iter()
+            .filter(|s| s.t > t)
+            .cloned()
+            .collect(),
+    }
+}
+
+fn open(drive: &Drive, vehicle: &str) -> pb::OpenSession {
+    open_message(&OpenSpec {
+        output_rate_hz: 10.0,
+        ..open_spec(&drive.meta, vehicle, "evc-mamba")
+    })
+}
+
+/// One vehicle's stream on one server.
+struct Vehicle {
+    tx: mpsc::Sender<pb::ClientMessage>,
+    answers: tonic::Streaming<pb::ServerMessage>,
+    opened: pb::SessionInfo,
+}
+
+impl Vehicle {
+    async fn open(url: &str, open: pb::OpenSession) -> Vehicle {
+        let mut client = LocalizationClient::connect(url.to_string())
+            .await
+            .expect("connect");
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open)),
+        })
+        .await
+        .expect("open");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("stream")
+            .into_inner();
+        let Some(server_message::Message::Opened(opened)) = answers
+            .message()
+            .await
+            .expect("opened")
+            .and_then(|m| m.message)
+        else {
+            panic!("not opened");
+        };
+        Vehicle {
+            tx,
+            answers,
+            opened,
+        }
+    }
+
+    async fn send(&mut self, b: pb::SampleBatch) -> pb::PoseBatch {
+        self.tx
+            .send(pb::ClientMessage {
+                message: Some(client_message::Message::Samples(b)),
+            })
+            .await
+            .expect("send");
+        match self
+            .answers
+            .message()
+            .await
+            .expect("an answer")
+            .and_then(|m| m.message)
+        {
+            Some(server_message::Message::Poses(p)) => p,
+            other => panic!("not poses: {other:?}"),
+        }
+    }
+}
+
+fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// The poses' positions by time.
+type Track = Vec<(f64, [f64; 3])>;
+
+fn positions(p: &pb::PoseBatch) -> Track {
+    p.poses
+        .iter()
+        .filter_map(|pose| {
+            let v = pose.position_enu.as_ref()?;
+            Some((pose.t, [v.x, v.y, v.z]))
+        })
+        .collect()
+}
+
+/// The same vehicle on one server that never fails.
+async fn uninterrupted(url: &str, drive: &Drive, all: &[(f64, pb::SampleBatch)]) -> Track {
+    let mut v = Vehicle::open(url, open(drive, "reference")).await;
+    let mut track = Track::new();
+    for (_, b) in all {
+        track.extend(positions(&v.send(b.clone()).await));
+    }
+    track
+}
+
+/// Every pose of `got` is the reference's at its time, to the bit.
+fn same_track(got: &Track, reference: &Track) {
+    assert!(!got.is_empty(), "poses after the failover");
+    for (t, p) in got {
+        let (_, q) = reference
+            .iter()
+            .find(|(tr, _)| tr == t)
+            .unwrap_or_else(|| panic!("the reference has no pose at {t}"));
+        assert_eq!(p, q, "the pose at {t} s");
+    }
+}
+
+#[test]
+fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed() {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let mut a = replica(&store, &keys);
+    let b = replica(&store, &keys);
+    let reference_server = start(&[]);
+    let drive = drive();
+    // poses begin at about 52 s, when the car moves off
+    let all = batches(&drive, 62.0);
+    rt().block_on(async {
+        let reference = uninterrupted(&reference_server.grpc, &drive, &all).await;
+        let mut v = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        assert_eq!(v.opened.acknowledged_t, None, "a new session has nothing");
+        let kill_at = all.len() - 40;
+        let mut stored = None;
+        for (t, batch) in &all[..kill_at] {
+            let p = v.send(batch.clone()).await;
+            assert_eq!(p.acknowledged_t, Some(*t), "every batch is acknowledged");
+            stored = p.stored_t.or(stored);
+        }
+        // a write is due after snapshot_every_s, and runs in the background
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        v.send(all[kill_at].1.clone()).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        // batches the store has not got: the vehicle resends them
+        for (_, batch) in &all[kill_at + 1..kill_at + 6] {
+            let p = v.send(batch.clone()).await;
+            stored = p.stored_t.or(stored);
+        }
+        let stored = stored.expect("the store holds the session");
+        assert_eq!(stored, all[kill_at].0, "the write after the pause");
+        a.child.kill().expect("SIGKILL");
+        a.child.wait().expect("killed");
+
+        // the vehicle opens again on the other replica and resends what came after
+        let mut v = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
+        let ack = v.opened.acknowledged_t.expect("loaded from the store");
+        assert_eq!(ack, stored, "the stored state");
+        let first = all.partition_point(|(t, _)| *t <= ack);
+        assert!(first > 5, "the store held a state from well into the drive");
+        // a resend of what the session has is dropped and counted, and yields nothing
+        for (_, batch) in &all[first - 5..first] {
+            let p = v.send(batch.clone()).await;
+            let n = batch.imu.len()
+                + batch.onboard.len()
+                + batch.gnss.len()
+                + batch.external_velocity.len();
+            assert_eq!(p.duplicates as usize, n);
+            assert!(p.poses.is_empty());
+        }
+        let mut track = Track::new();
+        for (_, batch) in &all[first..] {
+            let p = v.send(after(batch, ack)).await;
+            track.extend(positions(&p));
+        }
+        same_track(&track, &reference);
+    });
+}
+
+#[test]
+fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_it() {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let mut a = replica(&store, &keys);
+    let b = replica(&store, &keys);
+    let drive = drive();
+    let all = batches(&drive, 56.0);
+    let pid = a.child.id().to_string();
+    rt().block_on(async {
+        let mut v = Vehicle::open(&a.grpc, open(&drive, "car-2")).await;
+        let mut last = 0.0;
+        for (t, batch) in &all {
+            v.send(batch.clone()).await;
+            last = *t;
+        }
+        assert!(
+            Command::new("kill")
+                .args(["-TERM", &pid])
+                .status()
+                .expect("kill")
+                .success()
+        );
+        let e = loop {
+            match v.answers.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("ended without a status"),
+                Err(e) => break e,
+            }
+        };
+        assert_eq!(e.code(), tonic::Code::Unavailable);
+        // the final state, not the last periodic write: nothing to resend
+        let v = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
+        assert_eq!(v.opened.acknowledged_t, Some(last));
+        let mut client = LocalizationClient::connect(b.grpc.clone())
+            .await
+            .expect("connect");
+        client
+            .close_session(pb::SessionRef {
+                session_id: v.opened.session_id.clone(),
+            })
+            .await
+            .expect("closed");
+        drop(v);
+        let again = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
+        assert_eq!(
+            again.opened.acknowledged_t, None,
+            "a closed session is forgotten"
+        );
+    });
+    assert!(
+        a.child.wait().expect("exit").success(),
+        "a clean exit after the drain"
+    );
+}
