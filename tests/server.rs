@@ -1342,10 +1342,14 @@ fn a_clock_that_jumps_is_refused_and_a_vehicle_whose_clock_restarted_opens_fresh
         assert!(err < 5.0, "{err} m off after the refused jump");
 
         // the ECU reboots: its clock starts again from the drive's beginning. The live
-        // session refuses it as late; an open with `fresh` replaces the session
+        // session refuses it as late (further back than a resend could be); an open with
+        // `fresh` replaces the session
         let id = live.opened.session_id.clone();
         match live.send(all[0].clone()).await {
-            server_message::Message::Rejected(r) => assert!(r.reason.contains("older"), "{r:?}"),
+            server_message::Message::Rejected(r) => assert!(
+                r.reason.contains("before the last applied sample") && r.reason.contains("fresh"),
+                "{r:?}"
+            ),
             other => panic!("expected late, got {other:?}"),
         }
         let resumed = Live::open(

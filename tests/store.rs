@@ -51,15 +51,15 @@ fn redis() -> Redis {
         .stdout(Stdio::null())
         .spawn()
         .expect("redis-server (Debian's redis-server; scripts/test installs it)");
-    let url = format!("redis://127.0.0.1:{port}/0");
+    let redis = Redis {
+        child,
+        url: format!("redis://127.0.0.1:{port}/0"),
+        _dir: dir,
+    };
     // up when it answers
     for _ in 0..100 {
         if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
-            return Redis {
-                child,
-                url,
-                _dir: dir,
-            };
+            return redis;
         }
         std::thread::sleep(Duration::from_millis(50));
     }

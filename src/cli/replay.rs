@@ -490,8 +490,14 @@ async fn vehicle(
     drop(link.tx);
     r.rms_error_m = (score.sq / r.poses.max(1) as f64).sqrt();
     r.tracking_rms_m = (score.track_sq / score.track_n.max(1) as f64).sqrt();
+    // through a gateway, every call of the vehicle goes where its stream went
+    let mut close = tonic::Request::new(pb::SessionRef { session_id });
+    close.metadata_mut().insert(
+        "x-vehicle-id",
+        id.parse().context("the vehicle id is not a header value")?,
+    );
     client
-        .close_session(pb::SessionRef { session_id })
+        .close_session(close)
         .await
         .with_context(|| format!("{id}: closing the session"))?;
     Ok(r)
