@@ -147,6 +147,17 @@ struct Report {
     duplicates: usize,
     samples_lost: usize,
     wall_s: f64,
+    /// Per vehicle: its reconnects, their times (s), the samples it lost.
+    per_vehicle: Vec<VehicleContinuity>,
+}
+
+#[derive(Debug, Serialize)]
+struct VehicleContinuity {
+    vehicle: String,
+    reconnects: usize,
+    reconnect_s: Vec<f64>,
+    samples_lost: usize,
+    duplicates: usize,
 }
 
 #[derive(Debug, Serialize)]
@@ -634,6 +645,16 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         duplicates: results.iter().map(|r| r.duplicates).sum(),
         samples_lost: results.iter().map(|r| r.samples_lost).sum(),
         wall_s: started.elapsed().as_secs_f64(),
+        per_vehicle: results
+            .iter()
+            .map(|r| VehicleContinuity {
+                vehicle: r.vehicle.clone(),
+                reconnects: r.reconnects,
+                reconnect_s: r.reconnect_s.clone(),
+                samples_lost: r.samples_lost,
+                duplicates: r.duplicates,
+            })
+            .collect(),
     };
     println!(
         "{} vehicle(s), {} poses, {} rejected batches in {:.1} s; pose latency p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms; RMS horizontal error {:.2} m, with GNSS {:.2} m RMS and {:.2} m max",
