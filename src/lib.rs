@@ -15,6 +15,7 @@ pub mod drive;
 pub mod eval;
 pub mod filter;
 pub mod geo;
+pub mod packed;
 pub mod sensors;
 pub mod server;
 pub mod session;

@@ -41,7 +41,9 @@ pub struct DelayEstimate {
 /// costs a few numbers, not a copy of 20 s of samples.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct DelayEstimator {
+    #[serde(with = "crate::packed::pairs")]
     gyro: VecDeque<(f64, f64)>,
+    #[serde(with = "crate::packed::pairs")]
     onboard: VecDeque<(f64, f64)>,
     last_run: Option<f64>,
     estimate: Option<DelayEstimate>,

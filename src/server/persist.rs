@@ -99,12 +99,16 @@ impl Persist {
     pub fn after_push(&self, id: &str) -> Option<f64> {
         let store = self.store.as_ref()?;
         if self.cadence.begin(id, Instant::now()) {
-            match self.manager.with(id, |m| (m.info(), m.snapshot())) {
-                Ok((info, bytes)) => {
+            // the state under the session's lock; encoded and signed off the async workers
+            match self.manager.with(id, |m| (m.info(), m.take_snapshot())) {
+                Ok((info, taken)) => {
                     let (store, cadence, id) =
                         (store.clone(), self.cadence.clone(), id.to_string());
                     tokio::spawn(async move {
-                        let done = write(&store, &info, &bytes).await;
+                        let done = match tokio::task::spawn_blocking(move || taken.encode()).await {
+                            Ok(bytes) => write(&store, &info, &bytes).await,
+                            Err(_) => false,
+                        };
                         cadence.end(&id, done.then_some(info.acknowledged_t));
                     });
                 }

@@ -149,12 +149,17 @@ impl Managed {
         self.session.pose().map(|p| self.report(p))
     }
 
-    /// The session as bytes (`driftless-snapshot/2`, JSON signed with the server's
+    /// The session as bytes (`driftless-snapshot/3`, JSON signed with the server's
     /// key): filter, estimator state, held-back samples, counters.
     /// [`SessionManager::open`] with these bytes continues it, on this server or another
     /// that shares its snapshot keys, for the same vehicle.
     pub fn snapshot(&self) -> Vec<u8> {
-        snapshot::encode(
+        self.take_snapshot().encode()
+    }
+
+    /// The session's state for a snapshot, to encode outside its lock.
+    pub fn take_snapshot(&self) -> snapshot::TakenSnapshot {
+        snapshot::take(
             &self.keys,
             &self.info.vehicle_id,
             &self.session,

@@ -40,7 +40,7 @@ pub use metrics::describe as describe_metrics;
 pub use monitor::{SourceMonitor, SourceState};
 pub use report::{Health, MonitorReport, PoseReport};
 pub use rollback::SessionMark;
-pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot, SnapshotKeys};
+pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot, SnapshotKeys, TakenSnapshot};
 pub use spec::{
     DEFAULT_FALLBACK, MAX_VEHICLE_ID, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain,
 };

@@ -1,5 +1,5 @@
 //! Snapshots: everything of a session that changes as it runs, as bytes that continue
-//! it on this server or another (`driftless-snapshot/2`: JSON, signed with an HMAC under
+//! it on this server or another (`driftless-snapshot/3`: JSON, signed with an HMAC under
 //! the servers' key, bound to its vehicle, checked on load).
 
 use std::collections::BTreeMap;
@@ -14,7 +14,11 @@ use crate::filter::{Cov, Eskf, ImuMount};
 use crate::velocity::VelocityEstimate;
 
 /// The snapshot format.
-pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/2";
+pub const SNAPSHOT_FORMAT: &str = "driftless-snapshot/3";
+
+/// Formats that still load: `/2` wrote the model state and the delay's history as JSON
+/// numbers, `/3` packs them (`crate::packed`); the rest is the same.
+const READS: [&str; 2] = ["driftless-snapshot/2", SNAPSHOT_FORMAT];
 
 /// Everything of a session that changes as it runs, for a snapshot; with the same
 /// configuration and source it continues exactly where it was taken.
@@ -249,23 +253,69 @@ impl SnapshotKeys {
     }
 }
 
+/// A managed session's state, taken (under its lock) to be encoded and signed later,
+/// elsewhere: the encoding is most of a snapshot's cost, and a session store takes one
+/// of every vehicle every second.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TakenSnapshot {
+    #[serde(skip)]
+    keys: std::sync::Arc<SnapshotKeys>,
+    vehicle_id: String,
+    session: SessionSnapshot,
+    feed: Feed,
+    rejected: BTreeMap<String, u64>,
+}
+
+impl TakenSnapshot {
+    /// The vehicle whose snapshot it is.
+    pub fn vehicle_id(&self) -> &str {
+        &self.vehicle_id
+    }
+
+    /// The bytes, signed with the first key.
+    pub fn encode(&self) -> Vec<u8> {
+        // written straight from the session's types: no JSON tree in between
+        let body = serde_json::to_string(self).unwrap_or_default();
+        let mac = self.keys.sign(body.as_bytes());
+        format!("{{\"format\":\"{SNAPSHOT_FORMAT}\",\"mac\":\"{mac}\",\"body\":{body}}}")
+            .into_bytes()
+    }
+}
+
+/// A managed session's state, to encode.
+pub(super) fn take(
+    keys: &std::sync::Arc<SnapshotKeys>,
+    vehicle_id: &str,
+    session: &Session,
+    feed: &Feed,
+    rejected: &BTreeMap<String, u64>,
+) -> TakenSnapshot {
+    TakenSnapshot {
+        keys: keys.clone(),
+        vehicle_id: vehicle_id.to_string(),
+        session: session.snapshot(),
+        feed: feed.clone(),
+        rejected: rejected.clone(),
+    }
+}
+
 /// The bytes of a managed session's snapshot, signed with the first key.
-pub(super) fn encode(
+#[cfg(test)]
+fn encode(
     keys: &SnapshotKeys,
     vehicle_id: &str,
     session: &Session,
     feed: &Feed,
     rejected: &BTreeMap<String, u64>,
 ) -> Vec<u8> {
-    let body = serde_json::json!({
-        "vehicle_id": vehicle_id,
-        "session": session.snapshot(),
-        "feed": feed,
-        "rejected": rejected,
-    });
-    let body = serde_json::to_string(&body).unwrap_or_default();
-    let mac = keys.sign(body.as_bytes());
-    format!("{{\"format\":\"{SNAPSHOT_FORMAT}\",\"mac\":\"{mac}\",\"body\":{body}}}").into_bytes()
+    take(
+        &std::sync::Arc::new(keys.clone()),
+        vehicle_id,
+        session,
+        feed,
+        rejected,
+    )
+    .encode()
 }
 
 /// Reads [`encode`]'s bytes for `vehicle_id`: the format, the HMAC under one of `keys`,
@@ -284,7 +334,7 @@ pub(super) fn decode(
             e.column()
         )
     })?;
-    if env.format != SNAPSHOT_FORMAT {
+    if !READS.contains(&env.format.as_str()) {
         return Err(format!(
             "format {:?}, expected {SNAPSHOT_FORMAT}",
             env.format.chars().take(40).collect::<String>()

@@ -261,9 +261,10 @@ impl VelocitySource for Learned {
     }
 
     fn save(&self) -> serde_json::Value {
+        // the recurrent state packed: thousands of numbers in every snapshot
         serde_json::json!({
-            "conv": self.state.conv,
-            "ssm": self.state.ssm,
+            "conv": crate::packed::f32s::encode(&self.state.conv),
+            "ssm": crate::packed::f32s::encode(&self.state.ssm),
             "rows": self.rows,
             "seen": self.seen,
             "last_t": self.last_t,
@@ -273,7 +274,9 @@ impl VelocitySource for Learned {
     fn load(&mut self, v: &serde_json::Value) -> Result<(), String> {
         #[derive(serde::Deserialize)]
         struct Saved {
+            #[serde(with = "crate::packed::f32s")]
             conv: Vec<f32>,
+            #[serde(with = "crate::packed::f32s")]
             ssm: Vec<f32>,
             rows: VecDeque<Vec<f32>>,
             seen: usize,
