@@ -1,6 +1,7 @@
 //! Long runs of numbers in snapshots as base64 of their little-endian bytes, not as JSON
 //! numbers: a session's snapshot carries its model's recurrent state (thousands of
-//! `f32`) and 20 s of the onboard delay's history (thousands of `f64` pairs), and as
+//! `f32`), 20 s of the onboard delay's history (thousands of `f64` pairs) and its
+//! covariances, and as
 //! text they made a snapshot 230 kB and most of its encoding time. The bytes keep every
 //! bit. Reading accepts both forms, so that snapshots written as numbers still load.
 
@@ -63,6 +64,89 @@ pub mod f32s {
             }
         }
         d.deserialize_any(V)
+    }
+}
+
+/// `Vec<f64>` as base64 (`#[serde(with = "crate::packed::f64s")]`).
+pub mod f64s {
+    use super::*;
+
+    /// The values' little-endian bytes, in base64.
+    pub fn encode(v: &[f64]) -> String {
+        let mut bytes = Vec::with_capacity(8 * v.len());
+        for x in v {
+            bytes.extend_from_slice(&x.to_le_bytes());
+        }
+        STANDARD.encode(bytes)
+    }
+
+    /// [`encode`] as a serializer.
+    pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&encode(v))
+    }
+
+    pub(super) struct V;
+    impl<'de> Visitor<'de> for V {
+        type Value = Vec<f64>;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("base64 of f64 values, or a sequence of numbers")
+        }
+        fn visit_str<E: de::Error>(self, s: &str) -> Result<Vec<f64>, E> {
+            Ok(decode::<E>(s, 8)?
+                .chunks_exact(8)
+                .map(|c| {
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(c);
+                    f64::from_le_bytes(b)
+                })
+                .collect())
+        }
+        fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
+            let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
+            while let Some(x) = seq.next_element::<f64>()? {
+                out.push(x);
+            }
+            Ok(out)
+        }
+    }
+
+    /// Base64 of little-endian bytes, or a sequence of numbers.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        d.deserialize_any(V)
+    }
+}
+
+/// `Option<Vec<f64>>` as base64 or null (`#[serde(with = "crate::packed::opt_f64s")]`).
+pub mod opt_f64s {
+    use super::*;
+
+    /// Null, or [`f64s::encode`].
+    pub fn serialize<S: Serializer>(v: &Option<Vec<f64>>, s: S) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(v) => s.serialize_some(&f64s::encode(v)),
+            None => s.serialize_none(),
+        }
+    }
+
+    /// Null, base64 of little-endian bytes, or a sequence of numbers.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Vec<f64>>, D::Error> {
+        struct O;
+        impl<'de> Visitor<'de> for O {
+            type Value = Option<Vec<f64>>;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("null, or packed f64 values")
+            }
+            fn visit_none<E: de::Error>(self) -> Result<Self::Value, E> {
+                Ok(None)
+            }
+            fn visit_unit<E: de::Error>(self) -> Result<Self::Value, E> {
+                Ok(None)
+            }
+            fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+                d.deserialize_any(f64s::V).map(Some)
+            }
+        }
+        d.deserialize_option(O)
     }
 }
 
@@ -149,6 +233,32 @@ mod tests {
             serde_json::from_str(r#"{"a": [0.5, 2.0], "b": [[1.0, 2.0]]}"#).expect("numbers");
         assert_eq!(old.a, vec![0.5, 2.0]);
         assert_eq!(old.b, VecDeque::from(vec![(1.0, 2.0)]));
+        #[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+        struct Doubles {
+            #[serde(with = "f64s")]
+            c: Vec<f64>,
+            #[serde(default, with = "opt_f64s")]
+            d: Option<Vec<f64>>,
+        }
+        for v in [
+            Doubles {
+                c: vec![0.1, -0.0, 1e-310],
+                d: Some(vec![f64::MAX]),
+            },
+            Doubles { c: vec![], d: None },
+        ] {
+            let text = serde_json::to_string(&v).expect("json");
+            let back: Doubles = serde_json::from_str(&text).expect("read");
+            assert_eq!(
+                back.c.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+                v.c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+            );
+            assert_eq!(back.d, v.d);
+        }
+        let old: Doubles = serde_json::from_str(r#"{"c": [1.5], "d": [2.5]}"#).expect("numbers");
+        assert_eq!((old.c, old.d), (vec![1.5], Some(vec![2.5])));
+        let absent: Doubles = serde_json::from_str(r#"{"c": []}"#).expect("no d");
+        assert_eq!(absent.d, None);
         for bad in [r#"{"a": "!!", "b": ""}"#, r#"{"a": "AAA=", "b": ""}"#] {
             assert!(serde_json::from_str::<Both>(bad).is_err(), "{bad}");
         }

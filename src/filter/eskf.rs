@@ -175,6 +175,7 @@ pub struct EskfState {
     /// Nominal state.
     pub x: Nominal,
     /// Error-state covariance, column-major (nalgebra's order).
+    #[serde(with = "crate::packed::f64s")]
     pub p: Vec<f64>,
     /// Gated updates by kind.
     pub gated: std::collections::BTreeMap<String, u64>,
@@ -182,7 +183,11 @@ pub struct EskfState {
     pub not_positive_definite: std::collections::BTreeMap<String, u64>,
     /// The covariance of the actual error under the sources' error models, column-major
     /// (absent: the design's own, `p`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        with = "crate::packed::opt_f64s"
+    )]
     pub actual: Option<Vec<f64>>,
 }
 

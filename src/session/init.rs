@@ -99,6 +99,7 @@ pub struct Initializer {
     #[serde(default)]
     recent: VecDeque<(f64, Vector3<f64>, Vector3<f64>)>,
     #[serde(default)]
+    #[serde(with = "crate::packed::pairs")]
     speeds: VecDeque<(f64, f64)>,
 }
 

@@ -765,6 +765,14 @@ mod tests {
         .into_bytes()
     }
 
+    /// Changes the filter's covariance in a snapshot's body (packed, `crate::packed`).
+    fn edit_covariance(b: &mut serde_json::Value, f: impl FnOnce(&mut Vec<f64>)) {
+        let p = &mut b["session"]["filter"]["p"];
+        let mut values = crate::packed::f64s::deserialize(p.take()).expect("a covariance");
+        f(&mut values);
+        *p = crate::packed::f64s::encode(&values).into();
+    }
+
     #[test]
     fn a_signed_snapshot_is_still_checked_value_by_value() {
         let mut m = driving(config());
@@ -786,11 +794,11 @@ mod tests {
         let cases: Vec<(&str, Edit)> = vec![
             (
                 "not positive definite",
-                Box::new(|b| b["session"]["filter"]["p"][0] = (-1.0).into()),
+                Box::new(|b| edit_covariance(b, |p| p[0] = -1.0)),
             ),
             (
                 "beyond 1e14",
-                Box::new(|b| b["session"]["filter"]["p"][0] = 1e308.into()),
+                Box::new(|b| edit_covariance(b, |p| p[0] = 1e308)),
             ),
             (
                 "not a unit quaternion",
