@@ -165,8 +165,16 @@ impl Persist {
     /// A session was closed by its client: the store forgets its snapshot (its next
     /// session starts anew) and keeps what the vehicle's sessions learned.
     pub async fn closed(&self, info: &SessionInfo) {
+        let Some(store) = &self.store else {
+            self.cadence.forget(&info.session_id);
+            return;
+        };
+        // no write begins now; one under way would put the snapshot back after the delete
+        let started = Instant::now();
+        while self.cadence.close(&info.session_id) && started.elapsed() < Duration::from_secs(2) {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
         self.cadence.forget(&info.session_id);
-        let Some(store) = &self.store else { return };
         let vehicle = &info.vehicle_id;
         if let Err(e) = store.remove_snapshot(vehicle).await {
             tracing::warn!("{vehicle}: {e}");

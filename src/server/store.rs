@@ -115,6 +115,8 @@ pub struct Cadence {
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Written {
+    /// Closed: no write begins any more (one under way may still end).
+    closed: bool,
     /// When the last write began (`None`: never).
     at: Option<Instant>,
     /// The newest sample time in the last stored snapshot.
@@ -140,7 +142,8 @@ impl Cadence {
     pub fn begin(&self, session: &str, now: Instant) -> bool {
         let mut all = self.lock();
         let w = all.entry(session.to_string()).or_default();
-        let due = !w.busy && w.at.is_none_or(|at| now.duration_since(at) >= self.every);
+        let due =
+            !w.closed && !w.busy && w.at.is_none_or(|at| now.duration_since(at) >= self.every);
         if due {
             w.busy = true;
             w.at = Some(now);
@@ -152,7 +155,7 @@ impl Cadence {
     pub fn begin_now(&self, session: &str) -> bool {
         let mut all = self.lock();
         let w = all.entry(session.to_string()).or_default();
-        if w.busy {
+        if w.busy || w.closed {
             return false;
         }
         w.busy = true;
@@ -178,6 +181,14 @@ impl Cadence {
     /// The newest sample time the store holds of `session`.
     pub fn stored_t(&self, session: &str) -> Option<f64> {
         self.lock().get(session).and_then(|w| w.stored_t)
+    }
+
+    /// Closes `session`: no write of it begins any more; whether one is still under way.
+    pub fn close(&self, session: &str) -> bool {
+        let mut all = self.lock();
+        let w = all.entry(session.to_string()).or_default();
+        w.closed = true;
+        w.busy
     }
 
     /// Forgets every session but `live`.
@@ -209,6 +220,14 @@ mod tests {
         c.end("a", None);
         assert_eq!(c.stored_t("a"), Some(12.5));
         assert!(c.begin("b", t0), "sessions are their own");
+        assert!(c.close("b"), "closed with its write under way");
+        c.end("b", Some(Some(1.0)));
+        assert!(!c.close("b"), "and none after it ended");
+        assert!(
+            !c.begin("b", t0 + Duration::from_secs(9)),
+            "a closed session is not written"
+        );
+        assert!(!c.begin_now("b"), "not even by a drain");
         c.forget("a");
         assert_eq!(c.stored_t("a"), None);
     }
