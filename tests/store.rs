@@ -354,3 +354,71 @@ fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_i
         "a clean exit after the drain"
     );
 }
+
+#[test]
+fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let a = replica(&store, &keys);
+    let b = replica(&store, &keys);
+    let drive = drive();
+    // the whole drive with GNSS, with the kinematic source
+    let all = batches(&drive, f64::INFINITY);
+    let kinematic = || {
+        open_message(&OpenSpec {
+            output_rate_hz: 10.0,
+            ..open_spec(&drive.meta, "car-3", "kinematic")
+        })
+    };
+    rt().block_on(async {
+        let mut v = Vehicle::open(&a.grpc, kinematic()).await;
+        for (_, batch) in &all {
+            v.send(batch.clone()).await;
+        }
+        let mut on_a = LocalizationClient::connect(a.grpc.clone())
+            .await
+            .expect("connect");
+        let learned = on_a
+            .get_vehicle_calibration(pb::VehicleRef {
+                vehicle_id: "car-3".into(),
+            })
+            .await
+            .expect("learned")
+            .into_inner();
+        on_a.close_session(pb::SessionRef {
+            session_id: v.opened.session_id.clone(),
+        })
+        .await
+        .expect("closed");
+        // the other replica never saw the vehicle, and reads what it learned
+        let mut on_b = LocalizationClient::connect(b.grpc.clone())
+            .await
+            .expect("connect");
+        let read = on_b
+            .get_vehicle_calibration(pb::VehicleRef {
+                vehicle_id: "car-3".into(),
+            })
+            .await
+            .expect("from the store")
+            .into_inner();
+        assert_eq!(read, learned);
+        // and its next session there starts calibrated
+        let mut next = Vehicle::open(&b.grpc, kinematic()).await;
+        assert_eq!(
+            next.opened.acknowledged_t, None,
+            "a new session, not the old one"
+        );
+        let mut first = None;
+        for (_, batch) in &all {
+            if let Some(pose) = next.send(batch.clone()).await.poses.first() {
+                first = Some(pose.clone());
+                break;
+            }
+        }
+        let status = first
+            .and_then(|p| p.status)
+            .expect("a pose with its status");
+        assert!(status.calibrated, "{status:?}");
+    });
+}

@@ -454,6 +454,7 @@ impl pb::localization_server::Localization for Localization {
             caller
                 .may_act_for(id, "vehicle_id")
                 .map_err(|e| denied(self.guard.forbidden(e)))?;
+            self.persist.load_calibration(id).await;
             let c = self.manager.vehicle_calibration(id).map_err(status)?;
             Ok(Response::new(convert::vehicle_calibration(id, &c)))
         })

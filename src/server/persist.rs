@@ -48,15 +48,8 @@ impl Persist {
             return self.manager.open_as(spec, owner);
         };
         let vehicle = spec.vehicle_id.clone();
-        if !spec.fresh_calibration && self.manager.kept_calibration(&vehicle).is_none() {
-            match store.calibration(&vehicle).await {
-                Ok(Some(json)) => match serde_json::from_slice::<VehicleCalibration>(&json) {
-                    Ok(c) => self.manager.remember_calibration(&vehicle, c),
-                    Err(e) => tracing::warn!("{vehicle}: stored calibration unreadable: {e}"),
-                },
-                Ok(None) => {}
-                Err(e) => tracing::warn!("{vehicle}: {e}"),
-            }
+        if !spec.fresh_calibration {
+            self.load_calibration(&vehicle).await;
         }
         let mut loaded = false;
         if !spec.fresh && spec.snapshot.is_empty() && !self.manager.is_live(&vehicle) {
@@ -91,6 +84,26 @@ impl Persist {
                 }
                 out
             }
+        }
+    }
+
+    /// Keeps here the vehicle's calibration from the store (another replica's sessions
+    /// learned it) where this server keeps none: before an open, and before it is read.
+    pub async fn load_calibration(&self, vehicle: &str) {
+        let Some(store) = &self.store else { return };
+        // an id no session may have is looked up nowhere
+        if crate::session::check_vehicle_id(vehicle).is_err()
+            || self.manager.kept_calibration(vehicle).is_some()
+        {
+            return;
+        }
+        match store.calibration(vehicle).await {
+            Ok(Some(json)) => match serde_json::from_slice::<VehicleCalibration>(&json) {
+                Ok(c) => self.manager.remember_calibration(vehicle, c),
+                Err(e) => tracing::warn!("{vehicle}: stored calibration unreadable: {e}"),
+            },
+            Ok(None) => {}
+            Err(e) => tracing::warn!("{vehicle}: {e}"),
         }
     }
 

@@ -744,6 +744,7 @@ async fn vehicle_calibration(
     caller
         .may_act_for(&id, "vehicle_id")
         .map_err(|e| forbidden(&s, e))?;
+    s.persist.load_calibration(&id).await;
     let c = s.manager.vehicle_calibration(&id).map_err(ApiError::from)?;
     Ok(axum::Json(json!({"vehicle_id": id, "sources": c.sources})).into_response())
 }
