@@ -8,10 +8,12 @@ use std::path::Path;
 const ALLOWED: &[(&str, &[&str])] = &[
     ("sensors", &[]),
     ("units", &[]),
-    ("calibration", &["sensors", "units"]),
+    // how snapshots write long runs of numbers: it uses nothing of the crate
+    ("packed", &[]),
+    ("calibration", &["sensors", "units", "packed"]),
     ("geo", &["units"]),
-    ("filter", &["units", "geo"]),
-    ("velocity", &["sensors", "units", "geo"]),
+    ("filter", &["units", "geo", "packed"]),
+    ("velocity", &["sensors", "units", "geo", "packed"]),
     (
         "session",
         &[
@@ -21,6 +23,7 @@ const ALLOWED: &[(&str, &[&str])] = &[
             "velocity",
             "units",
             "geo",
+            "packed",
         ],
     ),
     (
