@@ -17,7 +17,7 @@ use driftless::eval::open_spec;
 use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
-use driftless::server::{open_message, wire_batch};
+use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 mod common;
@@ -113,21 +113,6 @@ fn batches(drive: &Drive, seconds: f64) -> Vec<(f64, pb::SampleBatch)> {
         out.push((last.t(), wire_batch(&current)));
     }
     out
-}
-
-/// A batch's samples after `t`.
-fn after(b: &pb::SampleBatch, t: f64) -> pb::SampleBatch {
-    pb::SampleBatch {
-        imu: b.imu.iter().filter(|s| s.t > t).cloned().collect(),
-        onboard: b.onboard.iter().filter(|s| s.t > t).cloned().collect(),
-        gnss: b.gnss.iter().filter(|s| s.t > t).cloned().collect(),
-        external_velocity: b
-            .external_velocity
-            .iter()
-            .filter(|s| s.t > t)
-            .cloned()
-            .collect(),
-    }
 }
 
 fn open(drive: &Drive, vehicle: &str) -> pb::OpenSession {

@@ -17,7 +17,7 @@ use driftless::drive::Drive;
 use driftless::eval::{open_spec, truth_position_at};
 use driftless::sensors::Sample;
 use driftless::server::proto::{self as pb, client_message, server_message};
-use driftless::server::{open_message, wire_batch};
+use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 /// Arguments of `driftless replay`.
@@ -204,21 +204,6 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     }
     let i = ((sorted.len() - 1) as f64 * q).round() as usize;
     sorted[i.min(sorted.len() - 1)]
-}
-
-/// A batch's samples after `t` (what a reconnected session has not had).
-fn after(batch: &pb::SampleBatch, t: f64) -> pb::SampleBatch {
-    pb::SampleBatch {
-        imu: batch.imu.iter().filter(|s| s.t > t).cloned().collect(),
-        onboard: batch.onboard.iter().filter(|s| s.t > t).cloned().collect(),
-        gnss: batch.gnss.iter().filter(|s| s.t > t).cloned().collect(),
-        external_velocity: batch
-            .external_velocity
-            .iter()
-            .filter(|s| s.t > t)
-            .cloned()
-            .collect(),
-    }
 }
 
 fn samples_in(b: &pb::SampleBatch) -> usize {

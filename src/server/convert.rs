@@ -156,6 +156,22 @@ pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError
     Ok(out)
 }
 
+/// A wire batch's samples after `t`: what a client resends to a session that
+/// acknowledges `t` (the resume protocol).
+pub fn batch_after(b: &pb::SampleBatch, t: f64) -> pb::SampleBatch {
+    pb::SampleBatch {
+        imu: b.imu.iter().filter(|s| s.t > t).cloned().collect(),
+        onboard: b.onboard.iter().filter(|s| s.t > t).cloned().collect(),
+        gnss: b.gnss.iter().filter(|s| s.t > t).cloned().collect(),
+        external_velocity: b
+            .external_velocity
+            .iter()
+            .filter(|s| s.t > t)
+            .cloned()
+            .collect(),
+    }
+}
+
 /// Samples into a wire batch (the replay client).
 pub fn batch(samples: &[Sample]) -> pb::SampleBatch {
     let v = |v: &Vector3<f64>| {

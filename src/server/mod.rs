@@ -29,7 +29,7 @@ use crate::session::{FeedLimits, ManagerLimits, SessionDefaults, SessionManager}
 use crate::velocity::learned::Mode;
 use crate::velocity::registry::{Backend, LearnedOptions, SourceRegistry};
 
-pub use convert::{batch as wire_batch, open_message};
+pub use convert::{batch as wire_batch, batch_after as wire_batch_after, open_message};
 /// The decoders of what a client sends (wire messages into the session's types), public
 /// for the fuzz tests (`tests/fuzz.rs`).
 pub use convert::{open_spec as open_from_wire, samples as samples_from_wire};
