@@ -6,7 +6,6 @@
 //! uninterrupted run.
 
 use std::collections::HashMap;
-use std::net::TcpListener;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -15,7 +14,7 @@ use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb};
 
 mod common;
-use common::start;
+use common::{free_port, redis, start, wait_for_port};
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
 const BIN: &str = env!("CARGO_BIN_EXE_driftless");
@@ -27,23 +26,6 @@ impl Drop for Killed {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
-}
-
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port()
-}
-
-fn wait_for_port(port: u16, what: &str) {
-    for _ in 0..100 {
-        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    panic!("{what} did not come up on port {port}");
 }
 
 fn host(url: &str) -> &str {
@@ -100,21 +82,10 @@ fn replay(server: &str, dir: &Path, name: &str, speed: &str) -> Command {
 #[test]
 fn vehicles_go_on_through_the_gateway_when_their_replicas_are_killed_or_drained() {
     let dir = tempfile::tempdir().expect("tempdir");
-    let redis_port = free_port();
-    let _redis = Killed(
-        Command::new("redis-server")
-            .args(["--port", &redis_port.to_string(), "--bind", "127.0.0.1"])
-            .args(["--save", "", "--appendonly", "no"])
-            .arg("--dir")
-            .arg(dir.path())
-            .stdout(Stdio::null())
-            .spawn()
-            .expect("redis-server (scripts/setup-services installs it)"),
-    );
-    wait_for_port(redis_port, "redis-server");
+    let store = redis();
     let keys = dir.path().join("keys");
     std::fs::write(&keys, format!("{}\n", "5a".repeat(32))).expect("keys");
-    let url = format!("redis://127.0.0.1:{redis_port}/0");
+    let url = store.url.clone();
     let replicas: Vec<common::Server> = (0..3)
         .map(|_| {
             start(&[

@@ -17,7 +17,7 @@ use driftless::server::{open_message, wire_batch};
 use driftless::session::{Integrity, OpenSpec};
 
 mod common;
-use common::start;
+use common::{Live, start};
 
 /// The open request for a drive's vehicle, as `driftless replay` sends it.
 fn open_for_drive(
@@ -1239,56 +1239,6 @@ fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
             .expect_err("another vehicle");
         assert_eq!(e.code(), tonic::Code::NotFound);
     });
-}
-
-/// A stream opened for `open`, answered message by message.
-struct Live {
-    tx: mpsc::Sender<pb::ClientMessage>,
-    answers: tonic::Streaming<pb::ServerMessage>,
-    opened: pb::SessionInfo,
-}
-
-impl Live {
-    async fn open(url: &str, open: pb::OpenSession) -> Live {
-        let mut client = LocalizationClient::connect(url.to_string())
-            .await
-            .expect("connect");
-        let (tx, rx) = mpsc::channel(4);
-        tx.send(pb::ClientMessage {
-            message: Some(client_message::Message::Open(open)),
-        })
-        .await
-        .expect("open");
-        let mut answers = client
-            .stream(ReceiverStream::new(rx))
-            .await
-            .expect("stream")
-            .into_inner();
-        let Some(server_message::Message::Opened(opened)) = answers
-            .message()
-            .await
-            .expect("opened")
-            .and_then(|m| m.message)
-        else {
-            panic!("not opened")
-        };
-        Live {
-            tx,
-            answers,
-            opened,
-        }
-    }
-
-    /// Sends one batch; its answer.
-    async fn send(&mut self, b: pb::SampleBatch) -> server_message::Message {
-        self.tx.send(samples_msg(b)).await.expect("send");
-        self.answers
-            .message()
-            .await
-            .expect("answer")
-            .and_then(|m| m.message)
-            .expect("a message")
-    }
 }
 
 #[test]

@@ -4,67 +4,20 @@
 //! it, resending what came after the time its session acknowledges; a closed session is
 //! forgotten by the store.
 
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::Duration;
-
-use tokio::sync::mpsc;
-use tokio_stream::wrappers::ReceiverStream;
 
 use driftless::drive::Drive;
 use driftless::eval::open_spec;
 use driftless::sensors::Sample;
 use driftless::server::proto::localization_client::LocalizationClient;
-use driftless::server::proto::{self as pb, client_message, server_message};
+use driftless::server::proto::{self as pb, server_message};
 use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{Server, start};
-
-/// A `redis-server` of its own, on a free port, killed on drop.
-struct Redis {
-    child: Child,
-    url: String,
-    _dir: tempfile::TempDir,
-}
-
-impl Drop for Redis {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn redis() -> Redis {
-    let port = TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .expect("a free port")
-        .port();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let child = Command::new("redis-server")
-        .args(["--port", &port.to_string(), "--bind", "127.0.0.1"])
-        .args(["--save", "", "--appendonly", "no"])
-        .arg("--dir")
-        .arg(dir.path())
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("redis-server (Debian's redis-server; scripts/test installs it)");
-    let redis = Redis {
-        child,
-        url: format!("redis://127.0.0.1:{port}/0"),
-        _dir: dir,
-    };
-    // up when it answers
-    for _ in 0..100 {
-        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
-            return redis;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    panic!("redis-server did not come up on port {port}");
-}
+use common::{Live, Redis, Server, redis, start};
 
 /// A snapshot key file that the replicas share.
 fn keys(dir: &Path) -> PathBuf {
@@ -122,59 +75,21 @@ fn open(drive: &Drive, vehicle: &str) -> pb::OpenSession {
     })
 }
 
-/// One vehicle's stream on one server.
-struct Vehicle {
-    tx: mpsc::Sender<pb::ClientMessage>,
-    answers: tonic::Streaming<pb::ServerMessage>,
-    opened: pb::SessionInfo,
-}
+/// One vehicle's stream on one server, whose batches are answered with poses.
+struct Vehicle(Live);
 
 impl Vehicle {
     async fn open(url: &str, open: pb::OpenSession) -> Vehicle {
-        let mut client = LocalizationClient::connect(url.to_string())
-            .await
-            .expect("connect");
-        let (tx, rx) = mpsc::channel(4);
-        tx.send(pb::ClientMessage {
-            message: Some(client_message::Message::Open(open)),
-        })
-        .await
-        .expect("open");
-        let mut answers = client
-            .stream(ReceiverStream::new(rx))
-            .await
-            .expect("stream")
-            .into_inner();
-        let Some(server_message::Message::Opened(opened)) = answers
-            .message()
-            .await
-            .expect("opened")
-            .and_then(|m| m.message)
-        else {
-            panic!("not opened");
-        };
-        Vehicle {
-            tx,
-            answers,
-            opened,
-        }
+        Vehicle(Live::open(url, open).await)
+    }
+
+    fn opened(&self) -> &pb::SessionInfo {
+        &self.0.opened
     }
 
     async fn send(&mut self, b: pb::SampleBatch) -> pb::PoseBatch {
-        self.tx
-            .send(pb::ClientMessage {
-                message: Some(client_message::Message::Samples(b)),
-            })
-            .await
-            .expect("send");
-        match self
-            .answers
-            .message()
-            .await
-            .expect("an answer")
-            .and_then(|m| m.message)
-        {
-            Some(server_message::Message::Poses(p)) => p,
+        match self.0.send(b).await {
+            server_message::Message::Poses(p) => p,
             other => panic!("not poses: {other:?}"),
         }
     }
@@ -236,7 +151,7 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
     rt().block_on(async {
         let reference = uninterrupted(&reference_server.grpc, &drive, &all).await;
         let mut v = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
-        assert_eq!(v.opened.acknowledged_t, None, "a new session has nothing");
+        assert_eq!(v.opened().acknowledged_t, None, "a new session has nothing");
         let kill_at = all.len() - 40;
         let mut stored = None;
         for (t, batch) in &all[..kill_at] {
@@ -260,7 +175,7 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
 
         // the vehicle opens again on the other replica and resends what came after
         let mut v = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
-        let ack = v.opened.acknowledged_t.expect("loaded from the store");
+        let ack = v.opened().acknowledged_t.expect("loaded from the store");
         assert_eq!(ack, stored, "the stored state");
         let first = all.partition_point(|(t, _)| *t <= ack);
         assert!(first > 5, "the store held a state from well into the drive");
@@ -308,7 +223,7 @@ fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_i
                 .success()
         );
         let e = loop {
-            match v.answers.message().await {
+            match v.0.answers.message().await {
                 Ok(Some(_)) => continue,
                 Ok(None) => panic!("ended without a status"),
                 Err(e) => break e,
@@ -317,20 +232,21 @@ fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_i
         assert_eq!(e.code(), tonic::Code::Unavailable);
         // the final state, not the last periodic write: nothing to resend
         let v = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
-        assert_eq!(v.opened.acknowledged_t, Some(last));
+        assert_eq!(v.opened().acknowledged_t, Some(last));
         let mut client = LocalizationClient::connect(b.grpc.clone())
             .await
             .expect("connect");
         client
             .close_session(pb::SessionRef {
-                session_id: v.opened.session_id.clone(),
+                session_id: v.opened().session_id.clone(),
             })
             .await
             .expect("closed");
         drop(v);
         let again = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
         assert_eq!(
-            again.opened.acknowledged_t, None,
+            again.opened().acknowledged_t,
+            None,
             "a closed session is forgotten"
         );
     });
@@ -372,7 +288,7 @@ fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
             .expect("learned")
             .into_inner();
         on_a.close_session(pb::SessionRef {
-            session_id: v.opened.session_id.clone(),
+            session_id: v.opened().session_id.clone(),
         })
         .await
         .expect("closed");
@@ -391,7 +307,8 @@ fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
         // and its next session there starts calibrated
         let mut next = Vehicle::open(&b.grpc, kinematic()).await;
         assert_eq!(
-            next.opened.acknowledged_t, None,
+            next.opened().acknowledged_t,
+            None,
             "a new session, not the old one"
         );
         let mut first = None;

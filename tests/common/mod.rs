@@ -4,6 +4,13 @@
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+
+use driftless::server::proto::localization_client::LocalizationClient;
+use driftless::server::proto::{self as pb, client_message, server_message};
 
 /// A running server, killed on drop.
 pub struct Server {
@@ -64,4 +71,115 @@ fn launch(extra: &[&str], scheme: &str) -> Server {
         grpc: format!("{scheme}://{grpc}"),
         http: format!("{scheme}://{http}"),
     }
+}
+
+/// A stream opened for `open`, answered message by message.
+pub struct Live {
+    pub tx: mpsc::Sender<pb::ClientMessage>,
+    pub answers: tonic::Streaming<pb::ServerMessage>,
+    pub opened: pb::SessionInfo,
+}
+
+impl Live {
+    pub async fn open(url: &str, open: pb::OpenSession) -> Live {
+        let mut client = LocalizationClient::connect(url.to_string())
+            .await
+            .expect("connect");
+        let (tx, rx) = mpsc::channel(4);
+        tx.send(pb::ClientMessage {
+            message: Some(client_message::Message::Open(open)),
+        })
+        .await
+        .expect("open");
+        let mut answers = client
+            .stream(ReceiverStream::new(rx))
+            .await
+            .expect("stream")
+            .into_inner();
+        let Some(server_message::Message::Opened(opened)) = answers
+            .message()
+            .await
+            .expect("opened")
+            .and_then(|m| m.message)
+        else {
+            panic!("not opened")
+        };
+        Live {
+            tx,
+            answers,
+            opened,
+        }
+    }
+
+    /// Sends one batch; its answer.
+    pub async fn send(&mut self, b: pb::SampleBatch) -> server_message::Message {
+        self.tx
+            .send(pb::ClientMessage {
+                message: Some(client_message::Message::Samples(b)),
+            })
+            .await
+            .expect("send");
+        self.answers
+            .message()
+            .await
+            .expect("answer")
+            .and_then(|m| m.message)
+            .expect("a message")
+    }
+}
+
+/// A `redis-server` of its own on a free loopback port (the session store), killed on
+/// drop.
+pub struct Redis {
+    child: Child,
+    /// `redis://127.0.0.1:PORT/0`.
+    pub url: String,
+    _dir: tempfile::TempDir,
+}
+
+impl Drop for Redis {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts one (Debian's redis-server, which `scripts/setup-services` installs).
+pub fn redis() -> Redis {
+    let port = free_port();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let child = Command::new("redis-server")
+        .args(["--port", &port.to_string(), "--bind", "127.0.0.1"])
+        .args(["--save", "", "--appendonly", "no"])
+        .arg("--dir")
+        .arg(dir.path())
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("redis-server (scripts/setup-services installs it)");
+    let redis = Redis {
+        child,
+        url: format!("redis://127.0.0.1:{port}/0"),
+        _dir: dir,
+    };
+    wait_for_port(port, "redis-server");
+    redis
+}
+
+/// A port free on loopback now.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .expect("a free port")
+        .port()
+}
+
+/// Waits until something listens on `port`.
+pub fn wait_for_port(port: u16, what: &str) {
+    for _ in 0..100 {
+        if std::net::TcpStream::connect(("127.0.0.1", port)).is_ok() {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    panic!("{what} did not come up on port {port}");
 }
