@@ -238,6 +238,7 @@ fn mutated_rest_bodies_never_panic_the_router() {
                 },
             )),
             metrics: None,
+            live: driftless::server::Live::new(m.clone(), tokio::sync::watch::channel(false).1),
             persist: driftless::server::Persist::new(
                 m.clone(),
                 None,

@@ -7,12 +7,14 @@ mod convert;
 pub mod fuzz;
 mod grpc;
 mod guard;
+pub mod live;
 mod metrics;
 mod persist;
 pub mod proto;
 mod rest;
 pub mod store;
 pub mod tls;
+mod ui;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -35,6 +37,7 @@ pub use convert::{batch as wire_batch, batch_after as wire_batch_after, open_mes
 pub use convert::{open_spec as open_from_wire, samples as samples_from_wire};
 pub use grpc::Localization;
 pub use guard::{Guard, IdentityLimits, Refusal};
+pub use live::Live;
 pub use persist::Persist;
 pub use rest::pose_json;
 pub use rest::{Rest, router as rest_router};
@@ -688,6 +691,7 @@ impl Server {
             max_message: self.config.max_message_bytes,
         };
         let (drain_tx, drain_rx) = tokio::sync::watch::channel(false);
+        let live = live::Live::new(self.manager.clone(), drain_rx.clone());
         let service = LocalizationServer::new(
             Localization::new(self.manager.clone(), self.guard.clone(), limits)
                 .with_drain(drain_rx)
@@ -787,6 +791,7 @@ impl Server {
             metrics,
             ready,
             persist: self.persist.clone(),
+            live,
         };
         if let Some(listener) = self.metrics {
             let app = rest::metrics_router(state.clone());

@@ -36,9 +36,11 @@ pub struct Rest {
     pub ready: Arc<std::sync::atomic::AtomicBool>,
     /// The session store's side of opens, batches and closes.
     pub persist: super::persist::Persist,
+    /// The live view's streams.
+    pub live: super::live::Live,
 }
 
-struct ApiError(StatusCode, String, String);
+pub(super) struct ApiError(pub StatusCode, pub String, pub String);
 
 /// The body of every 4xx: `{"error": {"field", "reason"}}`.
 #[derive(Serialize, utoipa::ToSchema)]
@@ -139,7 +141,7 @@ fn refusal(r: Refusal) -> Response {
 
 /// The caller of a request, let in by the guard (its `Authorization: Bearer` token, or
 /// its address without authentication).
-struct Admitted(Caller);
+pub(super) struct Admitted(pub Caller);
 
 impl axum::extract::FromRequestParts<Rest> for Admitted {
     type Rejection = Response;
@@ -165,7 +167,7 @@ fn forbidden(s: &Rest, e: AuthError) -> Response {
 }
 
 /// May `caller` act on session `id` (its vehicle's)? An unknown session is 404.
-fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Response> {
+pub(super) fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Response> {
     if caller.sees_all() {
         return Ok(());
     }
@@ -981,7 +983,17 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/v1/sessions/{id}", get(get_one).delete(delete))
         .route("/v1/sessions/{id}/samples", axum::routing::post(push))
         .route("/v1/sessions/{id}/reset", axum::routing::post(reset))
+        .route("/v1/sessions/{id}/trace", get(super::live::trace))
+        .route(
+            "/v1/sessions/{id}/trace/events",
+            get(super::live::trace_events),
+        )
         .route("/v1/vehicles/{id}/calibration", get(vehicle_calibration))
+        .route("/v1/fleet", get(super::live::fleet))
+        .route("/v1/fleet/events", get(super::live::fleet_events))
+        .route("/ui", get(super::ui::root))
+        .route("/ui/", get(super::ui::index))
+        .route("/ui/{file}", get(super::ui::asset))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))

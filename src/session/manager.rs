@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use super::{
     BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults,
-    SnapshotKeys, VehicleCalibration, metrics, report, snapshot,
+    SnapshotKeys, Trace, VehicleCalibration, metrics, report, snapshot,
 };
 use crate::geo::EnuFrame;
 use crate::sensors::Sample;
@@ -78,6 +78,8 @@ pub struct Managed {
     keys: Arc<SnapshotKeys>,
     /// Whose session quota it counts against.
     owner: Option<String>,
+    /// What the live view shows of it.
+    trace: Trace,
 }
 
 impl std::fmt::Debug for Managed {
@@ -111,6 +113,13 @@ impl Managed {
             .filter(|s| !self.feed.has(s))
             .collect();
         let duplicates = n - batch.len();
+        let fixes: Vec<(f64, nalgebra::Vector3<f64>)> = batch
+            .iter()
+            .filter_map(|s| match s {
+                Sample::Gnss(g) => Some((g.t, g.position)),
+                _ => None,
+            })
+            .collect();
         let before: Vec<u32> = self
             .session
             .monitors()
@@ -137,11 +146,26 @@ impl Managed {
         }
         metrics::in_use(self.session.source_in_use(), poses.len());
         metrics::duplicates(duplicates);
+        let poses: Vec<PoseReport> = poses.into_iter().map(|p| self.report(p)).collect();
+        self.trace.took(n, fixes.into_iter());
+        for r in &poses {
+            self.trace.record(r);
+        }
         Ok(Pushed {
-            poses: poses.into_iter().map(|p| self.report(p)).collect(),
+            poses,
             duplicates,
             acknowledged_t: self.feed.acknowledged(),
         })
+    }
+
+    /// Its last minutes and its state now, as the live view shows them.
+    pub fn trace(&self) -> &Trace {
+        &self.trace
+    }
+
+    /// The integrity settings its protection levels are judged by.
+    pub fn integrity(&self) -> &super::Integrity {
+        &self.integrity
     }
 
     /// The current pose report, once initialised.
@@ -195,6 +219,7 @@ impl Managed {
     pub fn reset(&mut self, registry: &SourceRegistry) -> Result<(), ManagerError> {
         self.session = build(&self.spec, registry, &self.info.source, &self.fallback)?;
         self.feed.clear();
+        self.trace.clear();
         Ok(())
     }
 
@@ -467,6 +492,7 @@ impl SessionManager {
             fallback,
             keys: self.keys.clone(),
             owner: owner.map(|(who, _)| who),
+            trace: Trace::default(),
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);
@@ -515,6 +541,13 @@ impl SessionManager {
             }
         }
         out.ok_or(ManagerError::NoCalibration)
+    }
+
+    /// `f` of every live session, each looked at under its own lock in turn (never two
+    /// at once, and not under the table's): what the live view's fleet table reads.
+    pub fn each<T>(&self, mut f: impl FnMut(&Managed) -> T) -> Vec<T> {
+        let all: Vec<Shared> = self.lock_sessions().values().cloned().collect();
+        all.iter().map(|s| f(&lock(s))).collect()
     }
 
     /// The ids of the live sessions.
@@ -671,6 +704,7 @@ mod tests {
             fallback: Vec::new(),
             keys: Arc::new(SnapshotKeys::random().expect("key")),
             owner: None,
+            trace: Trace::default(),
         }
     }
 

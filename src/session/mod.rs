@@ -17,6 +17,7 @@ mod report;
 mod rollback;
 mod snapshot;
 mod spec;
+mod trace;
 mod vehicle;
 
 use nalgebra::{Matrix2, Matrix3, Vector3};
@@ -44,6 +45,7 @@ pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot, SnapshotKeys, TakenSnapshot
 pub use spec::{
     DEFAULT_FALLBACK, MAX_VEHICLE_ID, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain,
 };
+pub use trace::{Glance, TRACE_EVERY_S, TRACE_KEEP_S, Trace, TraceFix, TracePoint};
 use vehicle::Learner;
 pub use vehicle::{BETWEEN_SESSIONS_S, MIN_SECONDS, SourceCalibration, VehicleCalibration};
 

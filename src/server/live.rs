@@ -1,0 +1,369 @@
+//! The live view's data: the fleet table and one vehicle's trace, as JSON and as
+//! server-sent events. The fleet table is built once a second by one task for every
+//! page open, and not at all while none is: a closed page costs the server nothing.
+//! Each stream sends what its caller may see (an operator every vehicle, a vehicle's
+//! token its own), ends when the caller's token expires, and ends at the drain.
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use axum::extract::{Path, Query, State};
+use axum::http::StatusCode;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+use tokio::sync::{Semaphore, mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::session::{
+    Glance, Managed, SessionManager, TRACE_EVERY_S, TRACE_KEEP_S, TraceFix, TracePoint,
+};
+
+use super::auth::Caller;
+use super::rest::{Admitted, ApiError, Rest, may_touch};
+
+/// How often the streams send (s).
+const EVERY: Duration = Duration::from_secs(1);
+
+/// Most live-view streams open at once; past it a page is refused 429.
+pub const MAX_WATCHERS: usize = 100;
+
+/// One row of the fleet table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    /// The session.
+    pub session_id: String,
+    /// Its vehicle.
+    pub vehicle_id: String,
+    /// The source it was opened with.
+    pub source: String,
+    /// Samples taken per second (wall clock, over the last second).
+    pub samples_per_s: f64,
+    /// The session now; absent before its first pose.
+    #[serde(flatten)]
+    pub glance: Option<Glance>,
+}
+
+fn row(m: &Managed) -> Row {
+    let info = m.info();
+    Row {
+        session_id: info.session_id,
+        vehicle_id: info.vehicle_id,
+        source: info.source,
+        samples_per_s: m.trace().samples_per_s(),
+        glance: m.trace().glance().cloned(),
+    }
+}
+
+/// The fleet table at one moment, with its JSON for callers that see every vehicle.
+#[derive(Debug, Default)]
+struct Table {
+    rows: Vec<Row>,
+    all: String,
+}
+
+impl Table {
+    fn of(manager: &SessionManager) -> Table {
+        let mut rows = manager.each(row);
+        rows.sort_by(|a, b| a.vehicle_id.cmp(&b.vehicle_id));
+        let all = json!({ "rows": rows }).to_string();
+        Table { rows, all }
+    }
+
+    /// The JSON a caller may see.
+    fn for_caller(&self, caller: &Caller) -> String {
+        if caller.sees_all() {
+            return self.all.clone();
+        }
+        let rows: Vec<&Row> = self
+            .rows
+            .iter()
+            .filter(|r| caller.may_act_for(&r.vehicle_id, "").is_ok())
+            .collect();
+        json!({ "rows": rows }).to_string()
+    }
+}
+
+/// What the live view's handlers share.
+#[derive(Clone)]
+pub struct Live {
+    manager: Arc<SessionManager>,
+    table: watch::Sender<Arc<Table>>,
+    drain: watch::Receiver<bool>,
+    watchers: Arc<Semaphore>,
+    ticking: Arc<AtomicBool>,
+}
+
+impl Live {
+    /// The live view of `manager`'s sessions; its streams end when `drain` turns true.
+    pub fn new(manager: Arc<SessionManager>, drain: watch::Receiver<bool>) -> Live {
+        Live {
+            manager,
+            table: watch::channel(Arc::new(Table::default())).0,
+            drain,
+            watchers: Arc::new(Semaphore::new(MAX_WATCHERS)),
+            ticking: Arc::new(AtomicBool::new(false)),
+        }
+    }
+
+    /// Starts, with the first page, the task that builds the fleet table each second
+    /// while some page watches it.
+    fn tick(&self) {
+        if self.ticking.swap(true, Ordering::SeqCst) {
+            return;
+        }
+        let (sender, manager, mut drain) =
+            (self.table.clone(), self.manager.clone(), self.drain.clone());
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(EVERY);
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+            loop {
+                tokio::select! {
+                    _ = tick.tick() => {}
+                    _ = drained(&mut drain) => break,
+                }
+                // `Live` keeps a sender for its handlers; receivers are open pages only
+                if sender.receiver_count() == 0 {
+                    continue;
+                }
+                let m = manager.clone();
+                if let Ok(t) = tokio::task::spawn_blocking(move || Table::of(&m)).await {
+                    sender.send_replace(Arc::new(t));
+                }
+            }
+        });
+    }
+
+    fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, Response> {
+        self.watchers.clone().try_acquire_owned().map_err(|_| {
+            super::metrics::refusal("live_watchers");
+            ApiError(
+                StatusCode::TOO_MANY_REQUESTS,
+                String::new(),
+                format!("too many live views open ({MAX_WATCHERS}); try again later"),
+            )
+            .into_response()
+        })
+    }
+}
+
+/// Waits for the drain (its guard not held across later awaits).
+async fn drained(rx: &mut watch::Receiver<bool>) {
+    let _ = rx.wait_for(|d| *d).await;
+}
+
+fn sse(rx: mpsc::Receiver<Result<Event, Infallible>>) -> Response {
+    Sse::new(ReceiverStream::new(rx))
+        .keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))
+        .into_response()
+}
+
+/// Why a stream stopped, as its last event: the page says so and reconnects.
+fn end(reason: &str) -> Event {
+    Event::default()
+        .event("end")
+        .data(json!({ "reason": reason }).to_string())
+}
+
+/// `GET /v1/fleet`: the fleet table now.
+pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
+    let m = s.manager.clone();
+    match tokio::task::spawn_blocking(move || Table::of(&m)).await {
+        Ok(t) => (
+            [(axum::http::header::CONTENT_TYPE, "application/json")],
+            t.for_caller(&caller),
+        )
+            .into_response(),
+        Err(_) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
+    }
+}
+
+/// `GET /v1/fleet/events`: the fleet table every second (`event: fleet`), as
+/// server-sent events.
+pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
+    let live = s.live.clone();
+    let permit = match live.admit() {
+        Ok(p) => p,
+        Err(r) => return r,
+    };
+    live.tick();
+    let (tx, rx) = mpsc::channel(2);
+    let mut table = live.table.subscribe();
+    let mut drain = live.drain.clone();
+    let manager = live.manager.clone();
+    tokio::spawn(async move {
+        let _permit = permit;
+        // the first table at once, not at the next tick
+        let first = tokio::task::spawn_blocking(move || Table::of(&manager)).await;
+        let mut current = first.map(Arc::new).unwrap_or_default();
+        loop {
+            if caller.expired() {
+                let _ = tx.send(Ok(end("token expired"))).await;
+                break;
+            }
+            let event = Event::default()
+                .event("fleet")
+                .data(current.for_caller(&caller));
+            if tx.send(Ok(event)).await.is_err() {
+                break;
+            }
+            tokio::select! {
+                changed = table.changed() => {
+                    if changed.is_err() {
+                        break;
+                    }
+                    current = table.borrow_and_update().clone();
+                }
+                _ = drained(&mut drain) => {
+                    let _ = tx.send(Ok(end("server draining"))).await;
+                    break;
+                }
+                _ = tx.closed() => break,
+            }
+        }
+    });
+    sse(rx)
+}
+
+/// `?since=T`: only what came after drive time `T`.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct Since {
+    since: Option<f64>,
+}
+
+/// One vehicle's trace after a time.
+#[derive(Debug, Serialize)]
+struct TraceJson {
+    session_id: String,
+    vehicle_id: String,
+    source: String,
+    alert_limit_m: f64,
+    every_s: f64,
+    keep_s: f64,
+    samples_per_s: f64,
+    glance: Option<Glance>,
+    /// The trace began anew (the session was reset): what the reader had is gone.
+    restart: bool,
+    points: Vec<TracePoint>,
+    fixes: Vec<TraceFix>,
+}
+
+/// The trace after `after` (points, fixes); the whole one if the session went back
+/// before it.
+fn trace_of(m: &Managed, after: (Option<f64>, Option<f64>)) -> TraceJson {
+    let info = m.info();
+    let restart = matches!((m.trace().newest(), after.0), (Some(n), Some(a)) if n < a)
+        || (m.trace().newest().is_none() && after.0.is_some());
+    let after = if restart { (None, None) } else { after };
+    let (points, fixes) = m.trace().since(after.0, after.1);
+    TraceJson {
+        session_id: info.session_id,
+        vehicle_id: info.vehicle_id,
+        source: info.source,
+        alert_limit_m: m.integrity().alert_limit_m,
+        every_s: TRACE_EVERY_S,
+        keep_s: TRACE_KEEP_S,
+        samples_per_s: m.trace().samples_per_s(),
+        glance: m.trace().glance().cloned(),
+        restart,
+        points,
+        fixes,
+    }
+}
+
+fn since(
+    q: Result<Query<Since>, axum::extract::rejection::QueryRejection>,
+) -> Result<Option<f64>, Response> {
+    let bad =
+        |reason: String| ApiError(StatusCode::BAD_REQUEST, "since".into(), reason).into_response();
+    let Query(Since { since }) = q.map_err(|e| bad(e.body_text()))?;
+    match since {
+        Some(t) if !t.is_finite() => Err(bad("must be a finite time (s)".into())),
+        t => Ok(t),
+    }
+}
+
+/// `GET /v1/sessions/{id}/trace?since=T`: the session's last minutes.
+pub(super) async fn trace(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    Path(id): Path<String>,
+    q: Result<Query<Since>, axum::extract::rejection::QueryRejection>,
+) -> Response {
+    let t = match since(q) {
+        Ok(t) => t,
+        Err(r) => return r,
+    };
+    if let Err(r) = may_touch(&s, &caller, &id) {
+        return r;
+    }
+    match s.manager.with(&id, |m| trace_of(m, (t, t))) {
+        Ok(tr) => axum::Json(tr).into_response(),
+        Err(e) => ApiError::from(e).into_response(),
+    }
+}
+
+/// `GET /v1/sessions/{id}/trace/events`: the session's trace (`event: trace`), first
+/// whole, then what is new every second; `event: end` when the session closes.
+pub(super) async fn trace_events(
+    State(s): State<Rest>,
+    Admitted(caller): Admitted,
+    Path(id): Path<String>,
+) -> Response {
+    if let Err(r) = may_touch(&s, &caller, &id) {
+        return r;
+    }
+    let live = s.live.clone();
+    let permit = match live.admit() {
+        Ok(p) => p,
+        Err(r) => return r,
+    };
+    let (tx, rx) = mpsc::channel(2);
+    let mut drain = live.drain.clone();
+    tokio::spawn(async move {
+        let _permit = permit;
+        let mut last: (Option<f64>, Option<f64>) = (None, None);
+        let mut tick = tokio::time::interval(EVERY);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tokio::select! {
+                _ = tick.tick() => {}
+                _ = drained(&mut drain) => {
+                    let _ = tx.send(Ok(end("server draining"))).await;
+                    break;
+                }
+                _ = tx.closed() => break,
+            }
+            if caller.expired() {
+                let _ = tx.send(Ok(end("token expired"))).await;
+                break;
+            }
+            let Ok(tr) = live.manager.with(&id, |m| trace_of(m, last)) else {
+                let _ = tx.send(Ok(end("session closed"))).await;
+                break;
+            };
+            if tr.restart {
+                last = (None, None);
+            }
+            if let Some(p) = tr.points.last() {
+                last.0 = Some(p.t);
+            }
+            if let Some(f) = tr.fixes.last() {
+                last.1 = Some(f.t);
+            }
+            let data = serde_json::to_string(&tr).unwrap_or_default();
+            if tx
+                .send(Ok(Event::default().event("trace").data(data)))
+                .await
+                .is_err()
+            {
+                break;
+            }
+        }
+    });
+    sse(rx)
+}

@@ -1,0 +1,330 @@
+//! What a session looked like over its last minutes, for the people who watch it (the
+//! live view): a point every half second of drive time with the pose's uncertainty and
+//! the source's, the GNSS fixes as they came, and the session at a glance. Bounded in
+//! time and in points, and in `f32` where a screen is the reader, so that a thousand
+//! sessions keep their last five minutes in a few tens of MB.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use super::PoseReport;
+
+/// Drive time between two points (s).
+pub const TRACE_EVERY_S: f64 = 0.5;
+/// Drive time a trace keeps (s).
+pub const TRACE_KEEP_S: f64 = 300.0;
+/// Most points (and fixes) a trace keeps, whatever the times say.
+const MAX_POINTS: usize = (TRACE_KEEP_S / TRACE_EVERY_S) as usize + 1;
+
+/// One moment of a session.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TracePoint {
+    /// Time (s, the vehicle's clock).
+    pub t: f64,
+    /// ENU position (m).
+    pub east: f32,
+    /// See `east`.
+    pub north: f32,
+    /// Horizontal position covariance `[xx, xy, yy]` (m²): the ellipse.
+    pub cov: [f32; 3],
+    /// The ellipse's 1-sigma semi-major axis (m).
+    pub sigma_h: f32,
+    /// Horizontal protection level (m).
+    pub protection_level: Option<f32>,
+    /// The protection level is above the alert limit (or unknown).
+    pub alert: bool,
+    /// No GNSS fix accepted for more than 1 s.
+    pub dead_reckoning: bool,
+    /// The velocity source's aleatoric standard deviation `[v_x, v_y]` (m/s), where it
+    /// knows it (evidential models).
+    pub aleatoric: Option<[f32; 2]>,
+    /// Its epistemic standard deviation (m/s).
+    pub epistemic: Option<[f32; 2]>,
+    /// Its total standard deviation (m/s), for sources without the two parts.
+    pub velocity_sigma: Option<[f32; 2]>,
+    /// The filter's velocity scale state `s` (the source reads `(1 + s)` times the
+    /// truth) and its standard deviation.
+    pub scale: f32,
+    /// See `scale`.
+    pub scale_std: f32,
+}
+
+/// A GNSS fix as it came (antenna position, ENU).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TraceFix {
+    /// Time of fix (s).
+    pub t: f64,
+    /// ENU position (m).
+    pub east: f32,
+    /// See `east`.
+    pub north: f32,
+}
+
+/// The session now: a row of the fleet table.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Glance {
+    /// Time of the newest pose (s).
+    pub t: f64,
+    /// The source the filter takes now.
+    pub source_in_use: String,
+    /// Its monitor's state (`trusted`, `inflated`, `suspended`; `none` when every source
+    /// of the chain is suspended).
+    pub monitor: &'static str,
+    /// Seconds since the last accepted GNSS fix (None: never).
+    pub since_gnss: Option<f64>,
+    /// Dead reckoning.
+    pub dead_reckoning: bool,
+    /// 1-sigma semi-major axis of the horizontal position (m).
+    pub sigma_h: f64,
+    /// Horizontal protection level (m).
+    pub protection_level: Option<f64>,
+    /// The protection level is above the alert limit (or unknown).
+    pub alert: bool,
+    /// Filter health.
+    pub health: &'static str,
+}
+
+/// Samples per wall-clock second, over the last full second.
+#[derive(Debug, Clone)]
+struct Rate {
+    start: Instant,
+    count: u64,
+    last: f64,
+}
+
+impl Rate {
+    fn new() -> Rate {
+        Rate {
+            start: Instant::now(),
+            count: 0,
+            last: 0.0,
+        }
+    }
+
+    fn add(&mut self, n: usize, now: Instant) {
+        self.roll(now);
+        self.count += n as u64;
+    }
+
+    fn roll(&mut self, now: Instant) {
+        let span = now.duration_since(self.start).as_secs_f64();
+        if span >= 1.0 {
+            // a window with nothing after it counts as nothing
+            self.last = if span < 2.0 {
+                self.count as f64 / span
+            } else {
+                0.0
+            };
+            self.start = now;
+            self.count = 0;
+        }
+    }
+
+    fn per_second(&self, now: Instant) -> f64 {
+        let span = now.duration_since(self.start).as_secs_f64();
+        if span >= 2.0 { 0.0 } else { self.last }
+    }
+}
+
+/// A session's recent past and present, as the live view shows it.
+#[derive(Debug, Clone)]
+pub struct Trace {
+    points: VecDeque<TracePoint>,
+    fixes: VecDeque<TraceFix>,
+    glance: Option<Glance>,
+    rate: Rate,
+}
+
+impl Default for Trace {
+    fn default() -> Self {
+        Trace {
+            points: VecDeque::new(),
+            fixes: VecDeque::new(),
+            glance: None,
+            rate: Rate::new(),
+        }
+    }
+}
+
+/// 1-sigma semi-major axis of a 2x2 covariance `[xx, xy, yy]`.
+fn semi_major(xx: f64, xy: f64, yy: f64) -> f64 {
+    let mean = 0.5 * (xx + yy);
+    let d = (0.25 * (xx - yy).powi(2) + xy * xy).sqrt();
+    (mean + d).max(0.0).sqrt()
+}
+
+fn std2(v: nalgebra::Vector2<f64>) -> [f32; 2] {
+    [v.x.max(0.0).sqrt() as f32, v.y.max(0.0).sqrt() as f32]
+}
+
+impl Trace {
+    /// Counts a batch's samples (the rate) and keeps its GNSS fixes.
+    pub fn took(&mut self, samples: usize, fixes: impl Iterator<Item = (f64, Vector3<f64>)>) {
+        self.rate.add(samples, Instant::now());
+        for (t, p) in fixes {
+            if self.fixes.back().is_some_and(|f| t < f.t + TRACE_EVERY_S) {
+                continue;
+            }
+            self.fixes.push_back(TraceFix {
+                t,
+                east: p.x as f32,
+                north: p.y as f32,
+            });
+        }
+        trim(&mut self.fixes, |f| f.t);
+    }
+
+    /// Takes a pose: the glance always, a point when `TRACE_EVERY_S` has passed.
+    pub fn record(&mut self, r: &PoseReport) {
+        let c = &r.pose.position_cov;
+        let sigma_h = semi_major(c[(0, 0)], c[(0, 1)], c[(1, 1)]);
+        let monitor = r
+            .monitors
+            .iter()
+            .find(|m| m.source == r.source_in_use)
+            .map_or("none", |m| m.state.name());
+        self.glance = Some(Glance {
+            t: r.pose.t,
+            source_in_use: r.source_in_use.clone(),
+            monitor,
+            since_gnss: r.since_gnss,
+            dead_reckoning: r.dead_reckoning,
+            sigma_h,
+            protection_level: r.protection_level,
+            alert: r.integrity_alert,
+            health: r.health.name(),
+        });
+        let t = r.pose.t;
+        if self
+            .points
+            .back()
+            .is_some_and(|p| t < p.t + TRACE_EVERY_S && t >= p.t)
+        {
+            return;
+        }
+        if self.points.back().is_some_and(|p| t < p.t) {
+            // the session went back in time (a reset to an earlier clock): a new trace
+            self.points.clear();
+            self.fixes.clear();
+        }
+        let s = &r.pose.state;
+        let v = r.velocity.as_ref();
+        self.points.push_back(TracePoint {
+            t,
+            east: s.p.x as f32,
+            north: s.p.y as f32,
+            cov: [c[(0, 0)] as f32, c[(0, 1)] as f32, c[(1, 1)] as f32],
+            sigma_h: sigma_h as f32,
+            protection_level: r.protection_level.map(|pl| pl as f32),
+            alert: r.integrity_alert,
+            dead_reckoning: r.dead_reckoning,
+            aleatoric: v.and_then(|v| v.parts).map(|p| std2(p.aleatoric)),
+            epistemic: v.and_then(|v| v.parts).map(|p| std2(p.epistemic)),
+            velocity_sigma: v.map(|v| std2(v.var)),
+            scale: s.s as f32,
+            scale_std: r.velocity_scale_std as f32,
+        });
+        trim(&mut self.points, |p| p.t);
+    }
+
+    /// The session now (None before its first pose).
+    pub fn glance(&self) -> Option<&Glance> {
+        self.glance.as_ref()
+    }
+
+    /// Samples per second over the last second of wall time.
+    pub fn samples_per_s(&self) -> f64 {
+        self.rate.per_second(Instant::now())
+    }
+
+    /// Points after `points_after` and fixes after `fixes_after` (all of them for
+    /// None), oldest first.
+    pub fn since(
+        &self,
+        points_after: Option<f64>,
+        fixes_after: Option<f64>,
+    ) -> (Vec<TracePoint>, Vec<TraceFix>) {
+        let after = |x: f64, t: Option<f64>| t.is_none_or(|t| x > t);
+        let from_p = self.points.partition_point(|p| !after(p.t, points_after));
+        let from_f = self.fixes.partition_point(|f| !after(f.t, fixes_after));
+        (
+            self.points.range(from_p..).copied().collect(),
+            self.fixes.range(from_f..).copied().collect(),
+        )
+    }
+
+    /// Time of the newest point.
+    pub fn newest(&self) -> Option<f64> {
+        self.points.back().map(|p| p.t)
+    }
+
+    /// Forgets everything (a reset).
+    pub fn clear(&mut self) {
+        self.points.clear();
+        self.fixes.clear();
+        self.glance = None;
+    }
+}
+
+/// Drops what is older than `TRACE_KEEP_S` behind the newest, and what is past the bound.
+fn trim<T>(q: &mut VecDeque<T>, t: impl Fn(&T) -> f64) {
+    let Some(newest) = q.back().map(&t) else {
+        return;
+    };
+    while q
+        .front()
+        .is_some_and(|x| t(x) < newest - TRACE_KEEP_S || q.len() > MAX_POINTS)
+    {
+        q.pop_front();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn semi_major_is_the_larger_axis_of_a_rotated_ellipse() {
+        // diag(4, 1) rotated by 30 deg: axes 2 and 1
+        let (c, s) = (30f64.to_radians().cos(), 30f64.to_radians().sin());
+        let xx = 4.0 * c * c + s * s;
+        let yy = 4.0 * s * s + c * c;
+        let xy = 3.0 * c * s;
+        assert!((semi_major(xx, xy, yy) - 2.0).abs() < 1e-12);
+        assert!((semi_major(1.0, 0.0, 9.0) - 3.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn rate_counts_the_last_full_second_and_forgets_a_silent_stream() {
+        let mut r = Rate::new();
+        let t0 = r.start;
+        r.add(50, t0);
+        r.add(50, t0 + std::time::Duration::from_millis(500));
+        r.add(10, t0 + std::time::Duration::from_millis(1000));
+        assert!((r.last - 100.0).abs() < 1e-9, "{}", r.last);
+        assert_eq!(
+            r.per_second(t0 + std::time::Duration::from_millis(3500)),
+            0.0
+        );
+    }
+
+    #[test]
+    fn fixes_are_thinned_to_the_trace_rate_and_bounded_in_time() {
+        let mut tr = Trace::default();
+        let fixes = (0..40_000).map(|i| (i as f64 * 0.125, Vector3::new(i as f64, 0.0, 0.0)));
+        tr.took(1, fixes);
+        let (_, f) = tr.since(None, None);
+        // 5000 s of 8 Hz fixes: one per half second over the last 300 s
+        assert_eq!(f.len(), (TRACE_KEEP_S / TRACE_EVERY_S) as usize + 1);
+        assert!(
+            f.windows(2)
+                .all(|w| w[1].t - w[0].t >= TRACE_EVERY_S - 1e-9)
+        );
+        let newest = f.last().map(|x| x.t).unwrap_or_default();
+        let (_, later) = tr.since(None, Some(newest - 1.0));
+        assert_eq!(later.len(), 2);
+    }
+}
