@@ -4,7 +4,9 @@
 //! the default learned model), then side by side: the mark alone, and a 100 ms batch
 //! applied and rewound (mark, apply, rewind: the steady-state work of a pushed batch).
 //! Then what a session store costs per write and per failover: a session's snapshot
-//! taken (encoded and signed) and a session opened from it.
+//! taken (encoded and signed) and a session opened from it. Then what an open live view
+//! costs the server each second: the fleet table of 1000 running sessions built and
+//! written as JSON.
 
 use std::hint::black_box;
 use std::path::Path;
@@ -82,6 +84,39 @@ fn bench(c: &mut Criterion) {
             spec.fresh = true;
             black_box(manager.open(spec).expect("restored"))
         })
+    });
+    g.finish();
+
+    // 1000 running sessions (source `none`, fed to 53 s: the filter runs, each has a glance
+    // and a trace)
+    let mut g = c.benchmark_group("live");
+    let manager = SessionManager::new(
+        SourceRegistry::new(LearnedOptions::default()),
+        ManagerLimits::default(),
+        "none",
+        SnapshotKeys::random().expect("a key"),
+    );
+    let start: Vec<Sample> = before.iter().copied().filter(|s| s.t() < 53.0).collect();
+    for k in 0..1000 {
+        let id = manager
+            .open(open_spec(&drive.meta, &format!("car-{k:04}"), "none"))
+            .expect("open")
+            .session_id;
+        for chunk in start.chunks(2000) {
+            manager
+                .push(&id, chunk.iter().copied().enumerate().collect())
+                .expect("a good batch");
+        }
+    }
+    let json = driftless::server::live::fleet_json(&manager);
+    assert_eq!(
+        json.matches("\"sigma_h\"").count(),
+        1000,
+        "every session has a pose"
+    );
+    println!("fleet table of 1000 sessions: {} bytes of JSON", json.len());
+    g.bench_function("fleet table of 1000 sessions, built and as JSON", |b| {
+        b.iter(|| black_box(driftless::server::live::fleet_json(&manager)))
     });
     g.finish();
 }

@@ -87,6 +87,12 @@ impl Table {
     }
 }
 
+/// The fleet table of every session as its JSON, `{"rows": [...]}`: what the page's
+/// stream sends an operator each second (and what `benches/session.rs` times).
+pub fn fleet_json(manager: &SessionManager) -> String {
+    Table::of(manager).all
+}
+
 /// What the live view's handlers share.
 #[derive(Clone)]
 pub struct Live {
@@ -169,6 +175,10 @@ fn end(reason: &str) -> Event {
 }
 
 /// `GET /v1/fleet`: the fleet table now.
+#[utoipa::path(get, path = "/v1/fleet", responses(
+    (status = 200, description = "`{\"rows\": [...]}`: per session its ids and source, samples per second, and once it has a pose: source in use, monitor state, time since GNSS, dead reckoning, horizontal sigma, protection level, alert, health (a vehicle's token: its own vehicle's rows only)"),
+    (status = 401, description = "no valid token (with jwks_file)", body = super::rest::ErrorJson),
+    (status = 429, description = "over the caller's rate", body = super::rest::ErrorJson)))]
 pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     let m = s.manager.clone();
     match tokio::task::spawn_blocking(move || Table::of(&m)).await {
@@ -288,6 +298,16 @@ fn since(
 }
 
 /// `GET /v1/sessions/{id}/trace?since=T`: the session's last minutes.
+#[utoipa::path(get, path = "/v1/sessions/{id}/trace", params(
+        ("id" = String, Path, description = "session id"),
+        ("since" = Option<f64>, Query, description = "only points and fixes after this drive time (s)")),
+    responses(
+    (status = 200, description = "the session's trace: a point every 0.5 s of drive time over the last 300 s and the GNSS fixes"),
+    (status = 400, description = "a bad `since`", body = super::rest::ErrorJson),
+    (status = 401, description = "no valid token (with jwks_file)", body = super::rest::ErrorJson),
+    (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = super::rest::ErrorJson),
+    (status = 404, description = "unknown session", body = super::rest::ErrorJson),
+    (status = 429, description = "over the caller's rate", body = super::rest::ErrorJson)))]
 pub(super) async fn trace(
     State(s): State<Rest>,
     Admitted(caller): Admitted,

@@ -44,7 +44,7 @@ pub(super) struct ApiError(pub StatusCode, pub String, pub String);
 
 /// The body of every 4xx: `{"error": {"field", "reason"}}`.
 #[derive(Serialize, utoipa::ToSchema)]
-struct ErrorJson {
+pub(super) struct ErrorJson {
     error: ErrorDetailJson,
 }
 
@@ -941,6 +941,8 @@ async fn not_found() -> ApiError {
         delete,
         list,
         vehicle_calibration,
+        super::live::fleet,
+        super::live::trace,
         healthz,
         readyz,
         metrics

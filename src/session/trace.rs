@@ -168,6 +168,7 @@ impl Trace {
             if self.fixes.back().is_some_and(|f| t < f.t + TRACE_EVERY_S) {
                 continue;
             }
+            grow(&mut self.fixes);
             self.fixes.push_back(TraceFix {
                 t,
                 east: p.x as f32,
@@ -212,6 +213,7 @@ impl Trace {
         }
         let s = &r.pose.state;
         let v = r.velocity.as_ref();
+        grow(&mut self.points);
         self.points.push_back(TracePoint {
             t,
             east: s.p.x as f32,
@@ -269,6 +271,15 @@ impl Trace {
     }
 }
 
+/// Room for one more, doubling up to the bound and not past it (a full trace holds
+/// `MAX_POINTS`, not the next power of two).
+fn grow<T>(q: &mut VecDeque<T>) {
+    if q.len() == q.capacity() && q.len() < MAX_POINTS {
+        let want = (q.capacity() * 2).clamp(16, MAX_POINTS);
+        q.reserve_exact(want - q.len());
+    }
+}
+
 /// Drops what is older than `TRACE_KEEP_S` behind the newest, and what is past the bound.
 fn trim<T>(q: &mut VecDeque<T>, t: impl Fn(&T) -> f64) {
     let Some(newest) = q.back().map(&t) else {
@@ -322,6 +333,12 @@ mod tests {
         assert!(
             f.windows(2)
                 .all(|w| w[1].t - w[0].t >= TRACE_EVERY_S - 1e-9)
+        );
+        // a full trace holds its bound, not the next power of two
+        assert!(
+            tr.fixes.capacity() <= MAX_POINTS + 16,
+            "{}",
+            tr.fixes.capacity()
         );
         let newest = f.last().map(|x| x.t).unwrap_or_default();
         let (_, later) = tr.since(None, Some(newest - 1.0));
