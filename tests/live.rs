@@ -261,6 +261,32 @@ fn the_trace_and_the_fleet_table_follow_a_streamed_drive_through_its_outage() {
     assert_eq!(got[1].1["points"].as_array().map(Vec::len), Some(0));
     assert_eq!(got[1].1["restart"], false);
 
+    // a reset voids what a reader has: the next event says so and starts again
+    let url = format!("{}/v1/sessions/{sid}/trace/events", server.http);
+    let r = agent().get(&url).call().expect("trace events");
+    let mut lines = BufReader::new(r.into_body().into_reader()).lines();
+    let mut data = || loop {
+        let line = lines.next().expect("an event").expect("line");
+        if let Some(d) = line.strip_prefix("data:") {
+            return serde_json::from_str::<Value>(d.trim_start()).expect("json");
+        }
+    };
+    assert!(!data()["points"].as_array().expect("points").is_empty());
+    let mut r = agent()
+        .post(&format!("{}/v1/sessions/{sid}/reset", server.http))
+        .send_empty()
+        .expect("reset");
+    assert_eq!(
+        r.status().as_u16(),
+        200,
+        "{}",
+        r.body_mut().read_to_string().unwrap_or_default()
+    );
+    let next = data();
+    assert_eq!(next["restart"], true, "{next}");
+    assert_eq!(next["points"].as_array().map(Vec::len), Some(0));
+    assert_eq!(next["glance"], Value::Null);
+
     // the page: served from the binary, with a policy that loads nothing from elsewhere
     let mut r = agent()
         .get(&format!("{}/ui/", server.http))

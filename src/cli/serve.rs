@@ -217,6 +217,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
             g.map_or("?".into(), |a| a.to_string()),
             h.map_or("?".into(), |a| a.to_string())
         );
+        if let Some(a) = h {
+            let scheme = if server.serves_tls() { "https" } else { "http" };
+            eprintln!("driftless: live view on {scheme}://{a}/ui/");
+        }
         eprintln!(
             "driftless: {}{}",
             server.security(),

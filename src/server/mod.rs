@@ -640,6 +640,11 @@ impl Server {
         self.metrics.as_ref().and_then(|l| l.local_addr().ok())
     }
 
+    /// Does it serve TLS (both ports)?
+    pub fn serves_tls(&self) -> bool {
+        self.tls.is_some()
+    }
+
     /// How the server meets its callers, for its start line: `TLS`, `mTLS` or
     /// `plaintext`, and `tokens` or `no authentication`.
     pub fn security(&self) -> String {
