@@ -946,6 +946,11 @@ fn the_real_drive_through_replay_meets_its_targets() {
     }
     // --from: the vehicle joins 10 s into the drive and is localized from there
     let json = dir.path().join("from.json");
+    let latencies = dir.path().join("latencies.csv");
+    let started = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_secs_f64();
     let o = Command::new(env!("CARGO_BIN_EXE_driftless"))
         .args(["replay", "--server", &server.grpc, "--drive", drive])
         .args([
@@ -960,11 +965,36 @@ fn the_real_drive_through_replay_meets_its_targets() {
         ])
         .arg("--json")
         .arg(&json)
+        .arg("--latencies")
+        .arg(&latencies)
         .output()
         .expect("run driftless replay");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let ended = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("clock")
+        .as_secs_f64();
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).expect("report")).expect("json");
+    // --latencies: one row per answered batch (50 s of 100 ms batches), in the run's
+    // wall-clock span, in order, the same latencies the report's percentiles are of
+    let text = std::fs::read_to_string(&latencies).expect("latencies");
+    let rows: Vec<(f64, f64)> = text
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[1].parse().expect("time"), f[2].parse().expect("ms"))
+        })
+        .collect();
+    assert!((495..=505).contains(&rows.len()), "{} rows", rows.len());
+    assert!(
+        rows.iter()
+            .all(|&(at, ms)| at >= started && at <= ended && ms > 0.0)
+    );
+    assert!(rows.windows(2).all(|w| w[1].0 >= w[0].0));
+    let max = rows.iter().map(|r| r.1).fold(0.0, f64::max);
+    assert!((max - r["latency_all_ms"]["max"].as_f64().expect("max")).abs() < 1e-6);
     // 50 s at 10 poses per second, less the few seconds before the filter starts (a
     // course over a second of fixes, a second of levelling, straight and steady)
     let poses = r["poses"].as_u64().expect("poses");

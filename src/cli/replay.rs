@@ -81,6 +81,10 @@ pub struct ReplayArgs {
     /// with another (`scripts/cluster`).
     #[arg(long)]
     poses: Option<PathBuf>,
+    /// Write every batch's answer here (CSV: vehicle, answered at in s since the Unix
+    /// epoch, latency in ms), to compare stretches of one run (`scripts/bench-ui`).
+    #[arg(long)]
+    latencies: Option<PathBuf>,
     /// Keep sent batches this long (drive seconds) behind what the server acknowledged,
     /// to resend after a reconnect, where the server does not say what it stored
     /// (`PoseBatch.stored_t`).
@@ -119,6 +123,10 @@ struct VehicleResult {
     /// The poses' ENU positions `(t, x, y, z)`, for `--poses`.
     #[serde(skip)]
     track: Option<Vec<(f64, f64, f64, f64)>>,
+    /// Each answer's wall time (s since the Unix epoch) and latency (ms), for
+    /// `--latencies`.
+    #[serde(skip)]
+    answers: Option<Vec<(f64, f64)>>,
 }
 
 #[derive(Debug, Serialize)]
@@ -327,6 +335,7 @@ async fn vehicle(
         vehicle: id.clone(),
         outage_max_error_m: vec![0.0; outages.len()],
         track: args.poses.as_ref().map(|_| Vec::new()),
+        answers: args.latencies.as_ref().map(|_| Vec::new()),
         ..Default::default()
     };
     let mut score = Scoring {
@@ -390,6 +399,12 @@ async fn vehicle(
                 {
                     let ms = at.elapsed().as_secs_f64() * 1e3;
                     r.latencies_all_ms.push(ms);
+                    if let Some(a) = &mut r.answers {
+                        let now = std::time::SystemTime::now()
+                            .duration_since(std::time::UNIX_EPOCH)
+                            .map_or(0.0, |d| d.as_secs_f64());
+                        a.push((now, ms));
+                    }
                     if since_start >= args.warmup_s {
                         r.latencies_ms.push(ms);
                     }
@@ -679,6 +694,17 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
         for r in &results {
             for (t, x, y, z) in r.track.iter().flatten() {
                 w.serialize((&r.vehicle, t, x, y, z))?;
+            }
+        }
+        w.flush()?;
+    }
+    if let Some(path) = &args.latencies {
+        let mut w = csv::Writer::from_path(path)
+            .with_context(|| format!("--latencies {}", path.display()))?;
+        w.write_record(["vehicle", "answered_unix_s", "latency_ms"])?;
+        for r in &results {
+            for (at, ms) in r.answers.iter().flatten() {
+                w.serialize((&r.vehicle, at, ms))?;
             }
         }
         w.flush()?;

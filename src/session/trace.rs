@@ -168,14 +168,14 @@ impl Trace {
             if self.fixes.back().is_some_and(|f| t < f.t + TRACE_EVERY_S) {
                 continue;
             }
-            grow(&mut self.fixes);
+            room(&mut self.fixes);
             self.fixes.push_back(TraceFix {
                 t,
                 east: p.x as f32,
                 north: p.y as f32,
             });
+            trim(&mut self.fixes, |f| f.t);
         }
-        trim(&mut self.fixes, |f| f.t);
     }
 
     /// Takes a pose: the glance always, a point when `TRACE_EVERY_S` has passed.
@@ -213,7 +213,7 @@ impl Trace {
         }
         let s = &r.pose.state;
         let v = r.velocity.as_ref();
-        grow(&mut self.points);
+        room(&mut self.points);
         self.points.push_back(TracePoint {
             t,
             east: s.p.x as f32,
@@ -271,10 +271,13 @@ impl Trace {
     }
 }
 
-/// Room for one more, doubling up to the bound and not past it (a full trace holds
-/// `MAX_POINTS`, not the next power of two).
-fn grow<T>(q: &mut VecDeque<T>) {
-    if q.len() == q.capacity() && q.len() < MAX_POINTS {
+/// Room for one more: the oldest goes at the bound, and the queue grows by doubling up
+/// to the bound and not past it (a full trace holds `MAX_POINTS`, not the next power of
+/// two).
+fn room<T>(q: &mut VecDeque<T>) {
+    if q.len() >= MAX_POINTS {
+        q.pop_front();
+    } else if q.len() == q.capacity() {
         let want = (q.capacity() * 2).clamp(16, MAX_POINTS);
         q.reserve_exact(want - q.len());
     }
