@@ -8,15 +8,13 @@ use std::time::{Duration, Instant};
 
 use driftless::drive::Drive;
 use driftless::eval::open_spec;
-use driftless::sensors::Sample;
 use driftless::server::auth::issue::{TokenSpec, ed25519_keypair, token};
-use driftless::server::proto as pb;
-use driftless::server::{open_message, wire_batch};
+use driftless::server::open_message;
 use driftless::session::OpenSpec;
 use serde_json::Value;
 
 mod common;
-use common::{Live, start};
+use common::{Live, batches, start};
 
 fn agent() -> ureq::Agent {
     ureq::Agent::new_with_config(
@@ -75,29 +73,6 @@ fn events(base: &str, path: &str, token: Option<&str>, n: usize) -> Vec<(String,
 fn fixture() -> Drive {
     Drive::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000"))
         .expect("fixture drive")
-}
-
-/// Batches of 100 ms of the drive, GNSS left out in `outage`.
-fn batches(drive: &Drive, outage: (f64, f64)) -> Vec<pb::SampleBatch> {
-    let mut out = Vec::new();
-    let mut current: Vec<Sample> = Vec::new();
-    let samples = drive.samples();
-    let mut end = samples[0].t() + 0.1;
-    for s in samples {
-        if matches!(s, Sample::Gnss(g) if g.t >= outage.0 && g.t < outage.1) {
-            continue;
-        }
-        while s.t() > end {
-            if !current.is_empty() {
-                out.push(wire_batch(&current));
-                current.clear();
-            }
-            end += 0.1;
-        }
-        current.push(s);
-    }
-    out.push(wire_batch(&current));
-    out
 }
 
 fn rt() -> tokio::runtime::Runtime {

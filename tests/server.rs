@@ -11,13 +11,13 @@ use tokio_stream::wrappers::ReceiverStream;
 use driftless::drive::{Drive, DriveMeta};
 use driftless::eval::{LearnedOptions, open_spec, track};
 use driftless::sensors::Sample;
+use driftless::server::open_message;
 use driftless::server::proto::localization_client::LocalizationClient;
 use driftless::server::proto::{self as pb, client_message, server_message};
-use driftless::server::{open_message, wire_batch};
 use driftless::session::{Integrity, OpenSpec};
 
 mod common;
-use common::{Live, start};
+use common::{Live, batches, start};
 
 /// The open request for a drive's vehicle, as `driftless replay` sends it.
 fn open_for_drive(
@@ -46,29 +46,6 @@ fn rt() -> tokio::runtime::Runtime {
         .enable_all()
         .build()
         .expect("runtime")
-}
-
-/// Batches of 100 ms of the drive, GNSS left out in `outage`.
-fn batches(drive: &Drive, outage: (f64, f64)) -> Vec<pb::SampleBatch> {
-    let samples = drive.samples();
-    let mut out = Vec::new();
-    let mut current = Vec::new();
-    let mut end = samples[0].t() + 0.1;
-    for s in samples {
-        if matches!(s, Sample::Gnss(g) if g.t >= outage.0 && g.t < outage.1) {
-            continue;
-        }
-        while s.t() > end {
-            if !current.is_empty() {
-                out.push(wire_batch(&current));
-                current.clear();
-            }
-            end += 0.1;
-        }
-        current.push(s);
-    }
-    out.push(wire_batch(&current));
-    out
 }
 
 fn samples_msg(b: pb::SampleBatch) -> pb::ClientMessage {

@@ -183,3 +183,27 @@ pub fn wait_for_port(port: u16, what: &str) {
     }
     panic!("{what} did not come up on port {port}");
 }
+
+/// Batches of 100 ms of a drive, as a vehicle sends them, GNSS left out in `outage`.
+pub fn batches(drive: &driftless::drive::Drive, outage: (f64, f64)) -> Vec<pb::SampleBatch> {
+    use driftless::sensors::Sample;
+    let samples = drive.samples();
+    let mut out = Vec::new();
+    let mut current = Vec::new();
+    let mut end = samples[0].t() + 0.1;
+    for s in samples {
+        if matches!(s, Sample::Gnss(g) if g.t >= outage.0 && g.t < outage.1) {
+            continue;
+        }
+        while s.t() > end {
+            if !current.is_empty() {
+                out.push(driftless::server::wire_batch(&current));
+                current.clear();
+            }
+            end += 0.1;
+        }
+        current.push(s);
+    }
+    out.push(driftless::server::wire_batch(&current));
+    out
+}
