@@ -394,6 +394,22 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
             .expect("reason")
             .contains("live views")
     );
+    let metrics = agent()
+        .get(&format!("{}/metrics", server.http))
+        .call()
+        .expect("metrics")
+        .body_mut()
+        .read_to_string()
+        .expect("text");
+    let value = |name: &str| -> f64 {
+        metrics
+            .lines()
+            .find_map(|l| l.strip_prefix(name)?.trim().parse().ok())
+            .unwrap_or_else(|| panic!("{name} in {metrics}"))
+    };
+    let streams = driftless::server::live::MAX_WATCHERS as f64;
+    assert_eq!(value("driftless_live_streams "), streams);
+    assert!(value("driftless_refusals_total{reason=\"live_watchers\"} ") >= 1.0);
     drop(held);
     // the streams end with their readers: the bound frees again
     let deadline = Instant::now() + Duration::from_secs(10);

@@ -143,22 +143,45 @@ impl Live {
         });
     }
 
-    fn admit(&self) -> Result<tokio::sync::OwnedSemaphorePermit, Response> {
-        self.watchers.clone().try_acquire_owned().map_err(|_| {
-            super::metrics::refusal("live_watchers");
-            ApiError(
-                StatusCode::TOO_MANY_REQUESTS,
-                String::new(),
-                format!("too many live views open ({MAX_WATCHERS}); try again later"),
-            )
-            .into_response()
-        })
+    fn admit(&self) -> Result<Watcher, Response> {
+        self.watchers
+            .clone()
+            .try_acquire_owned()
+            .map(Watcher::new)
+            .map_err(|_| {
+                super::metrics::refusal("live_watchers");
+                ApiError(
+                    StatusCode::TOO_MANY_REQUESTS,
+                    String::new(),
+                    format!("too many live views open ({MAX_WATCHERS}); try again later"),
+                )
+                .into_response()
+            })
     }
 }
 
 /// Waits for the drain (its guard not held across later awaits).
 async fn drained(rx: &mut watch::Receiver<bool>) {
     let _ = rx.wait_for(|d| *d).await;
+}
+
+/// One open stream: its place under [`MAX_WATCHERS`], counted in the metrics while it
+/// lasts.
+struct Watcher {
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl Watcher {
+    fn new(permit: tokio::sync::OwnedSemaphorePermit) -> Watcher {
+        super::metrics::live_streams(1.0);
+        Watcher { _permit: permit }
+    }
+}
+
+impl Drop for Watcher {
+    fn drop(&mut self) {
+        super::metrics::live_streams(-1.0);
+    }
 }
 
 fn sse(rx: mpsc::Receiver<Result<Event, Infallible>>) -> Response {

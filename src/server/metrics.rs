@@ -38,7 +38,7 @@ pub fn http(route: String, method: String, status: u16, took: Duration) {
 }
 
 /// The reasons a request is refused at the door, as counted.
-pub const REFUSALS: [&str; 7] = [
+pub const REFUSALS: [&str; 8] = [
     "auth_missing",
     "auth_invalid",
     "auth_expired",
@@ -46,11 +46,17 @@ pub const REFUSALS: [&str; 7] = [
     "rate",
     "session_quota",
     "server_full",
+    "live_watchers",
 ];
 
 /// A request refused for `reason` (one of [`REFUSALS`]).
 pub fn refusal(reason: &'static str) {
     metrics::counter!("driftless_refusals_total", "reason" => reason).increment(1);
+}
+
+/// A live-view stream opened (+1) or ended (-1).
+pub fn live_streams(delta: f64) {
+    metrics::gauge!("driftless_live_streams").increment(delta);
 }
 
 /// One snapshot written to the session store (or not).
@@ -94,8 +100,13 @@ pub fn describe() {
     metrics::describe_counter!(
         "driftless_refusals_total",
         "requests refused by authentication (auth_*), authorization (forbidden) and limits \
-         (rate, session_quota, server_full)"
+         (rate, session_quota, server_full, live_watchers)"
     );
+    metrics::describe_gauge!(
+        "driftless_live_streams",
+        "Live-view event streams open (fleet table and vehicle traces)"
+    );
+    metrics::gauge!("driftless_live_streams").set(0.0);
     for reason in REFUSALS {
         metrics::counter!("driftless_refusals_total", "reason" => reason).absolute(0);
     }
