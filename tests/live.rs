@@ -3,10 +3,8 @@
 //! on open streams, and the page itself (embedded, with its content policy).
 
 use std::io::{BufRead, BufReader, Read};
-use std::path::Path;
 use std::time::{Duration, Instant};
 
-use driftless::drive::Drive;
 use driftless::eval::open_spec;
 use driftless::server::auth::issue::{TokenSpec, ed25519_keypair, token};
 use driftless::server::open_message;
@@ -14,7 +12,7 @@ use driftless::session::OpenSpec;
 use serde_json::Value;
 
 mod common;
-use common::{Live, batches, start};
+use common::{Live, batches, fixture, rt, start};
 
 fn agent() -> ureq::Agent {
     ureq::Agent::new_with_config(
@@ -70,18 +68,6 @@ fn events(base: &str, path: &str, token: Option<&str>, n: usize) -> Vec<(String,
     out
 }
 
-fn fixture() -> Drive {
-    Drive::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000"))
-        .expect("fixture drive")
-}
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
-}
-
 fn f(v: &Value, key: &str) -> f64 {
     v[key].as_f64().unwrap_or_else(|| panic!("{key} in {v}"))
 }
@@ -89,7 +75,7 @@ fn f(v: &Value, key: &str) -> f64 {
 #[test]
 fn the_trace_and_the_fleet_table_follow_a_streamed_drive_through_its_outage() {
     let server = start(&[]);
-    let drive = fixture();
+    let drive = fixture("sim-s21-000");
     let outage = (70.0, 100.0);
     let open = open_message(&OpenSpec {
         output_rate_hz: 10.0,

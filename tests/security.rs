@@ -20,7 +20,7 @@ use driftless::server::tls::make::Ca;
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{start, start_tls};
+use common::{rt, start, start_tls};
 
 /// Certificates, a token-signing key and its JWKS, in a temporary folder.
 struct Keys {
@@ -152,13 +152,6 @@ fn with_token(channel: Channel, token: Option<String>) -> Authed {
 
 fn open(vehicle: &str) -> pb::OpenSession {
     open_message(&OpenSpec::new(vehicle, "none"))
-}
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
 }
 
 fn session(id: &str) -> pb::SessionRef {

@@ -17,7 +17,7 @@ use driftless::server::proto::{self as pb, client_message, server_message};
 use driftless::session::{Integrity, OpenSpec};
 
 mod common;
-use common::{Live, batches, start};
+use common::{Live, batches, fixture, rt, start};
 
 /// The open request for a drive's vehicle, as `driftless replay` sends it.
 fn open_for_drive(
@@ -30,22 +30,6 @@ fn open_for_drive(
         output_rate_hz,
         ..open_spec(meta, vehicle_id, source)
     })
-}
-
-fn fixture(name: &str) -> Drive {
-    Drive::load(
-        &Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("tests/data/drives")
-            .join(name),
-    )
-    .expect("fixture drive")
-}
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
 }
 
 fn samples_msg(b: pb::SampleBatch) -> pb::ClientMessage {

@@ -17,7 +17,7 @@ use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{Live, Redis, Server, redis, start};
+use common::{Live, Redis, Server, redis, rt, start};
 
 /// A snapshot key file that the replicas share.
 fn keys(dir: &Path) -> PathBuf {
@@ -93,13 +93,6 @@ impl Vehicle {
             other => panic!("not poses: {other:?}"),
         }
     }
-}
-
-fn rt() -> tokio::runtime::Runtime {
-    tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-        .expect("runtime")
 }
 
 /// The poses' positions by time.

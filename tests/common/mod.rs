@@ -207,3 +207,21 @@ pub fn batches(drive: &driftless::drive::Drive, outage: (f64, f64)) -> Vec<pb::S
     out.push(driftless::server::wire_batch(&current));
     out
 }
+
+/// A multi-threaded runtime for a test's async clients.
+pub fn rt() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .expect("runtime")
+}
+
+/// A fixture drive of `tests/data/drives`.
+pub fn fixture(name: &str) -> driftless::drive::Drive {
+    driftless::drive::Drive::load(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/drives")
+            .join(name),
+    )
+    .expect("fixture drive")
+}
