@@ -148,9 +148,7 @@ impl Managed {
         metrics::duplicates(duplicates);
         let poses: Vec<PoseReport> = poses.into_iter().map(|p| self.report(p)).collect();
         self.trace.took(n, fixes.into_iter());
-        for r in &poses {
-            self.trace.record(r);
-        }
+        self.trace.record(&poses);
         Ok(Pushed {
             poses,
             duplicates,

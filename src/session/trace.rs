@@ -178,10 +178,16 @@ impl Trace {
         }
     }
 
-    /// Takes a pose: the glance always, a point when `TRACE_EVERY_S` has passed.
-    pub fn record(&mut self, r: &PoseReport) {
+    /// Takes a batch's poses: a point whenever `TRACE_EVERY_S` has passed, and the
+    /// glance of the newest (once a batch, not once a pose).
+    pub fn record(&mut self, poses: &[PoseReport]) {
+        for r in poses {
+            self.point(r);
+        }
+        let Some(r) = poses.last() else {
+            return;
+        };
         let c = &r.pose.position_cov;
-        let sigma_h = semi_major(c[(0, 0)], c[(0, 1)], c[(1, 1)]);
         let monitor = r
             .monitors
             .iter()
@@ -193,11 +199,15 @@ impl Trace {
             monitor,
             since_gnss: r.since_gnss,
             dead_reckoning: r.dead_reckoning,
-            sigma_h,
+            sigma_h: semi_major(c[(0, 0)], c[(0, 1)], c[(1, 1)]),
             protection_level: r.protection_level,
             alert: r.integrity_alert,
             health: r.health.name(),
         });
+    }
+
+    fn point(&mut self, r: &PoseReport) {
+        let c = &r.pose.position_cov;
         let t = r.pose.t;
         if self
             .points
@@ -213,6 +223,7 @@ impl Trace {
         }
         let s = &r.pose.state;
         let v = r.velocity.as_ref();
+        let sigma_h = semi_major(c[(0, 0)], c[(0, 1)], c[(1, 1)]);
         room(&mut self.points);
         self.points.push_back(TracePoint {
             t,
