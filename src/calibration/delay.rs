@@ -152,22 +152,23 @@ impl DelayEstimator {
         }
     }
 
-    /// The correlation at `lag`, over the samples from the fronts `(gyro, onboard)` of
-    /// the histories on.
-    fn correlation(&self, lag: f64, (g0, o0): (usize, usize)) -> Option<f64> {
+    /// The correlation at `lag` of the onboard yaw rates `onboard` against the gyro's
+    /// `gyro` interpolated at their times less the lag (both in time order, and
+    /// contiguous: indexing a ring buffer in this loop costs more than the sums).
+    fn correlation(lag: f64, gyro: &[(f64, f64)], onboard: &[(f64, f64)]) -> Option<f64> {
         let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
-        // both histories are in time order: one pass with a cursor into the gyro's
-        // (the estimator runs every EVERY seconds over 20 s of both, at 151 lags)
-        let mut i = g0;
-        for &(t, b) in self.onboard.range(o0..) {
+        // one pass with a cursor into the gyro's (the estimator runs every EVERY seconds
+        // over 20 s of both, at about 40 lags)
+        let mut i = 0;
+        for &(t, b) in onboard {
             let at = t - lag;
-            while i < self.gyro.len() && self.gyro[i].0 < at {
+            while i < gyro.len() && gyro[i].0 < at {
                 i += 1;
             }
-            if i == g0 || i >= self.gyro.len() {
+            if i == 0 || i >= gyro.len() {
                 continue;
             }
-            let ((t0, r0), (t1, r1)) = (self.gyro[i - 1], self.gyro[i]);
+            let ((t0, r0), (t1, r1)) = (gyro[i - 1], gyro[i]);
             let a = r0 + (r1 - r0) * (at - t0) / (t1 - t0);
             n += 1.0;
             sa += a;
@@ -193,13 +194,20 @@ impl DelayEstimator {
         // of two yaw rates is smooth over tens of milliseconds
         const COARSE: usize = 5;
         // from the fronts of the histories: a marked estimator keeps older samples
-        let fronts = (
-            front(&self.gyro, HISTORY + MAX_DELAY),
-            front(&self.onboard, HISTORY),
-        );
+        let gyro: Vec<(f64, f64)> = self
+            .gyro
+            .range(front(&self.gyro, HISTORY + MAX_DELAY)..)
+            .copied()
+            .collect();
+        let onboard: Vec<(f64, f64)> = self
+            .onboard
+            .range(front(&self.onboard, HISTORY)..)
+            .copied()
+            .collect();
+        let correlation = |k: usize| Self::correlation(k as f64 * STEP, &gyro, &onboard);
         let mut c: Vec<Option<f64>> = vec![None; steps + 1];
         for k in (0..=steps).step_by(COARSE) {
-            c[k] = self.correlation(k as f64 * STEP, fronts);
+            c[k] = correlation(k);
         }
         let (coarse, _) = c
             .iter()
@@ -209,7 +217,7 @@ impl DelayEstimator {
         let around = coarse.saturating_sub(COARSE)..=(coarse + COARSE).min(steps);
         for (k, v) in c.iter_mut().enumerate().filter(|(k, _)| around.contains(k)) {
             if v.is_none() {
-                *v = self.correlation(k as f64 * STEP, fronts);
+                *v = correlation(k);
             }
         }
         let (k, best) = c

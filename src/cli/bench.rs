@@ -16,6 +16,29 @@ use super::eval::split_dirs;
 pub enum BenchCommand {
     /// Offline replay speed: whole drives through a session, per method, on this thread.
     Replay(ReplayArgs),
+    /// The server's work per batch without its transport: many vehicles of one drive
+    /// pushed through the session manager in the batches a vehicle streams, taken in
+    /// turn as a server takes them; time per vehicle-second standing and driving.
+    Push(PushArgs),
+}
+
+/// Arguments of `driftless bench push`.
+#[derive(Debug, Args)]
+pub struct PushArgs {
+    /// Drive folder.
+    #[arg(long, default_value = "tests/data/drives/sim-s21-000")]
+    drive: PathBuf,
+    /// Vehicles, each a session of the same drive.
+    #[arg(long, default_value_t = 100)]
+    vehicles: usize,
+    /// Velocity source of every session.
+    #[arg(long, default_value = "evc-mamba")]
+    method: String,
+    /// Seconds of samples per batch (a streaming vehicle sends one batch per 100 ms).
+    #[arg(long, default_value_t = 0.1)]
+    batch_s: f64,
+    #[command(flatten)]
+    learned: super::eval::LearnedArgs,
 }
 
 /// Arguments of `driftless bench replay`.
@@ -42,6 +65,7 @@ pub struct ReplayArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<()> {
     match command {
         BenchCommand::Replay(args) => replay(args),
+        BenchCommand::Push(args) => push(args),
     }
 }
 
@@ -81,4 +105,120 @@ fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+fn push(args: PushArgs) -> anyhow::Result<()> {
+    use driftless::sensors::{Sample, in_order};
+    use driftless::session::{ManagerLimits, SessionManager, SnapshotKeys};
+    use driftless::velocity::registry::SourceRegistry;
+
+    anyhow::ensure!(args.vehicles > 0, "--vehicles must be at least 1");
+    anyhow::ensure!(
+        args.batch_s.is_finite() && args.batch_s > 0.0,
+        "--batch-s must be a positive number of seconds"
+    );
+    let drive = Drive::load(&args.drive)?;
+    let mut samples = drive.samples();
+    in_order(&mut samples);
+    // the car stands until its wheels first turn
+    let moves = drive
+        .onboard
+        .as_deref()
+        .and_then(|o| o.iter().find(|s| s.mean_wheel_speed() > 0.0))
+        .map_or(f64::INFINITY, |s| s.t);
+    let mut batches: Vec<Vec<(usize, Sample)>> = Vec::new();
+    let mut current: Option<i64> = None;
+    for s in samples {
+        let k = (s.t() / args.batch_s).floor() as i64;
+        if current != Some(k) {
+            batches.push(Vec::new());
+            current = Some(k);
+        }
+        if let Some(b) = batches.last_mut() {
+            let i = b.len();
+            b.push((i, s));
+        }
+    }
+    let limits = ManagerLimits {
+        max_sessions: args.vehicles + 1,
+        ..ManagerLimits::default()
+    };
+    let manager = SessionManager::new(
+        SourceRegistry::new(args.learned.options()?),
+        limits,
+        &args.method,
+        SnapshotKeys::random().map_err(anyhow::Error::msg)?,
+    );
+    let ids: Vec<String> = (0..args.vehicles)
+        .map(|k| {
+            let spec =
+                driftless::eval::open_spec(&drive.meta, &format!("car-{k:05}"), &args.method);
+            manager.open(spec).map(|i| i.session_id)
+        })
+        .collect::<Result<_, _>>()?;
+    let (standing, driving): (Vec<_>, Vec<_>) = batches
+        .into_iter()
+        .partition(|b| b.first().is_some_and(|(_, s)| s.t() < moves));
+    let span = |b: &[Vec<(usize, Sample)>]| -> f64 {
+        let t = |s: &(usize, Sample)| s.1.t();
+        match (
+            b.first().and_then(|x| x.first()),
+            b.last().and_then(|x| x.last()),
+        ) {
+            (Some(a), Some(z)) => t(z) - t(a),
+            _ => 0.0,
+        }
+    };
+    let (s_span, d_span) = (span(&standing), span(&driving));
+    let s_time = push_standing(&manager, &ids, standing)?;
+    let d_time = push_driving(&manager, &ids, driving)?;
+    let n = args.vehicles as f64;
+    println!(
+        "{} vehicles, {}, batches of {} s, one thread\n\n| phase | drive s | s | µs per vehicle-second |\n|---|---|---|---|",
+        args.vehicles, args.method, args.batch_s
+    );
+    for (phase, span, time) in [("standing", s_span, s_time), ("driving", d_span, d_time)] {
+        println!(
+            "| {phase} | {span:.1} | {time:.3} | {:.0} |",
+            1e6 * time / (n * span.max(1e-9))
+        );
+    }
+    Ok(())
+}
+
+/// The standing part; a function of its own so that a profiler can tell it apart
+/// (`valgrind --tool=callgrind --toggle-collect='*push_driving*'`).
+#[inline(never)]
+fn push_standing(
+    manager: &driftless::session::SessionManager,
+    ids: &[String],
+    batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
+) -> anyhow::Result<f64> {
+    push_all(manager, ids, batches)
+}
+
+/// The driving part (see [`push_standing`]).
+#[inline(never)]
+fn push_driving(
+    manager: &driftless::session::SessionManager,
+    ids: &[String],
+    batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
+) -> anyhow::Result<f64> {
+    push_all(manager, ids, batches)
+}
+
+/// Every batch to every vehicle, batch by batch; the seconds it took.
+fn push_all(
+    manager: &driftless::session::SessionManager,
+    ids: &[String],
+    batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
+) -> anyhow::Result<f64> {
+    let started = Instant::now();
+    for batch in batches {
+        for id in ids {
+            let pushed = manager.push(id, batch.clone())?;
+            std::hint::black_box(pushed);
+        }
+    }
+    Ok(started.elapsed().as_secs_f64())
 }

@@ -31,6 +31,13 @@ impl ImuNoise {
     };
 }
 
+/// Whether the CPU has AVX2 (checked once).
+#[cfg(target_arch = "x86_64")]
+fn avx2() -> bool {
+    static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AVX2.get_or_init(|| std::arch::is_x86_feature_detected!("avx2"))
+}
+
 /// One block row of `E`: its first row, its blocks and the first column of each.
 type BlockRow<'a> = (usize, &'a [Matrix3<f64>], &'a [usize]);
 
@@ -65,7 +72,29 @@ impl Transition {
     /// `E P Eᵀ = M Eᵀ` only their 9x9 block, so that is all that is computed: about
     /// 3 000 multiply-adds against 20 000 for the dense product (this runs twice per
     /// IMU sample, for the design and the actual covariance).
+    ///
+    /// Each row of `M` is a sum of columns of `P` (`P` symmetric: row `c` of `P` is its
+    /// column `c`, contiguous in nalgebra's column-major order), so the work is
+    /// multiply-adds along contiguous columns, which vectorize. With AVX2 the same
+    /// loops run four lanes wide; without fused multiply-adds, so that every element
+    /// sees the same IEEE operations in the same order on any x86-64 CPU.
     fn propagate(&self, p: &mut Cov) {
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            // SAFETY: the CPU has AVX2
+            return unsafe { self.propagate_avx2(p) };
+        }
+        self.propagate_body(p)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn propagate_avx2(&self, p: &mut Cov) {
+        self.propagate_body(p)
+    }
+
+    #[inline(always)]
+    fn propagate_body(&self, p: &mut Cov) {
         const K: usize = 9;
         // the blocks of E: first row, first column, values (column-major 3x3)
         let mut blocks = [(0usize, 0usize, [0.0f64; 9]); 10];
@@ -78,39 +107,49 @@ impl Transition {
             slot.1 = c;
             slot.2.copy_from_slice(b.as_slice());
         }
-        // P is column-major: (i, j) is at j N + i, and each column is contiguous
         let ps = p.as_mut_slice();
-        let mut m = [[0.0f64; K]; N];
-        for (j, mj) in m.iter_mut().enumerate() {
-            let col = &ps[j * N..(j + 1) * N];
-            for &(row, c, b) in &blocks {
-                let (x0, x1, x2) = (col[c], col[c + 1], col[c + 2]);
-                for r in 0..3 {
-                    mj[row + r] += b[r] * x0 + b[3 + r] * x1 + b[6 + r] * x2;
-                }
-            }
-        }
-        // + E P in rows 0..9 and + (E P)ᵀ in columns 0..9
-        for (j, mj) in m.iter().enumerate() {
-            for (i, v) in mj.iter().enumerate() {
-                ps[j * N + i] += v;
-                ps[i * N + j] += v;
-            }
-        }
-        // + M Eᵀ in the 9x9 block: column (row + k) of it is Σ_b M[:, c..c+3] B_b[k, :]ᵀ
-        let mut mee = [[0.0f64; K]; K];
+        // m[r] = row r of M = Σ_k E[r, k] P[k, :] = Σ_k E[r, k] (column k of P)
+        let mut m = [[0.0f64; N]; K];
         for &(row, c, b) in &blocks {
             for k in 0..3 {
-                let (b0, b1, b2) = (b[k], b[3 + k], b[6 + k]);
-                for (a, v) in mee[row + k].iter_mut().enumerate() {
-                    *v += m[c][a] * b0 + m[c + 1][a] * b1 + m[c + 2][a] * b2;
+                let col = &ps[(c + k) * N..(c + k + 1) * N];
+                for r in 0..3 {
+                    let e = b[3 * k + r];
+                    for (v, x) in m[row + r].iter_mut().zip(col) {
+                        *v += e * x;
+                    }
                 }
             }
         }
-        // computed from one side: mirror it so that the result is exactly symmetric
+        // + M Eᵀ in the 9x9 block: entry (a, row + r) is Σ_k M[a, c + k] E[row + r, c + k]
+        let mut mee = [[0.0f64; K]; K];
+        for &(row, c, b) in &blocks {
+            for r in 0..3 {
+                for k in 0..3 {
+                    let e = b[3 * k + r];
+                    for a in 0..K {
+                        mee[row + r][a] += m[a][c + k] * e;
+                    }
+                }
+            }
+        }
+        // + (E P)ᵀ in columns 0..9 and + E P in rows 0..9, outside their 9x9 block
+        for (i, mi) in m.iter().enumerate() {
+            let col = &mut ps[i * N..(i + 1) * N];
+            for a in K..N {
+                col[a] += mi[a];
+            }
+        }
+        for j in K..N {
+            for (i, mi) in m.iter().enumerate() {
+                ps[j * N + i] += mi[j];
+            }
+        }
+        // the 9x9 block: E P + (E P)ᵀ + M Eᵀ, each pair summed in an order that does not
+        // depend on which side it is on, so that the result is exactly symmetric
         for j in 0..K {
             for i in 0..=j {
-                let v = 0.5 * (mee[j][i] + mee[i][j]);
+                let v = (m[i][j] + m[j][i]) + 0.5 * (mee[j][i] + mee[i][j]);
                 ps[j * N + i] += v;
                 if i != j {
                     ps[i * N + j] += v;
@@ -119,6 +158,9 @@ impl Transition {
         }
         // E has no c or r rows or columns: F = F' ⊕ Φ, so Φ scales their rows and columns
         for (i, phi) in self.decays() {
+            if phi == 1.0 {
+                continue;
+            }
             for j in 0..N {
                 ps[j * N + i] *= phi;
                 ps[i * N + j] *= phi;
@@ -1102,6 +1144,10 @@ mod tests {
         t.propagate(&mut sparse);
         assert!((sparse - expected).abs().max() < 1e-12);
         assert_eq!(sparse, sparse.transpose());
+        // the portable body and the AVX2 one: the same operations, the same bits
+        let mut portable = p;
+        t.propagate_body(&mut portable);
+        assert_eq!(portable, sparse);
     }
 
     #[test]

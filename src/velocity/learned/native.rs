@@ -432,19 +432,10 @@ impl Mamba {
     ) {
         let (di, k, n, r) = (self.di, self.k, self.n, self.r);
         let (x, z) = xz.split_at(di);
-        for c in 0..di {
-            let w = &layer.conv_w[c * k..(c + 1) * k];
-            let st = &mut conv[c * (k - 1)..(c + 1) * (k - 1)];
-            let mut acc = layer.conv_b[c];
-            for j in 0..k - 1 {
-                acc += w[j] * st[j];
-            }
-            acc += w[k - 1] * x[c];
-            for j in 1..k - 1 {
-                st[j - 1] = st[j];
-            }
-            st[k - 2] = x[c];
-            s.u[c] = acc;
+        if k == PAPER_CONV {
+            conv_fixed::<{ PAPER_CONV - 1 }>(layer, &x[..di], conv, s.u);
+        } else {
+            conv_any(k, layer, &x[..di], conv, s.u);
         }
         for u in s.u.iter_mut() {
             *u = silu(*u);
@@ -596,6 +587,55 @@ impl Mamba {
             }
         }
         self.head(&h[(l_len - 1) * d..])
+    }
+}
+
+/// The convolution width of the paper (and of every bundle so far), which
+/// [`conv_fixed`] unrolls.
+const PAPER_CONV: usize = 4;
+
+/// The causal depthwise convolution of one sample for any width `k`: per channel `c`,
+/// `u = b + Σ_j w_j st_j + w_{k-1} x`, then the state shifted by one (`st` holds the
+/// last `k - 1` inputs, oldest first).
+fn conv_any(k: usize, layer: &Layer, x: &[f32], conv: &mut [f32], u: &mut [f32]) {
+    for (c, uc) in u.iter_mut().enumerate().take(x.len()) {
+        let w = &layer.conv_w[c * k..(c + 1) * k];
+        let st = &mut conv[c * (k - 1)..(c + 1) * (k - 1)];
+        let mut acc = layer.conv_b[c];
+        for j in 0..k - 1 {
+            acc += w[j] * st[j];
+        }
+        acc += w[k - 1] * x[c];
+        for j in 1..k - 1 {
+            st[j - 1] = st[j];
+        }
+        st[k - 2] = x[c];
+        *uc = acc;
+    }
+}
+
+/// [`conv_any`] for a width known when compiled (`H = k - 1` taps of state): the same
+/// operations in the same order, unrolled, so that the channels overlap in the CPU
+/// instead of each waiting on a loop of three.
+#[inline(always)]
+fn conv_fixed<const H: usize>(layer: &Layer, x: &[f32], conv: &mut [f32], u: &mut [f32]) {
+    let (states, _) = conv.as_chunks_mut::<H>();
+    let weights = layer.conv_w.chunks_exact(H + 1);
+    for ((((st, w), uc), xc), b) in states
+        .iter_mut()
+        .zip(weights)
+        .zip(u.iter_mut())
+        .zip(x)
+        .zip(&layer.conv_b)
+    {
+        let mut acc = *b;
+        for j in 0..H {
+            acc += w[j] * st[j];
+        }
+        acc += w[H] * xc;
+        st.copy_within(1.., 0);
+        st[H - 1] = *xc;
+        *uc = acc;
     }
 }
 
@@ -832,6 +872,24 @@ mod tests {
             e.contains("in_proj.weight_scale") && e.contains("power of two"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_unrolled_convolution_gives_the_bits_of_the_general_one() {
+        let m = Mamba::from_bundle(&Bundle::embedded()).expect("weights");
+        assert_eq!(m.k, PAPER_CONV);
+        let layer = &m.layers[0];
+        let wave =
+            |k: usize, f: f32| -> Vec<f32> { (0..k).map(|i| (i as f32 * f).sin()).collect() };
+        let st0 = wave(m.di * (m.k - 1), 0.37);
+        let (mut st1, mut st2) = (st0.clone(), st0);
+        let (mut u1, mut u2) = (vec![0.0; m.di], vec![0.0; m.di]);
+        for step in 0..5 {
+            let x = wave(m.di, 0.1 + 0.05 * step as f32);
+            conv_any(m.k, layer, &x, &mut st1, &mut u1);
+            conv_fixed::<{ PAPER_CONV - 1 }>(layer, &x, &mut st2, &mut u2);
+            assert_eq!((&u1, &st1), (&u2, &st2), "step {step}");
+        }
     }
 
     #[test]
