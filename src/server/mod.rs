@@ -784,12 +784,11 @@ impl Server {
             .max_concurrent_streams(self.config.max_concurrent_streams)
             .http2_max_pending_accept_reset_streams(Some(4096))
             .http2_keepalive_interval(Some(Duration::from_secs(30)))
-            .tcp_nodelay(true)
             .add_service(health_service)
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(service)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(self.grpc), wait(stop_rx.clone()));
+            .serve_with_incoming_shutdown(no_delay(self.grpc), wait(stop_rx.clone()));
         let state = rest::Rest {
             manager: self.manager.clone(),
             guard: self.guard.clone(),
@@ -831,5 +830,43 @@ impl Server {
         h.map_err(|e| ServeError::Io(e.to_string()))?
             .map_err(|e| ServeError::Io(format!("HTTP: {e}")))?;
         Ok(())
+    }
+}
+
+/// The accepted connections of `listener` with Nagle's algorithm off: a pose batch is a
+/// few hundred bytes, and one held back for the acknowledgement of the last costs a
+/// vehicle up to the peer's delayed-ACK time. (tonic's `tcp_nodelay` applies only to
+/// the listeners it binds itself, not to an incoming stream such as this one.)
+fn no_delay(
+    listener: TcpListener,
+) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
+    use tokio_stream::StreamExt;
+    TcpListenerStream::new(listener).map(|accepted| {
+        accepted.inspect(|s| {
+            if let Err(e) = s.set_nodelay(true) {
+                tracing::debug!("TCP_NODELAY on an accepted connection: {e}");
+            }
+        })
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn accepted_grpc_connections_have_nagle_off() {
+        use tokio_stream::StreamExt;
+        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let addr = listener.local_addr().expect("address");
+        let mut incoming = Box::pin(no_delay(listener));
+        let client = tokio::net::TcpStream::connect(addr).await.expect("connect");
+        let accepted = incoming
+            .next()
+            .await
+            .expect("a connection")
+            .expect("accepted");
+        assert!(accepted.nodelay().expect("the option"));
+        drop(client);
     }
 }

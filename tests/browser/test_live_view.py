@@ -101,6 +101,21 @@ def rows(d):
         return out;""")
 
 
+def now_values(d):
+    """The vehicle view's current values as the page shows them: {field: text}. Read in
+    one script, as the rows are: the page redraws them every second, and an element
+    found before a redraw and read after it is stale."""
+    return d.execute_script("""
+        const out = {};
+        for (const e of document.querySelectorAll('#v-now dd')) out[e.dataset.field] = e.innerText.trim();
+        return out;""")
+
+
+def click(d, selector: str):
+    """Clicks the element `selector` finds now (the table's rows are redrawn every second)."""
+    d.execute_script("document.querySelector(arguments[0]).click()", selector)
+
+
 def close_to(text: str, value, decimals: int) -> bool:
     """The page's `text` is `value` shown with `decimals` (either way of a rounding tie)."""
     if value is None:
@@ -140,8 +155,8 @@ def test_fleet_table_and_vehicle_view_follow_a_replayed_outage(browser):
 
         # sorting and filtering
         d.find_element(By.CSS_SELECTOR, 'th[data-key="vehicle_id"]').click()  # descending now
-        order = [tr.get_attribute("data-vehicle")
-                 for tr in d.find_elements(By.CSS_SELECTOR, "#table tbody tr")]
+        order = d.execute_script(
+            "return [...document.querySelectorAll('#table tbody tr')].map(tr => tr.dataset.vehicle)")
         assert order == sorted(order, reverse=True)
         d.find_element(By.ID, "filter").send_keys("parked")
         WebDriverWait(d, 5).until(lambda d: list(rows(d)) == [parked["session_id"]])
@@ -169,13 +184,11 @@ def test_fleet_table_and_vehicle_view_follow_a_replayed_outage(browser):
         shot(d, "fleet-table")
 
         # the vehicle view, still paused: its values are the API's
-        d.find_element(By.CSS_SELECTOR, f'tr[data-session="{driving}"] td[data-col="health"]').click()
-        WebDriverWait(d, 15).until(
-            lambda d: d.find_element(By.CSS_SELECTOR, '#v-now [data-field="sigma_h"]').text not in ("", "–"))
+        click(d, f'tr[data-session="{driving}"] td[data-col="health"]')
+        WebDriverWait(d, 15).until(lambda d: now_values(d).get("sigma_h") not in (None, "", "–"))
         trace = api(base, f"/v1/sessions/{driving}/trace")
         g = trace["glance"]
-        now = {e.get_attribute("data-field"): e.text
-               for e in d.find_elements(By.CSS_SELECTOR, "#v-now dd")}
+        now = now_values(d)
         assert trace["vehicle_id"] in d.find_element(By.ID, "v-title").text
         assert close_to(now["sigma_h"], g["sigma_h"], 2)
         assert close_to(now["protection_level"], g["protection_level"], 2)
@@ -197,8 +210,8 @@ def test_fleet_table_and_vehicle_view_follow_a_replayed_outage(browser):
         seen = []
         deadline = time.time() + 120
         while time.time() < deadline and replay.poll() is None:
-            text = d.find_element(By.CSS_SELECTOR, '#v-now [data-field="sigma_h"]').text
-            since = d.find_element(By.CSS_SELECTOR, '#v-now [data-field="since_gnss"]').text
+            shown = now_values(d)
+            text, since = shown.get("sigma_h", ""), shown.get("since_gnss", "")
             if text not in ("", "–"):
                 seen.append((float(since) if since not in ("", "–") else None, float(text)))
             if len(seen) > 5 and seen[-1][0] is not None and seen[-1][0] < 1 and max(s for _, s in seen) > 0:
