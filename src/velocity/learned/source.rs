@@ -79,6 +79,9 @@ pub struct Learned {
     failures: u64,
     /// Stream mode: an estimate every this many samples (the state advances on all).
     every: usize,
+    /// `driftless_inference_seconds` of this source, looked up once: it is recorded at
+    /// every onboard sample of every vehicle.
+    inference: metrics::Histogram,
 }
 
 impl std::fmt::Debug for Learned {
@@ -139,8 +142,9 @@ impl Learned {
                 ),
             ));
         }
+        let name = meta.architecture.name();
         Ok(Learned {
-            name: meta.architecture.name(),
+            name,
             frame: meta.frame(),
             window: meta.window,
             max_gap: 5.0 / meta.sample_rate_hz,
@@ -154,6 +158,7 @@ impl Learned {
             last_t: None,
             failures: 0,
             every: 1,
+            inference: metrics::histogram!("driftless_inference_seconds", "source" => name),
         })
     }
 
@@ -226,8 +231,7 @@ impl VelocitySource for Learned {
         self.seen += 1;
         let started = std::time::Instant::now();
         let inferred = self.infer(&input);
-        metrics::histogram!("driftless_inference_seconds", "source" => self.name)
-            .record(started.elapsed().as_secs_f64());
+        self.inference.record(started.elapsed().as_secs_f64());
         match inferred {
             Ok(Some(out)) => {
                 // a stream needs a window's worth of samples before its state means much
