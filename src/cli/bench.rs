@@ -18,7 +18,8 @@ pub enum BenchCommand {
     Replay(ReplayArgs),
     /// The server's work per batch without its transport: many vehicles of one drive
     /// pushed through the session manager in the batches a vehicle streams, taken in
-    /// turn as a server takes them; time per vehicle-second standing and driving.
+    /// turn as a server takes them; time per vehicle-second standing and driving. (Its
+    /// instructions: `valgrind --tool=callgrind --toggle-collect='*SessionManager::push*'`.)
     Push(PushArgs),
 }
 
@@ -170,8 +171,8 @@ fn push(args: PushArgs) -> anyhow::Result<()> {
         }
     };
     let (s_span, d_span) = (span(&standing), span(&driving));
-    let s_time = push_standing(&manager, &ids, standing)?;
-    let d_time = push_driving(&manager, &ids, driving)?;
+    let s_time = push_all(&manager, &ids, standing)?;
+    let d_time = push_all(&manager, &ids, driving)?;
     let n = args.vehicles as f64;
     println!(
         "{} vehicles, {}, batches of {} s, one thread\n\n| phase | drive s | s | µs per vehicle-second |\n|---|---|---|---|",
@@ -184,27 +185,6 @@ fn push(args: PushArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// The standing part; a function of its own so that a profiler can tell it apart
-/// (`valgrind --tool=callgrind --toggle-collect='*push_driving*'`).
-#[inline(never)]
-fn push_standing(
-    manager: &driftless::session::SessionManager,
-    ids: &[String],
-    batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
-) -> anyhow::Result<f64> {
-    push_all(manager, ids, batches)
-}
-
-/// The driving part (see [`push_standing`]).
-#[inline(never)]
-fn push_driving(
-    manager: &driftless::session::SessionManager,
-    ids: &[String],
-    batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
-) -> anyhow::Result<f64> {
-    push_all(manager, ids, batches)
 }
 
 /// Every batch to every vehicle, batch by batch; the seconds it took.
