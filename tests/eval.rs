@@ -313,6 +313,52 @@ fn bench_replay_times_every_method_on_a_split() {
 }
 
 #[test]
+fn bench_push_times_the_managers_batches_standing_and_driving() {
+    let bench = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_driftless"))
+            .current_dir(env!("CARGO_MANIFEST_DIR"))
+            .args(["bench", "push", "--method", "kinematic"])
+            .args(args)
+            .output()
+            .expect("run driftless bench push")
+    };
+    let out = bench(&["--vehicles", "2"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("2 vehicles, kinematic"), "{stdout}");
+    // | phase | drive s | poses | s | µs per vehicle-second |
+    let row = |phase: &str| -> Vec<f64> {
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(&format!("| {phase} |")))
+            .unwrap_or_else(|| panic!("no {phase} row: {stdout}"));
+        line.split('|')
+            .skip(2)
+            .filter_map(|c| c.trim().parse().ok())
+            .collect()
+    };
+    let (standing, driving) = (row("standing"), row("driving"));
+    // the fixture stands 48 s, then drives to 120 s; its filter runs from about 52 s
+    assert!((standing[0] - 48.0).abs() < 1.0, "{stdout}");
+    assert!((driving[0] - 72.0).abs() < 1.0, "{stdout}");
+    assert_eq!(standing[1], 0.0, "no pose before the filter runs: {stdout}");
+    // 10 poses a second (the manager's default output rate) of each vehicle from ~52 s
+    assert!(driving[1] > 2.0 * 10.0 * 60.0, "{stdout}");
+    assert!(driving[3] > 0.0 && standing[3] > 0.0, "{stdout}");
+    let bad = bench(&["--vehicles", "0"]);
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--vehicles"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}
+
+#[test]
 fn learned_methods_run_on_both_backends_with_the_same_numbers() {
     let r = eval_report(&[
         "--methods",

@@ -175,30 +175,32 @@ fn push(args: PushArgs) -> anyhow::Result<()> {
     let d_time = push_all(&manager, &ids, driving)?;
     let n = args.vehicles as f64;
     println!(
-        "{} vehicles, {}, batches of {} s, one thread\n\n| phase | drive s | s | µs per vehicle-second |\n|---|---|---|---|",
+        "{} vehicles, {}, batches of {} s, one thread\n\n| phase | drive s | poses | s | µs per vehicle-second |\n|---|---|---|---|---|",
         args.vehicles, args.method, args.batch_s
     );
-    for (phase, span, time) in [("standing", s_span, s_time), ("driving", d_span, d_time)] {
+    for (phase, span, (time, poses)) in [("standing", s_span, s_time), ("driving", d_span, d_time)]
+    {
         println!(
-            "| {phase} | {span:.1} | {time:.3} | {:.0} |",
+            "| {phase} | {span:.1} | {poses} | {time:.3} | {:.0} |",
             1e6 * time / (n * span.max(1e-9))
         );
     }
     Ok(())
 }
 
-/// Every batch to every vehicle, batch by batch; the seconds it took.
+/// Every batch to every vehicle, batch by batch; the seconds it took and the poses
+/// answered.
 fn push_all(
     manager: &driftless::session::SessionManager,
     ids: &[String],
     batches: Vec<Vec<(usize, driftless::sensors::Sample)>>,
-) -> anyhow::Result<f64> {
+) -> anyhow::Result<(f64, usize)> {
     let started = Instant::now();
+    let mut poses = 0;
     for batch in batches {
         for id in ids {
-            let pushed = manager.push(id, batch.clone())?;
-            std::hint::black_box(pushed);
+            poses += manager.push(id, batch.clone())?.poses.len();
         }
     }
-    Ok(started.elapsed().as_secs_f64())
+    Ok((started.elapsed().as_secs_f64(), poses))
 }
