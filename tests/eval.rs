@@ -287,20 +287,41 @@ fn the_error_models_widen_the_covariance_to_hold_the_truth_and_move_no_estimate(
         );
     }
 }
-#[test]
-fn bench_replay_times_every_method_on_a_split() {
-    let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/drives");
-    let out = Command::new(env!("CARGO_BIN_EXE_driftless"))
-        .args(["bench", "replay", "--data", data, "--split", "train"])
-        .args(["--methods", "none,kinematic", "--gnss-off", "60"])
+/// `driftless bench ARGS` in the repository's root.
+fn bench(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_driftless"))
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .arg("bench")
+        .args(args)
         .output()
-        .expect("run driftless bench replay");
+        .expect("run driftless bench")
+}
+
+/// The standard output of a `driftless bench` that succeeded.
+fn bench_ok(args: &[&str]) -> String {
+    let out = bench(args);
     assert!(
         out.status.success(),
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn bench_replay_times_every_method_on_a_split() {
+    let data = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/drives");
+    let stdout = bench_ok(&[
+        "replay",
+        "--data",
+        data,
+        "--split",
+        "train",
+        "--methods",
+        "none,kinematic",
+        "--gnss-off",
+        "60",
+    ]);
     assert!(stdout.contains("2 drives"), "{stdout}");
     for row in [
         "| load (CSV parse) |",
@@ -314,21 +335,7 @@ fn bench_replay_times_every_method_on_a_split() {
 
 #[test]
 fn bench_push_times_the_managers_batches_standing_and_driving() {
-    let bench = |args: &[&str]| {
-        Command::new(env!("CARGO_BIN_EXE_driftless"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .args(["bench", "push", "--method", "kinematic"])
-            .args(args)
-            .output()
-            .expect("run driftless bench push")
-    };
-    let out = bench(&["--vehicles", "2"]);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let stdout = String::from_utf8_lossy(&out.stdout);
+    let stdout = bench_ok(&["push", "--method", "kinematic", "--vehicles", "2"]);
     assert!(stdout.contains("2 vehicles, kinematic"), "{stdout}");
     // | phase | drive s | poses | s | µs per vehicle-second |
     let row = |phase: &str| -> Vec<f64> {
@@ -349,7 +356,7 @@ fn bench_push_times_the_managers_batches_standing_and_driving() {
     // 10 poses a second (the manager's default output rate) of each vehicle from ~52 s
     assert!(driving[1] > 2.0 * 10.0 * 60.0, "{stdout}");
     assert!(driving[3] > 0.0 && standing[3] > 0.0, "{stdout}");
-    let bad = bench(&["--vehicles", "0"]);
+    let bad = bench(&["push", "--method", "kinematic", "--vehicles", "0"]);
     assert!(!bad.status.success());
     assert!(
         String::from_utf8_lossy(&bad.stderr).contains("--vehicles"),
