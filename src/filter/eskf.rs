@@ -3,6 +3,7 @@
 use nalgebra::{Matrix2, Matrix3, SMatrix, Vector2, Vector3};
 
 use super::gating::{Gate, Rejections};
+use super::journal::{Journal, JournalState, Op};
 use super::measurement::{self, Linearized, Measurement};
 use super::smoother::{History, navigation_block};
 use super::so3::{exp_m, exp_q, right_jacobian, skew};
@@ -231,6 +232,9 @@ pub struct EskfState {
         with = "crate::packed::opt_f64s"
     )]
     pub actual: Option<Vec<f64>>,
+    /// The journal of a filter that keeps one ([`Eskf::keep_journal`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub journal: Option<JournalState>,
 }
 
 /// The error-state EKF: 15 navigation states, the velocity source's scale factor and its
@@ -270,6 +274,9 @@ pub struct Eskf {
     actual: Option<Box<Cov>>,
     /// The forward pass for a smoother, when one was asked for ([`Eskf::record_history`]).
     history: Option<Box<History>>,
+    /// Everything it was told since a start, when one was asked for
+    /// ([`Eskf::keep_journal`]).
+    journal: Option<Box<Journal>>,
 }
 
 /// A first-order Gauss-Markov process per axis, `ċ = -c/τ + w`: correlation time (s)
@@ -343,7 +350,43 @@ impl Eskf {
             receiver: ReceiverError::WHITE,
             actual: None,
             history: None,
+            journal: None,
         }
+    }
+
+    /// Journals everything it is told from now on (time `t0`), to tell it again to the
+    /// same filter in another frame ([`Journal::replay`]). An operation in the
+    /// navigation frame (a fix, a reset to one) ends the journal.
+    pub fn keep_journal(&mut self, t0: f64) {
+        self.journal = Some(Box::new(Journal::new(t0, self.without_journal())));
+    }
+
+    /// The journal, while it keeps one.
+    pub fn journal(&self) -> Option<&Journal> {
+        self.journal.as_deref()
+    }
+
+    /// A copy with neither journal nor recorded history.
+    pub(super) fn without_journal(&self) -> Eskf {
+        let mut f = self.clone();
+        f.history = None;
+        f.journal = None;
+        f
+    }
+
+    /// Journals `op` (a filter that keeps a journal); one the journal has no form for
+    /// ends it.
+    fn journal_op(&mut self, op: impl FnOnce() -> Op) {
+        if let Some(j) = &mut self.journal
+            && !j.record(&op())
+        {
+            self.journal = None;
+        }
+    }
+
+    /// An operation in the navigation frame: the journal ends.
+    fn end_journal(&mut self) {
+        self.journal = None;
     }
 
     /// Keeps the forward pass from now on for a Rauch-Tung-Striebel smoother of the
@@ -381,6 +424,7 @@ impl Eskf {
     /// variance is below the new stationary one it is raised to it at once: a source
     /// that says it is less sure is less sure now, not one correlation time later.
     pub fn set_correlated_error(&mut self, process: GaussMarkov) {
+        self.journal_op(|| Op::Correlated(process));
         self.raise_stationary(I::C, process.var.as_slice());
         self.correlated = process;
     }
@@ -389,6 +433,7 @@ impl Eskf {
     /// in the actual covariance, raised as [`Eskf::set_correlated_error`] raises the
     /// source's.
     pub fn set_receiver_error(&mut self, process: ReceiverError) {
+        self.end_journal();
         self.raise_stationary(I::GNSS, process.var.as_slice());
         self.receiver = process;
     }
@@ -412,6 +457,7 @@ impl Eskf {
     /// Another source takes over: its correlated error is not the last one's (zero
     /// until its first estimate raises it to its own stationary variance).
     pub fn forget_correlated_error(&mut self) {
+        self.journal_op(|| Op::ForgetCorrelated);
         self.x.c = Vector2::zeros();
         self.correlated = GaussMarkov::WHITE;
         self.each_covariance(|p| {
@@ -449,10 +495,15 @@ impl Eskf {
     /// datasheet's figure at rest (`docs/real-drives.md`).
     pub fn set_measured_noise(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>) {
         let excess = |m: &Vector3<f64>, base: f64| m.map(|d| (d * d - base * base).max(0.0));
-        self.vibration = (
+        let vibration = (
             excess(accel, self.noise.accel_white),
             excess(gyro, self.noise.gyro_white),
         );
+        if vibration != self.vibration {
+            // journaled only where it changes: it is set at every IMU sample
+            self.journal_op(|| Op::MeasuredNoise(*accel, *gyro));
+        }
+        self.vibration = vibration;
     }
 
     /// The velocity-source scale factor drifts as a random walk of `density` (1/√s)
@@ -513,6 +564,7 @@ impl Eskf {
     /// Adds `position` (m²) and `velocity` (m²/s²) to the variance of each position and
     /// velocity axis: the filter admits it is less sure of where it is than it thought.
     pub fn inflate_position_velocity(&mut self, position: f64, velocity: f64) {
+        self.end_journal();
         self.each_covariance(|p| {
             for k in 0..3 {
                 p[(I::P + k, I::P + k)] += position;
@@ -532,6 +584,7 @@ impl Eskf {
         var_p: Vector3<f64>,
         var_v: Vector3<f64>,
     ) {
+        self.end_journal();
         let prior = self.prior();
         self.x.p = p;
         self.x.v = v;
@@ -553,6 +606,7 @@ impl Eskf {
     /// Puts the velocity source's scale factor at `s` with variance `var`, uncorrelated
     /// with the rest: another source takes over, with the scale it showed while waiting.
     pub fn reset_scale(&mut self, s: f64, var: f64) {
+        self.journal_op(|| Op::ResetScale(s, var));
         self.x.s = s;
         self.reset_variance(I::SCALE, var);
     }
@@ -560,8 +614,66 @@ impl Eskf {
     /// Puts the velocity source's mounting angle at `m` (rad) with variance `var`,
     /// uncorrelated with the rest: another source takes over.
     pub fn reset_boresight(&mut self, m: f64, var: f64) {
+        self.journal_op(|| Op::ResetBoresight(m, var));
         self.x.m = m;
         self.reset_variance(I::BORESIGHT, var);
+    }
+
+    /// The same filter in a navigation frame turned by `psi` (rad) about the vertical
+    /// and moved by `shift` (m): position, velocity, attitude and the receiver's error
+    /// turned, their covariances alike. The attitude error is local and the biases, the
+    /// scale and the source's error are of the body: they stay. For a filter that ran in
+    /// a frame of its own heading ([`Journal`]).
+    pub fn turn(&mut self, psi: f64, shift: Vector3<f64>) {
+        self.end_journal();
+        let r = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), psi);
+        let turn = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+        self.x.p = r * self.x.p + shift;
+        self.x.v = r * self.x.v;
+        self.x.q = turn * self.x.q;
+        self.x.gnss = r * self.x.gnss;
+        let mut t = Cov::identity();
+        for first in [I::P, I::V, I::GNSS] {
+            t.fixed_view_mut::<3, 3>(first, first).copy_from(r.matrix());
+        }
+        self.each_covariance(|p| *p = t * *p * t.transpose());
+    }
+
+    /// The heading (the attitude error about the body's z axis) known to `var` (rad²)
+    /// and the gyro bias about z at `bias` with variance `bias_var`, both uncorrelated
+    /// with the rest: what a filter that never saw its heading cannot have learned of
+    /// either (it took whatever turned its heading for one or the other).
+    pub fn reset_heading(&mut self, var: f64, bias: f64, bias_var: f64) {
+        self.end_journal();
+        self.x.b_w.z = bias;
+        for (i, v) in [(I::THETA + 2, var), (I::BW + 2, bias_var)] {
+            self.reset_variance(i, v);
+        }
+    }
+
+    /// Puts the position at `p` with variance `var` per axis, uncorrelated with the rest:
+    /// where a filter that had no fix learns where it is.
+    pub fn reset_position(&mut self, p: Vector3<f64>, var: Vector3<f64>) {
+        self.end_journal();
+        let prior = self.prior();
+        self.x.p = p;
+        self.each_covariance(|cov| {
+            for k in 0..3 {
+                for j in 0..N {
+                    cov[(I::P + k, j)] = 0.0;
+                    cov[(j, I::P + k)] = 0.0;
+                }
+                cov[(I::P + k, I::P + k)] = var[k].max(1e-6);
+            }
+        });
+        self.record_step(prior);
+    }
+
+    /// Puts the gyro bias estimate at `b_w` (rad/s), its covariance unchanged: a bias
+    /// measured at standstill, its Earth rate taken out in the right frame.
+    pub fn reset_gyro_bias(&mut self, b_w: Vector3<f64>) {
+        self.end_journal();
+        self.x.b_w = b_w;
     }
 
     /// Error state `i` with variance `var` (0: held fixed), uncorrelated with the rest, in
@@ -607,6 +719,7 @@ impl Eskf {
             gated: name(&self.rejections.gated),
             not_positive_definite: name(&self.rejections.not_positive_definite),
             actual: self.actual.as_ref().map(|a| a.iter().copied().collect()),
+            journal: self.journal.as_ref().map(|j| j.save()),
         }
     }
 
@@ -624,9 +737,14 @@ impl Eskf {
                 covariance_from(a).map_err(|e| format!("actual: {e}"))?,
             )),
         };
+        let journal = match &s.journal {
+            None => None,
+            Some(j) => Some(Box::new(Journal::load(j, self)?)),
+        };
         self.x = s.x;
         self.p = p;
         self.actual = actual;
+        self.journal = journal;
         // a state from elsewhere: the recorded pass does not lead to it
         self.history = None;
         // the design never estimates the correlated error (a snapshot of a build whose
@@ -816,6 +934,11 @@ impl Eskf {
 
     /// One IMU sample: nominal state and covariances forward by `dt`.
     pub fn predict(&mut self, accel: &Vector3<f64>, gyro: &Vector3<f64>, dt: f64) {
+        self.journal_op(|| Op::Predict {
+            accel: *accel,
+            gyro: *gyro,
+            dt,
+        });
         let f = self.transition_blocks(&self.x, accel, gyro, dt);
         if let Some(h) = &mut self.history {
             h.predict(&navigation_block(&f.dense()));
@@ -840,6 +963,7 @@ impl Eskf {
 
     /// Apply a measurement: gate, Joseph-form update, positive-definiteness guard, injection, reset.
     pub fn update(&mut self, m: &Measurement) -> UpdateOutcome {
+        self.journal_op(|| Op::Update(*m));
         let lin = self.linearize(m);
         let r = lin.r;
         self.apply(m.kind(), lin, r)
@@ -849,6 +973,7 @@ impl Eskf {
     /// sigma, white), while its actual error is `white` now plus the correlated error
     /// states: the actual covariance takes that noise through the same gain.
     pub fn update_velocity(&mut self, m: &Measurement, white: &Matrix2<f64>) -> UpdateOutcome {
+        self.journal_op(|| Op::UpdateVelocity(*m, *white));
         let lin = self.linearize(m);
         let mut r = lin.r;
         r.fixed_view_mut::<2, 2>(0, 0).copy_from(white);
@@ -861,6 +986,7 @@ impl Eskf {
     /// Apply a GNSS fix whose gain follows its own covariance (white), while its actual
     /// error is `white` now plus the receiver's correlated error states.
     pub fn update_gnss(&mut self, m: &Measurement, white: &Matrix3<f64>) -> UpdateOutcome {
+        self.end_journal();
         let lin = self.linearize(m);
         if *white != lin.r {
             self.actual_mut();

@@ -72,7 +72,7 @@ pub(crate) struct Linearized<const M: usize> {
 }
 
 /// Heading of the body x axis projected on the horizontal plane.
-fn heading(x: &Nominal) -> f64 {
+pub fn heading(x: &Nominal) -> f64 {
     let xb = x.q * Vector3::x();
     xb.y.atan2(xb.x)
 }

@@ -10,6 +10,7 @@
 mod eskf;
 pub mod gating;
 mod grade;
+mod journal;
 pub mod measurement;
 pub mod mount;
 pub mod smoother;
@@ -19,6 +20,7 @@ pub mod state;
 pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, ReceiverError, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use grade::{GradeSpec, ImuGrade};
+pub use journal::{Journal, JournalState};
 pub use measurement::Measurement;
 pub use mount::ImuMount;
 pub use state::{Cov, ErrorIndex, ErrorVec, N, Nominal, Prior};

@@ -47,6 +47,14 @@ const SLIP_SIGMA: f64 = 0.02;
 const HOLD: f64 = crate::sensors::MAX_ONBOARD_DELAY + 0.2;
 /// Most samples held back, whatever a client's sample rate: half a second at 2 kHz.
 const HOLD_SAMPLES: usize = 1000;
+/// Position variance of a frame of the car's own (m²): any; it is put where the first
+/// fix says when the frame is turned into the navigation frame.
+const PROVISIONAL_POSITION_VAR: f64 = 1.0;
+/// Heading variance of a frame of the car's own (rad²): its heading defines the frame,
+/// so it is known (0.1 mrad, as well as a course under RTK fixes knows it). A heading
+/// the filter took as unknown would turn with every lateral velocity error instead of
+/// the velocity and tilt states (0.4 rad in 75 s of a garage's spiral ramps).
+const PROVISIONAL_HEADING_VAR: f64 = 1e-8;
 
 /// How the session started, for its status.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -239,8 +247,69 @@ impl Initializer {
         let (dv, speed) = self
             .speed_change(t)
             .unwrap_or((0.0, c.velocity.xy().norm()));
+        let level = self.level(dv, speed)?;
+        // the course is the mean over its span: the car has turned and sped up since
+        let half = 0.5 * c.span;
+        let heading = c.heading + level.yaw_rate * half;
+        let v = c.velocity.xy().norm() + dv * half;
+        let v_var =
+            c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
+        let heading_var = c.heading_sigma.powi(2)
+            + SLIP_SIGMA.powi(2)
+            + (CORRECTION_SIGMA * level.yaw_rate * half).powi(2);
+        let q = level.attitude(heading);
+        let (x, prior) = self.state(
+            &level,
+            q,
+            c.fix.position - q * self.antenna,
+            c.fix.sigma.component_mul(&c.fix.sigma),
+            Vector3::new(v * heading.cos(), v * heading.sin(), 0.0),
+            v_var,
+            heading_var,
+        );
+        Some((x, prior, level.start))
+    }
+
+    /// Whether a fix came within `span` seconds before `t`.
+    pub(crate) fn fix_within(&self, t: f64, span: f64) -> bool {
+        self.fixes.last().is_some_and(|f| t - f.t <= span)
+    }
+
+    /// A state for a car that moves without GNSS: levelled as for a start, its heading
+    /// and position those of a frame of its own (zero), its velocity the wheel speeds'
+    /// along it. A filter from it runs until the first course turns it into the
+    /// navigation frame (`Session`, [`crate::filter::Journal`]).
+    pub(crate) fn provisional(&self, t: f64) -> Option<(Nominal, Prior)> {
+        if self.standstill {
+            return None;
+        }
+        let (dv, speed) = self.speed_change(t)?;
+        let level = self.level(dv, speed)?;
+        let q = level.attitude(0.0);
+        let v_var = (crate::velocity::WHEEL_SCALE_STD * speed).powi(2) + 0.05f64.powi(2);
+        Some(self.state(
+            &level,
+            q,
+            Vector3::zeros(),
+            Vector3::repeat(PROVISIONAL_POSITION_VAR),
+            q * Vector3::new(speed, 0.0, 0.0),
+            v_var,
+            PROVISIONAL_HEADING_VAR,
+        ))
+    }
+
+    /// The gyro bias measured at standstill with the Earth's rate taken out for the
+    /// attitude `q` (None: the car did not stand).
+    pub(crate) fn gyro_bias_at(&self, q: &UnitQuaternion<f64>) -> Option<Vector3<f64>> {
+        (self.n > 0).then(|| self.sum_w / f64::from(self.n) - q.inverse() * self.earth)
+    }
+
+    /// Roll and pitch and how well they and the gyro bias are known: from the standstill
+    /// means where the car stood, else from the last second in motion. None while the
+    /// car turns or speeds up too much to take its own acceleration out.
+    fn level(&self, dv: f64, speed: f64) -> Option<Level> {
         let yaw_rate =
-            self.recent.iter().map(|(_, _, w)| w.z).sum::<f64>() / self.recent.len() as f64;
+            self.recent.iter().map(|(_, _, w)| w.z).sum::<f64>() / self.recent.len().max(1) as f64;
         if yaw_rate.abs() > MAX_YAW_RATE || dv.abs() > MAX_ACCEL {
             return None;
         }
@@ -254,58 +323,59 @@ impl Initializer {
             }
             (self.levelled_gravity(dv, speed), Start::InMotion)
         };
-        let roll = f.y.atan2(f.z);
-        let pitch = (-f.x).atan2((f.y * f.y + f.z * f.z).sqrt());
-        // the course is the mean over its span: the car has turned and sped up since
-        let half = 0.5 * c.span;
-        let heading = c.heading + yaw_rate * half;
-        let q = UnitQuaternion::from_euler_angles(roll, pitch, heading);
-        let (b_w, gyro_bias_var, tilt_var) = match start {
-            Start::Standstill => {
-                let n = f64::from(self.n);
-                let w = self.sum_w / n;
-                // the mean of n samples at the IMU rate (about 100 Hz): white noise over
-                // n/100 s, and what stays of the bias's change (0.65 deg/h)
-                let measured = gyro_white * gyro_white / (n / 100.0) + 1e-11;
-                (
-                    w - q.inverse() * self.earth,
-                    measured,
-                    (accel_bias / g).powi(2) + 4e-6,
-                )
-            }
+        let (gyro_bias_var, tilt_var) = match start {
+            // the mean of n samples at the IMU rate (about 100 Hz): white noise over
+            // n/100 s, and what stays of the bias's change (0.65 deg/h)
+            Start::Standstill => (
+                gyro_white * gyro_white / (f64::from(self.n) / 100.0) + 1e-11,
+                (accel_bias / g).powi(2) + 4e-6,
+            ),
             Start::InMotion => (
-                Vector3::zeros(),
                 gyro_bias * gyro_bias,
                 (accel_bias / g).powi(2) + (OWN_ACCEL_SIGMA / g).powi(2),
             ),
         };
-        let fix_var = c.fix.sigma.component_mul(&c.fix.sigma);
-        let v = c.velocity.xy().norm() + dv * half;
+        Some(Level {
+            roll: f.y.atan2(f.z),
+            pitch: (-f.x).atan2((f.y * f.y + f.z * f.z).sqrt()),
+            start,
+            yaw_rate,
+            gyro_bias_var,
+            tilt_var,
+        })
+    }
+
+    /// The first state and its prior from a levelling, an attitude with the heading put
+    /// in, and what is known of position, velocity and heading.
+    #[allow(clippy::too_many_arguments)]
+    fn state(
+        &self,
+        level: &Level,
+        q: UnitQuaternion<f64>,
+        p: Vector3<f64>,
+        p_var: Vector3<f64>,
+        v: Vector3<f64>,
+        v_var: f64,
+        heading_var: f64,
+    ) -> (Nominal, Prior) {
+        let (accel_bias, _, _) = self.grade;
         let x = Nominal {
-            p: c.fix.position - q * self.antenna,
-            v: Vector3::new(v * heading.cos(), v * heading.sin(), 0.0),
+            p,
+            v,
             q,
             b_a: Vector3::zeros(),
-            b_w,
+            b_w: self.gyro_bias_at(&q).unwrap_or_else(Vector3::zeros),
             s: 0.0,
             c: nalgebra::Vector2::zeros(),
             gnss: Vector3::zeros(),
             m: 0.0,
         };
-        let v_var =
-            c.velocity_sigma.powi(2) + (CORRECTION_SIGMA * dv * half).powi(2) + 0.05f64.powi(2);
         let prior = Prior {
-            position: fix_var,
+            position: p_var,
             velocity: Vector3::new(v_var, v_var, 0.1f64.powi(2)),
-            attitude: Vector3::new(
-                tilt_var,
-                tilt_var,
-                c.heading_sigma.powi(2)
-                    + SLIP_SIGMA.powi(2)
-                    + (CORRECTION_SIGMA * yaw_rate * half).powi(2),
-            ),
+            attitude: Vector3::new(level.tilt_var, level.tilt_var, heading_var),
             accel_bias: Vector3::repeat(accel_bias * accel_bias),
-            gyro_bias: Vector3::repeat(gyro_bias_var),
+            gyro_bias: Vector3::repeat(level.gyro_bias_var),
             // the wheel-speed prior; the session puts its source's in its place
             scale: crate::velocity::WHEEL_SCALE_STD.powi(2),
             // the source's correlated error: raised to its own variance at its first
@@ -316,7 +386,24 @@ impl Initializer {
             // the source's mounting angle: the session puts its source's prior in
             boresight: 0.0,
         };
-        Some((x, prior, start))
+        (x, prior)
+    }
+}
+
+/// Roll and pitch from gravity and how well they are known.
+struct Level {
+    roll: f64,
+    pitch: f64,
+    start: Start,
+    /// The mean yaw rate over the levelling's span (rad/s).
+    yaw_rate: f64,
+    gyro_bias_var: f64,
+    tilt_var: f64,
+}
+
+impl Level {
+    fn attitude(&self, heading: f64) -> UnitQuaternion<f64> {
+        UnitQuaternion::from_euler_angles(self.roll, self.pitch, heading)
     }
 }
 

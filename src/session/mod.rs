@@ -258,6 +258,23 @@ fn start_states(link: &Link, scale_std: f64, walk: f64) -> (f64, f64, f64, f64) 
     }
 }
 
+/// Seconds without a fix after which a car that moves is levelled and dead reckoned in a
+/// frame of its own until its first course (a start in a parking garage).
+const GNSS_ABSENT: f64 = 1.0;
+/// Seconds a filter in a frame of its own journals at most (about 10 kB a second): a
+/// longer wait starts its journal again from its state then.
+const JOURNAL_SPAN: f64 = 120.0;
+
+/// A filter that runs in a frame of the car's own heading before its first course.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Provisional {
+    /// When it started (s).
+    since: f64,
+    /// Whether its journal starts at the filter's start, whose gyro bias a standstill
+    /// measured (if the car stood).
+    measured_gyro: bool,
+}
+
 /// One vehicle's estimator.
 pub struct Session {
     config: SessionConfig,
@@ -270,6 +287,10 @@ pub struct Session {
     in_use: Option<usize>,
     init: Initializer,
     filter: Option<Eskf>,
+    /// While the car moves before its first course: `filter` runs in a frame of the
+    /// car's own heading and journals what it is told, to be told again in the
+    /// navigation frame ([`Provisional`]).
+    provisional: Option<Provisional>,
     start: Option<Start>,
     last_imu: Option<f64>,
     /// The last IMU reading at the CoG (vehicle frame): the delay compensation's
@@ -305,6 +326,7 @@ impl Session {
             in_use: Some(0),
             init,
             filter: None,
+            provisional: None,
             start: None,
             last_imu: None,
             last_reading: None,
@@ -367,9 +389,15 @@ impl Session {
             .position(|l| l.monitor.state() != SourceState::Suspended)
     }
 
-    /// The filter, once initialised.
+    /// The filter, once initialised (not while it runs in a frame of its own).
     pub fn filter(&self) -> Option<&Eskf> {
-        self.filter.as_ref()
+        self.filter.as_ref().filter(|_| self.provisional.is_none())
+    }
+
+    /// Since when the car has been levelled and dead reckoned before its first course
+    /// (s), while it is.
+    pub fn aligning_since(&self) -> Option<f64> {
+        self.provisional.map(|p| p.since)
     }
 
     /// How often the filter was reset to GNSS after refusing consistent fixes.
@@ -442,7 +470,7 @@ impl Session {
 
     /// The current pose, once initialised.
     pub fn pose(&self) -> Option<Pose> {
-        let f = self.filter.as_ref()?;
+        let f = self.filter()?;
         Some(Pose {
             t: self.last_imu.unwrap_or(0.0),
             state: *f.nominal(),
@@ -471,6 +499,51 @@ impl Session {
             return; // nothing is known in the vehicle frame yet
         }
         self.calibration.on_vehicle_imu(s.t, &accel, &gyro);
+        // where a filter that ran in a frame of its own learns its position
+        let mut at_fix = None;
+        if self.filter.is_none() || self.provisional.is_some() {
+            if let Some((x, prior, start)) = self.init.on_imu(s.t, &accel, &gyro) {
+                self.start = Some(start);
+                match self.aligned(&x, &prior) {
+                    Some(f) => {
+                        // at the last sample: this one is predicted below
+                        at_fix = Some((x.p, prior.position));
+                        self.filter = Some(f);
+                    }
+                    None => {
+                        // the filter starts at this sample
+                        let mut f = self.open_filter(x, prior);
+                        if self.history_every.is_some() {
+                            f.record_history();
+                        }
+                        self.filter = Some(f);
+                        self.provisional = None;
+                        return;
+                    }
+                }
+                self.provisional = None;
+            } else if self.filter.is_none() {
+                if !self.init.fix_within(s.t, GNSS_ABSENT)
+                    && let Some((x, prior)) = self.init.provisional(s.t)
+                {
+                    let mut f = self.open_filter(x, prior);
+                    f.keep_journal(s.t);
+                    self.filter = Some(f);
+                    self.provisional = Some(Provisional {
+                        since: s.t,
+                        measured_gyro: true,
+                    });
+                }
+                return;
+            } else if let (Some(f), Some(p)) = (&mut self.filter, &mut self.provisional) {
+                // a journal of at most `JOURNAL_SPAN`: it starts again from the state
+                // now, whose gyro bias is no longer the standstill's
+                if f.journal().is_none_or(|j| s.t - j.t0() > JOURNAL_SPAN) {
+                    f.keep_journal(s.t);
+                    p.measured_gyro = false;
+                }
+            }
+        }
         match (&mut self.filter, dt) {
             (Some(f), Some(dt)) if dt > 0.0 => {
                 if let (true, Some((a, g))) =
@@ -512,18 +585,58 @@ impl Session {
                     };
                 }
             }
-            (None, _) => {
-                if let Some((x, prior, start)) = self.init.on_imu(s.t, &accel, &gyro) {
-                    let mut f = self.open_filter(x, prior);
-                    if self.history_every.is_some() {
-                        f.record_history();
-                    }
-                    self.filter = Some(f);
-                    self.start = Some(start);
-                }
-            }
             _ => {}
         }
+        if let (Some((p, var)), Some(f)) = (at_fix, &mut self.filter) {
+            f.reset_position(p, var);
+        }
+    }
+
+    /// The filter that ran in a frame of its own, told everything again from its start
+    /// in the navigation frame of `x` (the first course's state, prior `prior`): turned
+    /// by the heading between the two frames now, a standstill's gyro bias with the
+    /// Earth's rate taken out in the right frame, then the course's heading variance.
+    /// None: no such filter, or its replay failed.
+    fn aligned(&self, x: &Nominal, prior: &Prior) -> Option<Eskf> {
+        let provisional = self.provisional?;
+        let f = self.filter.as_ref()?;
+        let journal = f.journal()?;
+        let heading = crate::filter::measurement::heading;
+        let psi = heading(x) - heading(f.nominal());
+        let turn = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), psi);
+        let shift = x.p - turn * f.nominal().p;
+        let start = journal.start();
+        let measured = provisional
+            .measured_gyro
+            .then(|| {
+                let q = nalgebra::UnitQuaternion::from_rotation_matrix(&turn) * start.nominal().q;
+                self.init.gyro_bias_at(&q)
+            })
+            .flatten();
+        let mut replayed = journal
+            .replay(|g| {
+                g.turn(psi, shift);
+                if let Some(b) = measured {
+                    g.reset_gyro_bias(b);
+                }
+            })
+            .ok()?;
+        // the frame's heading was taken as known, and the gyro bias about z took what
+        // turned it: the course knows the heading this well, and of the bias nothing is
+        // known but what the start knew
+        let bz = crate::filter::ErrorIndex::BW + 2;
+        replayed.reset_heading(
+            prior.attitude.z,
+            measured.unwrap_or(start.nominal().b_w).z,
+            start.design_covariance()[(bz, bz)],
+        );
+        if !replayed.is_finite() {
+            return None;
+        }
+        if self.history_every.is_some() {
+            replayed.record_history();
+        }
+        Some(replayed)
     }
 
     /// One onboard sample: standstill detection, calibration and the velocity source.
@@ -572,6 +685,9 @@ impl Session {
     pub fn on_gnss(&mut self, s: &GnssSample) {
         self.calibration.on_gnss(s.t, s.position.z);
         self.init.on_gnss(s);
+        if self.provisional.is_some() {
+            return; // its frame is not the fixes' until a course turns it
+        }
         let Some(f) = &mut self.filter else { return };
         let cov = Matrix3::from_diagonal(&s.sigma.component_mul(&s.sigma));
         // a fix stamped after the filter's last IMU sample: where the antenna was then

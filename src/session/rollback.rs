@@ -11,8 +11,8 @@ use nalgebra::Vector3;
 
 use super::calibrate::CalibrationMark;
 use super::{
-    AccelHistory, GnssMonitor, Initializer, Session, SourceMonitor, StandbyScale, Start,
-    WheelFreeze, vehicle::Learner,
+    AccelHistory, GnssMonitor, Initializer, Provisional, Session, SourceMonitor, StandbyScale,
+    Start, WheelFreeze, vehicle::Learner,
 };
 use crate::filter::{Eskf, ImuMount};
 use crate::velocity::{Mark, VelocityEstimate};
@@ -24,6 +24,7 @@ pub struct SessionMark {
     in_use: Option<usize>,
     init: Initializer,
     filter: Option<Eskf>,
+    provisional: Option<Provisional>,
     start: Option<Start>,
     last_imu: Option<f64>,
     last_reading: Option<(Vector3<f64>, Vector3<f64>)>,
@@ -58,6 +59,7 @@ impl Session {
             in_use: self.in_use,
             init: self.init.clone(),
             filter: self.filter.clone(),
+            provisional: self.provisional,
             start: self.start,
             last_imu: self.last_imu,
             last_reading: self.last_reading,
@@ -84,6 +86,7 @@ impl Session {
         self.in_use = m.in_use;
         self.init = m.init;
         self.filter = m.filter;
+        self.provisional = m.provisional;
         self.start = m.start;
         self.last_imu = m.last_imu;
         self.last_reading = m.last_reading;

@@ -27,6 +27,9 @@ pub struct SessionSnapshot {
     init: Initializer,
     mount_previous: Option<(f64, Vector3<f64>)>,
     filter: Option<crate::filter::EskfState>,
+    /// A filter in a frame of its own (its journal is in `filter`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    provisional: Option<super::Provisional>,
     last_imu: Option<f64>,
     standstill: bool,
     last_velocity: Option<VelocityEstimate>,
@@ -73,6 +76,7 @@ impl Session {
             init: self.init.clone(),
             mount_previous: self.mount.previous(),
             filter: self.filter.as_ref().map(Eskf::save),
+            provisional: self.provisional,
             last_imu: self.last_imu,
             standstill: self.standstill,
             last_velocity: self.last_velocity,
@@ -100,6 +104,9 @@ impl Session {
     pub fn restore(&mut self, s: &SessionSnapshot) -> Result<(), String> {
         for (k, l) in s.learners.iter().enumerate() {
             l.check().map_err(|e| format!("learners[{k}]: {e}"))?;
+        }
+        if s.provisional.is_some() && s.filter.as_ref().is_none_or(|f| f.journal.is_none()) {
+            return Err("provisional: a filter in a frame of its own without its journal".into());
         }
         let names: Vec<&str> = std::iter::once(s.source.as_str())
             .chain(s.fallback.iter().map(|(n, _)| n.as_str()))
@@ -137,6 +144,7 @@ impl Session {
             }
             None => None,
         };
+        self.provisional = s.provisional;
         self.init = s.init.clone();
         self.calibration = s.calibration.clone();
         if let Some(fit) = self.calibration.mount() {

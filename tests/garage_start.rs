@@ -1,0 +1,224 @@
+//! A car that starts in a parking garage: it stands without GNSS, drives a slalom through
+//! the garage, and meets its first fix at the exit. Before the fix the session levels it,
+//! measures its gyro bias standing and dead reckons it in a frame of its own heading;
+//! the first course turns that filter into the navigation frame, told again from its
+//! start (`docs/filter.md`, "Before the first fix"). Synthetic and exact: a level road, a
+//! noise-free IMU with a gyro bias, the Earth's rotation.
+
+use driftless::filter::{Eskf, ImuGrade};
+use driftless::sensors::{GnssSample, ImuSample, OnboardSample, Sample, in_order};
+use driftless::session::{Session, SessionConfig};
+use driftless::velocity::NoCorrection;
+use nalgebra::{UnitQuaternion, Vector3};
+
+const LATITUDE: f64 = 0.8;
+const G: f64 = 9.81;
+/// The car moves off here, in the garage.
+const MOVE_OFF: f64 = 30.0;
+/// The first fix, at the garage's exit.
+const EXIT: f64 = 70.0;
+/// GNSS ends here; the outage lasts to the drive's end.
+const OUTAGE: f64 = 100.0;
+const END: f64 = 130.0;
+/// Heading at the start (rad): far from the zero of the session's own frame.
+const HEADING: f64 = 1.2;
+/// The gyro's bias (rad/s, body axes): 0.6 to 0.9 deg/h, within the navigation grade's
+/// prior of 0.5 deg/h at two sigmas.
+const GYRO_BIAS: [f64; 3] = [3e-6, -4e-6, 2e-6];
+
+/// Speed (m/s), its rate (m/s²) and the yaw rate (rad/s) at `t`.
+fn profile(t: f64) -> (f64, f64, f64) {
+    let slalom =
+        |t0: f64, amplitude: f64| amplitude * (2.0 * std::f64::consts::PI * (t - t0) / 6.0).sin();
+    match t {
+        t if t < MOVE_OFF => (0.0, 0.0, 0.0),
+        t if t < MOVE_OFF + 10.0 => (0.5 * (t - MOVE_OFF), 0.5, 0.0),
+        t if t < EXIT => (5.0, 0.0, slalom(MOVE_OFF + 10.0, 0.2)),
+        t if t < EXIT + 5.0 => (5.0 + (t - EXIT), 1.0, 0.0),
+        t if t < OUTAGE => (10.0, 0.0, 0.0),
+        _ => (10.0, 0.0, slalom(OUTAGE, 0.1)),
+    }
+}
+
+/// The true state at an IMU sample: position and heading.
+#[derive(Clone, Copy)]
+struct Truth {
+    t: f64,
+    p: Vector3<f64>,
+    heading: f64,
+}
+
+/// The drive's samples and its truth at every IMU sample.
+fn drive() -> (Vec<Sample>, Vec<Truth>) {
+    let earth = Eskf::earth_rate_enu(LATITUDE);
+    let bias = Vector3::from(GYRO_BIAS);
+    let (mut p, mut heading) = (Vector3::zeros(), HEADING);
+    let mut samples = Vec::new();
+    let mut truth = Vec::new();
+    let step = 0.001;
+    // the IMU's interval means over the 10 ms before each sample, summed at 1 kHz
+    let (mut sum_f, mut sum_w) = (Vector3::zeros(), Vector3::zeros());
+    for k in 0..=(END / step).round() as i64 {
+        let t = k as f64 * step;
+        let (v, dv, r) = profile(t - 0.5 * step);
+        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, heading + 0.5 * r * step);
+        let vel = q * Vector3::new(v, 0.0, 0.0);
+        if k > 0 {
+            let a = q * Vector3::new(dv, v * r, 0.0);
+            sum_f += q.inverse() * (a + Vector3::new(0.0, 0.0, G) + 2.0 * earth.cross(&vel));
+            sum_w += Vector3::new(0.0, 0.0, r) + q.inverse() * earth + bias;
+            p += vel * step;
+            heading += r * step;
+        }
+        let (v, _, r) = profile(t);
+        if k % 10 == 0 && k > 0 {
+            samples.push(Sample::Imu(ImuSample {
+                t,
+                accel: sum_f / 10.0,
+                gyro: sum_w / 10.0,
+            }));
+            truth.push(Truth { t, p, heading });
+            (sum_f, sum_w) = (Vector3::zeros(), Vector3::zeros());
+        }
+        if k % 20 == 0 {
+            samples.push(Sample::Onboard(OnboardSample {
+                t,
+                speedometer: v,
+                steering_wheel_angle: 0.0,
+                yaw_rate: r,
+                lateral_acceleration: v * r,
+                brake_pressure: 0.0,
+                wheel_speed_fl: v,
+                wheel_speed_fr: v,
+                wheel_speed_rl: v,
+                wheel_speed_rr: v,
+            }));
+        }
+        if k % 100 == 0 && (EXIT..OUTAGE).contains(&t) {
+            samples.push(Sample::Gnss(GnssSample {
+                t,
+                position: p,
+                sigma: Vector3::repeat(0.02),
+            }));
+        }
+    }
+    in_order(&mut samples);
+    (samples, truth)
+}
+
+/// What a session saw at the moments that matter.
+struct Run {
+    /// Whether it gave a pose while the car drove through the garage (at 60 s).
+    pose_in_garage: bool,
+    aligning_since: Option<f64>,
+    /// Heading error (rad) and horizontal position error (m) at the outage's start.
+    heading_error: f64,
+    position_error: f64,
+    /// Gyro bias error about x and y at the outage's start (rad/s).
+    gyro_error: f64,
+    /// Horizontal error at the end of the 30 s outage (m).
+    drift: f64,
+}
+
+/// A session fed the drive's samples from `from` on.
+fn run(from: f64) -> Run {
+    let (samples, truth) = drive();
+    let config = SessionConfig::vehicle(
+        [0.0; 3],
+        [0.0; 3],
+        [0.0; 3],
+        LATITUDE,
+        G,
+        ImuGrade::Navigation,
+    );
+    let mut session = Session::new(config, Box::new(NoCorrection));
+    let at = |t: f64| {
+        truth
+            .iter()
+            .find(|x| (x.t - t).abs() < 1e-6)
+            .copied()
+            .expect("truth")
+    };
+    let (mut pose_in_garage, mut aligning_since) = (false, None);
+    let mut at_outage = None;
+    for s in samples.iter().filter(|s| s.t() >= from) {
+        session.apply(s);
+        if let Sample::Imu(imu) = s {
+            if (imu.t - 60.0).abs() < 1e-6 {
+                pose_in_garage = session.pose().is_some();
+                aligning_since = session.aligning_since();
+            }
+            if (imu.t - OUTAGE).abs() < 1e-6 {
+                let pose = session.pose().expect("aligned at the exit");
+                let f = session.filter().expect("a filter");
+                let truth = at(imu.t);
+                let x_axis = pose.state.q * Vector3::x();
+                let heading = x_axis.y.atan2(x_axis.x);
+                let turn = (heading - truth.heading).rem_euclid(std::f64::consts::TAU);
+                at_outage = Some((
+                    turn.min(std::f64::consts::TAU - turn),
+                    (pose.state.p - truth.p).xy().norm(),
+                    (f.nominal().b_w - Vector3::from(GYRO_BIAS)).xy().norm(),
+                ));
+            }
+        }
+    }
+    let (heading_error, position_error, gyro_error) = at_outage.expect("reached the outage");
+    let pose = session.pose().expect("a pose at the end");
+    let end = truth.last().copied().expect("truth");
+    Run {
+        pose_in_garage,
+        aligning_since,
+        heading_error,
+        position_error,
+        gyro_error,
+        drift: (pose.state.p - end.p).xy().norm(),
+    }
+}
+
+#[test]
+fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
+    let garage = run(0.0);
+    // no position to give before the first fix, but the session is at work
+    assert!(!garage.pose_in_garage, "a pose before the first fix");
+    let since = garage.aligning_since.expect("aligning in the garage");
+    assert!(
+        (MOVE_OFF..MOVE_OFF + 2.0).contains(&since),
+        "aligning since {since} s (moved off at {MOVE_OFF} s)"
+    );
+    // after 30 s of fixes the state is the navigation frame's: heading to the course's
+    // 0.1 mrad or so (2 cm fixes over 250 m), position to centimetres
+    assert!(
+        garage.heading_error < 1e-3,
+        "heading {:.2e} rad off",
+        garage.heading_error
+    );
+    assert!(
+        garage.position_error < 0.05,
+        "{:.3} m",
+        garage.position_error
+    );
+    // the standstill measured the gyro bias, the Earth's rate taken out in the frame the
+    // course found (in the session's own frame, 1.2 rad off, it would be 6e-5 rad/s off)
+    assert!(
+        garage.gyro_error < 5e-7,
+        "gyro bias {:.2e} rad/s off",
+        garage.gyro_error
+    );
+
+    // the same car joining at the exit, in motion: the bias is the grade's prior
+    let late = run(EXIT);
+    assert!(late.aligning_since.is_none());
+    assert!(
+        late.gyro_error > 2.0 * garage.gyro_error.max(1e-7),
+        "late {:.2e} rad/s, garage {:.2e} rad/s",
+        late.gyro_error,
+        garage.gyro_error
+    );
+    assert!(
+        garage.drift < 0.5 * late.drift,
+        "30 s outage: {:.3} m from the garage, {:.3} m joined at the exit",
+        garage.drift,
+        late.drift
+    );
+}
