@@ -166,6 +166,20 @@ fn run(from: f64) -> Run {
     let (heading_error, position_error, gyro_error) = at_outage.expect("reached the outage");
     let pose = session.pose().expect("a pose at the end");
     let end = truth.last().copied().expect("truth");
+    // a started session keeps none of the samples it started from (its snapshot is
+    // written every second to a session store)
+    let snapshot = serde_json::to_value(session.snapshot()).expect("a snapshot");
+    for kept in ["recent", "held", "fixes", "speeds"] {
+        assert!(
+            !snapshot["init"][kept].is_null(),
+            "init.{kept} in the snapshot"
+        );
+        let n = snapshot["init"][kept].as_array().map_or_else(
+            || snapshot["init"][kept].as_str().map_or(0, str::len),
+            Vec::len,
+        );
+        assert_eq!(n, 0, "init.{kept} kept after the start");
+    }
     Run {
         pose_in_garage,
         aligning_since,

@@ -270,6 +270,16 @@ impl Initializer {
         Some((x, prior, level.start))
     }
 
+    /// Lets go of the samples it kept for a start (the standstill's means stay): the
+    /// filter has started.
+    pub(crate) fn forget_samples(&mut self) {
+        self.held = VecDeque::new();
+        self.fixes = Vec::new();
+        self.course_fit = None;
+        self.recent = VecDeque::new();
+        self.speeds = VecDeque::new();
+    }
+
     /// Whether a fix came within `span` seconds before `t`.
     pub(crate) fn fix_within(&self, t: f64, span: f64) -> bool {
         self.fixes.last().is_some_and(|f| t - f.t <= span)

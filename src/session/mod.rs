@@ -394,6 +394,11 @@ impl Session {
         self.filter.as_ref().filter(|_| self.provisional.is_none())
     }
 
+    /// Whether the filter runs in the navigation frame: the initializer is done.
+    fn started(&self) -> bool {
+        self.filter.is_some() && self.provisional.is_none()
+    }
+
     /// Since when the car has been levelled and dead reckoned before its first course
     /// (s), while it is.
     pub fn aligning_since(&self) -> Option<f64> {
@@ -504,6 +509,8 @@ impl Session {
         if self.filter.is_none() || self.provisional.is_some() {
             if let Some((x, prior, start)) = self.init.on_imu(s.t, &accel, &gyro) {
                 self.start = Some(start);
+                // its samples are of no use from here on: a smaller snapshot and mark
+                self.init.forget_samples();
                 match self.aligned(&x, &prior) {
                     Some(f) => {
                         // at the last sample: this one is predicted below
@@ -649,7 +656,9 @@ impl Session {
             self.mount = ImuMount::new(self.config.imu_position, fit.rpy);
             self.mount.set_previous(previous);
         }
-        self.init.on_onboard(s);
+        if !self.started() {
+            self.init.on_onboard(s);
+        }
         let frozen = self.wheels.on_wheels(
             s.t,
             [
@@ -684,7 +693,9 @@ impl Session {
     /// One GNSS fix of the antenna.
     pub fn on_gnss(&mut self, s: &GnssSample) {
         self.calibration.on_gnss(s.t, s.position.z);
-        self.init.on_gnss(s);
+        if !self.started() {
+            self.init.on_gnss(s);
+        }
         if self.provisional.is_some() {
             return; // its frame is not the fixes' until a course turns it
         }

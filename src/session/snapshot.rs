@@ -261,6 +261,12 @@ impl SnapshotKeys {
     }
 }
 
+/// Hex digits of an HMAC-SHA256.
+const MAC_HEX: usize = 64;
+/// Bytes reserved for an encoded snapshot: the learned model's session with its delay
+/// history is about 110 kB, and a buffer grown by doubling copies it twice over.
+const ENCODED_CAPACITY: usize = 160 * 1024;
+
 /// A managed session's state, taken (under its lock) to be encoded and signed later,
 /// elsewhere: the encoding is most of a snapshot's cost, and a session store takes one
 /// of every vehicle every second.
@@ -282,11 +288,25 @@ impl TakenSnapshot {
 
     /// The bytes, signed with the first key.
     pub fn encode(&self) -> Vec<u8> {
-        // written straight from the session's types: no JSON tree in between
-        let body = serde_json::to_string(self).unwrap_or_default();
-        let mac = self.keys.sign(body.as_bytes());
-        format!("{{\"format\":\"{SNAPSHOT_FORMAT}\",\"mac\":\"{mac}\",\"body\":{body}}}")
-            .into_bytes()
+        // written straight from the session's types into the envelope (no JSON tree, no
+        // copy of the body): the MAC's 64 hex digits are put in their place once the body
+        // they sign is written
+        let head = format!("{{\"format\":\"{SNAPSHOT_FORMAT}\",\"mac\":\"");
+        let mac_at = head.len();
+        let mut out = Vec::with_capacity(ENCODED_CAPACITY);
+        out.extend_from_slice(head.as_bytes());
+        out.extend_from_slice(&[b'0'; MAC_HEX]);
+        out.extend_from_slice(b"\",\"body\":");
+        let body_at = out.len();
+        if serde_json::to_writer(&mut out, self).is_err() {
+            // the session's own types always serialize; an empty body fails every check
+            out.truncate(body_at);
+            out.extend_from_slice(b"null");
+        }
+        let mac = self.keys.sign(&out[body_at..]);
+        out[mac_at..mac_at + MAC_HEX].copy_from_slice(mac.as_bytes());
+        out.push(b'}');
+        out
     }
 }
 
