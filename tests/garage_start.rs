@@ -106,6 +106,18 @@ fn drive() -> (Vec<Sample>, Vec<Truth>) {
     (samples, truth)
 }
 
+fn session() -> Session {
+    let config = SessionConfig::vehicle(
+        [0.0; 3],
+        [0.0; 3],
+        [0.0; 3],
+        LATITUDE,
+        G,
+        ImuGrade::Navigation,
+    );
+    Session::new(config, Box::new(NoCorrection))
+}
+
 /// What a session saw at the moments that matter.
 struct Run {
     /// Whether it gave a pose while the car drove through the garage (at 60 s).
@@ -123,15 +135,7 @@ struct Run {
 /// A session fed the drive's samples from `from` on.
 fn run(from: f64) -> Run {
     let (samples, truth) = drive();
-    let config = SessionConfig::vehicle(
-        [0.0; 3],
-        [0.0; 3],
-        [0.0; 3],
-        LATITUDE,
-        G,
-        ImuGrade::Navigation,
-    );
-    let mut session = Session::new(config, Box::new(NoCorrection));
+    let mut session = session();
     let at = |t: f64| {
         truth
             .iter()
@@ -235,4 +239,38 @@ fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
         garage.drift,
         late.drift
     );
+}
+
+#[test]
+fn a_session_snapshotted_in_the_garage_continues_exactly() {
+    let (samples, _) = drive();
+    let mut whole = session();
+    for s in &samples {
+        whole.apply(s);
+    }
+    // taken while it dead reckons in its own frame, through JSON as a store keeps it
+    let (mut first, mut rest) = (session(), None);
+    for s in &samples {
+        match &mut rest {
+            None if s.t() > 50.0 => {
+                assert!(first.aligning_since().is_some(), "aligning at 50 s");
+                let json = serde_json::to_string(&first.snapshot()).expect("encoded");
+                let mut again = session();
+                again
+                    .restore(&serde_json::from_str(&json).expect("decoded"))
+                    .expect("restored");
+                assert_eq!(again.aligning_since(), first.aligning_since());
+                again.apply(s);
+                rest = Some(again);
+            }
+            None => first.apply(s),
+            Some(again) => again.apply(s),
+        }
+    }
+    let (a, b) = (
+        whole.pose().expect("a pose"),
+        rest.expect("restored").pose().expect("a pose"),
+    );
+    assert_eq!(a.state, b.state, "the continuation differs");
+    assert_eq!(a.position_cov, b.position_cov);
 }

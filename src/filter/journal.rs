@@ -11,9 +11,9 @@
 //! not (up to 1e-4 rad/s of the navigation-grade gyro's 1e-6).
 //!
 //! The operations are kept as numbers, an op code and its arguments, as they are
-//! snapshotted: about 10 kB per second of IMU at 100 Hz and velocities at 50 Hz. Only
-//! what needs no frame is journaled; an operation in the navigation frame (a fix, a reset
-//! to one) ends the journal.
+//! snapshotted: about 14 kB per second of IMU at 100 Hz and velocities at 50 Hz (the
+//! session keeps 120 s at most: 1.6 MB). Only what needs no frame is journaled; an
+//! operation in the navigation frame (a fix, a reset to one) ends the journal.
 
 use nalgebra::{Matrix2, Vector2, Vector3};
 

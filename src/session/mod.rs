@@ -261,7 +261,7 @@ fn start_states(link: &Link, scale_std: f64, walk: f64) -> (f64, f64, f64, f64) 
 /// Seconds without a fix after which a car that moves is levelled and dead reckoned in a
 /// frame of its own until its first course (a start in a parking garage).
 const GNSS_ABSENT: f64 = 1.0;
-/// Seconds a filter in a frame of its own journals at most (about 10 kB a second): a
+/// Seconds a filter in a frame of its own journals at most (about 14 kB a second): a
 /// longer wait starts its journal again from its state then.
 const JOURNAL_SPAN: f64 = 120.0;
 
