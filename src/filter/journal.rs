@@ -15,6 +15,8 @@
 //! session keeps 120 s at most: 1.6 MB). Only what needs no frame is journaled; an
 //! operation in the navigation frame (a fix, a reset to one) ends the journal.
 
+use std::sync::Arc;
+
 use nalgebra::{Matrix2, Vector2, Vector3};
 
 use super::eskf::{Eskf, GaussMarkov};
@@ -50,12 +52,21 @@ pub(super) enum Op {
     ResetBoresight(f64, f64),
 }
 
+/// Numbers a journal's tail holds before they are frozen into a shared chunk (32 kB).
+const CHUNK: usize = 4096;
+
 /// A filter's start (a fresh filter at `t0`) and the operations since, encoded.
+///
+/// Cloned with the filter before every batch (the session's rollback mark): the
+/// operations are frozen in shared chunks, each ending with a whole operation, and only
+/// the tail is copied, not up to 1.6 MB.
 #[derive(Debug, Clone)]
 pub struct Journal {
     t0: f64,
     start: Box<Eskf>,
-    ops: Vec<f64>,
+    frozen: Vec<Arc<[f64]>>,
+    frozen_len: usize,
+    tail: Vec<f64>,
 }
 
 /// What a snapshot keeps of a journal.
@@ -187,7 +198,26 @@ impl Journal {
         Journal {
             t0,
             start: Box::new(start),
-            ops: Vec::new(),
+            frozen: Vec::new(),
+            frozen_len: 0,
+            tail: Vec::new(),
+        }
+    }
+
+    /// The operations' chunks in order (each ends with a whole operation).
+    fn chunks(&self) -> impl Iterator<Item = &[f64]> {
+        self.frozen
+            .iter()
+            .map(|c| &c[..])
+            .chain(std::iter::once(&self.tail[..]))
+    }
+
+    /// Freezes the tail into a shared chunk once it is long enough (between operations).
+    fn freeze_full_tail(&mut self) {
+        if self.tail.len() >= CHUNK {
+            let chunk: Arc<[f64]> = Arc::from(std::mem::take(&mut self.tail));
+            self.frozen_len += chunk.len();
+            self.frozen.push(chunk);
         }
     }
 
@@ -203,17 +233,17 @@ impl Journal {
 
     /// Numbers it holds: its size in memory is eight bytes each.
     pub fn len(&self) -> usize {
-        self.ops.len()
+        self.frozen_len + self.tail.len()
     }
 
     /// Whether nothing was journaled yet.
     pub fn is_empty(&self) -> bool {
-        self.ops.is_empty()
+        self.len() == 0
     }
 
     /// Journals `op`; false where it has no frame-free form (the journal ends).
     pub(super) fn record(&mut self, op: &Op) -> bool {
-        let out = &mut self.ops;
+        let out = &mut self.tail;
         let mark = out.len();
         let ok = match op {
             Op::Predict { accel, gyro, dt } => {
@@ -258,7 +288,9 @@ impl Journal {
                 true
             }
         };
-        if !ok {
+        if ok {
+            self.freeze_full_tail();
+        } else {
             out.truncate(mark);
         }
         ok
@@ -273,27 +305,31 @@ impl Journal {
         turn(&mut f);
         // the rotation from the journal's frame into the replay's
         let turned = f.nominal().q * before.inverse();
-        let mut ops = Reader {
-            ops: &self.ops,
-            at: 0,
-        };
-        while let Some(op) = ops.next() {
-            match op? {
-                Op::Predict { accel, gyro, dt } => f.predict(&accel, &gyro, dt),
-                Op::Update(m) => {
-                    f.update(&turn_measurement(m, &turned));
-                }
-                Op::UpdateVelocity(m, white) => {
-                    f.update_velocity(&turn_measurement(m, &turned), &white);
-                }
-                Op::Correlated(g) => f.set_correlated_error(g),
-                Op::ForgetCorrelated => f.forget_correlated_error(),
-                Op::MeasuredNoise(a, g) => f.set_measured_noise(&a, &g),
-                Op::ResetScale(s, var) => f.reset_scale(s, var),
-                Op::ResetBoresight(m, var) => f.reset_boresight(m, var),
+        for chunk in self.chunks() {
+            let mut ops = Reader { ops: chunk, at: 0 };
+            while let Some(op) = ops.next() {
+                Self::tell(&mut f, op?, &turned);
             }
         }
         Ok(f)
+    }
+
+    /// One operation told to `f`, in the frame `turned` from the journal's.
+    fn tell(f: &mut Eskf, op: Op, turned: &nalgebra::UnitQuaternion<f64>) {
+        match op {
+            Op::Predict { accel, gyro, dt } => f.predict(&accel, &gyro, dt),
+            Op::Update(m) => {
+                f.update(&turn_measurement(m, turned));
+            }
+            Op::UpdateVelocity(m, white) => {
+                f.update_velocity(&turn_measurement(m, turned), &white);
+            }
+            Op::Correlated(g) => f.set_correlated_error(g),
+            Op::ForgetCorrelated => f.forget_correlated_error(),
+            Op::MeasuredNoise(a, g) => f.set_measured_noise(&a, &g),
+            Op::ResetScale(s, var) => f.reset_scale(s, var),
+            Op::ResetBoresight(m, var) => f.reset_boresight(m, var),
+        }
     }
 
     /// Checks that every operation reads (a journal from a snapshot).
@@ -313,7 +349,7 @@ impl Journal {
         JournalState {
             t0: self.t0,
             start: Box::new(self.start.save()),
-            ops: self.ops.clone(),
+            ops: self.chunks().flatten().copied().collect(),
         }
     }
 
@@ -331,11 +367,10 @@ impl Journal {
         start
             .load(&s.start)
             .map_err(|e| format!("journal start: {e}"))?;
-        Ok(Journal {
-            t0: s.t0,
-            start: Box::new(start),
-            ops: s.ops.clone(),
-        })
+        let mut journal = Journal::new(s.t0, start);
+        journal.tail = s.ops.clone();
+        journal.freeze_full_tail();
+        Ok(journal)
     }
 }
 
@@ -439,6 +474,15 @@ mod tests {
         let f = journaled(Eskf::earth_rate_enu(0.8));
         let j = f.journal().expect("a journal");
         assert!(!j.is_empty());
+        // longer than a chunk: a copy shares the frozen chunks and copies the tail only
+        assert!(j.frozen.len() >= 2 && j.len() == j.frozen_len + j.tail.len());
+        let copy = j.clone();
+        assert!(
+            copy.frozen
+                .iter()
+                .zip(&j.frozen)
+                .all(|(a, b)| Arc::ptr_eq(a, b))
+        );
         let again = j.replay(|_| {}).expect("replayed");
         assert_eq!(again.nominal(), f.nominal());
         assert_eq!(again.covariance(), f.covariance());
