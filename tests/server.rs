@@ -1760,3 +1760,43 @@ fn a_client_that_never_finishes_its_headers_is_dropped() {
     c.read_to_string(&mut text).expect("answer");
     assert!(text.starts_with("HTTP/1.1 200"), "{text}");
 }
+
+#[test]
+fn a_car_that_moves_before_its_first_fix_is_answered_aligning_then_with_poses() {
+    let server = start(&[]);
+    let drive = fixture("sim-s21-000");
+    // no GNSS before 70 s: the car stands in a garage and moves off at 48.2 s
+    let all = batches(&drive, (0.0, 70.0));
+    let first_t = |b: &pb::SampleBatch| b.imu.first().map_or(0.0, |s| s.t);
+    rt().block_on(async {
+        let mut live = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "garage", "kinematic", 0.0),
+        )
+        .await;
+        let (mut aligning, mut first_pose) = (Vec::new(), None);
+        for b in all.iter().filter(|b| first_t(b) < 80.0) {
+            let server_message::Message::Poses(p) = live.send(b.clone()).await else {
+                panic!("a batch refused at {} s", first_t(b))
+            };
+            if let Some(since) = p.aligning_since_s {
+                assert!(p.poses.is_empty(), "a pose while aligning");
+                aligning.push(since);
+            } else if first_pose.is_none() && !p.poses.is_empty() {
+                first_pose = Some(p.poses[0].t);
+            }
+        }
+        let since = *aligning
+            .first()
+            .expect("answered aligning before the first fix");
+        assert!(
+            aligning.iter().all(|s| *s == since),
+            "one start: {aligning:?}"
+        );
+        assert!((48.0..51.0).contains(&since), "aligning since {since} s");
+        // 100 ms batches from the move-off to the first course, a second after 70 s
+        assert!(aligning.len() > 150, "{} answers aligning", aligning.len());
+        let first = first_pose.expect("poses after the first course");
+        assert!((70.0..73.0).contains(&first), "first pose at {first} s");
+    });
+}

@@ -315,6 +315,7 @@ async fn drive_stream(
                         acknowledged_t: pushed.acknowledged_t,
                         duplicates: u32::try_from(pushed.duplicates).unwrap_or(u32::MAX),
                         stored_t: persist.after_push(id),
+                        aligning_since_s: pushed.aligning_since,
                     })),
                     Err(ManagerError::Batch(e)) => answer(Out::Rejected(pb::Rejection {
                         field: e.field,

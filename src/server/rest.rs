@@ -651,7 +651,7 @@ async fn create(
 
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"poses\": [Pose], \"duplicates\": samples dropped as already had, \"acknowledged_t\": newest sample time taken (resume protocol)}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
+    responses((status = 200, description = "`{\"poses\": [Pose], \"duplicates\": samples dropped as already had, \"acknowledged_t\": newest sample time taken (resume protocol), \"aligning_since_s\": since when a car that moved before its first fix is dead reckoned in a frame of its own (absent otherwise)}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
               (status = 404, description = "unknown session", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
@@ -676,6 +676,9 @@ async fn push(
     }
     if let Some(t) = s.persist.after_push(&id) {
         out["stored_t"] = json!(t);
+    }
+    if let Some(t) = pushed.aligning_since {
+        out["aligning_since_s"] = json!(t);
     }
     Ok(axum::Json(out).into_response())
 }

@@ -153,6 +153,7 @@ impl Managed {
             poses,
             duplicates,
             acknowledged_t: self.feed.acknowledged(),
+            aligning_since: self.session.aligning_since(),
         })
     }
 
@@ -241,6 +242,9 @@ pub struct Pushed {
     pub duplicates: usize,
     /// The newest sample the session has taken ([`Feed::acknowledged`]).
     pub acknowledged_t: Option<f64>,
+    /// Since when the car has been dead reckoned before its first fix
+    /// ([`Session::aligning_since`]), while it is.
+    pub aligning_since: Option<f64>,
 }
 
 /// Limits of the manager.
