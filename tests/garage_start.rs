@@ -5,14 +5,14 @@
 //! start (`docs/filter.md`, "Before the first fix"). Synthetic and exact: a level road, a
 //! noise-free IMU with a gyro bias, the Earth's rotation.
 
-use driftless::filter::{Eskf, ImuGrade};
-use driftless::sensors::{GnssSample, ImuSample, OnboardSample, Sample, in_order};
-use driftless::session::{Session, SessionConfig};
-use driftless::velocity::NoCorrection;
-use nalgebra::{UnitQuaternion, Vector3};
+use driftless::sensors::Sample;
+use driftless::session::Session;
+use nalgebra::Vector3;
+
+mod common;
+use common::synthetic::{self, Synthetic, Truth};
 
 const LATITUDE: f64 = 0.8;
-const G: f64 = 9.81;
 /// The car moves off here, in the garage.
 const MOVE_OFF: f64 = 30.0;
 /// The first fix, at the garage's exit.
@@ -40,82 +40,21 @@ fn profile(t: f64) -> (f64, f64, f64) {
     }
 }
 
-/// The true state at an IMU sample: position and heading.
-#[derive(Clone, Copy)]
-struct Truth {
-    t: f64,
-    p: Vector3<f64>,
-    heading: f64,
-}
-
 /// The drive's samples and its truth at every IMU sample.
 fn drive() -> (Vec<Sample>, Vec<Truth>) {
-    let earth = Eskf::earth_rate_enu(LATITUDE);
-    let bias = Vector3::from(GYRO_BIAS);
-    let (mut p, mut heading) = (Vector3::zeros(), HEADING);
-    let mut samples = Vec::new();
-    let mut truth = Vec::new();
-    let step = 0.001;
-    // the IMU's interval means over the 10 ms before each sample, summed at 1 kHz
-    let (mut sum_f, mut sum_w) = (Vector3::zeros(), Vector3::zeros());
-    for k in 0..=(END / step).round() as i64 {
-        let t = k as f64 * step;
-        let (v, dv, r) = profile(t - 0.5 * step);
-        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, heading + 0.5 * r * step);
-        let vel = q * Vector3::new(v, 0.0, 0.0);
-        if k > 0 {
-            let a = q * Vector3::new(dv, v * r, 0.0);
-            sum_f += q.inverse() * (a + Vector3::new(0.0, 0.0, G) + 2.0 * earth.cross(&vel));
-            sum_w += Vector3::new(0.0, 0.0, r) + q.inverse() * earth + bias;
-            p += vel * step;
-            heading += r * step;
-        }
-        let (v, _, r) = profile(t);
-        if k % 10 == 0 && k > 0 {
-            samples.push(Sample::Imu(ImuSample {
-                t,
-                accel: sum_f / 10.0,
-                gyro: sum_w / 10.0,
-            }));
-            truth.push(Truth { t, p, heading });
-            (sum_f, sum_w) = (Vector3::zeros(), Vector3::zeros());
-        }
-        if k % 20 == 0 {
-            samples.push(Sample::Onboard(OnboardSample {
-                t,
-                speedometer: v,
-                steering_wheel_angle: 0.0,
-                yaw_rate: r,
-                lateral_acceleration: v * r,
-                brake_pressure: 0.0,
-                wheel_speed_fl: v,
-                wheel_speed_fr: v,
-                wheel_speed_rl: v,
-                wheel_speed_rr: v,
-            }));
-        }
-        if k % 100 == 0 && (EXIT..OUTAGE).contains(&t) {
-            samples.push(Sample::Gnss(GnssSample {
-                t,
-                position: p,
-                sigma: Vector3::repeat(0.02),
-            }));
-        }
-    }
-    in_order(&mut samples);
-    (samples, truth)
+    synthetic::drive(&Synthetic {
+        profile: &profile,
+        end: END,
+        latitude: LATITUDE,
+        heading: HEADING,
+        gyro_bias: Vector3::from(GYRO_BIAS),
+        onboard_late: 0.0,
+        gnss: &|t| (EXIT..OUTAGE).contains(&t),
+    })
 }
 
 fn session() -> Session {
-    let config = SessionConfig::vehicle(
-        [0.0; 3],
-        [0.0; 3],
-        [0.0; 3],
-        LATITUDE,
-        G,
-        ImuGrade::Navigation,
-    );
-    Session::new(config, Box::new(NoCorrection))
+    synthetic::session(LATITUDE)
 }
 
 /// What a session saw at the moments that matter.

@@ -4,14 +4,13 @@
 //! accelerates. Synthetic and exact: a level road, a slalom that lets the session measure
 //! the delay, a stop in a garage (no GNSS from before the stop on), a move-off at 2 m/s².
 
-use driftless::filter::{Eskf, ImuGrade};
-use driftless::sensors::{GnssSample, ImuSample, OnboardSample, Sample, in_order};
-use driftless::session::{Session, SessionConfig};
-use driftless::velocity::NoCorrection;
-use nalgebra::{UnitQuaternion, Vector3};
+use driftless::sensors::Sample;
+use nalgebra::Vector3;
+
+mod common;
+use common::synthetic::{self, Synthetic, Truth};
 
 const LATITUDE: f64 = 0.8;
-const G: f64 = 9.81;
 /// GNSS ends here: the car drives into a garage and stops.
 const GARAGE: f64 = 85.0;
 const MOVE_OFF: f64 = 95.0;
@@ -34,83 +33,29 @@ fn profile(t: f64) -> (f64, f64, f64) {
 }
 
 /// The drive's samples (onboard stamped `late` s after the car's time) and its truth
-/// `(t, position)` at every IMU sample.
-fn drive(late: f64) -> (Vec<Sample>, Vec<(f64, Vector3<f64>)>) {
-    let earth = Eskf::earth_rate_enu(LATITUDE);
-    let (mut p, mut heading) = (Vector3::zeros(), 0.3f64);
-    let mut samples = Vec::new();
-    let mut truth = Vec::new();
-    let step = 0.001;
-    // the IMU's interval means over the 10 ms before each sample, summed at 1 kHz
-    let (mut sum_f, mut sum_w) = (Vector3::zeros(), Vector3::zeros());
-    for k in 0..=(END / step).round() as i64 {
-        let t = k as f64 * step;
-        let (v, dv, r) = profile(t - 0.5 * step);
-        let q = UnitQuaternion::from_euler_angles(0.0, 0.0, heading + 0.5 * r * step);
-        let vel = q * Vector3::new(v, 0.0, 0.0);
-        if k > 0 {
-            // the IMU senses the ENU acceleration less gravity, with the Coriolis term the
-            // filter takes out, and the Earth's rotation
-            let a = q * Vector3::new(dv, v * r, 0.0);
-            sum_f += q.inverse() * (a + Vector3::new(0.0, 0.0, G) + 2.0 * earth.cross(&vel));
-            sum_w += Vector3::new(0.0, 0.0, r) + q.inverse() * earth;
-            p += vel * step;
-            heading += r * step;
-        }
-        let (v, _, r) = profile(t);
-        if k % 10 == 0 && k > 0 {
-            samples.push(Sample::Imu(ImuSample {
-                t,
-                accel: sum_f / 10.0,
-                gyro: sum_w / 10.0,
-            }));
-            truth.push((t, p));
-            (sum_f, sum_w) = (Vector3::zeros(), Vector3::zeros());
-        }
-        if k % 20 == 0 {
-            samples.push(Sample::Onboard(OnboardSample {
-                t: t + late,
-                speedometer: v,
-                steering_wheel_angle: 0.0,
-                yaw_rate: r,
-                lateral_acceleration: v * r,
-                brake_pressure: 0.0,
-                wheel_speed_fl: v,
-                wheel_speed_fr: v,
-                wheel_speed_rl: v,
-                wheel_speed_rr: v,
-            }));
-        }
-        if k % 100 == 0 && t < GARAGE {
-            samples.push(Sample::Gnss(GnssSample {
-                t,
-                position: p,
-                sigma: Vector3::repeat(0.02),
-            }));
-        }
-    }
-    in_order(&mut samples);
-    (samples, truth)
+/// at every IMU sample.
+fn drive(late: f64) -> (Vec<Sample>, Vec<Truth>) {
+    synthetic::drive(&Synthetic {
+        profile: &profile,
+        end: END,
+        latitude: LATITUDE,
+        heading: 0.3,
+        gyro_bias: Vector3::zeros(),
+        onboard_late: late,
+        gnss: &|t| t < GARAGE,
+    })
 }
 
 /// The horizontal position error at the drive's end, the delay the session measured and
 /// the zero-velocity updates its filter refused.
 fn run(late: f64) -> (f64, Option<f64>, u64) {
     let (samples, truth) = drive(late);
-    let config = SessionConfig::vehicle(
-        [0.0; 3],
-        [0.0; 3],
-        [0.0; 3],
-        LATITUDE,
-        G,
-        ImuGrade::Navigation,
-    );
-    let mut session = Session::new(config, Box::new(NoCorrection));
+    let mut session = synthetic::session(LATITUDE);
     for s in &samples {
         session.apply(s);
     }
     let pose = session.pose().expect("initialised");
-    let &(t, p) = truth.last().expect("truth");
+    let &Truth { t, p, .. } = truth.last().expect("truth");
     assert!((pose.t - t).abs() < 1e-9);
     let error = (pose.state.p - p).xy().norm();
     let refused = session

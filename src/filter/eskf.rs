@@ -588,18 +588,10 @@ impl Eskf {
         let prior = self.prior();
         self.x.p = p;
         self.x.v = v;
-        self.each_covariance(|cov| {
-            for k in 0..6 {
-                for j in 0..N {
-                    cov[(I::P + k, j)] = 0.0;
-                    cov[(j, I::P + k)] = 0.0;
-                }
-            }
-            for k in 0..3 {
-                cov[(I::P + k, I::P + k)] = var_p[k].max(1e-6);
-                cov[(I::V + k, I::V + k)] = var_v[k].max(1e-6);
-            }
-        });
+        for k in 0..3 {
+            self.reset_variance(I::P + k, var_p[k].max(1e-6));
+            self.reset_variance(I::V + k, var_v[k].max(1e-6));
+        }
         self.record_step(prior);
     }
 
@@ -657,15 +649,9 @@ impl Eskf {
         self.end_journal();
         let prior = self.prior();
         self.x.p = p;
-        self.each_covariance(|cov| {
-            for k in 0..3 {
-                for j in 0..N {
-                    cov[(I::P + k, j)] = 0.0;
-                    cov[(j, I::P + k)] = 0.0;
-                }
-                cov[(I::P + k, I::P + k)] = var[k].max(1e-6);
-            }
-        });
+        for k in 0..3 {
+            self.reset_variance(I::P + k, var[k].max(1e-6));
+        }
         self.record_step(prior);
     }
 
@@ -1179,12 +1165,18 @@ fn positive_definite(p: &Cov) -> bool {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use nalgebra::{Matrix2, UnitQuaternion, Vector2};
 
     use super::*;
 
     fn filter() -> Eskf {
+        filter_with_earth_rate(Eskf::earth_rate_enu(48.8f64.to_radians()))
+    }
+
+    /// The tests' filter (a car at 12 m/s, every state away from zero), turning with the
+    /// Earth at `earth` (rad/s, ENU).
+    pub(in crate::filter) fn filter_with_earth_rate(earth: Vector3<f64>) -> Eskf {
         let x = Nominal {
             p: Vector3::new(1.0, 2.0, 0.5),
             v: Vector3::new(12.0, -3.0, 0.2),
@@ -1209,14 +1201,7 @@ mod tests {
             }
         }
         p[(I::SCALE, I::SCALE)] = 1e-4;
-        let mut f = Eskf::new(
-            x,
-            p,
-            ImuNoise::NAVIGATION,
-            9.81,
-            Eskf::earth_rate_enu(48.8f64.to_radians()),
-            Gate::new(0.999),
-        );
+        let mut f = Eskf::new(x, p, ImuNoise::NAVIGATION, 9.81, earth, Gate::new(0.999));
         f.set_correlated_error(GaussMarkov {
             tau: Vector2::new(5.0, 2.0),
             var: Vector2::new(4e-4, 1e-4),

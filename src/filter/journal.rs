@@ -389,37 +389,17 @@ fn turn_measurement(m: Measurement, turned: &nalgebra::UnitQuaternion<f64>) -> M
 
 #[cfg(test)]
 mod tests {
-    use nalgebra::{Matrix3, UnitQuaternion};
+    use nalgebra::Matrix3;
 
     use super::*;
-    use crate::filter::{Cov, ErrorIndex as I, Gate, ImuNoise, Nominal};
 
+    /// The filter tests' filter, its states of the actual covariance only at zero as a
+    /// session's are (through a snapshot, which puts them there).
     fn filter(earth: Vector3<f64>) -> Eskf {
-        let x = Nominal {
-            p: Vector3::new(1.0, 2.0, 0.5),
-            v: Vector3::new(12.0, -3.0, 0.2),
-            q: UnitQuaternion::from_euler_angles(0.03, -0.02, 0.9),
-            b_a: Vector3::new(0.02, -0.01, 0.03),
-            b_w: Vector3::new(2e-4, -1e-4, 3e-4),
-            s: 0.01,
-            c: Vector2::zeros(),
-            gnss: Vector3::zeros(),
-            m: 0.0,
-        };
-        let mut p = Cov::zeros();
-        for (block, var) in [
-            (I::P, 1e-2),
-            (I::V, 1e-2),
-            (I::THETA, 1e-6),
-            (I::BA, 1e-6),
-            (I::BW, 1e-10),
-        ] {
-            for k in 0..3 {
-                p[(block + k, block + k)] = var;
-            }
-        }
-        p[(I::SCALE, I::SCALE)] = 1e-4;
-        Eskf::new(x, p, ImuNoise::NAVIGATION, 9.81, earth, Gate::new(0.999))
+        let mut f = crate::filter::eskf::tests::filter_with_earth_rate(earth);
+        let state = f.save();
+        f.load(&state).expect("its own snapshot");
+        f
     }
 
     /// Five seconds of every operation a journal keeps.
