@@ -1,5 +1,5 @@
-//! A car that starts in a parking garage: it stands without GNSS, drives a slalom through
-//! the garage, and meets its first fix at the exit. Before the fix the session levels it,
+//! A car that starts in a parking garage: it stands without GNSS, drives a slalom and a
+//! quarter turn through the garage, stops again, and meets its first fix at the exit. Before the fix the session levels it,
 //! measures its gyro bias standing and dead reckons it in a frame of its own heading;
 //! the first course turns that filter into the navigation frame, told again from its
 //! start (`docs/filter.md`, "Before the first fix"). Synthetic and exact: a level road, a
@@ -30,10 +30,17 @@ const GYRO_BIAS: [f64; 3] = [3e-6, -4e-6, 2e-6];
 fn profile(t: f64) -> (f64, f64, f64) {
     let slalom =
         |t0: f64, amplitude: f64| amplitude * (2.0 * std::f64::consts::PI * (t - t0) / 6.0).sin();
+    let start = MOVE_OFF + 10.0;
     match t {
         t if t < MOVE_OFF => (0.0, 0.0, 0.0),
-        t if t < MOVE_OFF + 10.0 => (0.5 * (t - MOVE_OFF), 0.5, 0.0),
-        t if t < EXIT => (5.0, 0.0, slalom(MOVE_OFF + 10.0, 0.2)),
+        t if t < start => (0.5 * (t - MOVE_OFF), 0.5, 0.0),
+        t if t < start + 12.0 => (5.0, 0.0, slalom(start, 0.2)),
+        // a quarter turn, then a stop at that heading, then on to the exit
+        t if t < start + 17.0 => (5.0, 0.0, std::f64::consts::PI / 10.0),
+        t if t < start + 19.0 => (5.0 - 2.5 * (t - start - 17.0), -2.5, 0.0),
+        t if t < start + 23.0 => (0.0, 0.0, 0.0),
+        t if t < start + 25.0 => (2.5 * (t - start - 23.0), 2.5, 0.0),
+        t if t < EXIT => (5.0, 0.0, 0.0),
         t if t < EXIT + 5.0 => (5.0 + (t - EXIT), 1.0, 0.0),
         t if t < OUTAGE => (10.0, 0.0, 0.0),
         _ => (10.0, 0.0, slalom(OUTAGE, 0.1)),
@@ -155,13 +162,18 @@ fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
         "{:.3} m",
         garage.position_error
     );
-    // the standstill measured the gyro bias, the Earth's rate taken out in the frame the
-    // course found (in the session's own frame, 1.2 rad off, it would be 6e-5 rad/s off)
+    // the first standstill measured the gyro bias of this noise-free IMU exactly, the
+    // Earth's rate taken out in the frame the course found (in the session's own frame,
+    // 1.2 rad off, it would be 6e-5 rad/s off; with the second stop, a quarter turn later,
+    // in its means, 5e-7 after 30 s of fixes)
     assert!(
-        garage.gyro_error < 5e-7,
+        garage.gyro_error < 1e-7,
         "gyro bias {:.2e} rad/s off",
         garage.gyro_error
     );
+    // a 30 s outage at 10 m/s with a heading 1e-4 rad off is 3 cm (before the second
+    // stop was kept out of the means: 6 cm)
+    assert!(garage.drift < 0.03, "30 s outage: {:.3} m", garage.drift);
 
     // the same car joining at the exit, in motion: the bias is the grade's prior
     let late = run(EXIT);

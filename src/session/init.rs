@@ -109,6 +109,11 @@ pub struct Initializer {
     #[serde(default)]
     #[serde(with = "crate::packed::pairs")]
     speeds: VecDeque<(f64, f64)>,
+    /// The standstill's means are of the standstill before a filter started in a frame
+    /// of the car's own: a later stop, at another heading, would mix the Earth's rate of
+    /// two attitudes into them.
+    #[serde(default)]
+    means_frozen: bool,
 }
 
 /// Navigation-grade figures for snapshots that predate the grades.
@@ -134,6 +139,7 @@ impl Initializer {
             course_fit: None,
             recent: VecDeque::new(),
             speeds: VecDeque::new(),
+            means_frozen: false,
         }
     }
 
@@ -220,6 +226,9 @@ impl Initializer {
         gyro: &Vector3<f64>,
     ) -> Option<(Nominal, Prior, Start)> {
         if self.standstill {
+            if self.means_frozen {
+                return None;
+            }
             self.held.push_back((t, *accel, *gyro));
             while let Some(&(ts, f, w)) = self.held.front() {
                 if t - ts <= HOLD && self.held.len() <= HOLD_SAMPLES {
@@ -278,6 +287,11 @@ impl Initializer {
         self.course_fit = None;
         self.recent = VecDeque::new();
         self.speeds = VecDeque::new();
+    }
+
+    /// Keeps the standstill's means as they are (see `means_frozen`).
+    pub(crate) fn freeze_means(&mut self) {
+        self.means_frozen = true;
     }
 
     /// Whether a fix came within `span` seconds before `t`.

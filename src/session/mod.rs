@@ -536,6 +536,7 @@ impl Session {
                     let mut f = self.open_filter(x, prior);
                     f.keep_journal(s.t);
                     self.filter = Some(f);
+                    self.init.freeze_means();
                     self.provisional = Some(Provisional {
                         since: s.t,
                         measured_gyro: true,
