@@ -1781,6 +1781,18 @@ fn a_car_that_moves_before_its_first_fix_is_answered_aligning_then_with_poses() 
             };
             if let Some(since) = p.aligning_since_s {
                 assert!(p.poses.is_empty(), "a pose while aligning");
+                if aligning.len() == 100 {
+                    // the live view's fleet table says so too
+                    let url = format!("{}/v1/fleet", server.http);
+                    let fleet: serde_json::Value = tokio::task::spawn_blocking(move || {
+                        let mut r = ureq::get(&url).call().expect("GET /v1/fleet");
+                        r.body_mut().read_json().expect("JSON")
+                    })
+                    .await
+                    .expect("fetched");
+                    assert_eq!(fleet["rows"][0]["aligning_since"].as_f64(), Some(since));
+                    assert!(fleet["rows"][0]["health"].is_null(), "{fleet}");
+                }
                 aligning.push(since);
             } else if first_pose.is_none() && !p.poses.is_empty() {
                 first_pose = Some(p.poses[0].t);

@@ -42,6 +42,10 @@ pub struct Row {
     pub source: String,
     /// Samples taken per second (wall clock, over the last second).
     pub samples_per_s: f64,
+    /// Since when its car, moving before its first fix, has been dead reckoned in a
+    /// frame of its own (drive seconds); absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aligning_since: Option<f64>,
     /// The session now; absent before its first pose.
     #[serde(flatten)]
     pub glance: Option<Glance>,
@@ -54,6 +58,7 @@ fn row(m: &Managed) -> Row {
         vehicle_id: info.vehicle_id,
         source: info.source,
         samples_per_s: m.trace().samples_per_s(),
+        aligning_since: m.aligning_since(),
         glance: m.trace().glance().cloned(),
     }
 }
@@ -199,7 +204,7 @@ fn end(reason: &str) -> Event {
 
 /// `GET /v1/fleet`: the fleet table now.
 #[utoipa::path(get, path = "/v1/fleet", responses(
-    (status = 200, description = "`{\"rows\": [...]}`: per session its ids and source, samples per second, and once it has a pose: source in use, monitor state, time since GNSS, dead reckoning, horizontal sigma, protection level, alert, health (a vehicle's token: its own vehicle's rows only)"),
+    (status = 200, description = "`{\"rows\": [...]}`: per session its ids and source, samples per second, since when it has been aligning (a car that moved before its first fix), and once it has a pose: source in use, monitor state, time since GNSS, dead reckoning, horizontal sigma, protection level, alert, health (a vehicle's token: its own vehicle's rows only)"),
     (status = 401, description = "no valid token (with jwks_file)", body = super::rest::ErrorJson),
     (status = 429, description = "over the caller's rate", body = super::rest::ErrorJson)))]
 pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
@@ -278,6 +283,9 @@ struct TraceJson {
     every_s: f64,
     keep_s: f64,
     samples_per_s: f64,
+    /// As in the fleet table's row.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    aligning_since: Option<f64>,
     glance: Option<Glance>,
     /// The trace began anew (the session was reset): what the reader had is gone.
     restart: bool,
@@ -301,6 +309,7 @@ fn trace_of(m: &Managed, after: (Option<f64>, Option<f64>)) -> TraceJson {
         every_s: TRACE_EVERY_S,
         keep_s: TRACE_KEEP_S,
         samples_per_s: m.trace().samples_per_s(),
+        aligning_since: m.aligning_since(),
         glance: m.trace().glance().cloned(),
         restart,
         points,

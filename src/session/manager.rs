@@ -162,6 +162,12 @@ impl Managed {
         &self.trace
     }
 
+    /// Since when its car has been dead reckoned before its first fix, while it is
+    /// ([`Session::aligning_since`]).
+    pub fn aligning_since(&self) -> Option<f64> {
+        self.session.aligning_since()
+    }
+
     /// The integrity settings its protection levels are judged by.
     pub fn integrity(&self) -> &super::Integrity {
         &self.integrity

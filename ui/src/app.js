@@ -126,9 +126,15 @@ const COLUMNS = [
   ["sigma_h", (r) => num(r.sigma_h, 2)],
   ["protection_level", (r) => (r.protection_level === undefined || r.protection_level === null ? "–"
     : `<span class="${r.alert ? "alert" : ""}">${num(r.protection_level, 2)}</span>`)],
-  ["health", (r) => esc(r.health ?? "waiting")],
+  ["health", (r) => esc(health(r))],
   ["samples_per_s", (r) => num(r.samples_per_s, 0)],
 ];
+
+/** A row's health; before its first pose, whether the session aligns (a car that moved
+ * before its first fix) or waits. */
+function health(r) {
+  return r.health ?? (r.aligning_since === undefined ? "waiting" : "aligning");
+}
 
 function compare(a, b) {
   const x = a[fleet.key];
@@ -144,7 +150,7 @@ function renderFleet() {
   const dr = $("#only-dr").checked;
   const alert = $("#only-alert").checked;
   const shown = fleet.rows.filter((r) => (!dr || r.dead_reckoning) && (!alert || r.alert) && (!text
-    || [r.vehicle_id, r.source, r.source_in_use, r.monitor, r.health].some((v) => v && String(v).toLowerCase().includes(text))));
+    || [r.vehicle_id, r.source, r.source_in_use, r.monitor, health(r)].some((v) => v && String(v).toLowerCase().includes(text))));
   shown.sort(compare);
   const body = shown.slice(0, MAX_ROWS).map((r) =>
     `<tr data-session="${esc(r.session_id)}" data-vehicle="${esc(r.vehicle_id)}"${r.alert ? ' class="alerted"' : ""}>`
@@ -275,7 +281,7 @@ function renderNow() {
   const values = {
     source_in_use: g.source_in_use ?? "–",
     monitor: g.monitor ?? "–",
-    health: g.health ?? "waiting",
+    health: health({ health: g.health, aligning_since: d.aligning_since }),
     since_gnss: num(g.since_gnss, 1),
     sigma_h: num(g.sigma_h, 2),
     protection_level: num(g.protection_level, 2),
