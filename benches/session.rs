@@ -4,7 +4,8 @@
 //! the default learned model), then side by side: the mark alone, and a 100 ms batch
 //! applied and rewound (mark, apply, rewind: the steady-state work of a pushed batch).
 //! Then what a session store costs per write and per failover: a session's snapshot
-//! taken (encoded and signed) and a session opened from it. Then what an open live view
+//! taken (encoded and signed), a store's write a second after the last (the head and a
+//! second of appended history, `session/stored.rs`) and a session opened from it. Then what an open live view
 //! costs the server each second: the fleet table of 1000 running sessions built and
 //! written as JSON.
 
@@ -75,6 +76,29 @@ fn bench(c: &mut Criterion) {
     );
     g.bench_function("evc-mamba: take", |b| {
         b.iter(|| black_box(manager.with(&id, |m| m.snapshot()).expect("live")))
+    });
+    // a session store's write a second after the last: the head, and a second of the
+    // delay's history appended to its logs
+    let previous = manager
+        .with(&id, |m| m.take_snapshot().encode_stored(None))
+        .expect("live")
+        .marks;
+    let mut second = drive.samples();
+    in_order(&mut second);
+    second.retain(|s| (60.0..61.0).contains(&s.t()));
+    manager
+        .push(&id, second.into_iter().enumerate().collect())
+        .expect("a good batch");
+    let w = manager
+        .with(&id, |m| m.take_snapshot().encode_stored(Some(&previous)))
+        .expect("live");
+    assert!(w.append, "a second later, the logs are appended to");
+    println!("a store's write a second later: {} bytes", w.bytes());
+    g.bench_function("evc-mamba: a store's write a second later", |b| {
+        b.iter(|| {
+            let taken = manager.with(&id, |m| m.take_snapshot()).expect("live");
+            black_box(taken.encode_stored(Some(&previous)))
+        })
     });
     g.bench_function("evc-mamba: open from it", |b| {
         b.iter(|| {

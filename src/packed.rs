@@ -3,7 +3,8 @@
 //! `f32`), 20 s of the onboard delay's history (thousands of `f64` pairs) and its
 //! covariances, and as
 //! text they made a snapshot 230 kB and most of its encoding time. The bytes keep every
-//! bit. Reading accepts both forms, so that snapshots written as numbers still load.
+//! bit. Reading accepts both forms, so that snapshots written as numbers still load. A
+//! binary format (the session store's heads, CBOR) gets the bytes themselves.
 
 use std::collections::VecDeque;
 use std::fmt;
@@ -17,10 +18,53 @@ fn decode<E: de::Error>(s: &str, width: usize) -> Result<Vec<u8>, E> {
     let bytes = STANDARD
         .decode(s)
         .map_err(|_| E::custom("packed numbers: not base64"))?;
+    whole::<E>(&bytes, width)?;
+    Ok(bytes)
+}
+
+fn whole<E: de::Error>(bytes: &[u8], width: usize) -> Result<(), E> {
     if !bytes.len().is_multiple_of(width) {
         return Err(E::custom("packed numbers: a partial value"));
     }
-    Ok(bytes)
+    Ok(())
+}
+
+/// `bytes` as base64 text for a text format, as themselves for a binary one.
+fn put<S: Serializer>(bytes: &[u8], s: S) -> Result<S::Ok, S::Error> {
+    if s.is_human_readable() {
+        s.serialize_str(&STANDARD.encode(bytes))
+    } else {
+        s.serialize_bytes(bytes)
+    }
+}
+
+fn le_f32s(v: &[f32]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(4 * v.len());
+    for x in v {
+        bytes.extend_from_slice(&x.to_le_bytes());
+    }
+    bytes
+}
+
+fn le_f64s(v: &[f64]) -> Vec<u8> {
+    let mut bytes = Vec::with_capacity(8 * v.len());
+    for x in v {
+        bytes.extend_from_slice(&x.to_le_bytes());
+    }
+    bytes
+}
+
+fn f32s_of(bytes: &[u8]) -> Vec<f32> {
+    bytes
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect()
+}
+
+fn f64_of(c: &[u8]) -> f64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(c);
+    f64::from_le_bytes(b)
 }
 
 /// `Vec<f32>` as base64 (`#[serde(with = "crate::packed::f32s")]`).
@@ -29,16 +73,12 @@ pub mod f32s {
 
     /// The values' little-endian bytes, in base64.
     pub fn encode(v: &[f32]) -> String {
-        let mut bytes = Vec::with_capacity(4 * v.len());
-        for x in v {
-            bytes.extend_from_slice(&x.to_le_bytes());
-        }
-        STANDARD.encode(bytes)
+        STANDARD.encode(le_f32s(v))
     }
 
-    /// [`encode`] as a serializer.
+    /// [`encode`] as a serializer (the bytes themselves for a binary format).
     pub fn serialize<S: Serializer>(v: &[f32], s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&encode(v))
+        put(&le_f32s(v), s)
     }
 
     /// Base64 of little-endian bytes, or a sequence of numbers.
@@ -50,10 +90,11 @@ pub mod f32s {
                 f.write_str("base64 of f32 values, or a sequence of numbers")
             }
             fn visit_str<E: de::Error>(self, s: &str) -> Result<Vec<f32>, E> {
-                Ok(decode::<E>(s, 4)?
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect())
+                Ok(f32s_of(&decode::<E>(s, 4)?))
+            }
+            fn visit_bytes<E: de::Error>(self, b: &[u8]) -> Result<Vec<f32>, E> {
+                whole::<E>(b, 4)?;
+                Ok(f32s_of(b))
             }
             fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f32>, A::Error> {
                 let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
@@ -73,16 +114,12 @@ pub mod f64s {
 
     /// The values' little-endian bytes, in base64.
     pub fn encode(v: &[f64]) -> String {
-        let mut bytes = Vec::with_capacity(8 * v.len());
-        for x in v {
-            bytes.extend_from_slice(&x.to_le_bytes());
-        }
-        STANDARD.encode(bytes)
+        STANDARD.encode(le_f64s(v))
     }
 
-    /// [`encode`] as a serializer.
+    /// [`encode`] as a serializer (the bytes themselves for a binary format).
     pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
-        s.serialize_str(&encode(v))
+        put(&le_f64s(v), s)
     }
 
     pub(super) struct V;
@@ -92,14 +129,11 @@ pub mod f64s {
             f.write_str("base64 of f64 values, or a sequence of numbers")
         }
         fn visit_str<E: de::Error>(self, s: &str) -> Result<Vec<f64>, E> {
-            Ok(decode::<E>(s, 8)?
-                .chunks_exact(8)
-                .map(|c| {
-                    let mut b = [0u8; 8];
-                    b.copy_from_slice(c);
-                    f64::from_le_bytes(b)
-                })
-                .collect())
+            self.visit_bytes(&decode::<E>(s, 8)?)
+        }
+        fn visit_bytes<E: de::Error>(self, b: &[u8]) -> Result<Vec<f64>, E> {
+            whole::<E>(b, 8)?;
+            Ok(b.chunks_exact(8).map(f64_of).collect())
         }
         fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<f64>, A::Error> {
             let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 16));
@@ -120,10 +154,16 @@ pub mod f64s {
 pub mod opt_f64s {
     use super::*;
 
-    /// Null, or [`f64s::encode`].
+    /// Null, or [`f64s::serialize`].
     pub fn serialize<S: Serializer>(v: &Option<Vec<f64>>, s: S) -> Result<S::Ok, S::Error> {
+        struct Packed<'a>(&'a [f64]);
+        impl serde::Serialize for Packed<'_> {
+            fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                f64s::serialize(self.0, s)
+            }
+        }
         match v {
-            Some(v) => s.serialize_some(&f64s::encode(v)),
+            Some(v) => s.serialize_some(&Packed(v)),
             None => s.serialize_none(),
         }
     }
@@ -154,14 +194,14 @@ pub mod opt_f64s {
 pub mod pairs {
     use super::*;
 
-    /// The pairs' little-endian bytes, in base64.
+    /// The pairs' little-endian bytes, in base64 (themselves for a binary format).
     pub fn serialize<S: Serializer>(v: &VecDeque<(f64, f64)>, s: S) -> Result<S::Ok, S::Error> {
         let mut bytes = Vec::with_capacity(16 * v.len());
         for (a, b) in v {
             bytes.extend_from_slice(&a.to_le_bytes());
             bytes.extend_from_slice(&b.to_le_bytes());
         }
-        s.serialize_str(&STANDARD.encode(bytes))
+        put(&bytes, s)
     }
 
     /// Base64 of little-endian bytes, or a sequence of pairs.
@@ -173,14 +213,12 @@ pub mod pairs {
                 f.write_str("base64 of f64 pairs, or a sequence of pairs")
             }
             fn visit_str<E: de::Error>(self, s: &str) -> Result<Self::Value, E> {
-                let f = |c: &[u8]| {
-                    let mut b = [0u8; 8];
-                    b.copy_from_slice(c);
-                    f64::from_le_bytes(b)
-                };
-                Ok(decode::<E>(s, 16)?
-                    .chunks_exact(16)
-                    .map(|c| (f(&c[..8]), f(&c[8..])))
+                self.visit_bytes(&decode::<E>(s, 16)?)
+            }
+            fn visit_bytes<E: de::Error>(self, b: &[u8]) -> Result<Self::Value, E> {
+                whole::<E>(b, 16)?;
+                Ok(b.chunks_exact(16)
+                    .map(|c| (f64_of(&c[..8]), f64_of(&c[8..])))
                     .collect())
             }
             fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Self::Value, A::Error> {
@@ -262,5 +300,51 @@ mod tests {
         for bad in [r#"{"a": "!!", "b": ""}"#, r#"{"a": "AAA=", "b": ""}"#] {
             assert!(serde_json::from_str::<Both>(bad).is_err(), "{bad}");
         }
+    }
+
+    #[test]
+    fn a_binary_format_gets_the_bytes_themselves() {
+        #[derive(Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+        struct All {
+            #[serde(with = "f32s")]
+            a: Vec<f32>,
+            #[serde(with = "pairs")]
+            b: VecDeque<(f64, f64)>,
+            #[serde(with = "f64s")]
+            c: Vec<f64>,
+            #[serde(with = "opt_f64s")]
+            d: Option<Vec<f64>>,
+        }
+        let v = All {
+            a: vec![0.1, f32::MIN_POSITIVE],
+            b: VecDeque::from(vec![(1.0 / 7.0, -0.0)]),
+            c: vec![1e-310, f64::NAN],
+            d: Some(vec![-2.5]),
+        };
+        let mut cbor = Vec::new();
+        ciborium::into_writer(&v, &mut cbor).expect("cbor");
+        // the fields' names and 4 + 8 + 16 + 8 + 16 bytes of numbers, with their headers
+        assert!(cbor.len() < 70, "{} bytes: not base64", cbor.len());
+        let back: All = ciborium::from_reader(cbor.as_slice()).expect("read");
+        assert_eq!(back.a, v.a);
+        assert_eq!(back.b, v.b);
+        assert_eq!(
+            back.c.iter().map(|x| x.to_bits()).collect::<Vec<_>>(),
+            v.c.iter().map(|x| x.to_bits()).collect::<Vec<_>>()
+        );
+        assert_eq!(back.d, v.d);
+        // a partial value is refused in bytes as in text
+        use ciborium::Value as C;
+        let field = |k: &str, v: C| (C::Text(k.into()), v);
+        let cut = C::Map(vec![
+            field("a", C::Bytes(vec![0, 0, 0])),
+            field("b", C::Bytes(Vec::new())),
+            field("c", C::Bytes(Vec::new())),
+            field("d", C::Null),
+        ]);
+        let mut bytes = Vec::new();
+        ciborium::into_writer(&cut, &mut bytes).expect("cbor");
+        let e = ciborium::from_reader::<All, _>(bytes.as_slice()).expect_err("3 bytes");
+        assert!(e.to_string().contains("partial value"), "{e}");
     }
 }

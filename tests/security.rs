@@ -20,7 +20,7 @@ use driftless::server::tls::make::Ca;
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{rt, start, start_tls};
+use common::{metric, rt, start, start_tls};
 
 /// Certificates, a token-signing key and its JWKS, in a temporary folder.
 struct Keys {
@@ -158,13 +158,6 @@ fn session(id: &str) -> pb::SessionRef {
     pb::SessionRef {
         session_id: id.into(),
     }
-}
-
-fn metric(text: &str, name_and_labels: &str) -> f64 {
-    text.lines()
-        .find_map(|l| l.strip_prefix(name_and_labels))
-        .and_then(|v| v.trim().parse().ok())
-        .unwrap_or_else(|| panic!("{name_and_labels} missing from\n{text}"))
 }
 
 #[test]

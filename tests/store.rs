@@ -17,7 +17,7 @@ use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{Live, Redis, Server, redis, rt, start};
+use common::{Live, Redis, Server, metric, redis, rt, start};
 
 /// A snapshot key file that the replicas share.
 fn keys(dir: &Path) -> PathBuf {
@@ -163,6 +163,17 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
         }
         let stored = stored.expect("the store holds the session");
         assert_eq!(stored, all[kill_at].0, "the write after the pause");
+        // the first write put the delay's logs, the later ones appended to them
+        let text = ureq::get(format!("{}/metrics", a.http))
+            .call()
+            .expect("metrics")
+            .body_mut()
+            .read_to_string()
+            .expect("text");
+        assert!(
+            metric(&text, "driftless_store_appends_total") >= 1.0,
+            "{text}"
+        );
         a.child.kill().expect("SIGKILL");
         a.child.wait().expect("killed");
 

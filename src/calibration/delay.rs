@@ -104,6 +104,22 @@ impl DelayEstimator {
         }
     }
 
+    /// The two histories, gyro then onboard, oldest first: a session store keeps them
+    /// as logs that only grow, apart from the snapshot's other state
+    /// (`session/stored.rs`).
+    pub fn take_histories(&mut self) -> [VecDeque<(f64, f64)>; 2] {
+        [
+            std::mem::take(&mut self.gyro),
+            std::mem::take(&mut self.onboard),
+        ]
+    }
+
+    /// Puts back histories that [`DelayEstimator::take_histories`] took.
+    pub fn set_histories(&mut self, [gyro, onboard]: [VecDeque<(f64, f64)>; 2]) {
+        self.gyro = gyro;
+        self.onboard = onboard;
+    }
+
     /// The latest estimate, if the car has turned enough for one.
     pub fn estimate(&self) -> Option<DelayEstimate> {
         self.estimate

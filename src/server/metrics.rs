@@ -60,11 +60,14 @@ pub fn live_streams(delta: f64) {
 }
 
 /// One snapshot written to the session store (or not).
-pub fn store_write(bytes: usize, took: Duration, ok: bool) {
+pub fn store_write(bytes: usize, appended: bool, took: Duration, ok: bool) {
     let outcome = if ok { "ok" } else { "failed" };
     metrics::counter!("driftless_store_writes_total", "outcome" => outcome).increment(1);
     if ok {
         metrics::counter!("driftless_store_written_bytes_total").increment(bytes as u64);
+        if appended {
+            metrics::counter!("driftless_store_appends_total").increment(1);
+        }
     }
     metrics::histogram!("driftless_store_write_seconds").record(took.as_secs_f64());
 }
@@ -119,6 +122,12 @@ pub fn describe() {
         metrics::Unit::Bytes,
         "Bytes of the snapshots written to the session store"
     );
+    metrics::describe_counter!(
+        "driftless_store_appends_total",
+        "Snapshot writes that appended to the delay's logs in the store instead of \
+         writing them anew (`docs/service.md`)"
+    );
+    metrics::counter!("driftless_store_appends_total").absolute(0);
     metrics::describe_histogram!(
         "driftless_store_write_seconds",
         metrics::Unit::Seconds,

@@ -8,7 +8,9 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::session::{ManagerError, OpenSpec, SessionInfo, SessionManager, VehicleCalibration};
+use crate::session::{
+    ManagerError, OpenSpec, SessionInfo, SessionManager, StoredWrite, VehicleCalibration,
+};
 
 use super::store::{Cadence, Store};
 
@@ -54,9 +56,25 @@ impl Persist {
         let mut loaded = false;
         if !spec.fresh && spec.snapshot.is_empty() && !self.manager.is_live(&vehicle) {
             match store.snapshot(&vehicle).await {
-                Ok(Some(bytes)) => {
-                    spec.snapshot = bytes;
-                    loaded = true;
+                Ok(Some(stored)) => {
+                    let [gyro, onboard] = &stored.logs;
+                    match self
+                        .manager
+                        .join_stored(&vehicle, &stored.head, [gyro, onboard])
+                    {
+                        Ok(bytes) => {
+                            spec.snapshot = bytes;
+                            loaded = true;
+                        }
+                        // the vehicle starts anew rather than not at all
+                        Err(reason) => {
+                            super::metrics::store_load("unusable");
+                            tracing::warn!(
+                                "{vehicle}: its stored snapshot does not load here ({reason}): \
+                                 opening anew"
+                            );
+                        }
+                    }
                 }
                 Ok(None) => super::metrics::store_load("none"),
                 // the vehicle starts anew rather than not at all
@@ -117,12 +135,19 @@ impl Persist {
                 Ok((info, taken)) => {
                     let (store, cadence, id) =
                         (store.clone(), self.cadence.clone(), id.to_string());
+                    let marks = cadence.marks(&id);
                     tokio::spawn(async move {
-                        let done = match tokio::task::spawn_blocking(move || taken.encode()).await {
-                            Ok(bytes) => write(&store, &info, &bytes).await,
-                            Err(_) => false,
+                        let encoded = tokio::task::spawn_blocking(move || {
+                            taken.encode_stored(marks.as_ref())
+                        })
+                        .await;
+                        let done = match encoded {
+                            Ok(w) => write(&store, &info, &w)
+                                .await
+                                .then_some((info.acknowledged_t, w.marks)),
+                            Err(_) => None,
                         };
-                        cadence.end(&id, done.then_some(info.acknowledged_t));
+                        cadence.end(&id, done);
                     });
                 }
                 Err(_) => self.cadence.end(id, None),
@@ -142,10 +167,14 @@ impl Persist {
             }
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        let done = match self.manager.with(id, |m| (m.info(), m.snapshot())) {
-            Ok((info, bytes)) => write(store, &info, &bytes)
-                .await
-                .then_some(info.acknowledged_t),
+        let marks = self.cadence.marks(id);
+        let done = match self.manager.with(id, |m| (m.info(), m.take_snapshot())) {
+            Ok((info, taken)) => {
+                let w = taken.encode_stored(marks.as_ref());
+                write(store, &info, &w)
+                    .await
+                    .then_some((info.acknowledged_t, w.marks))
+            }
             Err(_) => None,
         };
         self.cadence.end(id, done);
@@ -209,10 +238,10 @@ impl Persist {
 }
 
 /// Writes one snapshot; whether it was stored.
-async fn write(store: &Store, info: &SessionInfo, bytes: &[u8]) -> bool {
+async fn write(store: &Store, info: &SessionInfo, w: &StoredWrite) -> bool {
     let started = Instant::now();
-    let out = store.put_snapshot(&info.vehicle_id, bytes).await;
-    super::metrics::store_write(bytes.len(), started.elapsed(), out.is_ok());
+    let out = store.put_snapshot(&info.vehicle_id, w).await;
+    super::metrics::store_write(w.bytes(), w.append, started.elapsed(), out.is_ok());
     match out {
         Ok(()) => true,
         Err(e) => {

@@ -3,15 +3,20 @@
 //! another one. The snapshots are the servers' own signed bytes (`session/snapshot.rs`):
 //! the store holds them and checks nothing; the replica that loads one checks it.
 //!
-//! Keys carry the vehicle id in a hash tag (`driftless:{VEHICLE}:snapshot`), so that
-//! a vehicle's keys share a slot of a Redis Cluster. A snapshot lives as long as an idle
-//! session would (`idle_timeout_s`); a calibration lives until Redis evicts it.
+//! A snapshot is kept as a head and two logs that each write appends to
+//! (`session/stored.rs`): `driftless:{VEHICLE}:snapshot` and
+//! `driftless:{VEHICLE}:log:gyro`, `...:log:onboard`, written together in one
+//! transaction. Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
+//! a slot of a Redis Cluster. A snapshot lives as long as an idle session would
+//! (`idle_timeout_s`); a calibration lives until Redis evicts it.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use redis::AsyncCommands;
+
+use crate::session::{LOG_NAMES, LogMarks, StoredWrite};
 use redis::aio::{ConnectionManager, ConnectionManagerConfig};
 
 /// A store that did not answer, or answered wrong.
@@ -23,6 +28,15 @@ impl From<redis::RedisError> for StoreError {
     fn from(e: redis::RedisError) -> Self {
         StoreError(e.to_string())
     }
+}
+
+/// What the store keeps of a vehicle's snapshot.
+#[derive(Debug, Clone)]
+pub struct Stored {
+    /// The signed head.
+    pub head: Vec<u8>,
+    /// Its logs, in [`LOG_NAMES`]' order.
+    pub logs: [Vec<u8>; 2],
 }
 
 /// The Redis session store.
@@ -41,6 +55,10 @@ impl std::fmt::Debug for Store {
 
 fn snapshot_key(vehicle: &str) -> String {
     format!("driftless:{{{vehicle}}}:snapshot")
+}
+
+fn log_key(vehicle: &str, log: &str) -> String {
+    format!("driftless:{{{vehicle}}}:log:{log}")
 }
 
 fn calibration_key(vehicle: &str) -> String {
@@ -62,32 +80,67 @@ impl Store {
         Ok(Store { con, ttl })
     }
 
-    /// Stores a vehicle's snapshot over its previous one.
-    pub async fn put_snapshot(&self, vehicle: &str, bytes: &[u8]) -> Result<(), StoreError> {
+    /// Stores a write of a vehicle's snapshot over its previous one: the head, and its
+    /// logs appended to or replaced, at once.
+    pub async fn put_snapshot(&self, vehicle: &str, w: &StoredWrite) -> Result<(), StoreError> {
         let mut con = self.con.clone();
         let ms = u64::try_from(self.ttl.as_millis())
             .unwrap_or(u64::MAX)
             .max(1);
-        let () = redis::cmd("SET")
+        let mut pipe = redis::pipe();
+        pipe.atomic();
+        pipe.cmd("SET")
             .arg(snapshot_key(vehicle))
-            .arg(bytes)
+            .arg(&w.head)
             .arg("PX")
             .arg(ms)
-            .query_async(&mut con)
-            .await?;
+            .ignore();
+        for (name, bytes) in LOG_NAMES.iter().zip(&w.logs) {
+            let key = log_key(vehicle, name);
+            if !w.append {
+                pipe.cmd("SET")
+                    .arg(&key)
+                    .arg(bytes)
+                    .arg("PX")
+                    .arg(ms)
+                    .ignore();
+                continue;
+            }
+            if !bytes.is_empty() {
+                pipe.cmd("APPEND").arg(&key).arg(bytes).ignore();
+            }
+            pipe.cmd("PEXPIRE").arg(&key).arg(ms).ignore();
+        }
+        let () = pipe.query_async(&mut con).await?;
         Ok(())
     }
 
-    /// A vehicle's latest snapshot, if the store has one.
-    pub async fn snapshot(&self, vehicle: &str) -> Result<Option<Vec<u8>>, StoreError> {
+    /// A vehicle's latest snapshot, if the store has one: its head and its logs (empty
+    /// where the store has none).
+    pub async fn snapshot(&self, vehicle: &str) -> Result<Option<Stored>, StoreError> {
         let mut con = self.con.clone();
-        Ok(con.get(snapshot_key(vehicle)).await?)
+        let [head, gyro, onboard]: [Option<Vec<u8>>; 3] = redis::pipe()
+            .get(snapshot_key(vehicle))
+            .get(log_key(vehicle, LOG_NAMES[0]))
+            .get(log_key(vehicle, LOG_NAMES[1]))
+            .query_async(&mut con)
+            .await?;
+        Ok(head.map(|head| Stored {
+            head,
+            logs: [gyro.unwrap_or_default(), onboard.unwrap_or_default()],
+        }))
     }
 
     /// Forgets a vehicle's snapshot (its session was closed: the next one starts anew).
     pub async fn remove_snapshot(&self, vehicle: &str) -> Result<(), StoreError> {
         let mut con = self.con.clone();
-        let _: usize = con.del(snapshot_key(vehicle)).await?;
+        let _: usize = con
+            .del(&[
+                snapshot_key(vehicle),
+                log_key(vehicle, LOG_NAMES[0]),
+                log_key(vehicle, LOG_NAMES[1]),
+            ])
+            .await?;
         Ok(())
     }
 
@@ -123,6 +176,9 @@ struct Written {
     stored_t: Option<f64>,
     /// A write is under way.
     busy: bool,
+    /// What the store's logs hold after the last write (`None`: unknown, the next
+    /// write replaces them).
+    marks: Option<LogMarks>,
 }
 
 impl Cadence {
@@ -168,14 +224,22 @@ impl Cadence {
         self.lock().get(session).and_then(|w| w.at)
     }
 
-    /// A write begun by [`Cadence::begin`] ended; `stored_t` where it succeeded.
-    pub fn end(&self, session: &str, stored_t: Option<Option<f64>>) {
+    /// A write begun by [`Cadence::begin`] ended: where it succeeded, the newest sample
+    /// time it stored and what its logs hold.
+    pub fn end(&self, session: &str, stored: Option<(Option<f64>, LogMarks)>) {
         if let Some(w) = self.lock().get_mut(session) {
             w.busy = false;
-            if let Some(t) = stored_t {
+            // a failed write may or may not have reached the store
+            w.marks = stored.map(|(_, m)| m);
+            if let Some((t, _)) = stored {
                 w.stored_t = t;
             }
         }
+    }
+
+    /// What the store's logs of `session` hold, as far as this server knows.
+    pub fn marks(&self, session: &str) -> Option<LogMarks> {
+        self.lock().get(session).and_then(|w| w.marks)
     }
 
     /// The newest sample time the store holds of `session`.
@@ -212,16 +276,22 @@ mod tests {
         let t0 = Instant::now();
         assert!(c.begin("a", t0), "never written: due");
         assert!(!c.begin("a", t0 + Duration::from_secs(2)), "one under way");
-        c.end("a", Some(Some(12.5)));
+        c.end("a", Some((Some(12.5), LogMarks::default())));
+        assert_eq!(c.marks("a"), Some(LogMarks::default()));
         assert_eq!(c.stored_t("a"), Some(12.5));
         assert!(!c.begin("a", t0 + Duration::from_millis(900)), "not yet");
         assert!(c.begin("a", t0 + Duration::from_secs(1)));
         // a failed write keeps what the store had
         c.end("a", None);
         assert_eq!(c.stored_t("a"), Some(12.5));
+        assert_eq!(
+            c.marks("a"),
+            None,
+            "its logs are unknown: written anew next"
+        );
         assert!(c.begin("b", t0), "sessions are their own");
         assert!(c.close("b"), "closed with its write under way");
-        c.end("b", Some(Some(1.0)));
+        c.end("b", Some((Some(1.0), LogMarks::default())));
         assert!(!c.close("b"), "and none after it ended");
         assert!(
             !c.begin("b", t0 + Duration::from_secs(9)),
@@ -235,6 +305,7 @@ mod tests {
     #[test]
     fn keys_put_a_vehicles_keys_in_one_cluster_slot() {
         assert_eq!(snapshot_key("car-7"), "driftless:{car-7}:snapshot");
+        assert_eq!(log_key("car-7", "gyro"), "driftless:{car-7}:log:gyro");
         assert_eq!(calibration_key("car-7"), "driftless:{car-7}:calibration");
     }
 }

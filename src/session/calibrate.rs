@@ -126,6 +126,11 @@ impl Calibration {
         self.delay.commit();
     }
 
+    /// The onboard delay's estimator.
+    pub fn delay_mut(&mut self) -> &mut DelayEstimator {
+        &mut self.delay
+    }
+
     /// True while the mount is estimated and not yet good enough to start the filter on.
     pub fn waiting_for_mount(&self) -> bool {
         self.aligner.is_some() && self.mount.is_none()

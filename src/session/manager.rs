@@ -80,6 +80,15 @@ pub struct Managed {
     owner: Option<String>,
     /// What the live view shows of it.
     trace: Trace,
+    /// Which run of the session this is: a reset and a restore begin another.
+    generation: u64,
+}
+
+/// A run of a session no other run in this process has: a store's logs continue only
+/// the run that wrote them (`stored.rs`).
+fn next_generation() -> u64 {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+    NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed)
 }
 
 impl std::fmt::Debug for Managed {
@@ -194,6 +203,7 @@ impl Managed {
             &self.session,
             &self.feed,
             &self.rejected,
+            self.generation,
         )
     }
 
@@ -207,6 +217,7 @@ impl Managed {
         self.session.restore(&doc.session).map_err(bad)?;
         self.feed = doc.feed;
         self.rejected = doc.rejected;
+        self.generation = next_generation();
         Ok(())
     }
 
@@ -225,6 +236,7 @@ impl Managed {
         self.session = build(&self.spec, registry, &self.info.source, &self.fallback)?;
         self.feed.clear();
         self.trace.clear();
+        self.generation = next_generation();
         Ok(())
     }
 
@@ -406,6 +418,17 @@ impl SessionManager {
         }
     }
 
+    /// The whole snapshot of what a session store kept of `vehicle_id` (a head and its
+    /// logs, `stored.rs`), checked under this server's keys; an open continues from it.
+    pub fn join_stored(
+        &self,
+        vehicle_id: &str,
+        head: &[u8],
+        logs: [&[u8]; 2],
+    ) -> Result<Vec<u8>, String> {
+        super::stored::join(head, logs, &self.keys, vehicle_id, &self.limits.feed)
+    }
+
     /// The limits.
     pub fn limits(&self) -> &ManagerLimits {
         &self.limits
@@ -501,6 +524,7 @@ impl SessionManager {
             keys: self.keys.clone(),
             owner: owner.map(|(who, _)| who),
             trace: Trace::default(),
+            generation: next_generation(),
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);
@@ -713,6 +737,7 @@ mod tests {
             keys: Arc::new(SnapshotKeys::random().expect("key")),
             owner: None,
             trace: Trace::default(),
+            generation: next_generation(),
         }
     }
 
@@ -1024,5 +1049,123 @@ mod tests {
         assert!(store.get("b").is_none(), "b was stored least recently");
         assert!(store.get("a").is_some() && store.get("c").is_some());
         assert_eq!(store.by_vehicle.len(), store.order.len());
+    }
+
+    /// What the store keeps of `m` at a write after `previous`, folded into `logs` as the
+    /// store's transaction would.
+    fn stored_write(
+        m: &Managed,
+        previous: Option<&super::super::LogMarks>,
+        logs: &mut [Vec<u8>; 2],
+    ) -> super::super::StoredWrite {
+        let w = m.take_snapshot().encode_stored(previous);
+        for (log, bytes) in logs.iter_mut().zip(&w.logs) {
+            if !w.append {
+                log.clear();
+            }
+            log.extend_from_slice(bytes);
+        }
+        w
+    }
+
+    fn join(m: &Managed, head: &[u8], logs: &[Vec<u8>; 2]) -> Result<Vec<u8>, String> {
+        super::super::stored::join(
+            head,
+            [&logs[0], &logs[1]],
+            &m.keys,
+            &m.info.vehicle_id,
+            &m.limits,
+        )
+    }
+
+    #[test]
+    fn a_store_keeps_a_head_and_logs_that_grow_and_they_join_to_the_sessions_snapshot() {
+        let mut m = driving(config());
+        let mut t = 0.0;
+        let feed = |m: &mut Managed, seconds: f64, t: &mut f64| {
+            while *t < seconds - 1e-9 {
+                m.push(tenth(*t)).expect("a good batch");
+                *t += 0.1;
+            }
+        };
+        feed(&mut m, 3.0, &mut t);
+        let mut logs: [Vec<u8>; 2] = Default::default();
+        let first = stored_write(&m, None, &mut logs);
+        assert!(!first.append, "nothing to append to");
+        assert_eq!(join(&m, &first.head, &logs), Ok(m.snapshot()));
+        let mut marks = first.marks;
+        let mut largest = 0;
+        for second in 4..=60 {
+            feed(&mut m, second as f64, &mut t);
+            let w = stored_write(&m, Some(&marks), &mut logs);
+            marks = w.marks;
+            // the whole snapshot, to the byte, from a head and a second of new samples
+            assert_eq!(join(&m, &w.head, &logs), Ok(m.snapshot()), "at {second} s");
+            if w.append {
+                // 100 gyro and 50 onboard samples of 16 bytes, and a record's count
+                assert_eq!(w.logs[0].len(), 4 + 100 * 16, "at {second} s");
+                assert_eq!(w.logs[1].len(), 4 + 50 * 16, "at {second} s");
+                // once the history is whole, most of a snapshot is not sent again
+                if second > 25 {
+                    let whole = m.snapshot().len();
+                    assert!(
+                        w.bytes() < whole / 3,
+                        "at {second} s: {} of {whole}",
+                        w.bytes()
+                    );
+                }
+            }
+            largest = largest.max(logs[0].len());
+        }
+        // 20.3 s of history live: written anew before the log holds twice that
+        assert!(largest <= 2 * 2030 * 16 + 4 * 60, "{largest} bytes");
+        assert!(largest > 2030 * 16, "{largest} bytes: it was appended to");
+        // a reset is another run: its logs are written anew
+        m.reset(&SourceRegistry::new(Default::default()))
+            .expect("reset");
+        feed(&mut m, 62.0, &mut t);
+        let w = stored_write(&m, Some(&marks), &mut logs);
+        assert!(
+            !w.append,
+            "a reset's histories do not continue the last run's"
+        );
+        assert_eq!(join(&m, &w.head, &logs), Ok(m.snapshot()));
+    }
+
+    #[test]
+    fn a_stored_log_changed_cut_or_stale_is_refused_and_a_head_alone_opens_nothing() {
+        let mut m = driving(config());
+        for k in 0..30 {
+            m.push(tenth(0.1 * k as f64)).expect("a good batch");
+        }
+        let mut logs: [Vec<u8>; 2] = Default::default();
+        let first = stored_write(&m, None, &mut logs);
+        let stale = logs.clone();
+        for k in 30..40 {
+            m.push(tenth(0.1 * k as f64)).expect("a good batch");
+        }
+        let w = stored_write(&m, Some(&first.marks), &mut logs);
+        assert!(w.append);
+        join(&m, &w.head, &logs).expect("as written");
+        let mut changed = logs.clone();
+        changed[1][100] ^= 1;
+        let e = join(&m, &w.head, &changed).expect_err("a changed sample");
+        assert!(e.contains("log onboard: not the log"), "{e}");
+        let mut cut = logs.clone();
+        cut[0].truncate(cut[0].len() - 16);
+        let e = join(&m, &w.head, &cut).expect_err("cut short");
+        assert!(e.contains("log gyro: a record cut short"), "{e}");
+        let e = join(&m, &w.head, &stale).expect_err("the write before's logs");
+        assert!(e.contains("not the log"), "{e}");
+        let e = join(&m, &w.head, &[Vec::new(), Vec::new()]).expect_err("no logs");
+        assert!(e.contains("not the log"), "{e}");
+        // the head is signed as every snapshot is
+        let mut head = w.head.clone();
+        let at = head.len() - 20;
+        head[at] = if head[at] == b'1' { b'2' } else { b'1' };
+        assert!(join(&m, &head, &logs).is_err(), "a changed head");
+        // and is not a snapshot a client may open from
+        let e = m.restore(&w.head).expect_err("a head alone");
+        assert!(e.to_string().contains("session store's head"), "{e}");
     }
 }

@@ -69,6 +69,13 @@ pub struct SessionSnapshot {
     last_onboard: Option<f64>,
 }
 
+impl SessionSnapshot {
+    /// The onboard delay's estimator, whose histories a session store keeps apart.
+    pub(super) fn delay_mut(&mut self) -> &mut crate::calibration::DelayEstimator {
+        self.calibration.delay_mut()
+    }
+}
+
 impl Session {
     /// The session's changing state.
     pub fn snapshot(&self) -> SessionSnapshot {
@@ -168,10 +175,14 @@ impl Session {
 /// its newest GNSS fix and its rejection counters.
 #[derive(Debug, Deserialize)]
 pub(super) struct Document {
-    vehicle_id: String,
+    pub(super) vehicle_id: String,
     pub(super) session: SessionSnapshot,
     pub(super) feed: Feed,
     pub(super) rejected: BTreeMap<String, u64>,
+    /// A session store's head: the delay's histories are in logs beside it
+    /// (`stored.rs`), and here only what they must hold.
+    #[serde(default)]
+    pub(super) logs: Option<[super::stored::LogRef; 2]>,
 }
 
 /// The envelope of the bytes: the body exactly as signed.
@@ -242,21 +253,53 @@ impl SnapshotKeys {
 
     /// The MAC of `body` under the signing key (hex).
     pub fn sign(&self, body: &[u8]) -> String {
+        hex::encode(self.tag(body))
+    }
+
+    /// The MAC of `body` under the signing key.
+    fn tag(&self, body: &[u8]) -> [u8; 32] {
         let mut m = Self::mac(&self.0[0]);
         m.update(body);
-        hex::encode(m.finalize().into_bytes())
+        m.finalize().into_bytes().into()
+    }
+
+    /// The key of a session store's heads derived from `key`: their MAC is BLAKE3's
+    /// keyed hash, which takes a third of SHA-256's time on the 40 kB a store writes
+    /// of every vehicle every second (`stored.rs`).
+    fn head_key(key: &[u8]) -> [u8; 32] {
+        blake3::derive_key("driftless session store head MAC 1", key)
+    }
+
+    /// The MAC of a store's head `body` under the signing key.
+    pub(super) fn head_tag(&self, body: &[u8]) -> [u8; 32] {
+        *blake3::keyed_hash(&Self::head_key(&self.0[0]), body).as_bytes()
+    }
+
+    /// Whether `tag` is the MAC of a store's head `body` under one of the keys (in
+    /// constant time per key).
+    pub(super) fn verify_head_tag(&self, body: &[u8], tag: &[u8]) -> bool {
+        let Ok(tag) = <[u8; 32]>::try_from(tag) else {
+            return false;
+        };
+        let tag = blake3::Hash::from_bytes(tag);
+        self.0
+            .iter()
+            .any(|k| blake3::keyed_hash(&Self::head_key(k), body) == tag)
     }
 
     /// Whether `mac` (hex) is the HMAC of `body` under one of the keys (in constant
     /// time per key).
     fn verify(&self, body: &[u8], mac: &str) -> bool {
-        let Ok(tag) = hex::decode(mac) else {
-            return false;
-        };
+        hex::decode(mac).is_ok_and(|tag| self.verify_tag(body, &tag))
+    }
+
+    /// Whether `tag` is the HMAC of `body` under one of the keys (in constant time per
+    /// key).
+    fn verify_tag(&self, body: &[u8], tag: &[u8]) -> bool {
         self.0.iter().any(|k| {
             let mut m = Self::mac(k);
             m.update(body);
-            m.verify_slice(&tag).is_ok()
+            m.verify_slice(tag).is_ok()
         })
     }
 }
@@ -273,11 +316,17 @@ const ENCODED_CAPACITY: usize = 160 * 1024;
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct TakenSnapshot {
     #[serde(skip)]
-    keys: std::sync::Arc<SnapshotKeys>,
-    vehicle_id: String,
-    session: SessionSnapshot,
-    feed: Feed,
-    rejected: BTreeMap<String, u64>,
+    pub(super) keys: std::sync::Arc<SnapshotKeys>,
+    pub(super) vehicle_id: String,
+    pub(super) session: SessionSnapshot,
+    pub(super) feed: Feed,
+    pub(super) rejected: BTreeMap<String, u64>,
+    /// Which run of the session it is of: a reset or a restore begins another, whose
+    /// histories do not continue the last one's (`stored.rs`).
+    #[serde(skip)]
+    pub(super) generation: u64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub(super) logs: Option<[super::stored::LogRef; 2]>,
 }
 
 impl TakenSnapshot {
@@ -317,6 +366,7 @@ pub(super) fn take(
     session: &Session,
     feed: &Feed,
     rejected: &BTreeMap<String, u64>,
+    generation: u64,
 ) -> TakenSnapshot {
     TakenSnapshot {
         keys: keys.clone(),
@@ -324,6 +374,8 @@ pub(super) fn take(
         session: session.snapshot(),
         feed: feed.clone(),
         rejected: rejected.clone(),
+        generation,
+        logs: None,
     }
 }
 
@@ -342,14 +394,41 @@ fn encode(
         session,
         feed,
         rejected,
+        0,
     )
     .encode()
 }
 
 /// Reads [`encode`]'s bytes for `vehicle_id`: the format, the HMAC under one of `keys`,
 /// the vehicle and the feed's bounds; the error says what is wrong (never echoing the
-/// bytes). The session's own state is checked as it is restored.
+/// bytes). The session's own state is checked as it is restored. A session store's
+/// head is refused: without its logs it is not the whole state.
 pub(super) fn decode(
+    bytes: &[u8],
+    keys: &SnapshotKeys,
+    vehicle_id: &str,
+    limits: &FeedLimits,
+) -> Result<Document, String> {
+    if bytes.starts_with(super::stored::MAGIC) {
+        return Err(
+            "it is a session store's head, not a whole snapshot (GetSession \
+                    gives one)"
+                .into(),
+        );
+    }
+    let doc = decode_any(bytes, keys, vehicle_id, limits)?;
+    if doc.logs.is_some() {
+        return Err(
+            "it is a session store's head, not a whole snapshot (GetSession \
+                    gives one)"
+                .into(),
+        );
+    }
+    Ok(doc)
+}
+
+/// [`decode`], heads of a session store included.
+pub(super) fn decode_any(
     bytes: &[u8],
     keys: &SnapshotKeys,
     vehicle_id: &str,
@@ -379,6 +458,15 @@ pub(super) fn decode(
         let e = e.to_string();
         e.chars().take(200).collect::<String>()
     })?;
+    checked(doc, vehicle_id, limits)
+}
+
+/// A signed document's checks beyond its signature: its vehicle and its feed's bounds.
+pub(super) fn checked(
+    doc: Document,
+    vehicle_id: &str,
+    limits: &FeedLimits,
+) -> Result<Document, String> {
     if doc.vehicle_id != vehicle_id {
         return Err("it is another vehicle's snapshot".into());
     }

@@ -227,3 +227,11 @@ pub fn fixture(name: &str) -> driftless::drive::Drive {
     )
     .expect("fixture drive")
 }
+
+/// A sample of the Prometheus text `text`: the value after `name_and_labels`.
+pub fn metric(text: &str, name_and_labels: &str) -> f64 {
+    text.lines()
+        .find_map(|l| l.strip_prefix(name_and_labels))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or_else(|| panic!("{name_and_labels} missing from\n{text}"))
+}
