@@ -57,11 +57,8 @@ impl Persist {
         if !spec.fresh && spec.snapshot.is_empty() && !self.manager.is_live(&vehicle) {
             match store.snapshot(&vehicle).await {
                 Ok(Some(stored)) => {
-                    let [gyro, onboard] = &stored.logs;
-                    match self
-                        .manager
-                        .join_stored(&vehicle, &stored.head, [gyro, onboard])
-                    {
+                    let logs = stored.logs.each_ref().map(Vec::as_slice);
+                    match self.manager.join_stored(&vehicle, &stored.head, logs) {
                         Ok(bytes) => {
                             spec.snapshot = bytes;
                             loaded = true;

@@ -5,8 +5,8 @@
 //!
 //! A snapshot is kept as a head and two logs that each write appends to
 //! (`session/stored.rs`): `driftless:{VEHICLE}:snapshot` and
-//! `driftless:{VEHICLE}:log:gyro`, `...:log:onboard`, written together in one
-//! transaction. Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
+//! `driftless:{VEHICLE}:log:gyro`, `...:log:onboard`, `...:log:journal`, written
+//! together in one transaction. Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
 //! a slot of a Redis Cluster. A snapshot lives as long as an idle session would
 //! (`idle_timeout_s`); a calibration lives until Redis evicts it.
 
@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 
 use redis::AsyncCommands;
 
-use crate::session::{LOG_NAMES, LogMarks, StoredWrite};
+use crate::session::{LOG_NAMES, LOGS, LogMarks, StoredWrite};
 use redis::aio::{ConnectionManager, ConnectionManagerConfig};
 
 /// A store that did not answer, or answered wrong.
@@ -36,7 +36,7 @@ pub struct Stored {
     /// The signed head.
     pub head: Vec<u8>,
     /// Its logs, in [`LOG_NAMES`]' order.
-    pub logs: [Vec<u8>; 2],
+    pub logs: [Vec<u8>; LOGS],
 }
 
 /// The Redis session store.
@@ -119,28 +119,24 @@ impl Store {
     /// where the store has none).
     pub async fn snapshot(&self, vehicle: &str) -> Result<Option<Stored>, StoreError> {
         let mut con = self.con.clone();
-        let [head, gyro, onboard]: [Option<Vec<u8>>; 3] = redis::pipe()
-            .get(snapshot_key(vehicle))
-            .get(log_key(vehicle, LOG_NAMES[0]))
-            .get(log_key(vehicle, LOG_NAMES[1]))
-            .query_async(&mut con)
-            .await?;
+        let mut pipe = redis::pipe();
+        pipe.get(snapshot_key(vehicle));
+        for name in LOG_NAMES {
+            pipe.get(log_key(vehicle, name));
+        }
+        let [head, logs @ ..]: [Option<Vec<u8>>; 1 + LOGS] = pipe.query_async(&mut con).await?;
         Ok(head.map(|head| Stored {
             head,
-            logs: [gyro.unwrap_or_default(), onboard.unwrap_or_default()],
+            logs: logs.map(Option::unwrap_or_default),
         }))
     }
 
     /// Forgets a vehicle's snapshot (its session was closed: the next one starts anew).
     pub async fn remove_snapshot(&self, vehicle: &str) -> Result<(), StoreError> {
         let mut con = self.con.clone();
-        let _: usize = con
-            .del(&[
-                snapshot_key(vehicle),
-                log_key(vehicle, LOG_NAMES[0]),
-                log_key(vehicle, LOG_NAMES[1]),
-            ])
-            .await?;
+        let mut keys = vec![snapshot_key(vehicle)];
+        keys.extend(LOG_NAMES.iter().map(|name| log_key(vehicle, name)));
+        let _: usize = con.del(&keys).await?;
         Ok(())
     }
 

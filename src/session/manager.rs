@@ -424,7 +424,7 @@ impl SessionManager {
         &self,
         vehicle_id: &str,
         head: &[u8],
-        logs: [&[u8]; 2],
+        logs: [&[u8]; super::LOGS],
     ) -> Result<Vec<u8>, String> {
         super::stored::join(head, logs, &self.keys, vehicle_id, &self.limits.feed)
     }
@@ -1056,7 +1056,7 @@ mod tests {
     fn stored_write(
         m: &Managed,
         previous: Option<&super::super::LogMarks>,
-        logs: &mut [Vec<u8>; 2],
+        logs: &mut [Vec<u8>; super::super::LOGS],
     ) -> super::super::StoredWrite {
         let w = m.take_snapshot().encode_stored(previous);
         for (log, bytes) in logs.iter_mut().zip(&w.logs) {
@@ -1068,10 +1068,10 @@ mod tests {
         w
     }
 
-    fn join(m: &Managed, head: &[u8], logs: &[Vec<u8>; 2]) -> Result<Vec<u8>, String> {
+    fn join(m: &Managed, head: &[u8], logs: &[Vec<u8>; 3]) -> Result<Vec<u8>, String> {
         super::super::stored::join(
             head,
-            [&logs[0], &logs[1]],
+            logs.each_ref().map(Vec::as_slice),
             &m.keys,
             &m.info.vehicle_id,
             &m.limits,
@@ -1089,7 +1089,7 @@ mod tests {
             }
         };
         feed(&mut m, 3.0, &mut t);
-        let mut logs: [Vec<u8>; 2] = Default::default();
+        let mut logs: [Vec<u8>; 3] = Default::default();
         let first = stored_write(&m, None, &mut logs);
         assert!(!first.append, "nothing to append to");
         assert_eq!(join(&m, &first.head, &logs), Ok(m.snapshot()));
@@ -1138,7 +1138,7 @@ mod tests {
         for k in 0..30 {
             m.push(tenth(0.1 * k as f64)).expect("a good batch");
         }
-        let mut logs: [Vec<u8>; 2] = Default::default();
+        let mut logs: [Vec<u8>; 3] = Default::default();
         let first = stored_write(&m, None, &mut logs);
         let stale = logs.clone();
         for k in 30..40 {
@@ -1157,7 +1157,7 @@ mod tests {
         assert!(e.contains("log gyro: a record cut short"), "{e}");
         let e = join(&m, &w.head, &stale).expect_err("the write before's logs");
         assert!(e.contains("not the log"), "{e}");
-        let e = join(&m, &w.head, &[Vec::new(), Vec::new()]).expect_err("no logs");
+        let e = join(&m, &w.head, &Default::default()).expect_err("no logs");
         assert!(e.contains("not the log"), "{e}");
         // the head is signed as every snapshot is
         let mut head = w.head.clone();
@@ -1167,5 +1167,49 @@ mod tests {
         // and is not a snapshot a client may open from
         let e = m.restore(&w.head).expect_err("a head alone");
         assert!(e.to_string().contains("session store's head"), "{e}");
+    }
+
+    #[test]
+    fn the_journal_of_a_car_that_aligns_before_its_first_fix_is_a_log_that_grows_too() {
+        let mut m = driving(config());
+        let no_fix = |t0: f64| -> Vec<(usize, Sample)> {
+            tenth(t0)
+                .into_iter()
+                .map(|(_, s)| s)
+                .filter(|s| !matches!(s, Sample::Gnss(_)))
+                .enumerate()
+                .collect()
+        };
+        let mut logs: [Vec<u8>; 3] = Default::default();
+        let mut marks = None;
+        let mut last = None;
+        for k in 0..80 {
+            m.push(no_fix(0.1 * k as f64)).expect("a good batch");
+            if k % 10 == 9 {
+                let w = stored_write(&m, marks.as_ref(), &mut logs);
+                assert_eq!(join(&m, &w.head, &logs), Ok(m.snapshot()), "at batch {k}");
+                marks = Some(w.marks);
+                last = Some(w);
+            }
+        }
+        assert!(
+            m.session.aligning_since().is_some(),
+            "it aligns in a frame of its own"
+        );
+        let last = last.expect("written");
+        assert!(last.append, "a second of the journal appended");
+        assert!(
+            !last.logs[2].is_empty() && 4 * last.logs[2].len() < logs[2].len(),
+            "a second's {} bytes of the journal's {}",
+            last.logs[2].len(),
+            logs[2].len()
+        );
+        // the first fix ends the journal: the logs are written anew
+        m.push(tenth(8.0)).expect("a fix");
+        let w = stored_write(&m, marks.as_ref(), &mut logs);
+        assert_eq!(join(&m, &w.head, &logs), Ok(m.snapshot()));
+        if m.session.aligning_since().is_none() {
+            assert!(!w.append && logs[2].is_empty(), "no journal kept any more");
+        }
     }
 }

@@ -46,7 +46,7 @@ pub use snapshot::{SNAPSHOT_FORMAT, SessionSnapshot, SnapshotKeys, TakenSnapshot
 pub use spec::{
     DEFAULT_FALLBACK, MAX_VEHICLE_ID, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain,
 };
-pub use stored::{LOG_NAMES, LogMarks, StoredWrite};
+pub use stored::{LOG_NAMES, LOGS, LogMarks, StoredWrite};
 pub use trace::{Glance, TRACE_EVERY_S, TRACE_KEEP_S, Trace, TraceFix, TracePoint};
 use vehicle::Learner;
 pub use vehicle::{BETWEEN_SESSIONS_S, MIN_SECONDS, SourceCalibration, VehicleCalibration};

@@ -74,6 +74,11 @@ impl SessionSnapshot {
     pub(super) fn delay_mut(&mut self) -> &mut crate::calibration::DelayEstimator {
         self.calibration.delay_mut()
     }
+
+    /// The journal of a filter in a frame of its own, which a session store keeps apart.
+    pub(super) fn journal_mut(&mut self) -> Option<&mut crate::filter::JournalState> {
+        self.filter.as_mut()?.journal.as_mut()
+    }
 }
 
 impl Session {
@@ -182,7 +187,7 @@ pub(super) struct Document {
     /// A session store's head: the delay's histories are in logs beside it
     /// (`stored.rs`), and here only what they must hold.
     #[serde(default)]
-    pub(super) logs: Option<[super::stored::LogRef; 2]>,
+    pub(super) logs: Option<Vec<super::stored::LogRef>>,
 }
 
 /// The envelope of the bytes: the body exactly as signed.
@@ -326,7 +331,7 @@ pub struct TakenSnapshot {
     #[serde(skip)]
     pub(super) generation: u64,
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub(super) logs: Option<[super::stored::LogRef; 2]>,
+    pub(super) logs: Option<Vec<super::stored::LogRef>>,
 }
 
 impl TakenSnapshot {

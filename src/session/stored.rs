@@ -1,12 +1,14 @@
 //! A snapshot as a session store keeps it: a signed head and two logs that only grow.
 //!
 //! A store writes every session every second. Most of a snapshot is the onboard delay's
-//! 20 s of yaw-rate history (`calibration/delay.rs`), and from one write to the next
-//! only its newest second changes. So the store keeps the histories as logs of raw
-//! little-endian `(t, value)` pairs that each write appends its new samples to, and the
-//! head (the snapshot without them, signed as every snapshot is) says which samples of
-//! the logs are live: the first and last time and how many. A log is a run of records
-//! (`u32` count, then the pairs), and the head carries a SHA-256 chain over them
+//! 20 s of yaw-rate history (`calibration/delay.rs`), and, while a filter aligns in a
+//! frame of its own, its journal (`filter/journal.rs`, up to 1.6 MB); from one write to
+//! the next only their newest second changes. So the store keeps them as logs of raw
+//! little-endian numbers that each write appends its new ones to, and the head (the
+//! snapshot without them, signed) says which of them are live: a history's first and
+//! last time and how many samples, a journal's count (a journal begun again is written
+//! anew). A log is a run of records (`u32` count, then the numbers), and the head
+//! carries a SHA-256 chain over them
 //! (`h₀ = SHA-256("driftless-log/1")`, `hₖ₊₁ = SHA-256(hₖ ‖ recordₖ)`): under the
 //! head's MAC a log cannot be changed, cut or spliced without the load noticing. A log
 //! is written anew once it holds twice its live samples, and whenever the session began
@@ -35,25 +37,29 @@ pub(super) const MAGIC: &[u8; 16] = b"driftless-head/1";
 /// Bytes of its MAC.
 const TAG: usize = 32;
 
-/// The logs' names, in the order of [`crate::calibration::DelayEstimator::take_histories`].
-pub const LOG_NAMES: [&str; 2] = ["gyro", "onboard"];
-/// Bytes of a sample in a log.
-const PAIR: usize = 16;
-/// A log is written anew once it holds more than this many times its live samples...
+/// The logs' names: the delay's two histories, in the order of
+/// [`crate::calibration::DelayEstimator::take_histories`], and the journal of a filter
+/// in a frame of its own (`filter/journal.rs`: up to 1.6 MB after two minutes).
+pub const LOG_NAMES: [&str; LOGS] = ["gyro", "onboard", "journal"];
+/// How many logs.
+pub const LOGS: usize = 3;
+/// A log is written anew once it holds more than this many times its live numbers...
 const REWRITE_RATIO: usize = 2;
 /// ...and at least this many bytes.
 const REWRITE_MIN: usize = 16 * 1024;
 
-/// What the head says of a log: its chain and which of its samples are live.
+/// What the head says of a log: its chain and which of its numbers are live.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LogRef {
     /// The SHA-256 chain over the log's records (hex).
     chain: String,
-    /// Live samples.
+    /// Live samples of a history (numbers of a journal).
     count: u64,
-    /// The first live sample's time.
+    /// A history's first live sample's time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     first_t: Option<f64>,
-    /// The last live sample's time.
+    /// A history's last live sample's time.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
     last_t: Option<f64>,
 }
 
@@ -61,10 +67,29 @@ pub struct LogRef {
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct LogMark {
     chain: [u8; 32],
-    /// The newest sample written (none: the log has none).
+    /// A history: the newest sample written (none: none yet).
     last_t: Option<f64>,
+    /// A journal: when it started (none: no journal), and how many of its numbers were
+    /// written.
+    journal: Option<(f64, usize)>,
     /// Bytes in the log.
     stored: usize,
+}
+
+impl LogMark {
+    const EMPTY: LogMark = LogMark {
+        chain: [0; 32],
+        last_t: None,
+        journal: None,
+        stored: 0,
+    };
+
+    fn new() -> LogMark {
+        LogMark {
+            chain: chain_start(),
+            ..LogMark::EMPTY
+        }
+    }
 }
 
 /// What a session's logs held after its last successful write: the next one appends to
@@ -72,7 +97,7 @@ struct LogMark {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LogMarks {
     generation: u64,
-    logs: [LogMark; 2],
+    logs: [LogMark; LOGS],
 }
 
 impl Default for LogMarks {
@@ -80,11 +105,7 @@ impl Default for LogMarks {
     fn default() -> LogMarks {
         LogMarks {
             generation: 0,
-            logs: [LogMark {
-                chain: chain_start(),
-                last_t: None,
-                stored: 0,
-            }; 2],
+            logs: [LogMark::new(); LOGS],
         }
     }
 }
@@ -96,7 +117,7 @@ pub struct StoredWrite {
     pub head: Vec<u8>,
     /// Per log, in [`LOG_NAMES`]' order: the bytes to append, or (`append` false) the
     /// log's whole new content.
-    pub logs: [Vec<u8>; 2],
+    pub logs: [Vec<u8>; LOGS],
     /// Whether `logs` are appended to what the store has.
     pub append: bool,
     /// What the logs hold once this write succeeded.
@@ -121,67 +142,143 @@ fn chained(chain: &[u8; 32], record: &[u8]) -> [u8; 32] {
     h.finalize().into()
 }
 
-/// A record of `samples`, or nothing for none.
-fn record<'a>(samples: impl ExactSizeIterator<Item = &'a (f64, f64)>) -> Vec<u8> {
-    let n = samples.len();
+/// A record of `numbers` (`u32` count, then the numbers), or nothing for none.
+fn record(numbers: impl ExactSizeIterator<Item = f64>) -> Vec<u8> {
+    let n = numbers.len();
     if n == 0 {
         return Vec::new();
     }
-    let mut out = Vec::with_capacity(4 + PAIR * n);
-    // a history is 20 s of one channel: far below u32::MAX samples
+    let mut out = Vec::with_capacity(4 + 8 * n);
+    // a second of a session's numbers: far below u32::MAX
     out.extend_from_slice(&u32::try_from(n).unwrap_or(u32::MAX).to_le_bytes());
-    for (t, v) in samples {
-        out.extend_from_slice(&t.to_le_bytes());
-        out.extend_from_slice(&v.to_le_bytes());
+    for x in numbers {
+        out.extend_from_slice(&x.to_le_bytes());
     }
     out
+}
+
+/// What a log is of, taken out of the snapshot.
+enum Content {
+    /// A history: `(t, value)` samples in time order.
+    History(VecDeque<(f64, f64)>),
+    /// A journal's start time and its numbers, if the filter keeps one.
+    Journal(Option<(f64, Vec<f64>)>),
+}
+
+impl Content {
+    /// Numbers live, as a log holds them.
+    fn numbers(&self) -> usize {
+        match self {
+            Content::History(h) => 2 * h.len(),
+            Content::Journal(j) => j.as_ref().map_or(0, |(_, ops)| ops.len()),
+        }
+    }
+
+    /// Whether a log written as `m` continues into this content.
+    fn continues(&self, m: &LogMark) -> bool {
+        let bounded = m.stored <= (REWRITE_RATIO * 8 * self.numbers()).max(REWRITE_MIN);
+        bounded
+            && match self {
+                // a history older than what was written is not this run's
+                Content::History(h) => m.last_t.is_none_or(|t| h.back().is_none_or(|b| b.0 >= t)),
+                // a journal begun again is another one
+                Content::Journal(j) => match (j, m.journal) {
+                    (Some((t0, ops)), Some((w0, n))) => {
+                        t0.to_bits() == w0.to_bits() && ops.len() >= n
+                    }
+                    (None, None) => true,
+                    _ => false,
+                },
+            }
+    }
+
+    /// The record of what came after `m`, the mark after it, and what the head says.
+    fn append(&self, m: &LogMark) -> (Vec<u8>, LogMark, LogRef) {
+        let (rec, next, r) = match self {
+            Content::History(h) => {
+                let from = m.last_t.map_or(0, |t| h.partition_point(|(s, _)| *s <= t));
+                let rec = record(
+                    h.range(from..)
+                        .flat_map(|&(t, v)| [t, v])
+                        .collect::<Vec<_>>()
+                        .into_iter(),
+                );
+                let next = LogMark {
+                    last_t: h.back().map(|b| b.0).or(m.last_t),
+                    ..*m
+                };
+                let r = LogRef {
+                    chain: String::new(),
+                    count: h.len() as u64,
+                    first_t: h.front().map(|f| f.0),
+                    last_t: h.back().map(|b| b.0),
+                };
+                (rec, next, r)
+            }
+            Content::Journal(j) => {
+                let written = m.journal.map_or(0, |(_, n)| n);
+                let (rec, journal) = match j {
+                    Some((t0, ops)) => (
+                        record(ops[written.min(ops.len())..].iter().copied()),
+                        Some((*t0, ops.len())),
+                    ),
+                    None => (Vec::new(), None),
+                };
+                let r = LogRef {
+                    chain: String::new(),
+                    count: j.as_ref().map_or(0, |(_, ops)| ops.len() as u64),
+                    first_t: None,
+                    last_t: None,
+                };
+                (rec, LogMark { journal, ..*m }, r)
+            }
+        };
+        let chain = if rec.is_empty() {
+            m.chain
+        } else {
+            chained(&m.chain, &rec)
+        };
+        let next = LogMark {
+            chain,
+            stored: m.stored + rec.len(),
+            ..next
+        };
+        let r = LogRef {
+            chain: hex::encode(chain),
+            ..r
+        };
+        (rec, next, r)
+    }
 }
 
 impl TakenSnapshot {
     /// This state as the store keeps it, appending to the logs that `previous` (the
     /// session's last successful write) left where it can.
     pub fn encode_stored(mut self, previous: Option<&LogMarks>) -> StoredWrite {
-        let histories = self.session.delay_mut().take_histories();
-        let live = |h: &VecDeque<(f64, f64)>| PAIR * h.len();
+        let [gyro, onboard] = self.session.delay_mut().take_histories();
+        let journal = self
+            .session
+            .journal_mut()
+            .map(|j| (j.t0, std::mem::take(&mut j.ops)));
+        let contents = [
+            Content::History(gyro),
+            Content::History(onboard),
+            Content::Journal(journal),
+        ];
         let append = previous.filter(|p| {
             p.generation == self.generation
-                && p.logs.iter().zip(&histories).all(|(m, h)| {
-                    m.stored <= (REWRITE_RATIO * live(h)).max(REWRITE_MIN)
-                        // a history older than what was written: not this run's
-                        && m.last_t.is_none_or(|t| h.back().is_none_or(|b| b.0 >= t))
-                })
+                && contents.iter().zip(&p.logs).all(|(c, m)| c.continues(m))
         });
-        let mut logs: [Vec<u8>; 2] = Default::default();
-        let mut marks = [LogMark {
-            chain: chain_start(),
-            last_t: None,
-            stored: 0,
-        }; 2];
-        let mut refs = Vec::with_capacity(2);
-        for (k, h) in histories.iter().enumerate() {
-            let start = append.map_or(marks[k], |p| p.logs[k]);
-            let from = start
-                .last_t
-                .map_or(0, |t| h.partition_point(|(s, _)| *s <= t));
-            logs[k] = record(h.range(from..));
-            marks[k] = LogMark {
-                chain: if logs[k].is_empty() {
-                    start.chain
-                } else {
-                    chained(&start.chain, &logs[k])
-                },
-                last_t: h.back().map(|b| b.0).or(start.last_t),
-                stored: start.stored + logs[k].len(),
-            };
-            refs.push(LogRef {
-                chain: hex::encode(marks[k].chain),
-                count: h.len() as u64,
-                first_t: h.front().map(|f| f.0),
-                last_t: h.back().map(|b| b.0),
-            });
+        let mut logs: [Vec<u8>; LOGS] = Default::default();
+        let mut marks = [LogMark::new(); LOGS];
+        let mut refs = Vec::with_capacity(LOGS);
+        for (k, c) in contents.iter().enumerate() {
+            let start = append.map_or(LogMark::new(), |p| p.logs[k]);
+            let (rec, mark, r) = c.append(&start);
+            (logs[k], marks[k]) = (rec, mark);
+            refs.push(r);
         }
-        let [gyro, onboard] = [refs.remove(0), refs.remove(0)];
-        self.logs = Some([gyro, onboard]);
+        self.logs = Some(refs);
         let generation = self.generation;
         let head = self.encode_head();
         StoredWrite {
@@ -238,10 +335,11 @@ fn decode_head(
     checked(doc, vehicle_id, limits)
 }
 
-/// The live samples of a log that its head describes; the error says what is wrong.
-fn read_log(bytes: &[u8], r: &LogRef) -> Result<VecDeque<(f64, f64)>, String> {
+/// The numbers of a log, its chain checked against its head's; the error says what is
+/// wrong.
+fn read_log(bytes: &[u8], r: &LogRef) -> Result<Vec<f64>, String> {
     let mut chain = chain_start();
-    let mut out = VecDeque::with_capacity(usize::try_from(r.count).unwrap_or(0).min(1 << 16));
+    let mut out = Vec::new();
     let mut rest = bytes;
     while !rest.is_empty() {
         let n = rest
@@ -249,29 +347,39 @@ fn read_log(bytes: &[u8], r: &LogRef) -> Result<VecDeque<(f64, f64)>, String> {
             .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
             .ok_or("a record cut short")?;
         let len = n
-            .checked_mul(PAIR)
+            .checked_mul(8)
             .and_then(|b| b.checked_add(4))
             .filter(|&len| len <= rest.len())
             .ok_or("a record cut short")?;
         let (rec, tail) = rest.split_at(len);
         chain = chained(&chain, rec);
-        for p in rec[4..].chunks_exact(PAIR) {
-            let mut t = [0u8; 8];
-            let mut v = [0u8; 8];
-            t.copy_from_slice(&p[..8]);
-            v.copy_from_slice(&p[8..]);
-            let (t, v) = (f64::from_le_bytes(t), f64::from_le_bytes(v));
-            if r.first_t.is_some_and(|f| t >= f) && r.last_t.is_some_and(|l| t <= l) {
-                if out.back().is_some_and(|b: &(f64, f64)| b.0 >= t) {
-                    return Err("samples out of order".into());
-                }
-                out.push_back((t, v));
-            }
-        }
+        out.extend(rec[4..].chunks_exact(8).map(|c| {
+            let mut b = [0u8; 8];
+            b.copy_from_slice(c);
+            f64::from_le_bytes(b)
+        }));
         rest = tail;
     }
     if hex::encode(chain) != r.chain {
         return Err("not the log its head was written with".into());
+    }
+    Ok(out)
+}
+
+/// The live samples of a history's log.
+fn history(numbers: &[f64], r: &LogRef) -> Result<VecDeque<(f64, f64)>, String> {
+    if !numbers.len().is_multiple_of(2) {
+        return Err("half a sample".into());
+    }
+    let mut out = VecDeque::with_capacity(usize::try_from(r.count).unwrap_or(0).min(1 << 16));
+    for p in numbers.chunks_exact(2) {
+        let (t, v) = (p[0], p[1]);
+        if r.first_t.is_some_and(|f| t >= f) && r.last_t.is_some_and(|l| t <= l) {
+            if out.back().is_some_and(|b: &(f64, f64)| b.0 >= t) {
+                return Err("samples out of order".into());
+            }
+            out.push_back((t, v));
+        }
     }
     if out.len() as u64 != r.count {
         return Err(format!(
@@ -288,7 +396,7 @@ fn read_log(bytes: &[u8], r: &LogRef) -> Result<VecDeque<(f64, f64)>, String> {
 /// back as it is. The error says what is wrong.
 pub fn join(
     head: &[u8],
-    logs: [&[u8]; 2],
+    logs: [&[u8]; LOGS],
     keys: &SnapshotKeys,
     vehicle_id: &str,
     limits: &FeedLimits,
@@ -301,11 +409,29 @@ pub fn join(
     let Some(refs) = doc.logs.take() else {
         return Ok(head.to_vec());
     };
-    let mut histories: [VecDeque<(f64, f64)>; 2] = Default::default();
-    for (k, (bytes, r)) in logs.iter().zip(&refs).enumerate() {
-        histories[k] = read_log(bytes, r).map_err(|e| format!("log {}: {e}", LOG_NAMES[k]))?;
+    if refs.len() != LOGS {
+        return Err(format!("{} logs where {LOGS} are kept", refs.len()));
     }
-    doc.session.delay_mut().set_histories(histories);
+    let mut numbers = Vec::with_capacity(LOGS);
+    for (k, (bytes, r)) in logs.iter().zip(&refs).enumerate() {
+        numbers.push(read_log(bytes, r).map_err(|e| format!("log {}: {e}", LOG_NAMES[k]))?);
+    }
+    let in_log = |k: usize, e: String| format!("log {}: {e}", LOG_NAMES[k]);
+    let gyro = history(&numbers[0], &refs[0]).map_err(|e| in_log(0, e))?;
+    let onboard = history(&numbers[1], &refs[1]).map_err(|e| in_log(1, e))?;
+    doc.session.delay_mut().set_histories([gyro, onboard]);
+    let ops = std::mem::take(&mut numbers[2]);
+    if ops.len() as u64 != refs[2].count {
+        return Err(in_log(
+            2,
+            format!("{} numbers where the head has {}", ops.len(), refs[2].count),
+        ));
+    }
+    match doc.session.journal_mut() {
+        Some(j) => j.ops = ops,
+        None if ops.is_empty() => {}
+        None => return Err(in_log(2, "a journal of a filter that keeps none".into())),
+    }
     Ok(TakenSnapshot {
         keys: std::sync::Arc::new(keys.clone()),
         vehicle_id: doc.vehicle_id,
