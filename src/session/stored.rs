@@ -142,9 +142,9 @@ fn chained(chain: &[u8; 32], record: &[u8]) -> [u8; 32] {
     h.finalize().into()
 }
 
-/// A record of `numbers` (`u32` count, then the numbers), or nothing for none.
-fn record(numbers: impl ExactSizeIterator<Item = f64>) -> Vec<u8> {
-    let n = numbers.len();
+/// A record of the `n` numbers of `numbers` (`u32` count, then the numbers), or nothing
+/// for none.
+fn record(n: usize, numbers: impl Iterator<Item = f64>) -> Vec<u8> {
     if n == 0 {
         return Vec::new();
     }
@@ -197,12 +197,8 @@ impl Content {
         let (rec, next, r) = match self {
             Content::History(h) => {
                 let from = m.last_t.map_or(0, |t| h.partition_point(|(s, _)| *s <= t));
-                let rec = record(
-                    h.range(from..)
-                        .flat_map(|&(t, v)| [t, v])
-                        .collect::<Vec<_>>()
-                        .into_iter(),
-                );
+                let samples = h.range(from..);
+                let rec = record(2 * samples.len(), samples.flat_map(|&(t, v)| [t, v]));
                 let next = LogMark {
                     last_t: h.back().map(|b| b.0).or(m.last_t),
                     ..*m
@@ -219,7 +215,10 @@ impl Content {
                 let written = m.journal.map_or(0, |(_, n)| n);
                 let (rec, journal) = match j {
                     Some((t0, ops)) => (
-                        record(ops[written.min(ops.len())..].iter().copied()),
+                        {
+                            let new = &ops[written.min(ops.len())..];
+                            record(new.len(), new.iter().copied())
+                        },
                         Some((*t0, ops.len())),
                     ),
                     None => (Vec::new(), None),
