@@ -77,17 +77,13 @@ struct LogMark {
 }
 
 impl LogMark {
-    const EMPTY: LogMark = LogMark {
-        chain: [0; 32],
-        last_t: None,
-        journal: None,
-        stored: 0,
-    };
-
+    /// An empty log.
     fn new() -> LogMark {
         LogMark {
             chain: chain_start(),
-            ..LogMark::EMPTY
+            last_t: None,
+            journal: None,
+            stored: 0,
         }
     }
 }
