@@ -328,3 +328,60 @@ fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
         assert!(status.calibrated, "{status:?}");
     });
 }
+
+#[test]
+fn writes_sent_together_succeed_or_fail_each_on_its_own() {
+    use driftless::server::store::Store;
+    use driftless::session::{LogMarks, StoredWrite};
+    use redis::AsyncCommands;
+
+    let store = redis();
+    rt().block_on(async {
+        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
+            .await
+            .expect("store");
+        let client = redis::Client::open(store.url.as_str()).expect("url");
+        let mut con = client
+            .get_multiplexed_async_connection()
+            .await
+            .expect("connect");
+        // car-b's gyro log is not a string: appending to it fails
+        let () = con
+            .hset("driftless:{car-b}:log:gyro", "x", 1)
+            .await
+            .expect("hset");
+        let write = |head: &[u8]| StoredWrite {
+            head: head.to_vec(),
+            logs: [vec![1, 2, 3], Vec::new(), Vec::new()],
+            append: true,
+            marks: LogMarks::default(),
+        };
+        let (a, b, c) = (write(b"head a"), write(b"head b"), write(b"head c"));
+        let outcomes = s
+            .put_snapshots(&[("car-a", &a), ("car-b", &b), ("car-c", &c)])
+            .await
+            .expect("the round trip");
+        assert!(outcomes[0].is_ok(), "{:?}", outcomes[0]);
+        let e = outcomes[1].as_ref().expect_err("car-b's append fails");
+        assert!(e.to_string().contains("WRONGTYPE"), "{e}");
+        assert!(outcomes[2].is_ok(), "{:?}", outcomes[2]);
+        for (vehicle, head) in [("car-a", &b"head a"[..]), ("car-c", b"head c")] {
+            let got: Vec<u8> = con
+                .get(format!("driftless:{{{vehicle}}}:snapshot"))
+                .await
+                .expect("get");
+            assert_eq!(got, head, "{vehicle}'s head");
+            let log: Vec<u8> = con
+                .get(format!("driftless:{{{vehicle}}}:log:gyro"))
+                .await
+                .expect("get");
+            assert_eq!(log, [1, 2, 3], "{vehicle}'s log appended to");
+        }
+        let loaded = s.snapshot("car-c").await.expect("read").expect("stored");
+        assert_eq!(loaded.head, b"head c");
+        // a batch that cannot reach the store fails as a whole
+        drop(store);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        assert!(s.put_snapshots(&[("car-a", &a)]).await.is_err());
+    });
+}

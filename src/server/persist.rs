@@ -4,9 +4,18 @@
 //! background, and its answers say what the store holds (`stored_t`); a close forgets
 //! the snapshot and keeps the calibration; a drain writes every session once more.
 //! Without a store every call here does nothing, and the server works from memory.
+//!
+//! The periodic writes go through one writer task: a batch says its session is due, and
+//! the writer gathers what fell due over a tenth of the period (at most 100 ms), takes
+//! and encodes those sessions' snapshots in one trip to the blocking pool, and sends them
+//! in one pipeline. A write of its own per session cost the replica a task, a trip to
+//! the blocking pool, a hop through the connection's driver and a reply each: for 200
+//! vehicles 800 wakeups a second, against some 30 now.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+
+use tokio::sync::mpsc;
 
 use crate::session::{
     ManagerError, OpenSpec, SessionInfo, SessionManager, StoredWrite, VehicleCalibration,
@@ -20,15 +29,32 @@ pub struct Persist {
     manager: Arc<SessionManager>,
     store: Option<Store>,
     cadence: Arc<Cadence>,
+    /// To the writer: sessions whose periodic write is due.
+    due: Option<mpsc::UnboundedSender<String>>,
 }
 
 impl Persist {
-    /// Sessions of `manager` written to `store` (none: nothing is) every `every`.
+    /// Sessions of `manager` written to `store` (none: nothing is) every `every`. With a
+    /// store, starts the writer on the current Tokio runtime; it ends with the last clone.
     pub fn new(manager: Arc<SessionManager>, store: Option<Store>, every: Duration) -> Persist {
+        let cadence = Arc::new(Cadence::new(every));
+        let due = store.as_ref().map(|store| {
+            let (tx, rx) = mpsc::unbounded_channel();
+            let gather = (every / 10).min(Duration::from_millis(100));
+            tokio::spawn(writer(
+                manager.clone(),
+                store.clone(),
+                cadence.clone(),
+                rx,
+                gather,
+            ));
+            tx
+        });
         Persist {
             manager,
             store,
-            cadence: Arc::new(Cadence::new(every)),
+            cadence,
+            due,
         }
     }
 
@@ -122,33 +148,13 @@ impl Persist {
         }
     }
 
-    /// After a batch of session `id`: writes it in the background when its write is
-    /// due; the newest sample time the store holds of it.
+    /// After a batch of session `id`: has the writer write it when its write is due;
+    /// the newest sample time the store holds of it.
     pub fn after_push(&self, id: &str) -> Option<f64> {
-        let store = self.store.as_ref()?;
-        if self.cadence.begin(id, Instant::now()) {
-            // the state under the session's lock; encoded and signed off the async workers
-            match self.manager.with(id, |m| (m.info(), m.take_snapshot())) {
-                Ok((info, taken)) => {
-                    let (store, cadence, id) =
-                        (store.clone(), self.cadence.clone(), id.to_string());
-                    let marks = cadence.marks(&id);
-                    tokio::spawn(async move {
-                        let encoded = tokio::task::spawn_blocking(move || {
-                            taken.encode_stored(marks.as_ref())
-                        })
-                        .await;
-                        let done = match encoded {
-                            Ok(w) => write(&store, &info, &w)
-                                .await
-                                .then_some((info.acknowledged_t, w.marks)),
-                            Err(_) => None,
-                        };
-                        cadence.end(&id, done);
-                    });
-                }
-                Err(_) => self.cadence.end(id, None),
-            }
+        let due = self.due.as_ref()?;
+        if self.cadence.begin(id, Instant::now()) && due.send(id.to_string()).is_err() {
+            // no writer (the runtime is ending): nothing will write it
+            self.cadence.end(id, None);
         }
         self.cadence.stored_t(id)
     }
@@ -168,9 +174,9 @@ impl Persist {
         let done = match self.manager.with(id, |m| (m.info(), m.take_snapshot())) {
             Ok((info, taken)) => {
                 let w = taken.encode_stored(marks.as_ref());
-                write(store, &info, &w)
-                    .await
-                    .then_some((info.acknowledged_t, w.marks))
+                let (t, m) = (info.acknowledged_t, w.marks);
+                let stored = write_all(store, &[(id.to_string(), info, w)]).await;
+                stored.first().copied().unwrap_or(false).then_some((t, m))
             }
             Err(_) => None,
         };
@@ -234,16 +240,93 @@ impl Persist {
     }
 }
 
-/// Writes one snapshot; whether it was stored.
-async fn write(store: &Store, info: &SessionInfo, w: &StoredWrite) -> bool {
-    let started = Instant::now();
-    let out = store.put_snapshot(&info.vehicle_id, w).await;
-    super::metrics::store_write(w.bytes(), w.append, started.elapsed(), out.is_ok());
-    match out {
-        Ok(()) => true,
-        Err(e) => {
-            tracing::warn!("{}: {e}", info.vehicle_id);
-            false
+/// The writer: writes the sessions `due` names, those that fell due together in one
+/// pipeline, until every sender is gone.
+async fn writer(
+    manager: Arc<SessionManager>,
+    store: Store,
+    cadence: Arc<Cadence>,
+    mut due: mpsc::UnboundedReceiver<String>,
+    gather: Duration,
+) {
+    let mut ids = Vec::new();
+    loop {
+        if due.recv_many(&mut ids, usize::MAX).await == 0 {
+            return;
+        }
+        // the sessions falling due over the next moment go along
+        tokio::time::sleep(gather).await;
+        while let Ok(id) = due.try_recv() {
+            ids.push(id);
+        }
+        let batch = std::mem::take(&mut ids);
+        // each state taken under its session's lock; encoded and signed off the async workers
+        let (m, c, ids_taken) = (manager.clone(), cadence.clone(), batch.clone());
+        let taken = tokio::task::spawn_blocking(move || {
+            ids_taken
+                .into_iter()
+                .map(|id| {
+                    let marks = c.marks(&id);
+                    let w = m
+                        .with(&id, |m| (m.info(), m.take_snapshot()))
+                        .ok()
+                        .map(|(info, taken)| (info, taken.encode_stored(marks.as_ref())));
+                    (id, w)
+                })
+                .collect::<Vec<_>>()
+        })
+        .await;
+        let Ok(taken) = taken else {
+            tracing::error!("taking {} sessions' snapshots failed", batch.len());
+            for id in &batch {
+                cadence.end(id, None);
+            }
+            continue;
+        };
+        let mut writes = Vec::with_capacity(taken.len());
+        for (id, w) in taken {
+            match w {
+                Some((info, w)) => writes.push((id, info, w)),
+                // closed meanwhile
+                None => cadence.end(&id, None),
+            }
+        }
+        let stored = write_all(&store, &writes).await;
+        for ((id, info, w), ok) in writes.into_iter().zip(stored) {
+            cadence.end(&id, ok.then_some((info.acknowledged_t, w.marks)));
         }
     }
+}
+
+/// Writes several sessions' snapshots in one round trip; whether each was stored.
+async fn write_all(store: &Store, writes: &[(String, SessionInfo, StoredWrite)]) -> Vec<bool> {
+    if writes.is_empty() {
+        return Vec::new();
+    }
+    let started = Instant::now();
+    let batch: Vec<(&str, &StoredWrite)> = writes
+        .iter()
+        .map(|(_, info, w)| (info.vehicle_id.as_str(), w))
+        .collect();
+    let outcomes = store.put_snapshots(&batch).await;
+    let took = started.elapsed();
+    let each: Vec<bool> = match outcomes {
+        Ok(each) => each
+            .iter()
+            .zip(writes)
+            .map(|(out, (_, info, _))| {
+                out.as_ref()
+                    .inspect_err(|e| tracing::warn!("{}: {e}", info.vehicle_id))
+                    .is_ok()
+            })
+            .collect(),
+        Err(e) => {
+            tracing::warn!("{} sessions not stored: {e}", writes.len());
+            vec![false; writes.len()]
+        }
+    };
+    for ((_, _, w), &ok) in writes.iter().zip(&each) {
+        super::metrics::store_write(w.bytes(), w.append, took, ok);
+    }
+    each
 }

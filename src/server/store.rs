@@ -6,7 +6,7 @@
 //! A snapshot is kept as a head and two logs that each write appends to
 //! (`session/stored.rs`): `driftless:{VEHICLE}:snapshot` and
 //! `driftless:{VEHICLE}:log:gyro`, `...:log:onboard`, `...:log:journal`, written
-//! together in one transaction. Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
+//! together in one transaction (the writes due together go in one pipeline). Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
 //! a slot of a Redis Cluster. A snapshot lives as long as an idle session would
 //! (`idle_timeout_s`); a calibration lives until Redis evicts it.
 
@@ -14,7 +14,7 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use redis::AsyncCommands;
+use redis::{AsyncCommands, Value};
 
 use crate::session::{LOG_NAMES, LOGS, LogMarks, StoredWrite};
 use redis::aio::{ConnectionManager, ConnectionManagerConfig};
@@ -65,6 +65,19 @@ fn calibration_key(vehicle: &str) -> String {
     format!("driftless:{{{vehicle}}}:calibration")
 }
 
+/// A transaction's `EXEC` answer: every command in it done, or why not.
+fn executed(answer: &Value) -> Result<(), StoreError> {
+    match answer {
+        Value::Array(done) => match done.iter().find(|d| matches!(d, Value::ServerError(_))) {
+            Some(Value::ServerError(e)) => Err(StoreError(e.to_string())),
+            _ => Ok(()),
+        },
+        Value::ServerError(e) => Err(StoreError(e.to_string())),
+        Value::Nil => Err(StoreError("transaction aborted".into())),
+        other => Err(StoreError(format!("unexpected answer to EXEC: {other:?}"))),
+    }
+}
+
 impl Store {
     /// Connects to `url` (`redis://HOST:PORT/DB`, `rediss://` for TLS); commands that
     /// take longer than `timeout` fail (a session goes on without its write), and the
@@ -80,39 +93,60 @@ impl Store {
         Ok(Store { con, ttl })
     }
 
-    /// Stores a write of a vehicle's snapshot over its previous one: the head, and its
-    /// logs appended to or replaced, at once.
-    pub async fn put_snapshot(&self, vehicle: &str, w: &StoredWrite) -> Result<(), StoreError> {
+    /// Stores writes of vehicles' snapshots, each over the vehicle's previous one (the
+    /// head, and its logs appended to or replaced), in one round trip: each vehicle's keys in a
+    /// transaction of their own (`MULTI`/`EXEC`: one vehicle's keys share a Cluster
+    /// slot, several vehicles' need not), and each vehicle's outcome, in `writes`' order.
+    /// The error is the round trip's own: then none of them is known to be stored.
+    pub async fn put_snapshots(
+        &self,
+        writes: &[(&str, &StoredWrite)],
+    ) -> Result<Vec<Result<(), StoreError>>, StoreError> {
+        if writes.is_empty() {
+            return Ok(Vec::new());
+        }
         let mut con = self.con.clone();
         let ms = u64::try_from(self.ttl.as_millis())
             .unwrap_or(u64::MAX)
             .max(1);
         let mut pipe = redis::pipe();
-        pipe.atomic();
-        pipe.cmd("SET")
-            .arg(snapshot_key(vehicle))
-            .arg(&w.head)
-            .arg("PX")
-            .arg(ms)
-            .ignore();
-        for (name, bytes) in LOG_NAMES.iter().zip(&w.logs) {
-            let key = log_key(vehicle, name);
-            if !w.append {
-                pipe.cmd("SET")
-                    .arg(&key)
-                    .arg(bytes)
-                    .arg("PX")
-                    .arg(ms)
-                    .ignore();
-                continue;
+        // each vehicle's EXEC answers for it; one vehicle's error is not the others'
+        pipe.ignore_errors();
+        for (vehicle, w) in writes {
+            pipe.cmd("MULTI").ignore();
+            pipe.cmd("SET")
+                .arg(snapshot_key(vehicle))
+                .arg(&w.head)
+                .arg("PX")
+                .arg(ms)
+                .ignore();
+            for (name, bytes) in LOG_NAMES.iter().zip(&w.logs) {
+                let key = log_key(vehicle, name);
+                if !w.append {
+                    pipe.cmd("SET")
+                        .arg(&key)
+                        .arg(bytes)
+                        .arg("PX")
+                        .arg(ms)
+                        .ignore();
+                    continue;
+                }
+                if !bytes.is_empty() {
+                    pipe.cmd("APPEND").arg(&key).arg(bytes).ignore();
+                }
+                pipe.cmd("PEXPIRE").arg(&key).arg(ms).ignore();
             }
-            if !bytes.is_empty() {
-                pipe.cmd("APPEND").arg(&key).arg(bytes).ignore();
-            }
-            pipe.cmd("PEXPIRE").arg(&key).arg(ms).ignore();
+            pipe.cmd("EXEC");
         }
-        let () = pipe.query_async(&mut con).await?;
-        Ok(())
+        let answers: Vec<Value> = pipe.query_async(&mut con).await?;
+        if answers.len() != writes.len() {
+            return Err(StoreError(format!(
+                "{} answers to {} transactions",
+                answers.len(),
+                writes.len()
+            )));
+        }
+        Ok(answers.iter().map(executed).collect())
     }
 
     /// A vehicle's latest snapshot, if the store has one: its head and its logs (empty
