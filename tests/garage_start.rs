@@ -17,17 +17,20 @@ const LATITUDE: f64 = 0.8;
 const MOVE_OFF: f64 = 30.0;
 /// The first fix, at the garage's exit.
 const EXIT: f64 = 70.0;
-/// GNSS ends here; the outage lasts to the drive's end.
-const OUTAGE: f64 = 100.0;
-const END: f64 = 130.0;
+/// The exit of a garage that takes longer to leave than a journal spans (120 s).
+const LONG_EXIT: f64 = 200.0;
+/// GNSS ends this long after the exit; the outage lasts as long, to the drive's end.
+const FIXES: f64 = 30.0;
 /// Heading at the start (rad): far from the zero of the session's own frame.
 const HEADING: f64 = 1.2;
 /// The gyro's bias (rad/s, body axes): 0.6 to 0.9 deg/h, within the navigation grade's
 /// prior of 0.5 deg/h at two sigmas.
 const GYRO_BIAS: [f64; 3] = [3e-6, -4e-6, 2e-6];
 
-/// Speed (m/s), its rate (m/s²) and the yaw rate (rad/s) at `t`.
-fn profile(t: f64) -> (f64, f64, f64) {
+/// Speed (m/s), its rate (m/s²) and the yaw rate (rad/s) at `t`, for a garage left at
+/// `exit`.
+fn profile(t: f64, exit: f64) -> (f64, f64, f64) {
+    let outage = exit + FIXES;
     let slalom =
         |t0: f64, amplitude: f64| amplitude * (2.0 * std::f64::consts::PI * (t - t0) / 6.0).sin();
     let start = MOVE_OFF + 10.0;
@@ -40,23 +43,23 @@ fn profile(t: f64) -> (f64, f64, f64) {
         t if t < start + 19.0 => (5.0 - 2.5 * (t - start - 17.0), -2.5, 0.0),
         t if t < start + 23.0 => (0.0, 0.0, 0.0),
         t if t < start + 25.0 => (2.5 * (t - start - 23.0), 2.5, 0.0),
-        t if t < EXIT => (5.0, 0.0, 0.0),
-        t if t < EXIT + 5.0 => (5.0 + (t - EXIT), 1.0, 0.0),
-        t if t < OUTAGE => (10.0, 0.0, 0.0),
-        _ => (10.0, 0.0, slalom(OUTAGE, 0.1)),
+        t if t < exit => (5.0, 0.0, 0.0),
+        t if t < exit + 5.0 => (5.0 + (t - exit), 1.0, 0.0),
+        t if t < outage => (10.0, 0.0, 0.0),
+        _ => (10.0, 0.0, slalom(outage, 0.1)),
     }
 }
 
-/// The drive's samples and its truth at every IMU sample.
-fn drive() -> (Vec<Sample>, Vec<Truth>) {
+/// The drive's samples and its truth at every IMU sample, for a garage left at `exit`.
+fn drive(exit: f64) -> (Vec<Sample>, Vec<Truth>) {
     synthetic::drive(&Synthetic {
-        profile: &profile,
-        end: END,
+        profile: &|t| profile(t, exit),
+        end: exit + 2.0 * FIXES,
         latitude: LATITUDE,
         heading: HEADING,
         gyro_bias: Vector3::from(GYRO_BIAS),
         onboard_late: 0.0,
-        gnss: &|t| (EXIT..OUTAGE).contains(&t),
+        gnss: &|t| (exit..exit + FIXES).contains(&t),
     })
 }
 
@@ -78,9 +81,10 @@ struct Run {
     drift: f64,
 }
 
-/// A session fed the drive's samples from `from` on.
-fn run(from: f64) -> Run {
-    let (samples, truth) = drive();
+/// A session fed the samples of the drive out of a garage left at `exit` from `from` on.
+fn run(from: f64, exit: f64) -> Run {
+    let outage = exit + FIXES;
+    let (samples, truth) = drive(exit);
     let mut session = session();
     let at = |t: f64| {
         truth
@@ -98,7 +102,7 @@ fn run(from: f64) -> Run {
                 pose_in_garage = session.pose().is_some();
                 aligning_since = session.aligning_since();
             }
-            if (imu.t - OUTAGE).abs() < 1e-6 {
+            if (imu.t - outage).abs() < 1e-6 {
                 let pose = session.pose().expect("aligned at the exit");
                 let f = session.filter().expect("a filter");
                 let truth = at(imu.t);
@@ -142,7 +146,7 @@ fn run(from: f64) -> Run {
 
 #[test]
 fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
-    let garage = run(0.0);
+    let garage = run(0.0, EXIT);
     // no position to give before the first fix, but the session is at work
     assert!(!garage.pose_in_garage, "a pose before the first fix");
     let since = garage.aligning_since.expect("aligning in the garage");
@@ -176,7 +180,7 @@ fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
     assert!(garage.drift < 0.03, "30 s outage: {:.3} m", garage.drift);
 
     // the same car joining at the exit, in motion: the bias is the grade's prior
-    let late = run(EXIT);
+    let late = run(EXIT, EXIT);
     assert!(late.aligning_since.is_none());
     assert!(
         late.gyro_error > 2.0 * garage.gyro_error.max(1e-7),
@@ -194,7 +198,7 @@ fn a_start_in_a_garage_is_levelled_and_dead_reckoned_before_its_first_fix() {
 
 #[test]
 fn a_session_snapshotted_in_the_garage_continues_exactly() {
-    let (samples, _) = drive();
+    let (samples, _) = drive(EXIT);
     let mut whole = session();
     for s in &samples {
         whole.apply(s);
@@ -224,4 +228,36 @@ fn a_session_snapshotted_in_the_garage_continues_exactly() {
     );
     assert_eq!(a.state, b.state, "the continuation differs");
     assert_eq!(a.position_cov, b.position_cov);
+}
+
+#[test]
+fn a_garage_left_after_longer_than_a_journal_spans_is_no_worse_than_a_start_at_its_exit() {
+    // 170 s in motion before the first fix: the journal (120 s at most) starts again
+    // in the garage, after the standstill and both turns
+    let long = run(0.0, LONG_EXIT);
+    assert!(!long.pose_in_garage, "a pose before the first fix");
+    assert!(long.aligning_since.is_some(), "aligning in the garage");
+    let late = run(LONG_EXIT, LONG_EXIT);
+    // restarted from the state it had then, the filter came out with its heading 0.094
+    // rad off after 30 s of fixes and drifted 6.2 m in the outage (levelled again but
+    // with its velocity kept: 1.4 m), against 0.26 m for a session that joins at the
+    // exit; levelled again, 6e-4 rad and 0.27 m
+    assert!(
+        long.heading_error < 1e-3,
+        "heading {:.2e} rad off",
+        long.heading_error
+    );
+    assert!(long.position_error < 0.05, "{:.3} m", long.position_error);
+    assert!(
+        long.gyro_error < 1.5 * late.gyro_error,
+        "gyro bias {:.2e} rad/s off, joined at the exit {:.2e}",
+        long.gyro_error,
+        late.gyro_error
+    );
+    assert!(
+        long.drift < 1.5 * late.drift,
+        "30 s outage: {:.3} m from the garage, {:.3} m joined at the exit",
+        long.drift,
+        late.drift
+    );
 }

@@ -212,6 +212,23 @@ pub enum UpdateOutcome {
     NotPositiveDefinite,
 }
 
+/// A levelling in motion, for [`Eskf::relevel`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relevel {
+    /// Roll (rad).
+    pub roll: f64,
+    /// Pitch (rad).
+    pub pitch: f64,
+    /// The variance of roll and pitch (rad²).
+    pub tilt_var: f64,
+    /// The speed along the body's x axis (m/s).
+    pub speed: f64,
+    /// Its variance per horizontal axis (m²/s²).
+    pub speed_var: f64,
+    /// The variance of the gyro bias about the body's x and y (rad²/s²).
+    pub gyro_bias_var: f64,
+}
+
 /// A filter's state in a session snapshot.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EskfState {
@@ -653,6 +670,56 @@ impl Eskf {
             self.reset_variance(I::P + k, var[k].max(1e-6));
         }
         self.record_step(prior);
+    }
+
+    /// Levelled again in motion (the heading and the position stay): roll and pitch put
+    /// at `level.roll` and `level.pitch` known to `level.tilt_var` (rad²), the velocity
+    /// at `level.speed` along the body's x axis known to `level.speed_var` (m²/s²) per
+    /// horizontal axis, and the gyro bias about the body's x and y at zero with variance
+    /// `level.gyro_bias_var`, all uncorrelated with the rest. For a filter in a frame of
+    /// its own before its journal starts again: what the Earth's rate taken out in the
+    /// wrong frame did to these (through the attitude, to the velocity), no replay can
+    /// take out ([`Eskf::admit_frame_rate_error`] says how much that is).
+    pub fn relevel(&mut self, level: &Relevel) {
+        self.end_journal();
+        let (_, _, yaw) = self.x.q.euler_angles();
+        self.x.q = nalgebra::UnitQuaternion::from_euler_angles(level.roll, level.pitch, yaw);
+        self.x.v = self.x.q * Vector3::new(level.speed, 0.0, 0.0);
+        self.x.b_w.x = 0.0;
+        self.x.b_w.y = 0.0;
+        for (i, v) in [
+            (I::THETA, level.tilt_var),
+            (I::THETA + 1, level.tilt_var),
+            (I::V, level.speed_var),
+            (I::V + 1, level.speed_var),
+            (I::BW, level.gyro_bias_var),
+            (I::BW + 1, level.gyro_bias_var),
+        ] {
+            self.reset_variance(i, v);
+        }
+    }
+
+    /// What a filter in a frame of its own heading (`Journal`) got wrong for `span`
+    /// seconds, admitted before its journal starts again and a replay can no longer put
+    /// it right: it took the Earth's rate out in a frame whose heading is not the true
+    /// one, so the horizontal part of that rate (`|Ωₕ|`) was wrong by up to `2|Ωₕ|`. A
+    /// gyro bias measured standing took that error in, and turning since put up to twice
+    /// it into the attitude. The gyro bias's variance grows by `(2|Ωₕ|)²` in the
+    /// horizontal plane (seen from the body) and each attitude axis's by
+    /// `(4|Ωₕ| span)²`; no estimate moves.
+    pub fn admit_frame_rate_error(&mut self, span: f64) {
+        let horizontal = self.earth_rate.xy().norm();
+        let r = *self.x.q.to_rotation_matrix().matrix();
+        let plane = nalgebra::Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.0));
+        let bias = r.transpose() * plane * r * (2.0 * horizontal).powi(2);
+        let attitude = (4.0 * horizontal * span.max(0.0)).powi(2);
+        self.each_covariance(|p| {
+            for k in 0..3 {
+                p[(I::THETA + k, I::THETA + k)] += attitude;
+            }
+            let mut b = p.fixed_view_mut::<3, 3>(I::BW, I::BW);
+            b += bias;
+        });
     }
 
     /// Puts the gyro bias estimate at `b_w` (rad/s), its covariance unchanged: a bias
@@ -1166,6 +1233,7 @@ fn positive_definite(p: &Cov) -> bool {
 
 #[cfg(test)]
 pub(super) mod tests {
+    use approx::assert_relative_eq;
     use nalgebra::{Matrix2, UnitQuaternion, Vector2};
 
     use super::*;
@@ -1207,6 +1275,84 @@ pub(super) mod tests {
             var: Vector2::new(4e-4, 1e-4),
         });
         f
+    }
+
+    #[test]
+    fn a_filter_levelled_again_keeps_its_heading_and_position_and_forgets_the_rest() {
+        let mut f = filter();
+        let before = f.clone();
+        let level = Relevel {
+            roll: 0.01,
+            pitch: -0.04,
+            tilt_var: 2e-6,
+            speed: 7.0,
+            speed_var: 0.01,
+            gyro_bias_var: 3e-11,
+        };
+        f.relevel(&level);
+        let (roll, pitch, yaw) = f.x.q.euler_angles();
+        let (_, _, yaw0) = before.x.q.euler_angles();
+        assert_relative_eq!(roll, 0.01, epsilon = 1e-12);
+        assert_relative_eq!(pitch, -0.04, epsilon = 1e-12);
+        assert_relative_eq!(yaw, yaw0, epsilon = 1e-12);
+        assert_relative_eq!(f.x.v, f.x.q * Vector3::new(7.0, 0.0, 0.0), epsilon = 1e-12);
+        assert_eq!(f.x.p, before.x.p);
+        assert_eq!(f.x.b_w.xy(), Vector2::zeros());
+        assert_eq!(f.x.b_w.z, before.x.b_w.z);
+        for p in [f.design_covariance(), f.covariance()] {
+            for (i, var) in [
+                (I::THETA, 2e-6),
+                (I::THETA + 1, 2e-6),
+                (I::V, 0.01),
+                (I::V + 1, 0.01),
+                (I::BW, 3e-11),
+                (I::BW + 1, 3e-11),
+            ] {
+                assert_eq!(p[(i, i)], var, "state {i}");
+                for j in (0..N).filter(|&j| j != i) {
+                    assert_eq!(p[(i, j)], 0.0, "{i} and {j} uncorrelated");
+                }
+            }
+            // heading, vertical velocity and the rest as they were
+            for i in [I::P, I::THETA + 2, I::V + 2, I::BW + 2, I::BA] {
+                assert_eq!(p[(i, i)], before.covariance()[(i, i)], "state {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_filter_admits_the_earth_rate_it_took_out_in_a_frame_of_its_own() {
+        let latitude = 0.8f64;
+        let earth = Eskf::earth_rate_enu(latitude);
+        let mut f = filter_with_earth_rate(earth);
+        let before = f.clone();
+        f.admit_frame_rate_error(100.0);
+        let horizontal = 7.292_115e-5 * latitude.cos();
+        let added = f.covariance() - before.covariance();
+        for k in 0..3 {
+            let i = I::THETA + k;
+            assert_relative_eq!(
+                added[(i, i)],
+                (4.0 * horizontal * 100.0).powi(2),
+                max_relative = 1e-12
+            );
+        }
+        // the bias's growth is the horizontal plane seen from the body: twice the
+        // horizontal rate along any level direction, nothing along the vertical
+        let b = added.fixed_view::<3, 3>(I::BW, I::BW).into_owned();
+        let r = *f.x.q.to_rotation_matrix().matrix();
+        let (east, up) = (r.transpose() * Vector3::x(), r.transpose() * Vector3::z());
+        assert_relative_eq!(
+            (east.transpose() * b * east)[0],
+            (2.0 * horizontal).powi(2),
+            max_relative = 1e-9
+        );
+        assert!((up.transpose() * b * up)[0].abs() < 1e-24);
+        assert_eq!(f.x, before.x, "no estimate moves");
+        let mut rest = added;
+        rest.fixed_view_mut::<3, 3>(I::THETA, I::THETA).fill(0.0);
+        rest.fixed_view_mut::<3, 3>(I::BW, I::BW).fill(0.0);
+        assert_eq!(rest.norm(), 0.0, "nothing else changed");
     }
 
     #[test]

@@ -17,7 +17,7 @@ pub mod smoother;
 pub mod so3;
 pub mod state;
 
-pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, ReceiverError, UpdateOutcome};
+pub use eskf::{Eskf, EskfState, GaussMarkov, ImuNoise, ReceiverError, Relevel, UpdateOutcome};
 pub use gating::{Gate, Rejections};
 pub use grade::{GradeSpec, ImuGrade};
 pub use journal::{Journal, JournalState};

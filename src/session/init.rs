@@ -310,7 +310,7 @@ impl Initializer {
         let (dv, speed) = self.speed_change(t)?;
         let level = self.level(dv, speed)?;
         let q = level.attitude(0.0);
-        let v_var = (crate::velocity::WHEEL_SCALE_STD * speed).powi(2) + 0.05f64.powi(2);
+        let v_var = provisional_speed_var(speed);
         Some(self.state(
             &level,
             q,
@@ -332,6 +332,32 @@ impl Initializer {
     /// means where the car stood, else from the last second in motion. None while the
     /// car turns or speeds up too much to take its own acceleration out.
     fn level(&self, dv: f64, speed: f64) -> Option<Level> {
+        self.level_as(dv, speed, self.n > 0)
+    }
+
+    /// Roll and pitch from the last second in motion, the wheels' speed, and what is
+    /// known of them and of the gyro bias at a start in motion: what a filter that has
+    /// driven since its standstill levels again from (None: the car stands, or turns or
+    /// speeds up too much now).
+    pub(crate) fn level_in_motion(&self, t: f64) -> Option<crate::filter::Relevel> {
+        if self.standstill {
+            return None;
+        }
+        let (dv, speed) = self.speed_change(t)?;
+        let l = self.level_as(dv, speed, false)?;
+        Some(crate::filter::Relevel {
+            roll: l.roll,
+            pitch: l.pitch,
+            tilt_var: l.tilt_var,
+            speed,
+            speed_var: provisional_speed_var(speed),
+            gyro_bias_var: l.gyro_bias_var,
+        })
+    }
+
+    /// [`Initializer::level`] from the standstill's means (`standing`) or from the
+    /// last second in motion.
+    fn level_as(&self, dv: f64, speed: f64, standing: bool) -> Option<Level> {
         let yaw_rate =
             self.recent.iter().map(|(_, _, w)| w.z).sum::<f64>() / self.recent.len().max(1) as f64;
         if yaw_rate.abs() > MAX_YAW_RATE || dv.abs() > MAX_ACCEL {
@@ -339,7 +365,7 @@ impl Initializer {
         }
         let (accel_bias, gyro_bias, gyro_white) = self.grade;
         let g = 9.81;
-        let (f, start) = if self.n > 0 {
+        let (f, start) = if standing {
             (self.sum_f / f64::from(self.n), Start::Standstill)
         } else {
             if self.recent.len() < 3 {
@@ -412,6 +438,11 @@ impl Initializer {
         };
         (x, prior)
     }
+}
+
+/// The variance of a speed taken from the wheels (m²/s²): their scale's and 5 cm/s.
+fn provisional_speed_var(speed: f64) -> f64 {
+    (crate::velocity::WHEEL_SCALE_STD * speed).powi(2) + 0.05f64.powi(2)
 }
 
 /// Roll and pitch from gravity and how well they are known.

@@ -545,13 +545,8 @@ impl Session {
                     });
                 }
                 return;
-            } else if let (Some(f), Some(p)) = (&mut self.filter, &mut self.provisional) {
-                // a journal of at most `JOURNAL_SPAN`: it starts again from the state
-                // now, whose gyro bias is no longer the standstill's
-                if f.journal().is_none_or(|j| s.t - j.t0() > JOURNAL_SPAN) {
-                    f.keep_journal(s.t);
-                    p.measured_gyro = false;
-                }
+            } else if let Some(p) = self.provisional {
+                self.restart_journal(s.t, p);
             }
         }
         match (&mut self.filter, dt) {
@@ -600,6 +595,36 @@ impl Session {
         if let (Some((p, var)), Some(f)) = (at_fix, &mut self.filter) {
             f.reset_position(p, var);
         }
+    }
+
+    /// A journal of at most `JOURNAL_SPAN`: past it, the filter in its own frame starts
+    /// its journal again from its state then. What the Earth's rate taken out in that
+    /// frame did to its attitude and gyro bias, no replay will take out any more, so the
+    /// filter is levelled again in motion first (a garage left after 3 min would
+    /// otherwise come out with its heading 0.1 rad off and drift 6 m in a 30 s outage,
+    /// against 0.3 m for a session that joins at the exit; `tests/garage_start.rs`).
+    /// Levelling waits while the car turns or speeds up, and where it never can, the
+    /// filter admits the error instead ([`Eskf::admit_frame_rate_error`]).
+    fn restart_journal(&mut self, t: f64, p: Provisional) {
+        let Some(f) = &self.filter else { return };
+        let since = f.journal().map_or(p.since, |j| j.t0());
+        if f.journal().is_some() && t - since <= JOURNAL_SPAN {
+            return;
+        }
+        let level = self.init.level_in_motion(t);
+        let Some(f) = &mut self.filter else { return };
+        match level {
+            Some(level) => f.relevel(&level),
+            None if f.journal().is_none() || t - since > 1.5 * JOURNAL_SPAN => {
+                f.admit_frame_rate_error(t - since)
+            }
+            None => return,
+        }
+        f.keep_journal(t);
+        self.provisional = Some(Provisional {
+            measured_gyro: false,
+            ..p
+        });
     }
 
     /// The filter that ran in a frame of its own, told everything again from its start
