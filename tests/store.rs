@@ -46,7 +46,17 @@ fn drive() -> Drive {
 
 /// 100 ms batches of the drive's first `seconds`, with their last sample time.
 fn batches(drive: &Drive, seconds: f64) -> Vec<(f64, pb::SampleBatch)> {
+    batches_of(drive, seconds, |_| true)
+}
+
+/// [`batches`] of the samples `keep` keeps.
+fn batches_of(
+    drive: &Drive,
+    seconds: f64,
+    keep: impl Fn(&Sample) -> bool,
+) -> Vec<(f64, pb::SampleBatch)> {
     let mut samples = drive.samples();
+    samples.retain(|s| keep(s));
     driftless::sensors::in_order(&mut samples);
     let t0 = samples[0].t();
     let mut out: Vec<(f64, pb::SampleBatch)> = Vec::new();
@@ -383,5 +393,78 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
         drop(store);
         tokio::time::sleep(Duration::from_millis(100)).await;
         assert!(s.put_snapshots(&[("car-a", &a)]).await.is_err());
+    });
+}
+
+#[test]
+fn a_vehicle_that_aligns_before_its_first_fix_continues_to_the_bit_on_another_replica() {
+    use redis::AsyncCommands;
+
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let mut a = replica(&store, &keys);
+    let b = replica(&store, &keys);
+    let reference_server = start(&[]);
+    let drive = drive();
+    // no GNSS before 70 s: the car moves off at 48.2 s in a garage, its filter journals
+    // in a frame of its own until the first course
+    let all = batches_of(
+        &drive,
+        80.0,
+        |s| !matches!(s, Sample::Gnss(g) if g.t < 70.0),
+    );
+    rt().block_on(async {
+        let reference = uninterrupted(&reference_server.grpc, &drive, &all).await;
+        let mut v = Vehicle::open(&a.grpc, open(&drive, "car-g")).await;
+        let kill_at = all.partition_point(|(t, _)| *t < 62.0);
+        let mut stored = None;
+        for (_, batch) in &all[..kill_at] {
+            let p = v.send(batch.clone()).await;
+            stored = p.stored_t.or(stored);
+        }
+        // a write is due after snapshot_every_s: this batch's, then the answers after
+        tokio::time::sleep(Duration::from_millis(1100)).await;
+        let p = v.send(all[kill_at].1.clone()).await;
+        assert!(p.aligning_since_s.is_some(), "aligning when killed");
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        for (_, batch) in &all[kill_at + 1..kill_at + 4] {
+            stored = v.send(batch.clone()).await.stored_t.or(stored);
+        }
+        let stored = stored.expect("the store holds the session");
+        assert_eq!(stored, all[kill_at].0, "the write after the pause");
+        let client = redis::Client::open(store.url.as_str()).expect("url");
+        let mut con = client
+            .get_multiplexed_async_connection()
+            .await
+            .expect("connect");
+        let journal: usize = con
+            .strlen("driftless:{car-g}:log:journal")
+            .await
+            .expect("strlen");
+        // about 14 kB a second of journal since the move-off
+        assert!(journal > 50_000, "a journal log of {journal} bytes");
+        a.child.kill().expect("SIGKILL");
+        a.child.wait().expect("killed");
+
+        let mut v = Vehicle::open(&b.grpc, open(&drive, "car-g")).await;
+        let ack = v.opened().acknowledged_t.expect("loaded from the store");
+        assert_eq!(ack, stored, "the stored state");
+        let first = all.partition_point(|(t, _)| *t <= ack);
+        let mut track = Track::new();
+        let mut aligning = false;
+        for (_, batch) in &all[first..] {
+            let p = v.send(after(batch, ack)).await;
+            aligning |= p.aligning_since_s.is_some();
+            track.extend(positions(&p));
+        }
+        assert!(aligning, "still aligning on the other replica");
+        // the journal told again at the first course there: every pose the same bits
+        same_track(&track, &reference);
+        assert!(
+            track.first().is_some_and(|(t, _)| (70.0..73.0).contains(t)),
+            "poses from the first course: {:?}",
+            track.first()
+        );
     });
 }
