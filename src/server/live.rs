@@ -74,7 +74,7 @@ impl Table {
     fn of(manager: &SessionManager) -> Table {
         let mut rows = manager.each(row);
         rows.sort_by(|a, b| a.vehicle_id.cmp(&b.vehicle_id));
-        let all = json!({ "rows": rows }).to_string();
+        let all = rows_json(rows.iter());
         Table { rows, all }
     }
 
@@ -83,13 +83,30 @@ impl Table {
         if caller.sees_all() {
             return self.all.clone();
         }
-        let rows: Vec<&Row> = self
-            .rows
-            .iter()
-            .filter(|r| caller.may_act_for(&r.vehicle_id, "").is_ok())
-            .collect();
-        json!({ "rows": rows }).to_string()
+        rows_json(
+            self.rows
+                .iter()
+                .filter(|r| caller.may_act_for(&r.vehicle_id, "").is_ok()),
+        )
     }
+}
+
+/// `{"rows": [...]}`, written straight from the rows: through a `serde_json::Value`
+/// first, every field of 1000 rows was a map entry allocated and dropped again each
+/// second.
+fn rows_json<'a>(rows: impl Iterator<Item = &'a Row>) -> String {
+    #[derive(serde::Serialize)]
+    struct Rows<'a> {
+        rows: Vec<&'a Row>,
+    }
+    serde_json::to_string(&Rows {
+        rows: rows.collect(),
+    })
+    // a row is numbers, strings and options of them: nothing JSON cannot write
+    .unwrap_or_else(|e| {
+        tracing::error!("fleet table: {e}");
+        r#"{"rows":[]}"#.to_string()
+    })
 }
 
 /// The fleet table of every session as its JSON, `{"rows": [...]}`: what the page's
