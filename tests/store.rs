@@ -39,6 +39,17 @@ fn replica(store: &Redis, keys: &Path) -> Server {
     ])
 }
 
+/// A store and two replicas that share it and a snapshot key (kept while the folder
+/// lives).
+fn two_replicas() -> (Redis, tempfile::TempDir, Server, Server) {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let a = replica(&store, &keys);
+    let b = replica(&store, &keys);
+    (store, dir, a, b)
+}
+
 fn drive() -> Drive {
     Drive::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000"))
         .expect("fixture drive")
@@ -142,11 +153,7 @@ fn same_track(got: &Track, reference: &Track) {
 
 #[test]
 fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed() {
-    let store = redis();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let keys = keys(dir.path());
-    let mut a = replica(&store, &keys);
-    let b = replica(&store, &keys);
+    let (_store, _keys, mut a, b) = two_replicas();
     let reference_server = start(&[]);
     let drive = drive();
     // poses begin at about 52 s, when the car moves off
@@ -214,11 +221,7 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
 
 #[test]
 fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_it() {
-    let store = redis();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let keys = keys(dir.path());
-    let mut a = replica(&store, &keys);
-    let b = replica(&store, &keys);
+    let (_store, _keys, mut a, b) = two_replicas();
     let drive = drive();
     let all = batches(&drive, 56.0);
     let pid = a.child.id().to_string();
@@ -272,11 +275,7 @@ fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_i
 
 #[test]
 fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
-    let store = redis();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let keys = keys(dir.path());
-    let a = replica(&store, &keys);
-    let b = replica(&store, &keys);
+    let (_store, _keys, a, b) = two_replicas();
     let drive = drive();
     // the whole drive with GNSS, with the kinematic source
     let all = batches(&drive, f64::INFINITY);
@@ -400,11 +399,7 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
 fn a_vehicle_that_aligns_before_its_first_fix_continues_to_the_bit_on_another_replica() {
     use redis::AsyncCommands;
 
-    let store = redis();
-    let dir = tempfile::tempdir().expect("tempdir");
-    let keys = keys(dir.path());
-    let mut a = replica(&store, &keys);
-    let b = replica(&store, &keys);
+    let (store, _keys, mut a, b) = two_replicas();
     let reference_server = start(&[]);
     let drive = drive();
     // no GNSS before 70 s: the car moves off at 48.2 s in a garage, its filter journals
