@@ -151,6 +151,27 @@ fn same_track(got: &Track, reference: &Track) {
     }
 }
 
+/// A connection of its own to the store's Redis, to look at its keys.
+async fn raw(store: &Redis) -> redis::aio::MultiplexedConnection {
+    redis::Client::open(store.url.as_str())
+        .expect("url")
+        .get_multiplexed_async_connection()
+        .await
+        .expect("connect")
+}
+
+/// Closes session `id` on the server at `url`.
+async fn close(url: &str, id: &str) {
+    LocalizationClient::connect(url.to_string())
+        .await
+        .expect("connect")
+        .close_session(pb::SessionRef {
+            session_id: id.to_string(),
+        })
+        .await
+        .expect("closed");
+}
+
 #[test]
 fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed() {
     let (_store, _keys, mut a, b) = two_replicas();
@@ -250,15 +271,7 @@ fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_i
         // the final state, not the last periodic write: nothing to resend
         let v = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
         assert_eq!(v.opened().acknowledged_t, Some(last));
-        let mut client = LocalizationClient::connect(b.grpc.clone())
-            .await
-            .expect("connect");
-        client
-            .close_session(pb::SessionRef {
-                session_id: v.opened().session_id.clone(),
-            })
-            .await
-            .expect("closed");
+        close(&b.grpc, &v.opened().session_id).await;
         drop(v);
         let again = Vehicle::open(&b.grpc, open(&drive, "car-2")).await;
         assert_eq!(
@@ -340,7 +353,7 @@ fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
 
 #[test]
 fn writes_sent_together_succeed_or_fail_each_on_its_own() {
-    use driftless::server::store::Store;
+    use driftless::server::store::{Put, Store};
     use driftless::session::{LogMarks, StoredWrite};
     use redis::AsyncCommands;
 
@@ -349,11 +362,7 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
         let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
             .await
             .expect("store");
-        let client = redis::Client::open(store.url.as_str()).expect("url");
-        let mut con = client
-            .get_multiplexed_async_connection()
-            .await
-            .expect("connect");
+        let mut con = raw(&store).await;
         // car-b's gyro log is not a string: appending to it fails
         let () = con
             .hset("driftless:{car-b}:log:gyro", "x", 1)
@@ -367,13 +376,17 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
         };
         let (a, b, c) = (write(b"head a"), write(b"head b"), write(b"head c"));
         let outcomes = s
-            .put_snapshots(&[("car-a", &a), ("car-b", &b), ("car-c", &c)])
+            .put_snapshots(&[
+                ("car-a", "s-a", &a),
+                ("car-b", "s-b", &b),
+                ("car-c", "s-c", &c),
+            ])
             .await
             .expect("the round trip");
-        assert!(outcomes[0].is_ok(), "{:?}", outcomes[0]);
+        assert!(matches!(outcomes[0], Ok(Put::Stored)), "{:?}", outcomes[0]);
         let e = outcomes[1].as_ref().expect_err("car-b's append fails");
         assert!(e.to_string().contains("WRONGTYPE"), "{e}");
-        assert!(outcomes[2].is_ok(), "{:?}", outcomes[2]);
+        assert!(matches!(outcomes[2], Ok(Put::Stored)), "{:?}", outcomes[2]);
         for (vehicle, head) in [("car-a", &b"head a"[..]), ("car-c", b"head c")] {
             let got: Vec<u8> = con
                 .get(format!("driftless:{{{vehicle}}}:snapshot"))
@@ -391,7 +404,244 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
         // a batch that cannot reach the store fails as a whole
         drop(store);
         tokio::time::sleep(Duration::from_millis(100)).await;
-        assert!(s.put_snapshots(&[("car-a", &a)]).await.is_err());
+        assert!(s.put_snapshots(&[("car-a", "s-a", &a)]).await.is_err());
+    });
+}
+
+#[test]
+fn only_the_session_that_owns_a_vehicle_writes_or_forgets_its_keys() {
+    use driftless::server::store::{Put, Store};
+    use driftless::session::{LogMarks, StoredWrite};
+
+    let store = redis();
+    rt().block_on(async {
+        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
+            .await
+            .expect("store");
+        let write = |head: &[u8], append: bool| StoredWrite {
+            head: head.to_vec(),
+            logs: [vec![7; 4], Vec::new(), vec![1]],
+            append,
+            marks: LogMarks::default(),
+        };
+        let (old, new) = (write(b"old", true), write(b"new", false));
+        let put = async |session: &str, w: &StoredWrite| {
+            let mut out = s
+                .put_snapshots(&[("car-1", session, w)])
+                .await
+                .expect("the round trip");
+            out.pop().expect("one outcome").expect("written or refused")
+        };
+        // no one owns a vehicle never written: its first write claims it
+        assert_eq!(put("s-old", &old).await, Put::Stored);
+        assert_eq!(
+            s.owner("car-1").await.expect("owner").as_deref(),
+            Some("s-old")
+        );
+        // a newer open of the vehicle claims it: the older session neither writes ...
+        s.claim("car-1", "s-new").await.expect("claim");
+        assert_eq!(put("s-old", &old).await, Put::Moved);
+        let held = s.snapshot("car-1").await.expect("read").expect("stored");
+        assert_eq!(
+            held.head, b"old",
+            "the head as the old session last stored it"
+        );
+        assert_eq!(held.logs[0], [7; 4], "not appended to again");
+        // ... nor forgets
+        assert_eq!(
+            s.remove_snapshot("car-1", "s-old").await.expect("forget"),
+            Put::Moved
+        );
+        assert!(s.snapshot("car-1").await.expect("read").is_some(), "kept");
+        // the owner writes (anew) and forgets
+        assert_eq!(put("s-new", &new).await, Put::Stored);
+        let held = s.snapshot("car-1").await.expect("read").expect("stored");
+        assert_eq!(
+            (held.head.as_slice(), held.logs[0].as_slice()),
+            (&b"new"[..], &[7u8; 4][..])
+        );
+        assert_eq!(
+            s.remove_snapshot("car-1", "s-new").await.expect("forget"),
+            Put::Stored
+        );
+        assert!(
+            s.snapshot("car-1").await.expect("read").is_none(),
+            "forgotten"
+        );
+        assert_eq!(
+            s.owner("car-1").await.expect("owner"),
+            None,
+            "and its owner"
+        );
+    });
+}
+
+/// The vehicle streams the first half of `all` to replica `a`, which stores it; then it
+/// opens again on `b` (its stream to `a` left open), which loads a's last write, goes on
+/// and stores its own. The stream to `a`, the one to `b`, the index of a's last batch,
+/// and the newest sample time b stored.
+async fn moved_on(
+    a: &Server,
+    b: &Server,
+    drive: &Drive,
+    all: &[(f64, pb::SampleBatch)],
+) -> (Vehicle, Vehicle, usize, f64) {
+    let mut old = Vehicle::open(&a.grpc, open(drive, "car-1")).await;
+    let half = all.len() / 2;
+    for (_, batch) in &all[..half] {
+        old.send(batch.clone()).await;
+    }
+    // a write is due after snapshot_every_s, and runs in the background
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    old.send(all[half].1.clone()).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+
+    let mut new = Vehicle::open(&b.grpc, open(drive, "car-1")).await;
+    let ack = new.opened().acknowledged_t.expect("loaded from the store");
+    assert_eq!(ack, all[half].0, "a's last write");
+    let first = all.partition_point(|(t, _)| *t <= ack);
+    for (_, batch) in &all[first..first + 10] {
+        new.send(after(batch, ack)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    new.send(all[first + 10].1.clone()).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let stored = new
+        .send(all[first + 11].1.clone())
+        .await
+        .stored_t
+        .expect("b stores its session");
+    assert_eq!(stored, all[first + 10].0);
+    (old, new, half, stored)
+}
+
+/// `batch` on a moved session's stream ends it `UNAVAILABLE`, saying it moved.
+async fn told_it_moved(v: &mut Vehicle, batch: pb::SampleBatch) {
+    v.0.tx
+        .send(pb::ClientMessage {
+            message: Some(pb::client_message::Message::Samples(batch)),
+        })
+        .await
+        .expect("send");
+    let e = v.0.answers.message().await.expect_err("the stream ends");
+    assert_eq!(e.code(), tonic::Code::Unavailable, "{e:?}");
+    assert!(e.message().contains("moved"), "{e:?}");
+}
+
+/// A vehicle that opens again on another replica while its connection to the first
+/// stays open (it left without a close): the first replica's session, given one more
+/// batch, has its write refused, is closed there and ends its stream `UNAVAILABLE`; the
+/// store holds the newer session's state whole, and a third open continues from it.
+#[test]
+fn an_older_session_of_a_vehicle_opened_again_elsewhere_writes_nothing_and_ends() {
+    let (_store, _keys, a, mut b) = two_replicas();
+    let drive = drive();
+    let all = batches(&drive, 62.0);
+    rt().block_on(async {
+        let (mut old, _new, half, new_stored) = moved_on(&a, &b, &drive, &all).await;
+
+        // the old connection sends again: its session takes the batch, but not the store
+        old.send(all[half + 1].1.clone()).await;
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        let text = ureq::get(format!("{}/metrics", a.http))
+            .call()
+            .expect("metrics")
+            .body_mut()
+            .read_to_string()
+            .expect("text");
+        assert_eq!(
+            metric(&text, "driftless_store_writes_total{outcome=\"moved\"}"),
+            1.0,
+            "{text}"
+        );
+        // and its next batch ends the stream: the vehicle is told to open again
+        told_it_moved(&mut old, all[half + 2].1.clone()).await;
+
+        // what the store holds is b's whole: with b gone, a continues from it
+        b.child.kill().expect("SIGKILL");
+        b.child.wait().expect("killed");
+        let again = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        assert_eq!(
+            again.opened().acknowledged_t,
+            Some(new_stored),
+            "b's last write"
+        );
+    });
+}
+
+/// A close of a vehicle's older session, while a newer one on another replica owns the
+/// vehicle, forgets nothing of the store's and writes no calibration over the newer
+/// session's; the newer one's close does both.
+#[test]
+fn a_close_of_an_older_session_leaves_the_newer_sessions_snapshot_and_calibration() {
+    use redis::AsyncCommands;
+
+    let (store, _keys, a, b) = two_replicas();
+    let drive = drive();
+    // the whole drive with GNSS: the session learns a calibration of the vehicle
+    let all = batches(&drive, f64::INFINITY);
+    rt().block_on(async {
+        let mut con = raw(&store).await;
+        let mut old = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        for (_, batch) in &all {
+            old.send(batch.clone()).await;
+        }
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        old.send(all[all.len() - 1].1.clone()).await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let new = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
+        assert!(
+            new.opened().acknowledged_t.is_some(),
+            "loaded from the store"
+        );
+
+        let has = async |con: &mut redis::aio::MultiplexedConnection, key: &str| -> bool {
+            con.exists(format!("driftless:{{car-1}}:{key}"))
+                .await
+                .expect("exists")
+        };
+        close(&a.grpc, &old.opened().session_id).await;
+        assert!(
+            has(&mut con, "snapshot").await,
+            "the newer session's snapshot stays"
+        );
+        assert!(
+            !has(&mut con, "calibration").await,
+            "no calibration of the older one"
+        );
+        close(&b.grpc, &new.opened().session_id).await;
+        assert!(
+            !has(&mut con, "snapshot").await,
+            "forgotten by its owner's close"
+        );
+        assert!(has(&mut con, "calibration").await, "its calibration kept");
+    });
+}
+
+/// A vehicle back on a replica that still holds its older session (it went on on
+/// another replica, which then died, within the idle timeout: a scale-out and back)
+/// continues from the store's newer state; the older session is not resumed.
+#[test]
+fn a_vehicle_back_on_a_replica_that_still_holds_its_older_session_continues_from_the_store() {
+    let (_store, _keys, a, mut b) = two_replicas();
+    let drive = drive();
+    let all = batches(&drive, 62.0);
+    rt().block_on(async {
+        let (mut old, _new, half, new_stored) = moved_on(&a, &b, &drive, &all).await;
+        b.child.kill().expect("SIGKILL");
+        b.child.wait().expect("killed");
+
+        // a still holds the older session, which never wrote after the move
+        let again = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        assert!(!again.opened().resumed, "the older session is not resumed");
+        assert_ne!(again.opened().session_id, old.opened().session_id);
+        assert_eq!(
+            again.opened().acknowledged_t,
+            Some(new_stored),
+            "b's last write"
+        );
+        // and the older session's stream is told it moved
+        told_it_moved(&mut old, all[half + 1].1.clone()).await;
     });
 }
 
@@ -428,11 +678,7 @@ fn a_vehicle_that_aligns_before_its_first_fix_continues_to_the_bit_on_another_re
         }
         let stored = stored.expect("the store holds the session");
         assert_eq!(stored, all[kill_at].0, "the write after the pause");
-        let client = redis::Client::open(store.url.as_str()).expect("url");
-        let mut con = client
-            .get_multiplexed_async_connection()
-            .await
-            .expect("connect");
+        let mut con = raw(&store).await;
         let journal: usize = con
             .strlen("driftless:{car-g}:log:journal")
             .await

@@ -324,6 +324,9 @@ async fn drive_stream(
                     Err(ManagerError::Invalid { field, reason }) => {
                         answer(Out::Rejected(pb::Rejection { field, reason }))
                     }
+                    Err(ManagerError::NotFound(_)) if persist.moved(id) => {
+                        return end(Status::unavailable(super::persist::MOVED)).await;
+                    }
                     Err(e) => return end(status(e)).await,
                 }
             }

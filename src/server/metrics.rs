@@ -60,10 +60,20 @@ pub fn live_streams(delta: f64) {
 }
 
 /// One snapshot written to the session store (or not).
-pub fn store_write(bytes: usize, appended: bool, took: Duration, ok: bool) {
-    let outcome = if ok { "ok" } else { "failed" };
+pub fn store_write(
+    bytes: usize,
+    appended: bool,
+    took: Duration,
+    out: Result<super::store::Put, ()>,
+) {
+    use super::store::Put;
+    let outcome = match out {
+        Ok(Put::Stored) => "ok",
+        Ok(Put::Moved) => "moved",
+        Err(()) => "failed",
+    };
     metrics::counter!("driftless_store_writes_total", "outcome" => outcome).increment(1);
-    if ok {
+    if out == Ok(Put::Stored) {
         metrics::counter!("driftless_store_written_bytes_total").increment(bytes as u64);
         if appended {
             metrics::counter!("driftless_store_appends_total").increment(1);
@@ -115,7 +125,8 @@ pub fn describe() {
     }
     metrics::describe_counter!(
         "driftless_store_writes_total",
-        "Session snapshots written to the session store, by outcome (ok, failed)"
+        "Session snapshots written to the session store, by outcome (ok; failed; moved: \
+         refused, a newer session of the vehicle owns it, and the session was closed here)"
     );
     metrics::describe_counter!(
         "driftless_store_written_bytes_total",
@@ -138,7 +149,7 @@ pub fn describe() {
         "Opens of a vehicle not held here, by what the session store had: loaded, none, \
          unusable (did not load here: opened anew), failed (the store did not answer)"
     );
-    for outcome in ["ok", "failed"] {
+    for outcome in ["ok", "failed", "moved"] {
         metrics::counter!("driftless_store_writes_total", "outcome" => outcome).absolute(0);
     }
     for outcome in STORE_LOADS {

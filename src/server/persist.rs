@@ -5,6 +5,12 @@
 //! the snapshot and keeps the calibration; a drain writes every session once more.
 //! Without a store every call here does nothing, and the server works from memory.
 //!
+//! Each open claims the vehicle in the store for its session (`store.rs`). A session
+//! whose write is refused because a newer session of its vehicle owns the store's keys
+//! has moved: it is closed here (the store keeps the new session's state), and its
+//! stream ends `UNAVAILABLE`, so that a vehicle still connected here reconnects to the
+//! state that goes on.
+//!
 //! The periodic writes go through one writer task: a batch says its session is due, and
 //! the writer gathers what fell due over a tenth of the period (at most 100 ms), takes
 //! and encodes those sessions' snapshots in one trip to the blocking pool, and sends them
@@ -12,7 +18,8 @@
 //! the blocking pool, a hop through the connection's driver and a reply each: for 200
 //! vehicles 800 wakeups a second, against some 30 now.
 
-use std::sync::Arc;
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
@@ -21,7 +28,7 @@ use crate::session::{
     ManagerError, OpenSpec, SessionInfo, SessionManager, StoredWrite, VehicleCalibration,
 };
 
-use super::store::{Cadence, Store};
+use super::store::{Cadence, Put, Store};
 
 /// The store and when each session was written to it.
 #[derive(Debug, Clone)]
@@ -31,23 +38,35 @@ pub struct Persist {
     cadence: Arc<Cadence>,
     /// To the writer: sessions whose periodic write is due.
     due: Option<mpsc::UnboundedSender<String>>,
+    /// Sessions closed here because a newer session of their vehicle owns it, and when.
+    moved: Arc<Mutex<HashMap<String, Instant>>>,
 }
+
+/// What a moved session's stream or request is told.
+pub const MOVED: &str = "the session moved: its vehicle opened a newer session (here or on \
+                         another replica), which holds the state; open the session again \
+                         and resend the samples after its acknowledged_t";
+
+/// How long a moved session's id is remembered, to tell its stream why it ended.
+const MOVED_KEEP: Duration = Duration::from_secs(600);
 
 impl Persist {
     /// Sessions of `manager` written to `store` (none: nothing is) every `every`. With a
     /// store, starts the writer on the current Tokio runtime; it ends with the last clone.
     pub fn new(manager: Arc<SessionManager>, store: Option<Store>, every: Duration) -> Persist {
         let cadence = Arc::new(Cadence::new(every));
+        let moved = Arc::new(Mutex::new(HashMap::new()));
         let due = store.as_ref().map(|store| {
             let (tx, rx) = mpsc::unbounded_channel();
             let gather = (every / 10).min(Duration::from_millis(100));
-            tokio::spawn(writer(
-                manager.clone(),
-                store.clone(),
-                cadence.clone(),
-                rx,
-                gather,
-            ));
+            let p = Persist {
+                manager: manager.clone(),
+                store: Some(store.clone()),
+                cadence: cadence.clone(),
+                due: None,
+                moved: moved.clone(),
+            };
+            tokio::spawn(writer(p, rx, gather));
             tx
         });
         Persist {
@@ -55,6 +74,7 @@ impl Persist {
             store,
             cadence,
             due,
+            moved,
         }
     }
 
@@ -80,6 +100,9 @@ impl Persist {
             self.load_calibration(&vehicle).await;
         }
         let mut loaded = false;
+        if !spec.fresh && spec.snapshot.is_empty() {
+            self.give_way(store, &vehicle).await;
+        }
         if !spec.fresh && spec.snapshot.is_empty() && !self.manager.is_live(&vehicle) {
             match store.snapshot(&vehicle).await {
                 Ok(Some(stored)) => {
@@ -111,7 +134,7 @@ impl Persist {
             snapshot: Vec::new(),
             ..spec.clone()
         });
-        match (self.manager.open_as(spec, owner.clone()), retry) {
+        let opened = match (self.manager.open_as(spec, owner.clone()), retry) {
             (Err(ManagerError::Invalid { field, reason }), Some(spec)) if field == "snapshot" => {
                 tracing::warn!(
                     "{vehicle}: its stored snapshot does not load here ({reason}): opening anew"
@@ -125,6 +148,53 @@ impl Persist {
                 }
                 out
             }
+        }?;
+        // the vehicle is here now: an older session of it elsewhere writes no more. If
+        // the claim fails, this session's first write claims the vehicle where no one
+        // owns it, and is refused where an older session still does: it then ends, and
+        // the vehicle opens again
+        if let Err(e) = store.claim(&vehicle, &opened.session_id).await {
+            tracing::warn!("{vehicle}: {e}: its session not claimed in the store");
+        }
+        Ok(opened)
+    }
+
+    /// A session of `vehicle` held here that the store says is not its owner is older
+    /// than the vehicle's state: the vehicle went on on another replica since (a
+    /// scale-out, then back). It is closed as moved, and the open continues from the
+    /// store instead of resuming it.
+    async fn give_way(&self, store: &Store, vehicle: &str) {
+        let Some(here) = self.manager.live_session(vehicle) else {
+            return;
+        };
+        match store.owner(vehicle).await {
+            Ok(Some(owner)) if owner != here => self.has_moved(&here),
+            Ok(_) => {}
+            // resumed as without a store
+            Err(e) => tracing::warn!("{vehicle}: {e}: its owner not read"),
+        }
+    }
+
+    /// Was session `id` closed here because a newer session of its vehicle owns it?
+    pub fn moved(&self, id: &str) -> bool {
+        self.lock_moved().contains_key(id)
+    }
+
+    fn lock_moved(&self) -> std::sync::MutexGuard<'_, HashMap<String, Instant>> {
+        self.moved.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A write of session `id` was refused: a newer session of its vehicle owns the
+    /// store's keys. The session is closed here, keeping what it learned of the vehicle.
+    fn has_moved(&self, id: &str) {
+        self.cadence.forget(id);
+        self.lock_moved().insert(id.to_string(), Instant::now());
+        if let Ok(info) = self.manager.close(id) {
+            tracing::info!(
+                "{}: session {} moved to a newer session of the vehicle: closed here",
+                info.vehicle_id,
+                info.session_id
+            );
         }
     }
 
@@ -175,8 +245,14 @@ impl Persist {
             Ok((info, taken)) => {
                 let w = taken.encode_stored(marks.as_ref());
                 let (t, m) = (info.acknowledged_t, w.marks);
-                let stored = write_all(store, &[(id.to_string(), info, w)]).await;
-                stored.first().copied().unwrap_or(false).then_some((t, m))
+                match write_all(store, &[(id.to_string(), info, w)]).await.first() {
+                    Some(Ok(Put::Stored)) => Some((t, m)),
+                    Some(Ok(Put::Moved)) => {
+                        self.has_moved(id);
+                        return;
+                    }
+                    _ => None,
+                }
             }
             Err(_) => None,
         };
@@ -221,8 +297,12 @@ impl Persist {
         }
         self.cadence.forget(&info.session_id);
         let vehicle = &info.vehicle_id;
-        if let Err(e) = store.remove_snapshot(vehicle).await {
-            tracing::warn!("{vehicle}: {e}");
+        // a newer session of the vehicle owns what the store has: its snapshot stays, and
+        // so does the calibration, which that session learned further and writes itself
+        match store.remove_snapshot(vehicle, &info.session_id).await {
+            Ok(Put::Moved) => return,
+            Ok(Put::Stored) => {}
+            Err(e) => tracing::warn!("{vehicle}: {e}"),
         }
         if let Some(c) = self.manager.kept_calibration(vehicle)
             && let Ok(json) = serde_json::to_vec(&c)
@@ -232,23 +312,20 @@ impl Persist {
         }
     }
 
-    /// Forgets the sessions that ended here without a close (evicted, replaced).
+    /// Forgets the sessions that ended here without a close (evicted, replaced), and
+    /// moved sessions after [`MOVED_KEEP`].
     pub fn prune(&self) {
         if self.store.is_some() {
             self.cadence.retain(&self.manager.live_ids());
+            self.lock_moved().retain(|_, at| at.elapsed() < MOVED_KEEP);
         }
     }
 }
 
 /// The writer: writes the sessions `due` names, those that fell due together in one
 /// pipeline, until every sender is gone.
-async fn writer(
-    manager: Arc<SessionManager>,
-    store: Store,
-    cadence: Arc<Cadence>,
-    mut due: mpsc::UnboundedReceiver<String>,
-    gather: Duration,
-) {
+async fn writer(p: Persist, mut due: mpsc::UnboundedReceiver<String>, gather: Duration) {
+    let Some(store) = p.store.clone() else { return };
     let mut ids = Vec::new();
     loop {
         if due.recv_many(&mut ids, usize::MAX).await == 0 {
@@ -261,7 +338,7 @@ async fn writer(
         }
         let batch = std::mem::take(&mut ids);
         // each state taken under its session's lock; encoded and signed off the async workers
-        let (m, c, ids_taken) = (manager.clone(), cadence.clone(), batch.clone());
+        let (m, c, ids_taken) = (p.manager.clone(), p.cadence.clone(), batch.clone());
         let taken = tokio::task::spawn_blocking(move || {
             ids_taken
                 .into_iter()
@@ -279,7 +356,7 @@ async fn writer(
         let Ok(taken) = taken else {
             tracing::error!("taking {} sessions' snapshots failed", batch.len());
             for id in &batch {
-                cadence.end(id, None);
+                p.cadence.end(id, None);
             }
             continue;
         };
@@ -288,45 +365,49 @@ async fn writer(
             match w {
                 Some((info, w)) => writes.push((id, info, w)),
                 // closed meanwhile
-                None => cadence.end(&id, None),
+                None => p.cadence.end(&id, None),
             }
         }
         let stored = write_all(&store, &writes).await;
-        for ((id, info, w), ok) in writes.into_iter().zip(stored) {
-            cadence.end(&id, ok.then_some((info.acknowledged_t, w.marks)));
+        for ((id, info, w), out) in writes.into_iter().zip(stored) {
+            match out {
+                Ok(Put::Stored) => p.cadence.end(&id, Some((info.acknowledged_t, w.marks))),
+                Ok(Put::Moved) => p.has_moved(&id),
+                Err(()) => p.cadence.end(&id, None),
+            }
         }
     }
 }
 
-/// Writes several sessions' snapshots in one round trip; whether each was stored.
-async fn write_all(store: &Store, writes: &[(String, SessionInfo, StoredWrite)]) -> Vec<bool> {
+/// Writes several sessions' snapshots in one round trip; what became of each (`Err`:
+/// not known to be stored, warned of).
+async fn write_all(
+    store: &Store,
+    writes: &[(String, SessionInfo, StoredWrite)],
+) -> Vec<Result<Put, ()>> {
     if writes.is_empty() {
         return Vec::new();
     }
     let started = Instant::now();
-    let batch: Vec<(&str, &StoredWrite)> = writes
+    let batch: Vec<(&str, &str, &StoredWrite)> = writes
         .iter()
-        .map(|(_, info, w)| (info.vehicle_id.as_str(), w))
+        .map(|(_, info, w)| (info.vehicle_id.as_str(), info.session_id.as_str(), w))
         .collect();
     let outcomes = store.put_snapshots(&batch).await;
     let took = started.elapsed();
-    let each: Vec<bool> = match outcomes {
+    let each: Vec<Result<Put, ()>> = match outcomes {
         Ok(each) => each
-            .iter()
+            .into_iter()
             .zip(writes)
-            .map(|(out, (_, info, _))| {
-                out.as_ref()
-                    .inspect_err(|e| tracing::warn!("{}: {e}", info.vehicle_id))
-                    .is_ok()
-            })
+            .map(|(out, (_, info, _))| out.map_err(|e| tracing::warn!("{}: {e}", info.vehicle_id)))
             .collect(),
         Err(e) => {
             tracing::warn!("{} sessions not stored: {e}", writes.len());
-            vec![false; writes.len()]
+            vec![Err(()); writes.len()]
         }
     };
-    for ((_, _, w), &ok) in writes.iter().zip(&each) {
-        super::metrics::store_write(w.bytes(), w.append, took, ok);
+    for ((_, _, w), out) in writes.iter().zip(&each) {
+        super::metrics::store_write(w.bytes(), w.append, took, *out);
     }
     each
 }

@@ -6,9 +6,17 @@
 //! A snapshot is kept as a head and two logs that each write appends to
 //! (`session/stored.rs`): `driftless:{VEHICLE}:snapshot` and
 //! `driftless:{VEHICLE}:log:gyro`, `...:log:onboard`, `...:log:journal`, written
-//! together in one transaction (the writes due together go in one pipeline). Keys carry the vehicle id in a hash tag, so that a vehicle's keys share
-//! a slot of a Redis Cluster. A snapshot lives as long as an idle session would
-//! (`idle_timeout_s`); a calibration lives until Redis evicts it.
+//! together by one script (the writes due together go in one pipeline). Keys carry the
+//! vehicle id in a hash tag, so that a vehicle's keys share a slot of a Redis Cluster. A
+//! snapshot lives as long as an idle session would (`idle_timeout_s`); a calibration
+//! lives until Redis evicts it.
+//!
+//! One session owns a vehicle's keys: the newest open of the vehicle, on whichever
+//! replica, claims `driftless:{VEHICLE}:owner` with its session id, and a write or a
+//! forget by any other session is refused. A replica that still holds the vehicle's
+//! older session (its last batches, a connection the vehicle left without a close)
+//! would otherwise write its older state over the new session's, and append to logs
+//! that the new session wrote anew: the next load would find neither whole.
 
 use std::collections::HashMap;
 use std::sync::Mutex;
@@ -45,6 +53,8 @@ pub struct Store {
     con: ConnectionManager,
     /// A stored snapshot's lifetime.
     ttl: Duration,
+    /// The SHA-1 by which Redis knows [`PUT`].
+    put_sha: String,
 }
 
 impl std::fmt::Debug for Store {
@@ -61,21 +71,74 @@ fn log_key(vehicle: &str, log: &str) -> String {
     format!("driftless:{{{vehicle}}}:log:{log}")
 }
 
-fn calibration_key(vehicle: &str) -> String {
-    format!("driftless:{{{vehicle}}}:calibration")
+fn owner_key(vehicle: &str) -> String {
+    format!("driftless:{{{vehicle}}}:owner")
 }
 
-/// A transaction's `EXEC` answer: every command in it done, or why not.
-fn executed(answer: &Value) -> Result<(), StoreError> {
+/// The keys of a vehicle's snapshot, its owner last: head, logs, owner.
+fn snapshot_keys(vehicle: &str) -> Vec<String> {
+    let mut keys = vec![snapshot_key(vehicle)];
+    keys.extend(LOG_NAMES.iter().map(|name| log_key(vehicle, name)));
+    keys.push(owner_key(vehicle));
+    keys
+}
+
+/// One session's write of its vehicle's keys, done only if the session owns them (or
+/// no one does). KEYS: [`snapshot_keys`]. ARGV: the session id, the lifetime (ms), `1`
+/// to append to the logs (else they are replaced), the head, each log's bytes.
+/// Answers 1 when written, 0 when another session owns the vehicle (nothing written).
+const PUT: &str = r"
+local owner = redis.call('GET', KEYS[#KEYS])
+if owner and owner ~= ARGV[1] then return 0 end
+local ms = ARGV[2]
+redis.call('SET', KEYS[1], ARGV[4], 'PX', ms)
+for i = 2, #KEYS - 1 do
+  local bytes = ARGV[3 + i]
+  if ARGV[3] == '1' then
+    if #bytes > 0 then redis.call('APPEND', KEYS[i], bytes) end
+    redis.call('PEXPIRE', KEYS[i], ms)
+  else
+    redis.call('SET', KEYS[i], bytes, 'PX', ms)
+  end
+end
+redis.call('SET', KEYS[#KEYS], ARGV[1], 'PX', ms)
+return 1
+";
+
+/// A session's forget of its vehicle's snapshot, done only if the session owns it (or
+/// no one does). KEYS: [`snapshot_keys`]. ARGV: the session id. Answers 1 when
+/// forgotten, 0 when another session owns the vehicle.
+const FORGET: &str = r"
+local owner = redis.call('GET', KEYS[#KEYS])
+if owner and owner ~= ARGV[1] then return 0 end
+redis.call('DEL', unpack(KEYS))
+return 1
+";
+
+/// What became of one session's write.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Put {
+    /// Stored.
+    Stored,
+    /// Not written: a newer session of the vehicle (on this replica or another) owns
+    /// its keys.
+    Moved,
+}
+
+/// A script's answer: 1 done, 0 refused because another session owns the vehicle.
+fn owned(answer: &Value) -> Result<Put, StoreError> {
     match answer {
-        Value::Array(done) => match done.iter().find(|d| matches!(d, Value::ServerError(_))) {
-            Some(Value::ServerError(e)) => Err(StoreError(e.to_string())),
-            _ => Ok(()),
-        },
+        Value::Int(1) => Ok(Put::Stored),
+        Value::Int(0) => Ok(Put::Moved),
         Value::ServerError(e) => Err(StoreError(e.to_string())),
-        Value::Nil => Err(StoreError("transaction aborted".into())),
-        other => Err(StoreError(format!("unexpected answer to EXEC: {other:?}"))),
+        other => Err(StoreError(format!(
+            "unexpected answer to a write: {other:?}"
+        ))),
     }
+}
+
+fn calibration_key(vehicle: &str) -> String {
+    format!("driftless:{{{vehicle}}}:calibration")
 }
 
 impl Store {
@@ -89,71 +152,95 @@ impl Store {
             .set_connection_timeout(Some(timeout))
             .set_min_delay(Duration::from_millis(50))
             .set_max_delay(Duration::from_secs(2));
-        let con = client.get_connection_manager_with_config(config).await?;
-        Ok(Store { con, ttl })
+        let mut con = client.get_connection_manager_with_config(config).await?;
+        let put_sha: String = redis::cmd("SCRIPT")
+            .arg("LOAD")
+            .arg(PUT)
+            .query_async(&mut con)
+            .await?;
+        Ok(Store { con, ttl, put_sha })
     }
 
     /// Stores writes of vehicles' snapshots, each over the vehicle's previous one (the
-    /// head, and its logs appended to or replaced), in one round trip: each vehicle's keys in a
-    /// transaction of their own (`MULTI`/`EXEC`: one vehicle's keys share a Cluster
-    /// slot, several vehicles' need not), and each vehicle's outcome, in `writes`' order.
-    /// The error is the round trip's own: then none of them is known to be stored.
+    /// head, and its logs appended to or replaced), in one round trip: each write one
+    /// script run by the session it names (a vehicle's keys share a Cluster slot,
+    /// several vehicles' need not), and each one's outcome, in `writes`' order. The
+    /// error is the round trip's own: then none of them is known to be stored.
     pub async fn put_snapshots(
         &self,
-        writes: &[(&str, &StoredWrite)],
-    ) -> Result<Vec<Result<(), StoreError>>, StoreError> {
+        writes: &[(&str, &str, &StoredWrite)],
+    ) -> Result<Vec<Result<Put, StoreError>>, StoreError> {
         if writes.is_empty() {
             return Ok(Vec::new());
         }
         let mut con = self.con.clone();
-        let ms = u64::try_from(self.ttl.as_millis())
-            .unwrap_or(u64::MAX)
-            .max(1);
+        let ms = self.ttl_ms();
         let mut pipe = redis::pipe();
-        // each vehicle's EXEC answers for it; one vehicle's error is not the others'
+        // each script answers for its vehicle; one vehicle's error is not the others'
         pipe.ignore_errors();
-        for (vehicle, w) in writes {
-            pipe.cmd("MULTI").ignore();
-            pipe.cmd("SET")
-                .arg(snapshot_key(vehicle))
-                .arg(&w.head)
-                .arg("PX")
+        // a Redis that restarted since the connect knows no script: once per round trip,
+        // rather than the script's text in every write
+        pipe.cmd("SCRIPT").arg("LOAD").arg(PUT).ignore();
+        for (vehicle, session, w) in writes {
+            let keys = snapshot_keys(vehicle);
+            let cmd = pipe
+                .cmd("EVALSHA")
+                .arg(&self.put_sha)
+                .arg(keys.len())
+                .arg(&keys)
+                .arg(session)
                 .arg(ms)
-                .ignore();
-            for (name, bytes) in LOG_NAMES.iter().zip(&w.logs) {
-                let key = log_key(vehicle, name);
-                if !w.append {
-                    pipe.cmd("SET")
-                        .arg(&key)
-                        .arg(bytes)
-                        .arg("PX")
-                        .arg(ms)
-                        .ignore();
-                    continue;
-                }
-                if !bytes.is_empty() {
-                    pipe.cmd("APPEND").arg(&key).arg(bytes).ignore();
-                }
-                pipe.cmd("PEXPIRE").arg(&key).arg(ms).ignore();
+                .arg(if w.append { "1" } else { "0" })
+                .arg(&w.head);
+            for bytes in &w.logs {
+                cmd.arg(bytes);
             }
-            pipe.cmd("EXEC");
         }
         let answers: Vec<Value> = pipe.query_async(&mut con).await?;
         if answers.len() != writes.len() {
             return Err(StoreError(format!(
-                "{} answers to {} transactions",
+                "{} answers to {} writes",
                 answers.len(),
                 writes.len()
             )));
         }
-        Ok(answers.iter().map(executed).collect())
+        Ok(answers.iter().map(owned).collect())
+    }
+
+    /// Makes `session` the owner of `vehicle`'s keys (the newest open of a vehicle owns
+    /// them): from now on the vehicle's other sessions neither write nor forget them.
+    pub async fn claim(&self, vehicle: &str, session: &str) -> Result<(), StoreError> {
+        let mut con = self.con.clone();
+        let () = redis::cmd("SET")
+            .arg(owner_key(vehicle))
+            .arg(session)
+            .arg("PX")
+            .arg(self.ttl_ms())
+            .query_async(&mut con)
+            .await?;
+        Ok(())
+    }
+
+    /// The session that owns `vehicle`'s keys, if one does.
+    pub async fn owner(&self, vehicle: &str) -> Result<Option<String>, StoreError> {
+        let mut con = self.con.clone();
+        Ok(con.get(owner_key(vehicle)).await?)
+    }
+
+    fn ttl_ms(&self) -> u64 {
+        u64::try_from(self.ttl.as_millis())
+            .unwrap_or(u64::MAX)
+            .max(1)
     }
 
     /// A vehicle's latest snapshot, if the store has one: its head and its logs (empty
-    /// where the store has none).
+    /// where the store has none), read in one transaction: a replica that still writes
+    /// the vehicle (its last batches, a drain) cannot put its next write between the
+    /// head and the logs, whose chains would then not match and the snapshot be lost.
     pub async fn snapshot(&self, vehicle: &str) -> Result<Option<Stored>, StoreError> {
         let mut con = self.con.clone();
         let mut pipe = redis::pipe();
+        pipe.atomic();
         pipe.get(snapshot_key(vehicle));
         for name in LOG_NAMES {
             pipe.get(log_key(vehicle, name));
@@ -165,13 +252,20 @@ impl Store {
         }))
     }
 
-    /// Forgets a vehicle's snapshot (its session was closed: the next one starts anew).
-    pub async fn remove_snapshot(&self, vehicle: &str) -> Result<(), StoreError> {
+    /// Forgets a vehicle's snapshot: `session` was closed, and the vehicle's next
+    /// session starts anew. Nothing is forgotten if another session owns the vehicle
+    /// (a newer open of it holds the state): [`Put::Moved`].
+    pub async fn remove_snapshot(&self, vehicle: &str, session: &str) -> Result<Put, StoreError> {
         let mut con = self.con.clone();
-        let mut keys = vec![snapshot_key(vehicle)];
-        keys.extend(LOG_NAMES.iter().map(|name| log_key(vehicle, name)));
-        let _: usize = con.del(&keys).await?;
-        Ok(())
+        let keys = snapshot_keys(vehicle);
+        let answer: Value = redis::cmd("EVAL")
+            .arg(FORGET)
+            .arg(keys.len())
+            .arg(&keys)
+            .arg(session)
+            .query_async(&mut con)
+            .await?;
+        owned(&answer)
     }
 
     /// Stores a vehicle's calibration (JSON).

@@ -592,6 +592,11 @@ impl SessionManager {
         self.lock_vehicles().contains_key(vehicle_id)
     }
 
+    /// The vehicle's live session here, if it has one.
+    pub fn live_session(&self, vehicle_id: &str) -> Option<String> {
+        self.lock_vehicles().get(vehicle_id).cloned()
+    }
+
     /// The calibration kept here of a vehicle whose sessions closed (its live session's
     /// learning left out).
     pub fn kept_calibration(&self, vehicle_id: &str) -> Option<VehicleCalibration> {
