@@ -1,4 +1,4 @@
-//! The `driftless` binary: `drive import revsted` and `drive inspect`
+//! The `driftless` binary: `drive import revsted`, `drive inspect` and `replay`
 //! exit codes and messages.
 
 use std::path::{Path, PathBuf};
@@ -146,6 +146,22 @@ fn import_errors_exit_non_zero() {
         .arg(dir.path().join("missing")));
     assert!(!o.status.success());
     assert!(stderr.contains("drive.json"), "{stderr}");
+}
+
+#[test]
+fn a_replay_with_nothing_to_stream_is_an_error_before_any_connection() {
+    let drive = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000");
+    // --seconds counts from the drive's start, so this window is empty; nothing listens
+    // on the port, and the error must come first
+    let (o, _, stderr) = run(bin()
+        .args(["replay", "--server", "http://127.0.0.1:9", "--drive"])
+        .arg(&drive)
+        .args(["--from", "55", "--seconds", "50"]));
+    assert!(!o.status.success());
+    assert!(
+        stderr.contains("nothing to stream") && stderr.contains("--from 55 s to --seconds 50 s"),
+        "{stderr}"
+    );
 }
 
 // ---- Every flag of `driftless drive import revsted`, and its effect. ----

@@ -562,6 +562,16 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     if !current.is_empty() {
         batches.push((end, wire_batch(&current)));
     }
+    // a replay of nothing would report an empty run as a good one
+    anyhow::ensure!(
+        !batches.is_empty(),
+        "nothing to stream: {} has no samples from --from {} s to --seconds {} (both in \
+         seconds from the drive's start)",
+        args.drive.display(),
+        args.from,
+        args.seconds
+            .map_or("the end".to_string(), |s| format!("{s} s")),
+    );
     let args = Arc::new(args);
     let drive = Arc::new(drive);
     let batches = Arc::new(batches);
