@@ -132,16 +132,26 @@ fn bench(c: &mut Criterion) {
                 .expect("a good batch");
         }
     }
-    let json = driftless::server::live::fleet_json(&manager);
-    assert_eq!(
-        json.matches("\"sigma_h\"").count(),
-        1000,
+    let event = driftless::server::live::fleet_event(&manager);
+    let text = String::from_utf8_lossy(&event);
+    let data: serde_json::Value = text
+        .lines()
+        .find_map(|l| l.strip_prefix("data: "))
+        .and_then(|d| serde_json::from_str(d).ok())
+        .expect("one data line of JSON");
+    let sigmas = data["columns"]["sigma_h"].as_array().expect("sigma_h");
+    assert!(
+        sigmas.len() == 1000 && sigmas.iter().all(|s| s.is_number()),
         "every session has a pose"
     );
-    println!("fleet table of 1000 sessions: {} bytes of JSON", json.len());
-    g.bench_function("fleet table of 1000 sessions, built and as JSON", |b| {
-        b.iter(|| black_box(driftless::server::live::fleet_json(&manager)))
-    });
+    println!(
+        "fleet table of 1000 sessions: {} bytes of event",
+        text.len()
+    );
+    g.bench_function(
+        "fleet table of 1000 sessions, built and as its event",
+        |b| b.iter(|| black_box(driftless::server::live::fleet_event(&manager))),
+    );
     g.finish();
 }
 

@@ -197,10 +197,17 @@ fn the_trace_and_the_fleet_table_follow_a_streamed_drive_through_its_outage() {
     assert_eq!(f(row, "sigma_h"), f(&trace["glance"], "sigma_h"));
     let started = Instant::now();
     let got = events(&server.http, "/v1/fleet/events", None, 3);
-    assert!(
-        got.iter()
-            .all(|(name, data)| name == "fleet" && data["rows"][0]["session_id"] == sid.as_str())
-    );
+    assert!(got.iter().all(|(name, data)| name == "fleet"
+        && data["n"] == 1
+        && data["columns"]["session_id"][0] == sid.as_str()));
+    // the event's columns hold the table's row (the vehicle sends no more: only its
+    // samples per wall-clock second may have changed)
+    let columns = got[0].1["columns"].as_object().expect("columns");
+    for (field, value) in row.as_object().expect("row") {
+        if field != "samples_per_s" {
+            assert_eq!(&columns[field][0], value, "{field}");
+        }
+    }
     // the first at once, then one a second
     assert!(
         started.elapsed() >= Duration::from_millis(900),
@@ -338,7 +345,11 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     let (_, own) = get(&server.http, "/v1/fleet", Some(&car_a));
     assert_eq!(ids(&own), vec![a.clone()]);
     let streamed = events(&server.http, "/v1/fleet/events", Some(&car_a), 2);
-    assert!(streamed.iter().all(|(_, d)| ids(d) == vec![a.clone()]));
+    assert!(
+        streamed
+            .iter()
+            .all(|(_, d)| d["n"] == 1 && d["columns"]["session_id"] == serde_json::json!([a]))
+    );
     let (code, _) = get(
         &server.http,
         &format!("/v1/sessions/{a}/trace"),

@@ -10,9 +10,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use axum::extract::{Path, Query, State};
-use axum::http::StatusCode;
-use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use bytes::Bytes;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use tokio::sync::{Semaphore, mpsc, watch};
@@ -63,31 +63,39 @@ fn row(m: &Managed) -> Row {
     }
 }
 
-/// The fleet table at one moment, with its JSON for callers that see every vehicle.
+/// The fleet table at one moment, with the event that callers who see every vehicle
+/// are sent: written once for all of them, shared by reference.
 #[derive(Debug, Default)]
 struct Table {
     rows: Vec<Row>,
-    all: String,
+    all: Bytes,
 }
 
 impl Table {
     fn of(manager: &SessionManager) -> Table {
         let mut rows = manager.each(row);
         rows.sort_by(|a, b| a.vehicle_id.cmp(&b.vehicle_id));
-        let all = rows_json(rows.iter());
+        let all = event_bytes("fleet", &columns_json(rows.iter()));
         Table { rows, all }
     }
 
     /// The JSON a caller may see.
-    fn for_caller(&self, caller: &Caller) -> String {
+    fn json_for(&self, caller: &Caller) -> String {
+        rows_json(self.visible(caller))
+    }
+
+    /// The `fleet` event a caller may see.
+    fn event_for(&self, caller: &Caller) -> Bytes {
         if caller.sees_all() {
             return self.all.clone();
         }
-        rows_json(
-            self.rows
-                .iter()
-                .filter(|r| caller.may_act_for(&r.vehicle_id, "").is_ok()),
-        )
+        event_bytes("fleet", &columns_json(self.visible(caller)))
+    }
+
+    fn visible<'a>(&'a self, caller: &'a Caller) -> impl Iterator<Item = &'a Row> {
+        self.rows
+            .iter()
+            .filter(|r| caller.may_act_for(&r.vehicle_id, "").is_ok())
     }
 }
 
@@ -109,9 +117,80 @@ fn rows_json<'a>(rows: impl Iterator<Item = &'a Row>) -> String {
     })
 }
 
-/// The fleet table of every session as its JSON, `{"rows": [...]}`: what the page's
-/// stream sends an operator each second (and what `benches/session.rs` times).
-pub fn fleet_json(manager: &SessionManager) -> String {
+/// The fleet table's event, `{"n": N, "columns": {"session_id": [...], ...}}`: one array
+/// per field of [`Row`], in the rows' order, `null` where a row has none. Each second a
+/// page is sent every vehicle's row: as objects the field names were half the bytes
+/// (318 bytes a row), as columns they are written once.
+fn columns_json<'a>(rows: impl Iterator<Item = &'a Row>) -> String {
+    let mut c = Columns::default();
+    for r in rows {
+        let g = r.glance.as_ref();
+        c.session_id.push(&r.session_id);
+        c.vehicle_id.push(&r.vehicle_id);
+        c.source.push(&r.source);
+        c.samples_per_s.push(r.samples_per_s);
+        c.aligning_since.push(r.aligning_since);
+        c.t.push(g.map(|g| g.t));
+        c.source_in_use.push(g.map(|g| g.source_in_use.as_str()));
+        c.monitor.push(g.map(|g| g.monitor));
+        c.since_gnss.push(g.and_then(|g| g.since_gnss));
+        c.dead_reckoning.push(g.map(|g| g.dead_reckoning));
+        c.sigma_h.push(g.map(|g| g.sigma_h));
+        c.protection_level.push(g.and_then(|g| g.protection_level));
+        c.alert.push(g.map(|g| g.alert));
+        c.health.push(g.map(|g| g.health));
+    }
+    #[derive(Serialize)]
+    struct Event<'a> {
+        n: usize,
+        columns: Columns<'a>,
+    }
+    serde_json::to_string(&Event {
+        n: c.session_id.len(),
+        columns: c,
+    })
+    // numbers, strings and options of them: nothing JSON cannot write
+    .unwrap_or_else(|e| {
+        tracing::error!("fleet table: {e}");
+        r#"{"n":0,"columns":{}}"#.to_string()
+    })
+}
+
+/// [`Row`]'s fields as columns (`tests` checks that they are the same fields).
+#[derive(Debug, Default, Serialize)]
+struct Columns<'a> {
+    session_id: Vec<&'a str>,
+    vehicle_id: Vec<&'a str>,
+    source: Vec<&'a str>,
+    samples_per_s: Vec<f64>,
+    aligning_since: Vec<Option<f64>>,
+    t: Vec<Option<f64>>,
+    source_in_use: Vec<Option<&'a str>>,
+    monitor: Vec<Option<&'static str>>,
+    since_gnss: Vec<Option<f64>>,
+    dead_reckoning: Vec<Option<bool>>,
+    sigma_h: Vec<Option<f64>>,
+    protection_level: Vec<Option<f64>>,
+    alert: Vec<Option<bool>>,
+    health: Vec<Option<&'static str>>,
+}
+
+/// One server-sent event as its bytes on the wire. `data` is one line of JSON (serde
+/// writes no newline), so it is one `data:` field.
+fn event_bytes(name: &str, data: &str) -> Bytes {
+    let mut b = String::with_capacity(name.len() + data.len() + 16);
+    b.push_str("event: ");
+    b.push_str(name);
+    b.push_str("\ndata: ");
+    b.push_str(data);
+    b.push_str("\n\n");
+    Bytes::from(b)
+}
+
+/// The fleet table of every session as its `fleet` event (columns): what the
+/// live view's table thread builds each second for every operator's page (and what
+/// `benches/session.rs` times).
+pub fn fleet_event(manager: &SessionManager) -> Bytes {
     Table::of(manager).all
 }
 
@@ -137,32 +216,50 @@ impl Live {
         }
     }
 
-    /// Starts, with the first page, the task that builds the fleet table each second
-    /// while some page watches it.
+    /// Starts, with the first page, the thread that builds the fleet table each second
+    /// while some page watches it. The thread runs at the scheduler's idle priority:
+    /// on a busy replica the table waits for a free moment rather than hold up a
+    /// vehicle's batch (the table of 1000 sessions takes about a millisecond, and the
+    /// batches queued behind it showed in the poses' p99).
     fn tick(&self) {
         if self.ticking.swap(true, Ordering::SeqCst) {
             return;
         }
-        let (sender, manager, mut drain) =
-            (self.table.clone(), self.manager.clone(), self.drain.clone());
-        tokio::spawn(async move {
-            let mut tick = tokio::time::interval(EVERY);
-            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-            loop {
-                tokio::select! {
-                    _ = tick.tick() => {}
-                    _ = drained(&mut drain) => break,
+        let (sender, manager, drain) = (
+            self.table.clone(),
+            Arc::downgrade(&self.manager),
+            self.drain.clone(),
+        );
+        let started = std::thread::Builder::new()
+            .name("live-table".into())
+            .spawn(move || {
+                if let Err(e) = super::priority::background() {
+                    tracing::warn!("live view's table at normal priority: {e}");
                 }
-                // `Live` keeps a sender for its handlers; receivers are open pages only
-                if sender.receiver_count() == 0 {
-                    continue;
+                let mut next = std::time::Instant::now();
+                loop {
+                    next += EVERY;
+                    let now = std::time::Instant::now();
+                    if next > now {
+                        std::thread::sleep(next - now);
+                    } else {
+                        next = now;
+                    }
+                    // the server is gone or draining: its streams end on their own
+                    let Some(m) = manager.upgrade() else { break };
+                    if *drain.borrow() {
+                        break;
+                    }
+                    // `Live` keeps a sender for its handlers; receivers are open pages
+                    if sender.receiver_count() > 0 {
+                        sender.send_replace(Arc::new(Table::of(&m)));
+                    }
                 }
-                let m = manager.clone();
-                if let Ok(t) = tokio::task::spawn_blocking(move || Table::of(&m)).await {
-                    sender.send_replace(Arc::new(t));
-                }
-            }
-        });
+            });
+        if let Err(e) = started {
+            tracing::error!("live view's table thread: {e}");
+            self.ticking.store(false, Ordering::SeqCst);
+        }
     }
 
     fn admit(&self) -> Result<Watcher, Response> {
@@ -206,17 +303,25 @@ impl Drop for Watcher {
     }
 }
 
-fn sse(rx: mpsc::Receiver<Result<Event, Infallible>>) -> Response {
-    Sse::new(ReceiverStream::new(rx))
-        .keep_alive(KeepAlive::new().interval(Duration::from_secs(15)))
+/// A stream of server-sent events, each already written as its bytes (so that one
+/// fleet table goes to every operator's page without a copy per page). Every stream
+/// here sends at least once a second, so it needs no keep-alive comments.
+fn event_stream(rx: mpsc::Receiver<Bytes>) -> Response {
+    use tokio_stream::StreamExt;
+    let body = axum::body::Body::from_stream(ReceiverStream::new(rx).map(Ok::<_, Infallible>));
+    (
+        [
+            (header::CONTENT_TYPE, "text/event-stream"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
         .into_response()
 }
 
 /// Why a stream stopped, as its last event: the page says so and reconnects.
-fn end(reason: &str) -> Event {
-    Event::default()
-        .event("end")
-        .data(json!({ "reason": reason }).to_string())
+fn end(reason: &str) -> Bytes {
+    event_bytes("end", &json!({ "reason": reason }).to_string())
 }
 
 /// `GET /v1/fleet`: the fleet table now.
@@ -229,7 +334,7 @@ pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> 
     match tokio::task::spawn_blocking(move || Table::of(&m)).await {
         Ok(t) => (
             [(axum::http::header::CONTENT_TYPE, "application/json")],
-            t.for_caller(&caller),
+            t.json_for(&caller),
         )
             .into_response(),
         Err(_) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
@@ -245,7 +350,7 @@ pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitt
         Err(r) => return r,
     };
     live.tick();
-    let (tx, rx) = mpsc::channel(2);
+    let (tx, rx) = mpsc::channel::<Bytes>(2);
     let mut table = live.table.subscribe();
     let mut drain = live.drain.clone();
     let manager = live.manager.clone();
@@ -256,13 +361,10 @@ pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitt
         let mut current = first.map(Arc::new).unwrap_or_default();
         loop {
             if caller.expired() {
-                let _ = tx.send(Ok(end("token expired"))).await;
+                let _ = tx.send(end("token expired")).await;
                 break;
             }
-            let event = Event::default()
-                .event("fleet")
-                .data(current.for_caller(&caller));
-            if tx.send(Ok(event)).await.is_err() {
+            if tx.send(current.event_for(&caller)).await.is_err() {
                 break;
             }
             tokio::select! {
@@ -273,14 +375,14 @@ pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitt
                     current = table.borrow_and_update().clone();
                 }
                 _ = drained(&mut drain) => {
-                    let _ = tx.send(Ok(end("server draining"))).await;
+                    let _ = tx.send(end("server draining")).await;
                     break;
                 }
                 _ = tx.closed() => break,
             }
         }
     });
-    sse(rx)
+    event_stream(rx)
 }
 
 /// `?since=T`: only what came after drive time `T`.
@@ -391,7 +493,7 @@ pub(super) async fn trace_events(
         Ok(p) => p,
         Err(r) => return r,
     };
-    let (tx, rx) = mpsc::channel(2);
+    let (tx, rx) = mpsc::channel::<Bytes>(2);
     let mut drain = live.drain.clone();
     tokio::spawn(async move {
         let _permit = permit;
@@ -402,17 +504,17 @@ pub(super) async fn trace_events(
             tokio::select! {
                 _ = tick.tick() => {}
                 _ = drained(&mut drain) => {
-                    let _ = tx.send(Ok(end("server draining"))).await;
+                    let _ = tx.send(end("server draining")).await;
                     break;
                 }
                 _ = tx.closed() => break,
             }
             if caller.expired() {
-                let _ = tx.send(Ok(end("token expired"))).await;
+                let _ = tx.send(end("token expired")).await;
                 break;
             }
             let Ok(tr) = live.manager.with(&id, |m| trace_of(m, last)) else {
-                let _ = tx.send(Ok(end("session closed"))).await;
+                let _ = tx.send(end("session closed")).await;
                 break;
             };
             if tr.restart {
@@ -425,14 +527,90 @@ pub(super) async fn trace_events(
                 last.1 = Some(f.t);
             }
             let data = serde_json::to_string(&tr).unwrap_or_default();
-            if tx
-                .send(Ok(Event::default().event("trace").data(data)))
-                .await
-                .is_err()
-            {
+            if tx.send(event_bytes("trace", &data)).await.is_err() {
                 break;
             }
         }
     });
-    sse(rx)
+    event_stream(rx)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows() -> Vec<Row> {
+        let glance = Glance {
+            t: 61.25,
+            source_in_use: "kinematic".into(),
+            monitor: "trusted",
+            since_gnss: None,
+            dead_reckoning: true,
+            sigma_h: 0.061_234_567_891,
+            protection_level: Some(0.2),
+            alert: false,
+            health: "ok",
+        };
+        let row = |i: usize, glance: Option<Glance>, aligning_since: Option<f64>| Row {
+            session_id: format!("s{i}"),
+            vehicle_id: format!("car-{i}"),
+            source: "evc-mamba".into(),
+            samples_per_s: 150.0 + i as f64,
+            aligning_since,
+            glance,
+        };
+        vec![
+            row(0, Some(glance), None),
+            row(1, None, Some(12.5)),
+            row(2, None, None),
+        ]
+    }
+
+    #[test]
+    fn the_fleet_events_columns_are_the_rows_fields_with_their_values() {
+        let rows = rows();
+        let event: serde_json::Value =
+            serde_json::from_str(&columns_json(rows.iter())).expect("json");
+        assert_eq!(event["n"], 3);
+        let columns = event["columns"].as_object().expect("columns");
+        let mut names: Vec<&String> = columns.keys().collect();
+        names.sort();
+        // every field a row can have: the first row has a glance, the second aligns
+        let mut fields: Vec<String> = ["session_id", "aligning_since"]
+            .into_iter()
+            .map(String::from)
+            .collect();
+        for r in &rows[..2] {
+            let v = serde_json::to_value(r).expect("row");
+            fields.extend(v.as_object().expect("object").keys().cloned());
+        }
+        fields.sort();
+        fields.dedup();
+        assert_eq!(names, fields.iter().collect::<Vec<_>>());
+        // each row's value in each column, null where the row has none, to the bit
+        for (i, r) in rows.iter().enumerate() {
+            let v = serde_json::to_value(r).expect("row");
+            for (name, column) in columns {
+                let want = v.get(name).cloned().unwrap_or(serde_json::Value::Null);
+                assert_eq!(column[i], want, "row {i}, {name}");
+            }
+        }
+        assert_eq!(columns["sigma_h"][0].as_f64(), Some(0.061_234_567_891));
+    }
+
+    #[test]
+    fn a_fleet_event_is_one_data_line_and_shorter_than_its_rows() {
+        let rows: Vec<Row> = (0..100).flat_map(|_| rows()).collect();
+        let event = event_bytes("fleet", &columns_json(rows.iter()));
+        let text = std::str::from_utf8(&event).expect("utf-8");
+        assert!(text.starts_with("event: fleet\ndata: {"), "{text:.40}");
+        assert!(text.ends_with("}\n\n"));
+        assert_eq!(text.matches('\n').count(), 3, "one event of one data line");
+        let objects = rows_json(rows.iter()).len();
+        assert!(
+            event.len() * 10 < objects * 7,
+            "{} bytes as columns, {objects} as objects",
+            event.len()
+        );
+    }
 }

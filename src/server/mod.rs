@@ -10,6 +10,7 @@ mod guard;
 pub mod live;
 mod metrics;
 mod persist;
+mod priority;
 pub mod proto;
 mod rest;
 pub mod store;

@@ -177,11 +177,22 @@ $("#table tbody").addEventListener("click", (e) => {
   if (tr && !e.target.closest("a")) location.hash = `#/vehicle/${encodeURIComponent(tr.dataset.session)}`;
 });
 
+/** The `fleet` event's columns as rows: a field a row has none of (null) is left out,
+ * as `/v1/fleet` leaves it out. */
+function rowsOf(data) {
+  const columns = Object.entries(data.columns);
+  return Array.from({ length: data.n }, (_, i) => {
+    const r = {};
+    for (const [k, v] of columns) if (v[i] !== null) r[k] = v[i];
+    return r;
+  });
+}
+
 function showFleet(signal) {
   $("#fleet").hidden = false;
   status("connecting…");
   follow("../v1/fleet/events", (_, data) => {
-    fleet.rows = data.rows;
+    fleet.rows = rowsOf(data);
     renderFleet();
     status(`live · ${new Date().toLocaleTimeString()}`, "ok");
   }, signal, (reason) => status(`reconnecting: ${reason}`, "warn"));
