@@ -42,10 +42,10 @@ pub struct SessionSnapshot {
     #[serde(default)]
     last_reading: Option<(Vector3<f64>, Vector3<f64>)>,
     source: String,
-    source_state: serde_json::Value,
+    source_state: crate::velocity::SourceState,
     /// The chain's fallbacks: name and state.
     #[serde(default)]
-    fallback: Vec<(String, serde_json::Value)>,
+    fallback: Vec<(String, crate::velocity::SourceState)>,
     /// The monitor of each source of the chain, in order.
     #[serde(default)]
     monitors: Vec<super::SourceMonitor>,

@@ -225,10 +225,10 @@ impl VelocitySource for Recalibrated {
     fn reset(&mut self) {
         self.inner.reset();
     }
-    fn save(&self) -> serde_json::Value {
+    fn save(&self) -> super::SourceState {
         self.inner.save()
     }
-    fn load(&mut self, state: &serde_json::Value) -> Result<(), String> {
+    fn load(&mut self, state: &super::SourceState) -> Result<(), String> {
         self.inner.load(state)
     }
     fn mark(&self) -> super::Mark {

@@ -13,7 +13,7 @@
 
 use nalgebra::Vector2;
 
-use super::{VelocityEstimate, VelocityFrame, VelocitySource};
+use super::{SourceState, VelocityEstimate, VelocityFrame, VelocitySource};
 use crate::sensors::OnboardSample;
 
 /// Geometry and the variance model of the kinematic baseline.
@@ -116,12 +116,22 @@ impl VelocitySource for Kinematic {
         self.accel = 0.0;
     }
 
-    fn save(&self) -> serde_json::Value {
-        serde_json::json!({ "previous": self.previous, "accel": self.accel })
+    fn save(&self) -> SourceState {
+        #[derive(serde::Serialize)]
+        struct State {
+            previous: Option<(f64, f64)>,
+            accel: f64,
+        }
+        SourceState::of(&State {
+            previous: self.previous,
+            accel: self.accel,
+        })
+        // two numbers: nothing that does not serialize
+        .unwrap_or_default()
     }
 
-    fn load(&mut self, state: &serde_json::Value) -> Result<(), String> {
-        if state.is_null() {
+    fn load(&mut self, state: &SourceState) -> Result<(), String> {
+        if state.is_none() {
             self.reset(); // a snapshot of a server whose kinematic source kept nothing
             return Ok(());
         }
@@ -130,7 +140,7 @@ impl VelocitySource for Kinematic {
             previous: Option<(f64, f64)>,
             accel: f64,
         }
-        let s: State = serde_json::from_value(state.clone()).map_err(|e| e.to_string())?;
+        let s: State = state.typed()?;
         if !s.accel.is_finite()
             || s.previous
                 .is_some_and(|(t, v)| !(t.is_finite() && v.is_finite()))
@@ -212,8 +222,11 @@ mod tests {
         );
         assert_eq!(a, b);
         assert!(
-            back.load(&serde_json::json!({"previous": null, "accel": "x"}))
-                .is_err()
+            back.load(
+                &SourceState::of(&serde_json::json!({"previous": null, "accel": "x"}))
+                    .expect("a state")
+            )
+            .is_err()
         );
     }
 }

@@ -10,6 +10,7 @@ mod kinematic;
 pub mod learned;
 mod none;
 pub mod registry;
+mod state;
 
 use nalgebra::Vector2;
 
@@ -21,6 +22,7 @@ pub use error_model::{
 pub use external::External;
 pub use kinematic::{Kinematic, KinematicParams};
 pub use none::NoCorrection;
+pub use state::SourceState;
 
 /// The frame a source's `[v_x, v_y]` is given in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -103,12 +105,12 @@ pub trait VelocitySource: Send {
     }
     /// Forget any state (a new drive or a session reset).
     fn reset(&mut self) {}
-    /// The source's state for a session snapshot (stateless sources: null).
-    fn save(&self) -> serde_json::Value {
-        serde_json::Value::Null
+    /// The source's state for a session snapshot (stateless sources: none).
+    fn save(&self) -> SourceState {
+        SourceState::NONE
     }
     /// Restores [`VelocitySource::save`]'s output; an error says what does not fit.
-    fn load(&mut self, _state: &serde_json::Value) -> Result<(), String> {
+    fn load(&mut self, _state: &SourceState) -> Result<(), String> {
         Ok(())
     }
     /// A copy of the changing state that [`VelocitySource::rewind`] puts back: the
@@ -120,7 +122,7 @@ pub trait VelocitySource: Send {
     /// Back to the state of [`VelocitySource::mark`] (a mark of another source is
     /// ignored).
     fn rewind(&mut self, mark: Mark) {
-        if let Some(state) = mark.take::<serde_json::Value>() {
+        if let Some(state) = mark.take::<SourceState>() {
             // the source's own save: it loads
             let _ = self.load(&state);
         }

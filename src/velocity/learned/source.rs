@@ -9,7 +9,7 @@ use super::native::{Mamba, MambaState};
 use super::nig::Nig;
 use super::onnx::{OnnxRuntime, OnnxStep, OnnxWindow};
 use crate::sensors::OnboardSample;
-use crate::velocity::{VelocityEstimate, VelocityFrame, VelocitySource};
+use crate::velocity::{SourceState, VelocityEstimate, VelocityFrame, VelocitySource};
 
 /// How the model sees the stream.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -264,18 +264,33 @@ impl VelocitySource for Learned {
         self.bundle.meta.onboard_delay_s
     }
 
-    fn save(&self) -> serde_json::Value {
-        // the recurrent state packed: thousands of numbers in every snapshot
-        serde_json::json!({
-            "conv": crate::packed::f32s::encode(&self.state.conv),
-            "ssm": crate::packed::f32s::encode(&self.state.ssm),
-            "rows": self.rows,
-            "seen": self.seen,
-            "last_t": self.last_t,
+    fn save(&self) -> SourceState {
+        // the recurrent state packed: thousands of numbers in every snapshot, as bytes
+        #[derive(serde::Serialize)]
+        struct Saving<'a> {
+            #[serde(with = "crate::packed::f32s")]
+            conv: &'a [f32],
+            #[serde(with = "crate::packed::f32s")]
+            ssm: &'a [f32],
+            rows: &'a VecDeque<Vec<f32>>,
+            seen: usize,
+            last_t: Option<f64>,
+        }
+        SourceState::of(&Saving {
+            conv: &self.state.conv,
+            ssm: &self.state.ssm,
+            rows: &self.rows,
+            seen: self.seen,
+            last_t: self.last_t,
+        })
+        .unwrap_or_else(|e| {
+            // numbers only: this does not happen, and a state of none fails the load
+            tracing::error!("{}: {e}", self.name);
+            SourceState::NONE
         })
     }
 
-    fn load(&mut self, v: &serde_json::Value) -> Result<(), String> {
+    fn load(&mut self, v: &SourceState) -> Result<(), String> {
         #[derive(serde::Deserialize)]
         struct Saved {
             #[serde(with = "crate::packed::f32s")]
@@ -286,8 +301,7 @@ impl VelocitySource for Learned {
             seen: usize,
             last_t: Option<f64>,
         }
-        let s: Saved =
-            serde_json::from_value(v.clone()).map_err(|e| format!("{} state: {e}", self.name))?;
+        let s: Saved = v.typed().map_err(|e| format!("{} state: {e}", self.name))?;
         let m = self.bundle.meta.inputs.channels.len();
         if s.conv.len() != self.state.conv.len()
             || s.ssm.len() != self.state.ssm.len()
