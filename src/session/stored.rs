@@ -16,7 +16,8 @@
 //!
 //! The head is binary: `driftless-head/1`'s magic, the MAC of the body (BLAKE3 keyed
 //! with a key derived from the snapshot keys, 32 bytes), and the body in CBOR, where the
-//! packed numbers are bytes (`crate::packed`). As JSON signed with HMAC-SHA256 it cost
+//! packed numbers are bytes (`crate::packed`; the model's recurrent state among them,
+//! through its source's state, `velocity/state.rs`). As JSON signed with HMAC-SHA256 it cost
 //! the store's every write three passes over its base64 text (encoding, JSON's
 //! escaping, the MAC) and the text of every float: 112 µs against 69 µs in CBOR, and
 //! about 45 µs with BLAKE3 (`cargo bench --bench session -- snapshot`).
