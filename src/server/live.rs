@@ -19,7 +19,7 @@ use tokio::sync::{Semaphore, mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 
 use crate::session::{
-    Glance, Managed, SessionManager, TRACE_EVERY_S, TRACE_KEEP_S, TraceFix, TracePoint,
+    Glance, Managed, Posted, SessionManager, TRACE_EVERY_S, TRACE_KEEP_S, TraceFix, TracePoint,
 };
 
 use super::auth::Caller;
@@ -51,15 +51,15 @@ pub struct Row {
     pub glance: Option<Glance>,
 }
 
-fn row(m: &Managed) -> Row {
-    let info = m.info();
+fn row(p: &Posted) -> Row {
+    let now = p.now();
     Row {
-        session_id: info.session_id,
-        vehicle_id: info.vehicle_id,
-        source: info.source,
-        samples_per_s: m.trace().samples_per_s(),
-        aligning_since: m.aligning_since(),
-        glance: m.trace().glance().cloned(),
+        session_id: p.session_id.clone(),
+        vehicle_id: p.vehicle_id.clone(),
+        source: p.source.clone(),
+        samples_per_s: now.samples_per_s(),
+        aligning_since: now.aligning_since,
+        glance: now.glance.clone(),
     }
 }
 
@@ -73,7 +73,7 @@ struct Table {
 
 impl Table {
     fn of(manager: &SessionManager) -> Table {
-        let mut rows = manager.each(row);
+        let mut rows: Vec<Row> = manager.posted().iter().map(|p| row(p)).collect();
         rows.sort_by(|a, b| a.vehicle_id.cmp(&b.vehicle_id));
         let all = event_bytes("fleet", &columns_json(rows.iter()));
         Table { rows, all }

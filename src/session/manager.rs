@@ -9,7 +9,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use super::{
-    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Session, SessionDefaults,
+    BatchError, Feed, FeedLimits, OpenSpec, Pose, PoseReport, Posted, Session, SessionDefaults,
     SnapshotKeys, Trace, VehicleCalibration, metrics, report, snapshot,
 };
 use crate::geo::EnuFrame;
@@ -80,6 +80,8 @@ pub struct Managed {
     owner: Option<String>,
     /// What the live view shows of it.
     trace: Trace,
+    /// Its row of the fleet table, posted after each batch.
+    posted: Arc<Posted>,
     /// Which run of the session this is: a reset and a restore begin another.
     generation: u64,
 }
@@ -158,6 +160,7 @@ impl Managed {
         let poses: Vec<PoseReport> = poses.into_iter().map(|p| self.report(p)).collect();
         self.trace.took(n, fixes.into_iter());
         self.trace.record(&poses);
+        self.post();
         Ok(Pushed {
             poses,
             duplicates,
@@ -169,6 +172,11 @@ impl Managed {
     /// Its last minutes and its state now, as the live view shows them.
     pub fn trace(&self) -> &Trace {
         &self.trace
+    }
+
+    /// Posts its row of the fleet table.
+    fn post(&self) {
+        self.posted.post(&self.trace, self.session.aligning_since());
     }
 
     /// Since when its car has been dead reckoned before its first fix, while it is
@@ -218,6 +226,7 @@ impl Managed {
         self.feed = doc.feed;
         self.rejected = doc.rejected;
         self.generation = next_generation();
+        self.post();
         Ok(())
     }
 
@@ -237,6 +246,7 @@ impl Managed {
         self.feed.clear();
         self.trace.clear();
         self.generation = next_generation();
+        self.post();
         Ok(())
     }
 
@@ -340,6 +350,9 @@ impl CalibrationStore {
 #[derive(Debug)]
 pub struct SessionManager {
     sessions: Mutex<HashMap<String, Shared>>,
+    /// The live sessions' rows of the fleet table, by session id: what the live view
+    /// reads, under a lock no batch takes.
+    board: Mutex<HashMap<String, Arc<Posted>>>,
     by_vehicle: Mutex<HashMap<String, String>>,
     /// Live sessions by the identity that opened them, for the per-caller quota.
     owners: Mutex<HashMap<String, usize>>,
@@ -409,6 +422,7 @@ impl SessionManager {
         SessionManager {
             keys: Arc::new(keys),
             sessions: Mutex::new(HashMap::new()),
+            board: Mutex::new(HashMap::new()),
             by_vehicle: Mutex::new(HashMap::new()),
             owners: Mutex::new(HashMap::new()),
             calibrations: Mutex::new(CalibrationStore::default()),
@@ -524,6 +538,7 @@ impl SessionManager {
             keys: self.keys.clone(),
             owner: owner.map(|(who, _)| who),
             trace: Trace::default(),
+            posted: Arc::new(Posted::new(id.clone(), info.vehicle_id, info.source)),
             generation: next_generation(),
         };
         if !managed.spec.snapshot.is_empty() {
@@ -536,13 +551,24 @@ impl SessionManager {
         let info = managed.info();
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
-        sessions.insert(id, Arc::new(Mutex::new(managed)));
+        let posted = managed.posted.clone();
+        posted.set_live(true);
+        sessions.insert(id.clone(), Arc::new(Mutex::new(managed)));
         metrics::sessions(sessions.len());
+        // not under the map's lock: the table thread, at the idle priority, may hold the
+        // board's (a close in between leaves a post that is no longer live, which the
+        // board drops when it is next read)
+        drop(sessions);
+        self.lock_board().insert(id, posted);
         Ok(info)
     }
 
     fn lock_sessions(&self) -> MutexGuard<'_, HashMap<String, Shared>> {
         self.sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn lock_board(&self) -> MutexGuard<'_, HashMap<String, Arc<Posted>>> {
+        self.board.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     fn lock_owners(&self) -> MutexGuard<'_, HashMap<String, usize>> {
@@ -575,11 +601,13 @@ impl SessionManager {
         out.ok_or(ManagerError::NoCalibration)
     }
 
-    /// `f` of every live session, each looked at under its own lock in turn (never two
-    /// at once, and not under the table's): what the live view's fleet table reads.
-    pub fn each<T>(&self, mut f: impl FnMut(&Managed) -> T) -> Vec<T> {
-        let all: Vec<Shared> = self.lock_sessions().values().cloned().collect();
-        all.iter().map(|s| f(&lock(s))).collect()
+    /// Every live session's row of the fleet table as it last posted it, without
+    /// taking a lock that a batch takes (the live view's table thread, at the idle
+    /// priority, must not hold one while the core sets it aside).
+    pub fn posted(&self) -> Vec<Arc<Posted>> {
+        let mut board = self.lock_board();
+        board.retain(|_, p| p.is_live());
+        board.values().cloned().collect()
     }
 
     /// The ids of the live sessions.
@@ -652,8 +680,10 @@ impl SessionManager {
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))?;
         let (info, learned, owner) = {
             let m = lock(&s);
+            m.posted.set_live(false);
             (m.info(), m.session.vehicle_calibration(), m.owner.clone())
         };
+        self.lock_board().remove(id);
         if let Some(who) = owner {
             let mut owners = self.lock_owners();
             if let Some(n) = owners.get_mut(&who) {
@@ -742,6 +772,7 @@ mod tests {
             keys: Arc::new(SnapshotKeys::random().expect("key")),
             owner: None,
             trace: Trace::default(),
+            posted: Arc::new(Posted::new("s".into(), "car".into(), "none".into())),
             generation: next_generation(),
         }
     }
@@ -1010,6 +1041,44 @@ mod tests {
         manager
             .open_as(fresh, me())
             .expect("replacing its own session frees the old one first");
+    }
+
+    #[test]
+    fn the_board_holds_each_live_sessions_row_as_its_last_batch_left_it() {
+        let manager = SessionManager::new(
+            SourceRegistry::new(Default::default()),
+            ManagerLimits::default(),
+            "none",
+            SnapshotKeys::random().expect("key"),
+        );
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        let post = |id: &str| {
+            manager
+                .posted()
+                .into_iter()
+                .find(|p| p.session_id == id)
+                .map(|p| p.now())
+        };
+        assert_eq!(manager.posted().len(), 2);
+        assert!(post(&a.session_id).and_then(|n| n.glance.clone()).is_none());
+        for k in 0..50 {
+            manager
+                .push(&a.session_id, tenth(0.1 * k as f64))
+                .expect("driving");
+        }
+        let traced = manager
+            .with(&a.session_id, |m| m.trace().glance().cloned())
+            .expect("live");
+        let posted = post(&a.session_id).and_then(|n| n.glance.clone());
+        assert!(traced.is_some());
+        assert_eq!(posted.map(|g| g.t), traced.map(|g| g.t));
+        // a reset posts that it has nothing yet; a close takes the row off the board
+        manager.reset(&a.session_id).expect("reset");
+        assert!(post(&a.session_id).and_then(|n| n.glance.clone()).is_none());
+        manager.close(&b.session_id).expect("closed");
+        assert!(post(&b.session_id).is_none());
+        assert_eq!(manager.posted().len(), 1);
     }
 
     #[test]

@@ -47,7 +47,7 @@ pub use spec::{
     DEFAULT_FALLBACK, MAX_VEHICLE_ID, OpenSpec, SessionDefaults, check_vehicle_id, fallback_chain,
 };
 pub use stored::{LOG_NAMES, LOGS, LogMarks, StoredWrite};
-pub use trace::{Glance, TRACE_EVERY_S, TRACE_KEEP_S, Trace, TraceFix, TracePoint};
+pub use trace::{Glance, Now, Posted, TRACE_EVERY_S, TRACE_KEEP_S, Trace, TraceFix, TracePoint};
 use vehicle::Learner;
 pub use vehicle::{BETWEEN_SESSIONS_S, MIN_SECONDS, SourceCalibration, VehicleCalibration};
 

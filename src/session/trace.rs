@@ -5,7 +5,11 @@
 //! sessions keep their last five minutes in a few tens of MB.
 
 use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
+
+use arc_swap::ArcSwap;
 
 use nalgebra::Vector3;
 use serde::Serialize;
@@ -126,6 +130,84 @@ impl Rate {
     fn per_second(&self, now: Instant) -> f64 {
         let span = now.duration_since(self.start).as_secs_f64();
         if span >= 2.0 { 0.0 } else { self.last }
+    }
+}
+
+/// What the fleet table shows of one session, as the session last posted it. The live
+/// view's table thread runs at the idle priority and reads every session each second:
+/// through the session's lock, a thread the busy core had set aside while it held one
+/// held up that vehicle's next batch until the core let it run again (and the map of
+/// sessions, which every batch goes through, the same). Posted, it is read without a
+/// lock that a batch takes, and the batch's post never waits for the reader.
+#[derive(Debug)]
+pub struct Posted {
+    /// The session.
+    pub session_id: String,
+    /// Its vehicle.
+    pub vehicle_id: String,
+    /// The source it was opened with.
+    pub source: String,
+    now: ArcSwap<Now>,
+    /// The session is in its manager's map (from its open to its close).
+    live: AtomicBool,
+}
+
+/// A session's state as of its last batch (or reset), as [`Posted`] holds it.
+#[derive(Debug, Clone)]
+pub struct Now {
+    /// The session at a glance (None before its first pose).
+    pub glance: Option<Glance>,
+    /// Since when its car, moving before its first fix, has been dead reckoned in a
+    /// frame of its own (drive seconds).
+    pub aligning_since: Option<f64>,
+    rate: Rate,
+}
+
+impl Now {
+    /// Samples per second over the last second of wall time (now, not at the post).
+    pub fn samples_per_s(&self) -> f64 {
+        self.rate.per_second(Instant::now())
+    }
+}
+
+impl Posted {
+    /// A session's post, nothing posted yet.
+    pub fn new(session_id: String, vehicle_id: String, source: String) -> Posted {
+        Posted {
+            session_id,
+            vehicle_id,
+            source,
+            now: ArcSwap::from_pointee(Now {
+                glance: None,
+                aligning_since: None,
+                rate: Rate::new(),
+            }),
+            live: AtomicBool::new(false),
+        }
+    }
+
+    /// Marks the session live (opened) or not (closed).
+    pub fn set_live(&self, live: bool) {
+        self.live.store(live, Ordering::Release);
+    }
+
+    /// Is the session live?
+    pub fn is_live(&self) -> bool {
+        self.live.load(Ordering::Acquire)
+    }
+
+    /// What was posted last.
+    pub fn now(&self) -> Arc<Now> {
+        self.now.load_full()
+    }
+
+    /// Posts `trace`'s glance and rate with `aligning_since`.
+    pub fn post(&self, trace: &Trace, aligning_since: Option<f64>) {
+        self.now.store(Arc::new(Now {
+            glance: trace.glance.clone(),
+            aligning_since,
+            rate: trace.rate.clone(),
+        }));
     }
 }
 
@@ -333,6 +415,39 @@ mod tests {
         assert_eq!(
             r.per_second(t0 + std::time::Duration::from_millis(3500)),
             0.0
+        );
+    }
+
+    #[test]
+    fn a_post_is_what_the_trace_was_when_posted() {
+        let posted = Posted::new("s".into(), "car".into(), "none".into());
+        assert!(posted.now().glance.is_none());
+        let mut tr = Trace::default();
+        tr.took(3, std::iter::empty());
+        tr.glance = Some(Glance {
+            t: 2.0,
+            source_in_use: "none".into(),
+            monitor: "trusted",
+            since_gnss: Some(0.5),
+            dead_reckoning: false,
+            sigma_h: 0.3,
+            protection_level: None,
+            alert: true,
+            health: "ok",
+        });
+        posted.post(&tr, Some(1.5));
+        let before = posted.now();
+        // what the trace does next is not posted until it is posted again
+        tr.clear();
+        let now = posted.now();
+        assert_eq!(now.glance.as_ref().map(|g| g.t), Some(2.0));
+        assert_eq!(now.aligning_since, Some(1.5));
+        assert!(Arc::ptr_eq(&before, &now));
+        posted.post(&tr, None);
+        assert!(posted.now().glance.is_none());
+        assert!(
+            before.glance.is_some(),
+            "a reader's copy stays as it was read"
         );
     }
 
