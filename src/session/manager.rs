@@ -1000,14 +1000,19 @@ mod tests {
         );
     }
 
-    #[test]
-    fn a_callers_quota_counts_its_live_sessions_and_frees_on_close() {
-        let manager = SessionManager::new(
+    /// A manager of `none` sessions with the default limits.
+    fn plain_manager() -> SessionManager {
+        SessionManager::new(
             SourceRegistry::new(Default::default()),
             ManagerLimits::default(),
             "none",
             SnapshotKeys::random().expect("key"),
-        );
+        )
+    }
+
+    #[test]
+    fn a_callers_quota_counts_its_live_sessions_and_frees_on_close() {
+        let manager = plain_manager();
         let me = || Some(("addr:10.0.0.1".to_string(), 2));
         let a = manager
             .open_as(OpenSpec::new("a", "none"), me())
@@ -1045,12 +1050,7 @@ mod tests {
 
     #[test]
     fn the_board_holds_each_live_sessions_row_as_its_last_batch_left_it() {
-        let manager = SessionManager::new(
-            SourceRegistry::new(Default::default()),
-            ManagerLimits::default(),
-            "none",
-            SnapshotKeys::random().expect("key"),
-        );
+        let manager = plain_manager();
         let a = manager.open(OpenSpec::new("a", "none")).expect("a");
         let b = manager.open(OpenSpec::new("b", "none")).expect("b");
         let post = |id: &str| {
