@@ -488,6 +488,11 @@ impl SessionManager {
             info.resumed = true;
             return Ok(info);
         }
+        // refused before any work where it would be refused after it (checked again on
+        // admission, under the map's lock); a replacement frees its old session first
+        if !(spec.fresh && live.is_some()) {
+            self.admissible(&owner, &self.lock_sessions())?;
+        }
         self.registry.prepare(&spec.source)?;
         let fallback = self.limits.defaults.fallback.clone();
         let mut session = build(&spec, &self.registry, &spec.source, &fallback)?;
@@ -503,15 +508,20 @@ impl SessionManager {
             // a snapshot below replaces it with the snapshot's own
             session.start_calibrated(c);
         }
-        let mut sessions = self.lock_sessions();
-        if sessions.len() >= self.limits.max_sessions {
-            return Err(ManagerError::Full(self.limits.max_sessions));
-        }
-        if let Some((who, quota)) = &owner
-            && self.lock_owners().get(who).copied().unwrap_or(0) >= *quota
-        {
-            return Err(ManagerError::Quota(*quota));
-        }
+        let managed = self.managed(spec, session, fallback, owner.as_ref())?;
+        self.admit(managed, owner)
+    }
+
+    /// A new session's managed state, restored from the open's snapshot if it has one.
+    /// Not under the map of sessions' lock, which every batch of every vehicle takes: a
+    /// restore checks, decodes and loads up to a message's worth of snapshot.
+    fn managed(
+        &self,
+        spec: OpenSpec,
+        session: Session,
+        fallback: Vec<String>,
+        owner: Option<&(String, usize)>,
+    ) -> Result<Managed, ManagerError> {
         let id = session_id();
         let info = SessionInfo {
             session_id: id.clone(),
@@ -525,7 +535,12 @@ impl SessionManager {
             ..self.limits.feed
         };
         let mut managed = Managed {
-            info: info.clone(),
+            posted: Arc::new(Posted::new(
+                id,
+                info.vehicle_id.clone(),
+                info.source.clone(),
+            )),
+            info,
             frame: spec.origin.map(EnuFrame::new),
             spec,
             session,
@@ -536,19 +551,48 @@ impl SessionManager {
             integrity: self.limits.defaults.integrity,
             fallback,
             keys: self.keys.clone(),
-            owner: owner.map(|(who, _)| who),
+            owner: owner.map(|(who, _)| who.clone()),
             trace: Trace::default(),
-            posted: Arc::new(Posted::new(id.clone(), info.vehicle_id, info.source)),
             generation: next_generation(),
         };
         if !managed.spec.snapshot.is_empty() {
             let bytes = std::mem::take(&mut managed.spec.snapshot);
             managed.restore(&bytes)?;
         }
+        Ok(managed)
+    }
+
+    /// Whether the server and the caller `(identity, quota)` have room for one more
+    /// session.
+    fn admissible(
+        &self,
+        owner: &Option<(String, usize)>,
+        sessions: &HashMap<String, Shared>,
+    ) -> Result<(), ManagerError> {
+        if sessions.len() >= self.limits.max_sessions {
+            return Err(ManagerError::Full(self.limits.max_sessions));
+        }
+        if let Some((who, quota)) = owner
+            && self.lock_owners().get(who).copied().unwrap_or(0) >= *quota
+        {
+            return Err(ManagerError::Quota(*quota));
+        }
+        Ok(())
+    }
+
+    /// Makes a managed session live, if the server and its caller still have room.
+    fn admit(
+        &self,
+        managed: Managed,
+        owner: Option<(String, usize)>,
+    ) -> Result<SessionInfo, ManagerError> {
+        let mut sessions = self.lock_sessions();
+        self.admissible(&owner, &sessions)?;
         if let Some(who) = &managed.owner {
             *self.lock_owners().entry(who.clone()).or_insert(0) += 1;
         }
         let info = managed.info();
+        let id = info.session_id.clone();
         self.lock_vehicles()
             .insert(info.vehicle_id.clone(), id.clone());
         let posted = managed.posted.clone();
@@ -1079,6 +1123,47 @@ mod tests {
         manager.close(&b.session_id).expect("closed");
         assert!(post(&b.session_id).is_none());
         assert_eq!(manager.posted().len(), 1);
+    }
+
+    #[test]
+    fn an_open_restores_its_snapshot_while_other_vehicles_batches_go_on() {
+        let manager = plain_manager();
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        for k in 0..50 {
+            manager
+                .push(&a.session_id, tenth(0.1 * k as f64))
+                .expect("driving");
+        }
+        let (snapshot, taken) = manager
+            .with(&a.session_id, |m| (m.snapshot(), m.info()))
+            .expect("live");
+        manager.close(&a.session_id).expect("closed");
+        let mut spec = OpenSpec::new("a", "none").with_defaults(&manager.limits.defaults);
+        spec.snapshot = snapshot.clone();
+        let session = build(&spec, &manager.registry, "none", &[]).expect("built");
+        // the map of sessions held, as by a batch of another vehicle: the restore does
+        // not wait for it (a deadlock here would hang; the timeout turns it into a failure)
+        let held = manager.lock_sessions();
+        let restored = std::thread::scope(|s| {
+            let (tx, rx) = std::sync::mpsc::channel();
+            let manager = &manager;
+            s.spawn(move || {
+                let _ = tx.send(Box::new(manager.managed(spec, session, Vec::new(), None)));
+            });
+            let got = rx.recv_timeout(Duration::from_secs(120));
+            drop(held);
+            *got.expect("the restore waited on the map of sessions' lock")
+        })
+        .expect("restored");
+        assert_eq!(restored.info().acknowledged_t, taken.acknowledged_t);
+        assert!(restored.info().acknowledged_t.is_some());
+        assert!(restored.session.filter().is_some(), "a running filter");
+        // admitted, it is the vehicle's live session and continues where it was
+        let info = manager.admit(restored, None).expect("admitted");
+        assert_eq!(manager.live_session("a"), Some(info.session_id.clone()));
+        manager
+            .push(&info.session_id, tenth(5.0))
+            .expect("it goes on");
     }
 
     #[test]
