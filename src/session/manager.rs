@@ -404,6 +404,15 @@ fn session_id() -> String {
     id
 }
 
+/// A live session's identity for an open that resumes it (and keeps it from idling out).
+fn resumed(s: &Shared) -> SessionInfo {
+    let mut m = lock(s);
+    m.last_seen = Instant::now();
+    let mut info = m.info();
+    info.resumed = true;
+    info
+}
+
 /// Locks a session; a session whose lock was poisoned by a panic is still readable
 /// (its own state may be odd, no other session is touched).
 fn lock(s: &Shared) -> MutexGuard<'_, Managed> {
@@ -482,11 +491,7 @@ impl SessionManager {
             && let Some(id) = &live
             && let Some(s) = self.lock_sessions().get(id).cloned()
         {
-            let mut m = lock(&s);
-            m.last_seen = Instant::now();
-            let mut info = m.info();
-            info.resumed = true;
-            return Ok(info);
+            return Ok(resumed(&s));
         }
         // refused before any work where it would be refused after it (checked again on
         // admission, under the map's lock); a replacement frees its old session first
@@ -580,13 +585,30 @@ impl SessionManager {
         Ok(())
     }
 
-    /// Makes a managed session live, if the server and its caller still have room.
+    /// Makes a managed session live, if the server and its caller still have room. An
+    /// open of the same vehicle admitted while this one was built (a client that retried
+    /// its open) is resumed, as if this open had come after it, or replaced by a fresh
+    /// one: a vehicle never has two live sessions.
     fn admit(
         &self,
         managed: Managed,
         owner: Option<(String, usize)>,
     ) -> Result<SessionInfo, ManagerError> {
-        let mut sessions = self.lock_sessions();
+        let mut sessions = loop {
+            let sessions = self.lock_sessions();
+            let raced = self
+                .lock_vehicles()
+                .get(&managed.info.vehicle_id)
+                .and_then(|id| Some((id.clone(), sessions.get(id)?.clone())));
+            let Some((id, other)) = raced else {
+                break sessions;
+            };
+            drop(sessions);
+            if !managed.spec.fresh {
+                return Ok(resumed(&other));
+            }
+            let _ = self.close(&id);
+        };
         self.admissible(&owner, &sessions)?;
         if let Some(who) = &managed.owner {
             *self.lock_owners().entry(who.clone()).or_insert(0) += 1;
@@ -1164,6 +1186,47 @@ mod tests {
         manager
             .push(&info.session_id, tenth(5.0))
             .expect("it goes on");
+    }
+
+    #[test]
+    fn two_opens_of_one_vehicle_at_once_leave_it_one_live_session() {
+        let manager = plain_manager();
+        let me = || Some(("addr:10.0.0.1".to_string(), 5));
+        let built = |fresh: bool| {
+            let mut spec = OpenSpec::new("a", "none").with_defaults(&manager.limits.defaults);
+            spec.fresh = fresh;
+            let session = build(&spec, &manager.registry, "none", &[]).expect("built");
+            manager
+                .managed(spec, session, Vec::new(), me().as_ref())
+                .expect("managed")
+        };
+        // an open built while another of the same vehicle (a client's retry) is admitted
+        // first resumes that one
+        let late = built(false);
+        let first = manager
+            .open_as(OpenSpec::new("a", "none"), me())
+            .expect("first");
+        let second = manager.admit(late, me()).expect("second");
+        assert!(second.resumed);
+        assert_eq!(second.session_id, first.session_id);
+        assert_eq!(manager.list().len(), 1);
+        // a fresh one replaces it
+        let late = built(true);
+        let again = manager
+            .open_as(OpenSpec::new("a", "none"), me())
+            .expect("resumed");
+        assert_eq!(again.session_id, first.session_id);
+        let fresh = manager.admit(late, me()).expect("fresh");
+        assert!(!fresh.resumed);
+        assert_ne!(fresh.session_id, first.session_id);
+        assert_eq!(manager.list().len(), 1);
+        assert_eq!(manager.live_session("a"), Some(fresh.session_id.clone()));
+        assert!(matches!(
+            manager.push(&first.session_id, tenth(0.0)),
+            Err(ManagerError::NotFound(_))
+        ));
+        // the caller's quota counts the one live session
+        assert_eq!(manager.lock_owners().get("addr:10.0.0.1"), Some(&1));
     }
 
     #[test]
