@@ -487,33 +487,40 @@ impl SessionManager {
             };
         }
         let live = self.lock_vehicles().get(&spec.vehicle_id).cloned();
+        // the session out of the map first: its own lock is not waited on under the map's
+        let live = live.and_then(|id| Some((id.clone(), self.lock_sessions().get(&id)?.clone())));
         if !spec.fresh
-            && let Some(id) = &live
-            && let Some(s) = self.lock_sessions().get(id).cloned()
+            && let Some((_, s)) = &live
         {
-            return Ok(resumed(&s));
+            return Ok(resumed(s));
         }
         // refused before any work where it would be refused after it (checked again on
-        // admission, under the map's lock); a replacement frees its old session first
-        if !(spec.fresh && live.is_some()) {
-            self.admissible(&owner, &self.lock_sessions())?;
-        }
+        // admission, under the map's lock); a replacement frees its old session's room
+        let replaced_owner = live
+            .as_ref()
+            .filter(|_| spec.fresh)
+            .map(|(_, s)| lock(s).owner.clone());
+        let live_sessions = self.lock_sessions().len();
+        self.admissible(&owner, live_sessions, replaced_owner.as_ref())?;
         self.registry.prepare(&spec.source)?;
         let fallback = self.limits.defaults.fallback.clone();
-        let mut session = build(&spec, &self.registry, &spec.source, &fallback)?;
-        if spec.fresh
-            && let Some(id) = &live
-        {
-            // replaced: what it learned is stored, and the new session starts from it
+        let session = build(&spec, &self.registry, &spec.source, &fallback)?;
+        let restores = !spec.snapshot.is_empty();
+        let fresh_calibration = spec.fresh_calibration;
+        let mut managed = self.managed(spec, session, fallback, owner.as_ref())?;
+        // only now that the new session stands is the one it replaces closed: a refused
+        // open leaves the vehicle's live session as it was
+        if let Some((id, _)) = live.as_ref().filter(|_| managed.spec.fresh) {
+            // what it learned is stored, and the new session starts from it
             let _ = self.close(id);
         }
-        if !spec.fresh_calibration
-            && let Some(c) = self.lock_calibrations().get(&spec.vehicle_id)
+        if !restores
+            && !fresh_calibration
+            && let Some(c) = self.lock_calibrations().get(&managed.info.vehicle_id)
         {
-            // a snapshot below replaces it with the snapshot's own
-            session.start_calibrated(c);
+            // (a snapshot carries its own)
+            managed.session.start_calibrated(c);
         }
-        let managed = self.managed(spec, session, fallback, owner.as_ref())?;
         self.admit(managed, owner)
     }
 
@@ -567,20 +574,25 @@ impl SessionManager {
         Ok(managed)
     }
 
-    /// Whether the server and the caller `(identity, quota)` have room for one more
-    /// session.
+    /// Whether the server (of `live` sessions) and the caller `(identity, quota)` have
+    /// room for one more session, once a session it replaces (of `replaced_owner`) is
+    /// closed.
     fn admissible(
         &self,
         owner: &Option<(String, usize)>,
-        sessions: &HashMap<String, Shared>,
+        live: usize,
+        replaced_owner: Option<&Option<String>>,
     ) -> Result<(), ManagerError> {
-        if sessions.len() >= self.limits.max_sessions {
+        let freed = usize::from(replaced_owner.is_some());
+        if live.saturating_sub(freed) >= self.limits.max_sessions {
             return Err(ManagerError::Full(self.limits.max_sessions));
         }
-        if let Some((who, quota)) = owner
-            && self.lock_owners().get(who).copied().unwrap_or(0) >= *quota
-        {
-            return Err(ManagerError::Quota(*quota));
+        if let Some((who, quota)) = owner {
+            let freed = usize::from(replaced_owner.and_then(|o| o.as_ref()) == Some(who));
+            let held = self.lock_owners().get(who).copied().unwrap_or(0);
+            if held.saturating_sub(freed) >= *quota {
+                return Err(ManagerError::Quota(*quota));
+            }
         }
         Ok(())
     }
@@ -609,7 +621,7 @@ impl SessionManager {
             }
             let _ = self.close(&id);
         };
-        self.admissible(&owner, &sessions)?;
+        self.admissible(&owner, sessions.len(), None)?;
         if let Some(who) = &managed.owner {
             *self.lock_owners().entry(who.clone()).or_insert(0) += 1;
         }
@@ -744,6 +756,11 @@ impl SessionManager {
             .lock_sessions()
             .remove(id)
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))?;
+        Ok(self.retire(id, s))
+    }
+
+    /// What a close does once the session is out of the map.
+    fn retire(&self, id: &str, s: Shared) -> SessionInfo {
         let (info, learned, owner) = {
             let m = lock(&s);
             m.posted.set_live(false);
@@ -761,12 +778,15 @@ impl SessionManager {
         }
         self.lock_calibrations()
             .put(&info.vehicle_id, learned, self.limits.max_vehicles);
-        let mut vehicles = self.lock_vehicles();
-        if vehicles.get(&info.vehicle_id) == Some(&info.session_id) {
-            vehicles.remove(&info.vehicle_id);
+        {
+            let mut vehicles = self.lock_vehicles();
+            if vehicles.get(&info.vehicle_id) == Some(&info.session_id) {
+                vehicles.remove(&info.vehicle_id);
+            }
         }
+        // (the vehicles' lock let go first: the map's is taken before it, never after)
         metrics::sessions(self.lock_sessions().len());
-        Ok(info)
+        info
     }
 
     /// All live sessions.
@@ -787,22 +807,35 @@ impl SessionManager {
             .iter()
             .map(|(id, s)| (id.clone(), s.clone()))
             .collect();
-        let idle: Vec<String> = all
+        let idle = |s: &Shared| {
+            let idle = |m: &Managed| m.last_seen.elapsed() > self.limits.idle_timeout;
+            match s.try_lock() {
+                Ok(m) => idle(&m),
+                Err(std::sync::TryLockError::Poisoned(p)) => idle(&p.into_inner()),
+                Err(std::sync::TryLockError::WouldBlock) => false,
+            }
+        };
+        let candidates: Vec<String> = all
             .into_iter()
-            .filter(|(_, s)| {
-                let idle = |m: &Managed| m.last_seen.elapsed() > self.limits.idle_timeout;
-                match s.try_lock() {
-                    Ok(m) => idle(&m),
-                    Err(std::sync::TryLockError::Poisoned(p)) => idle(&p.into_inner()),
-                    Err(std::sync::TryLockError::WouldBlock) => false,
-                }
-            })
+            .filter(|(_, s)| idle(s))
             .map(|(id, _)| id)
             .collect();
-        for id in &idle {
-            let _ = self.close(id);
+        let mut closed = 0;
+        for id in &candidates {
+            // asked again as it leaves the map: a batch or an open may have come since
+            let out = {
+                let mut sessions = self.lock_sessions();
+                match sessions.get(id) {
+                    Some(s) if idle(s) => sessions.remove(id),
+                    _ => None,
+                }
+            };
+            if let Some(s) = out {
+                self.retire(id, s);
+                closed += 1;
+            }
         }
-        idle.len()
+        closed
     }
 }
 
@@ -1186,6 +1219,137 @@ mod tests {
         manager
             .push(&info.session_id, tenth(5.0))
             .expect("it goes on");
+    }
+
+    /// Runs `f` on another thread; `None` if it has not finished within `limit` (a
+    /// deadlock, left hanging).
+    fn finishes<T: Send + 'static>(
+        limit: Duration,
+        f: impl FnOnce() -> T + Send + 'static,
+    ) -> Option<T> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(f());
+        });
+        rx.recv_timeout(limit).ok()
+    }
+
+    #[test]
+    fn opens_and_closes_of_many_vehicles_at_once_never_deadlock() {
+        // a close took the vehicles' lock and then the map's, an admission the map's and
+        // then the vehicles': two of them at once could each hold what the other waited on
+        let manager = Arc::new(plain_manager());
+        let churn = |name: &'static str| {
+            let manager = manager.clone();
+            move || {
+                for k in 0..1500 {
+                    let info = manager
+                        .open(OpenSpec::new(&format!("{name}{k}"), "none"))
+                        .expect("opened");
+                    manager.close(&info.session_id).expect("closed");
+                }
+            }
+        };
+        let (a, b) = (churn("a"), churn("b"));
+        let both = finishes(Duration::from_secs(300), move || {
+            let t = std::thread::spawn(a);
+            b();
+            t.join().is_ok()
+        });
+        assert_eq!(both, Some(true), "deadlocked");
+        assert!(manager.list().is_empty());
+    }
+
+    #[test]
+    fn a_resumed_open_does_not_hold_up_other_vehicles_while_its_session_is_busy() {
+        let manager = Arc::new(plain_manager());
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        let busy = manager.get(&a.session_id).expect("live");
+        let guard = lock(&busy); // a's batch in progress
+        let resuming = {
+            let manager = manager.clone();
+            std::thread::spawn(move || manager.open(OpenSpec::new("a", "none")))
+        };
+        // give the open time to reach a's lock (if it waited there under the map's lock,
+        // b's batch below could not get through)
+        std::thread::sleep(Duration::from_millis(300));
+        let pushed = {
+            let manager = manager.clone();
+            finishes(Duration::from_secs(60), move || {
+                manager.push(&b.session_id, tenth(0.0)).is_ok()
+            })
+        };
+        drop(guard);
+        assert_eq!(pushed, Some(true), "b waited on a's session");
+        let resumed = resuming.join().expect("joined").expect("resumed");
+        assert!(resumed.resumed);
+        assert_eq!(resumed.session_id, a.session_id);
+    }
+
+    #[test]
+    fn a_refused_fresh_open_leaves_the_vehicles_live_session_as_it_was() {
+        let manager = plain_manager();
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        for k in 0..20 {
+            manager
+                .push(&a.session_id, tenth(0.1 * k as f64))
+                .expect("driving");
+        }
+        let before = manager.with(&a.session_id, |m| m.snapshot()).expect("live");
+        let mut spec = OpenSpec::new("a", "none");
+        spec.fresh = true;
+        spec.snapshot = b"not a snapshot".to_vec();
+        let e = manager.open(spec).expect_err("a broken snapshot");
+        assert!(e.to_string().starts_with("snapshot: "), "{e}");
+        assert_eq!(manager.live_session("a"), Some(a.session_id.clone()));
+        let after = manager
+            .with(&a.session_id, |m| m.snapshot())
+            .expect("still live");
+        assert_eq!(after, before);
+        // a caller at its quota is refused before anything is closed, unless what it
+        // replaces is its own
+        let me = |n| Some(("addr:10.0.0.2".to_string(), n));
+        let c = manager
+            .open_as(OpenSpec::new("c", "none"), me(1))
+            .expect("c");
+        let mut fresh_a = OpenSpec::new("a", "none");
+        fresh_a.fresh = true;
+        assert!(matches!(
+            manager.open_as(fresh_a.clone(), me(1)),
+            Err(ManagerError::Quota(1))
+        ));
+        assert_eq!(manager.live_session("a"), Some(a.session_id.clone()));
+        let mut fresh_c = OpenSpec::new("c", "none");
+        fresh_c.fresh = true;
+        let c2 = manager.open_as(fresh_c, me(1)).expect("its own replaced");
+        assert_ne!(c2.session_id, c.session_id);
+        assert_eq!(manager.live_session("c"), Some(c2.session_id));
+    }
+
+    #[test]
+    fn idle_sessions_are_evicted_and_busy_ones_kept() {
+        let manager = SessionManager::new(
+            SourceRegistry::new(Default::default()),
+            ManagerLimits {
+                idle_timeout: Duration::ZERO,
+                ..Default::default()
+            },
+            "none",
+            SnapshotKeys::random().expect("key"),
+        );
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        std::thread::sleep(Duration::from_millis(5));
+        let busy = manager.get(&b.session_id).expect("live");
+        let guard = lock(&busy);
+        assert_eq!(manager.evict_idle(), 1);
+        drop(guard);
+        assert!(!manager.is_live("a"));
+        assert_eq!(manager.live_session("b"), Some(b.session_id.clone()));
+        assert!(manager.get(&a.session_id).is_err());
+        assert_eq!(manager.evict_idle(), 1);
+        assert!(manager.list().is_empty());
     }
 
     #[test]
