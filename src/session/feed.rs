@@ -83,17 +83,6 @@ impl Feed {
                 kind: "too_many",
             });
         }
-        if self.pending.len() + batch.len() > limits.max_pending {
-            return Err(BatchError {
-                field: "samples".into(),
-                reason: format!(
-                    "{} samples would be held back, at most {}",
-                    self.pending.len() + batch.len(),
-                    limits.max_pending
-                ),
-                kind: "too_many",
-            });
-        }
         // the session's clock: its newest sample, else the batch's oldest; the batch may
         // advance it, in steps of at most the limit
         let mut times: Vec<(f64, usize)> = batch
@@ -103,6 +92,34 @@ impl Feed {
             .map(|(k, (_, s))| (s.t(), k))
             .collect();
         times.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // what stays held back once the batch is in: the batch's newest sample releases
+        // what is older than it by the reorder window, its own samples included
+        let newest = match (self.newest, times.last()) {
+            (Some(n), Some(t)) => Some(n.max(t.0)),
+            (n, t) => n.or(t.map(|t| t.0)),
+        };
+        let held = newest.map_or(0, |n| {
+            let cut = n - limits.reorder_window;
+            let released = self.pending.partition_point(|s| s.t() <= cut);
+            self.pending.len() - released + times.iter().filter(|t| t.0 > cut).count()
+        });
+        if held > limits.max_pending {
+            return Err(BatchError {
+                field: "samples".into(),
+                reason: format!(
+                    "{held} samples would be held back, at most {}",
+                    limits.max_pending
+                ),
+                kind: "too_many",
+            });
+        }
+        // what the batch's samples are not to be far behind: the last sample applied, or
+        // while all are held back, the oldest of them (the first to be applied)
+        let applied = match (self.last_applied, self.pending.first()) {
+            (Some(l), _) => Some((l.0, "the last applied sample")),
+            (None, Some(p)) => Some((p.t(), "the oldest sample held back")),
+            (None, None) => None,
+        };
         let mut clock = self.newest.or(times.first().map(|t| t.0));
         let mut jumped = None;
         for &(t, k) in &times {
@@ -144,19 +161,18 @@ impl Feed {
                     kind: "time_jump",
                 });
             }
-            if let Some(last) = self.last_applied
-                && s.t() <= last.0
-                && last.0 - s.t() > limits.max_time_jump
+            if let Some((last, what)) = applied
+                && s.t() <= last
+                && last - s.t() > limits.max_time_jump
             {
                 return Err(BatchError {
                     field: format!("{}.t", name()),
                     reason: format!(
-                        "{} s is {:.3} s before the last applied sample ({} s), more than \
+                        "{} s is {:.3} s before {what} ({last} s), more than \
                          max_time_jump_s ({} s): a clock that went back needs a reset, or an \
                          open with fresh",
                         s.t(),
-                        last.0 - s.t(),
-                        last.0,
+                        last - s.t(),
                         limits.max_time_jump
                     ),
                     kind: "late",
@@ -351,6 +367,53 @@ mod tests {
             .check(&indexed(vec![imu(100.02), imu(0.5)]), &limits)
             .expect_err("a clock that went back");
         assert_eq!((e.kind, e.field.as_str()), ("late", "samples.imu[1].t"));
+    }
+
+    #[test]
+    fn a_full_reorder_buffer_takes_the_batch_that_releases_it() {
+        let limits = FeedLimits {
+            reorder_window: 1.0,
+            max_pending: 3,
+            ..FeedLimits::default()
+        };
+        let (mut feed, mut s) = (Feed::default(), session());
+        feed.take(&mut s, vec![imu(1.0), imu(1.1), imu(1.2)], &limits);
+        assert_eq!(feed.pending(), 3);
+        // two more inside the window would hold five
+        let e = feed
+            .check(&indexed(vec![imu(1.25), imu(1.3)]), &limits)
+            .expect_err("five held back");
+        assert_eq!(e.kind, "too_many");
+        assert!(e.reason.starts_with("5 samples"), "{}", e.reason);
+        // newer ones let the three go; only their own two stay held
+        let next = vec![imu(2.15), imu(3.0)];
+        feed.check(&indexed(next.clone()), &limits)
+            .expect("it releases what is held");
+        feed.take(&mut s, next, &limits);
+        assert_eq!(feed.pending(), 2);
+        assert_eq!(feed.last_applied.map(|l| l.0), Some(1.2));
+    }
+
+    #[test]
+    fn while_everything_is_held_back_a_sample_far_behind_is_still_late() {
+        let limits = FeedLimits {
+            reorder_window: 1.0,
+            ..FeedLimits::default()
+        };
+        let (mut feed, mut s) = (Feed::default(), session());
+        feed.take(&mut s, vec![imu(100.0)], &limits);
+        assert_eq!((feed.pending(), feed.last_applied), (1, None));
+        let e = feed
+            .check(&indexed(vec![imu(-1e9)]), &limits)
+            .expect_err("a clock that went back");
+        assert_eq!((e.kind, e.field.as_str()), ("late", "samples.imu[0].t"));
+        assert!(
+            e.reason.contains("the oldest sample held back"),
+            "{}",
+            e.reason
+        );
+        feed.check(&indexed(vec![imu(99.5)]), &limits)
+            .expect("inside the window");
     }
 
     #[test]
