@@ -244,9 +244,18 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
         bad.imu.iter_mut().for_each(|s| s.t += 30.0);
         let mut past = all[10].clone();
         past.imu.truncate(1);
+        // more samples than a batch may hold (default 10 000), refused before conversion
+        let too_many = pb::SampleBatch {
+            onboard: vec![Default::default(); 10_001],
+            ..Default::default()
+        };
+        let mut no_gyro = all[300].clone();
+        no_gyro.imu[2].gyro = None;
         for (msg, field) in [
             (samples_msg(bad), "samples.imu[3].accel.x"),
             (samples_msg(past), "samples.imu[0].t"),
+            (samples_msg(too_many), "samples"),
+            (samples_msg(no_gyro), "samples.imu[2].gyro"),
             (pb::ClientMessage { message: None }, "message"),
         ] {
             live.tx.send(msg).await.expect("send");
@@ -1602,6 +1611,15 @@ fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
         r#"{"vehicle_id": "r", "gnss_antenna": {"rpy_rad": [0, 1, 0]}}"#,
     );
     assert_eq!(code, 400, "{json}");
+    // the source named as the gRPC answer names it
+    let (code, json) = send(
+        "POST",
+        "/v1/sessions",
+        Some("application/json"),
+        r#"{"vehicle_id": "r", "velocity_source": "bogus"}"#,
+    );
+    assert_eq!(code, 400, "{json}");
+    assert_eq!(json["error"]["field"], "velocity_source", "{json}");
 }
 
 #[test]

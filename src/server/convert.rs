@@ -20,9 +20,19 @@ fn invalid(field: impl Into<String>, reason: impl Into<String>) -> ManagerError 
     }
 }
 
-fn vec3(v: &Option<pb::Vector3>, field: &str) -> Result<Vector3<f64>, ManagerError> {
-    let v = v.as_ref().ok_or_else(|| invalid(field, "missing"))?;
+/// A wire vector, with the field's name made only for an error: a batch's samples are
+/// converted at every batch of every vehicle.
+fn vec3(
+    v: &Option<pb::Vector3>,
+    field: impl FnOnce() -> String,
+) -> Result<Vector3<f64>, ManagerError> {
+    let v = v.as_ref().ok_or_else(|| invalid(field(), "missing"))?;
     Ok(Vector3::new(v.x, v.y, v.z))
+}
+
+/// Samples in a batch, of every stream.
+pub fn count(b: &pb::SampleBatch) -> usize {
+    b.imu.len() + b.onboard.len() + b.gnss.len() + b.external_velocity.len()
 }
 
 fn arr(v: Option<&pb::Vector3>) -> [f64; 3] {
@@ -104,16 +114,14 @@ pub fn open_spec(o: &pb::OpenSession) -> Result<OpenSpec, ManagerError> {
 
 /// A batch into samples, each with its index in its stream (for messages).
 pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError> {
-    let mut out = Vec::with_capacity(
-        b.imu.len() + b.onboard.len() + b.gnss.len() + b.external_velocity.len(),
-    );
+    let mut out = Vec::with_capacity(count(b));
     for (i, s) in b.imu.iter().enumerate() {
         out.push((
             i,
             Sample::Imu(ImuSample {
                 t: s.t,
-                accel: vec3(&s.accel, &format!("samples.imu[{i}].accel"))?,
-                gyro: vec3(&s.gyro, &format!("samples.imu[{i}].gyro"))?,
+                accel: vec3(&s.accel, || format!("samples.imu[{i}].accel"))?,
+                gyro: vec3(&s.gyro, || format!("samples.imu[{i}].gyro"))?,
             }),
         ));
     }
@@ -139,8 +147,8 @@ pub fn samples(b: &pb::SampleBatch) -> Result<Vec<(usize, Sample)>, ManagerError
             i,
             Sample::Gnss(GnssSample {
                 t: s.t,
-                position: vec3(&s.position, &format!("samples.gnss[{i}].position"))?,
-                sigma: vec3(&s.sigma, &format!("samples.gnss[{i}].sigma"))?,
+                position: vec3(&s.position, || format!("samples.gnss[{i}].position"))?,
+                sigma: vec3(&s.sigma, || format!("samples.gnss[{i}].sigma"))?,
             }),
         ));
     }

@@ -309,7 +309,11 @@ async fn drive_stream(
                     ))
                     .await;
                 };
-                match convert::samples(&b).and_then(|s| manager.push(id, s)) {
+                let pushed = manager
+                    .check_batch_size(convert::count(&b))
+                    .and_then(|()| convert::samples(&b))
+                    .and_then(|s| manager.push(id, s));
+                match pushed {
                     Ok(pushed) => answer(Out::Poses(pb::PoseBatch {
                         poses: pushed.poses.iter().map(convert::pose).collect(),
                         acknowledged_t: pushed.acknowledged_t,

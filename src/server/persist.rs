@@ -92,6 +92,8 @@ impl Persist {
         mut spec: OpenSpec,
         owner: Option<(String, usize)>,
     ) -> Result<SessionInfo, ManagerError> {
+        // an id no session may have is asked of no store
+        crate::session::check_vehicle_id(&spec.vehicle_id)?;
         let Some(store) = &self.store else {
             return self.manager.open_as(spec, owner);
         };

@@ -107,6 +107,7 @@ impl From<ManagerError> for ApiError {
                     .to_string();
                 ApiError(code, "vehicle_id".into(), reason)
             }
+            ManagerError::Source(e) => ApiError(code, "velocity_source".into(), e.to_string()),
             other => ApiError(code, String::new(), other.to_string()),
         }
     }

@@ -50,6 +50,21 @@ impl Default for FeedLimits {
     }
 }
 
+impl FeedLimits {
+    /// Refuses a batch of more than `max_batch` samples (a transport asks before it
+    /// converts a batch's samples).
+    pub fn check_batch_size(&self, samples: usize) -> Result<(), BatchError> {
+        if samples > self.max_batch {
+            return Err(BatchError {
+                field: "samples".into(),
+                reason: format!("{samples} samples, at most {} per batch", self.max_batch),
+                kind: "too_many",
+            });
+        }
+        Ok(())
+    }
+}
+
 /// The default of [`FeedLimits::max_time_jump`] (s): longer than any gap of a live
 /// stream (a 10 Hz GNSS receiver, a CAN bus that pauses), short enough that a jumped
 /// clock is caught at its first sample.
@@ -72,17 +87,7 @@ pub struct Feed {
 impl Feed {
     /// Checks a batch against the feed without changing anything.
     pub fn check(&self, batch: &[(usize, Sample)], limits: &FeedLimits) -> Result<(), BatchError> {
-        if batch.len() > limits.max_batch {
-            return Err(BatchError {
-                field: "samples".into(),
-                reason: format!(
-                    "{} samples, at most {} per batch",
-                    batch.len(),
-                    limits.max_batch
-                ),
-                kind: "too_many",
-            });
-        }
+        limits.check_batch_size(batch.len())?;
         // the session's clock: its newest sample, else the batch's oldest; the batch may
         // advance it, in steps of at most the limit
         let mut times: Vec<(f64, usize)> = batch

@@ -733,6 +733,15 @@ impl SessionManager {
         Ok(f(&mut m))
     }
 
+    /// Refuses (and counts) a batch of more samples than a batch may hold, before a
+    /// transport spends anything on converting them.
+    pub fn check_batch_size(&self, samples: usize) -> Result<(), ManagerError> {
+        self.limits.feed.check_batch_size(samples).map_err(|e| {
+            metrics::batch(samples, Duration::ZERO, Err(&e));
+            ManagerError::Batch(e)
+        })
+    }
+
     /// Applies a batch to a session.
     pub fn push(&self, id: &str, samples: Vec<(usize, Sample)>) -> Result<Pushed, ManagerError> {
         let started = Instant::now();
