@@ -103,6 +103,14 @@ impl Caller {
         }
     }
 
+    /// The one vehicle a vehicle's token may act for; `None` for those who see all.
+    pub fn vehicle(&self) -> Option<&str> {
+        match self {
+            Caller::Vehicle { id, .. } => Some(id),
+            Caller::Anonymous(_) | Caller::Operator { .. } => None,
+        }
+    }
+
     /// Is the caller an operator or anyone (authentication off)?
     pub fn sees_all(&self) -> bool {
         !matches!(self, Caller::Vehicle { .. })

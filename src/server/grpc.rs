@@ -478,7 +478,7 @@ impl pb::localization_server::Localization for Localization {
             let caller = self.admit(&request)?;
             let sessions = self
                 .manager
-                .list()
+                .list_of(caller.vehicle())
                 .iter()
                 .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
                 .map(convert::info)

@@ -769,7 +769,7 @@ async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     // a vehicle sees its own sessions; operators every vehicle's
     let sessions: Vec<Value> = s
         .manager
-        .list()
+        .list_of(caller.vehicle())
         .iter()
         .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
         .map(info)

@@ -798,6 +798,22 @@ impl SessionManager {
         info
     }
 
+    /// The live sessions of one vehicle (at most one), or of all with `None`: a vehicle
+    /// that lists its own waits on no other vehicle's session.
+    pub fn list_of(&self, vehicle: Option<&str>) -> Vec<SessionInfo> {
+        let Some(vehicle) = vehicle else {
+            return self.list();
+        };
+        let Some(id) = self.live_session(vehicle) else {
+            return Vec::new();
+        };
+        let Some(s) = self.lock_sessions().get(&id).cloned() else {
+            return Vec::new();
+        };
+        let info = lock(&s).info();
+        vec![info]
+    }
+
     /// All live sessions.
     pub fn list(&self) -> Vec<SessionInfo> {
         let sessions: Vec<Shared> = self.lock_sessions().values().cloned().collect();
@@ -1359,6 +1375,25 @@ mod tests {
         assert!(manager.get(&a.session_id).is_err());
         assert_eq!(manager.evict_idle(), 1);
         assert!(manager.list().is_empty());
+    }
+
+    #[test]
+    fn a_vehicle_lists_its_own_session_without_waiting_on_anothers() {
+        let manager = Arc::new(plain_manager());
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        let busy = manager.get(&b.session_id).expect("live");
+        let guard = lock(&busy); // b's batch in progress
+        let listed = {
+            let manager = manager.clone();
+            finishes(Duration::from_secs(60), move || manager.list_of(Some("a")))
+        };
+        drop(guard);
+        let listed = listed.expect("a waited on b's session");
+        assert_eq!(listed.len(), 1);
+        assert_eq!(listed[0].session_id, a.session_id);
+        assert!(manager.list_of(Some("nobody")).is_empty());
+        assert_eq!(manager.list_of(None).len(), 2);
     }
 
     #[test]
