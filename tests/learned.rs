@@ -540,3 +540,45 @@ fn stream_mode_needs_a_mamba_bundle() {
         "a Transformer bundle has no step.onnx"
     );
 }
+
+#[test]
+fn a_source_state_loads_only_into_the_model_that_saved_it() {
+    let dir = bundle_dir("evc-mamba");
+    let bundle = Arc::new(Bundle::load(&dir).expect("bundle"));
+    // the same weights under another name and with other error models: the same model
+    let renamed = tempfile::tempdir().expect("tmp");
+    let changed = tempfile::tempdir().expect("tmp");
+    for d in [renamed.path(), changed.path()] {
+        for f in ["model.json", "weights.safetensors"] {
+            std::fs::copy(dir.join(f), d.join(f)).expect("copy");
+        }
+    }
+    let mut meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("model.json")).expect("read"))
+            .expect("json");
+    meta["name"] = "renamed".into();
+    std::fs::write(renamed.path().join("model.json"), meta.to_string()).expect("write");
+    // one weight's last byte changed: another model of the same shape
+    let mut weights = std::fs::read(dir.join("weights.safetensors")).expect("read");
+    let last = weights.len() - 1;
+    weights[last] ^= 1;
+    std::fs::write(changed.path().join("weights.safetensors"), weights).expect("write");
+    let source = |b: Arc<Bundle>| {
+        let inputs = b.input_map(&Geometry::default()).expect("inputs");
+        let engine = Engine::native(&b).expect("native");
+        Learned::new(b, engine, Mode::Stream, inputs).expect("source")
+    };
+    let p = parity("evc-mamba");
+    let mut a = source(bundle.clone());
+    for (t, row) in p.inputs[1][..50].iter().enumerate() {
+        a.on_onboard(&osd(row, t as f64 * 0.02));
+    }
+    let saved = a.save();
+    let same = Arc::new(Bundle::load(renamed.path()).expect("renamed"));
+    let other = Arc::new(Bundle::load(changed.path()).expect("changed"));
+    assert_eq!(same.fingerprint, bundle.fingerprint);
+    assert_ne!(other.fingerprint, bundle.fingerprint);
+    source(same).load(&saved).expect("the same model");
+    let e = source(other).load(&saved).expect_err("another model");
+    assert!(e.contains("another model"), "{e}");
+}

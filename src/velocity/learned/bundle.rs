@@ -268,6 +268,10 @@ pub struct Bundle {
     pub window_onnx: Option<Cow<'static, [u8]>>,
     /// `step.onnx`, if present.
     pub step_onnx: Option<Cow<'static, [u8]>>,
+    /// What its arithmetic is: a hash of its weights (of its graphs, for a bundle without
+    /// them), not of `model.json`, whose error models a calibration rewrites; a model's
+    /// recurrent state is loaded only into the same model, whatever the bundle's name.
+    pub fingerprint: String,
 }
 
 mod embedded {
@@ -331,12 +335,26 @@ impl Bundle {
             },
             other => other,
         })?;
+        // the weights where there are (the graphs are exported from them), else the graphs
+        let parts = match &weights {
+            Some(w) => vec![w.as_ref()],
+            None => [&step_onnx, &window_onnx]
+                .map(|g| g.as_deref().unwrap_or_default())
+                .to_vec(),
+        };
+        let mut hash = blake3::Hasher::new();
+        for bytes in parts {
+            hash.update(&(bytes.len() as u64).to_le_bytes());
+            hash.update(bytes);
+        }
+        let fingerprint = hash.finalize().to_hex()[..32].to_string();
         Ok(Bundle {
             meta,
             origin,
             weights,
             window_onnx,
             step_onnx,
+            fingerprint,
         })
     }
 

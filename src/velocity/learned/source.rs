@@ -275,6 +275,7 @@ impl VelocitySource for Learned {
             rows: &'a VecDeque<Vec<f32>>,
             seen: usize,
             last_t: Option<f64>,
+            model: &'a str,
         }
         SourceState::of(&Saving {
             conv: &self.state.conv,
@@ -282,6 +283,7 @@ impl VelocitySource for Learned {
             rows: &self.rows,
             seen: self.seen,
             last_t: self.last_t,
+            model: &self.bundle.fingerprint,
         })
         .unwrap_or_else(|e| {
             // numbers only: this does not happen, and a state of none fails the load
@@ -300,8 +302,20 @@ impl VelocitySource for Learned {
             rows: VecDeque<Vec<f32>>,
             seen: usize,
             last_t: Option<f64>,
+            /// The model's [`Bundle::fingerprint`] (absent in snapshots from before it).
+            #[serde(default)]
+            model: Option<String>,
         }
         let s: Saved = v.typed().map_err(|e| format!("{} state: {e}", self.name))?;
+        if s.model
+            .as_ref()
+            .is_some_and(|m| *m != self.bundle.fingerprint)
+        {
+            return Err(format!(
+                "{} state: of another model (another bundle's weights)",
+                self.name
+            ));
+        }
         let m = self.bundle.meta.inputs.channels.len();
         if s.conv.len() != self.state.conv.len()
             || s.ssm.len() != self.state.ssm.len()
