@@ -1048,6 +1048,17 @@ mod tests {
                 "another vehicle",
                 Box::new(|b| b["vehicle_id"] = "car-2".into()),
             ),
+            (
+                "session.last_imu: out of range",
+                Box::new(|b| b["session"]["last_imu"] = serde_json::json!(1e300)),
+            ),
+            (
+                "session.last_onboard: after the newest sample",
+                Box::new(|b| {
+                    let newest = b["feed"]["newest"].as_f64().unwrap_or(0.0);
+                    b["session"]["last_onboard"] = serde_json::json!(newest + 5.0)
+                }),
+            ),
         ];
         for (why, edit) in cases {
             let e = load(resigned(&m, edit)).expect_err(why);
@@ -1626,6 +1637,18 @@ mod tests {
             m.session.aligning_since().is_some(),
             "it aligns in a frame of its own"
         );
+        // its journal, signed, is refused without the frame it belongs to
+        let mut n = driving(config());
+        n.keys = m.keys.clone();
+        n.restore(&resigned(&m, |_| {})).expect("as taken");
+        let mut n = driving(config());
+        n.keys = m.keys.clone();
+        let e = n
+            .restore(&resigned(&m, |b| {
+                b["session"]["provisional"] = serde_json::Value::Null
+            }))
+            .expect_err("a journal without its frame");
+        assert!(e.to_string().contains("a journal outside a frame"), "{e}");
         let last = last.expect("written");
         assert!(last.append, "a second of the journal appended");
         assert!(

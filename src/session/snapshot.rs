@@ -476,7 +476,33 @@ pub(super) fn checked(
         return Err("it is another vehicle's snapshot".into());
     }
     doc.feed.check_state(limits)?;
+    check_times(&doc.session, doc.feed.acknowledged())?;
     Ok(doc)
+}
+
+/// The session's own clocks within range and none after the newest sample its feed
+/// took (a last IMU time of 1e300 would leave no later sample an interval); a journal
+/// only in a frame of the car's own, whose first fix ends it.
+fn check_times(s: &SessionSnapshot, newest: Option<f64>) -> Result<(), String> {
+    for (name, t) in [
+        ("last_imu", s.last_imu),
+        ("last_onboard", s.last_onboard),
+        ("provisional.since", s.provisional.map(|p| p.since)),
+    ] {
+        let Some(t) = t else { continue };
+        if !(t.abs() <= crate::sensors::MAX_TIME_S) {
+            return Err(format!("session.{name}: out of range"));
+        }
+        if newest.is_none_or(|n| t > n) {
+            return Err(format!(
+                "session.{name}: after the newest sample the feed took"
+            ));
+        }
+    }
+    if s.provisional.is_none() && s.filter.as_ref().is_some_and(|f| f.journal.is_some()) {
+        return Err("session.filter.journal: a journal outside a frame of the car's own".into());
+    }
+    Ok(())
 }
 
 #[cfg(test)]
