@@ -490,7 +490,7 @@ fn check_times(s: &SessionSnapshot, newest: Option<f64>) -> Result<(), String> {
         ("provisional.since", s.provisional.map(|p| p.since)),
     ] {
         let Some(t) = t else { continue };
-        if !(t.abs() <= crate::sensors::MAX_TIME_S) {
+        if t.is_nan() || t.abs() > crate::sensors::MAX_TIME_S {
             return Err(format!("session.{name}: out of range"));
         }
         if newest.is_none_or(|n| t > n) {
