@@ -46,6 +46,7 @@ pub fn status(e: ManagerError) -> Status {
             metrics::refusal("session_quota");
             Status::resource_exhausted(e.to_string())
         }
+        ManagerError::Internal(_) => Status::internal(e.to_string()),
     }
 }
 
@@ -309,10 +310,13 @@ async fn drive_stream(
                     ))
                     .await;
                 };
-                let pushed = manager
+                let pushed = match manager
                     .check_batch_size(convert::count(&b))
                     .and_then(|()| convert::samples(&b))
-                    .and_then(|s| manager.push(id, s));
+                {
+                    Ok(s) => super::push(&manager, id, s).await,
+                    Err(e) => Err(e),
+                };
                 match pushed {
                     Ok(pushed) => answer(Out::Poses(pb::PoseBatch {
                         poses: pushed.poses.iter().map(convert::pose).collect(),

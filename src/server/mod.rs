@@ -851,6 +851,28 @@ fn no_delay(
     })
 }
 
+/// Applies a batch to a session from an async task. A session busy with another batch
+/// (the same vehicle's, sent at once) is waited for on the blocking pool: waited for on
+/// this worker thread, which every vehicle's requests share, a vehicle that sent batches
+/// side by side would hold up the fleet.
+async fn push(
+    manager: &Arc<SessionManager>,
+    id: &str,
+    samples: Vec<(usize, crate::sensors::Sample)>,
+) -> Result<crate::session::Pushed, crate::session::ManagerError> {
+    use crate::session::{ManagerError, TryPush};
+    match manager.try_push(id, samples) {
+        Ok(pushed) => Ok(pushed),
+        Err(TryPush::Failed(e)) => Err(e),
+        Err(TryPush::Busy(samples)) => {
+            let (manager, id) = (manager.clone(), id.to_string());
+            tokio::task::spawn_blocking(move || manager.push(&id, samples))
+                .await
+                .unwrap_or_else(|e| Err(ManagerError::Internal(format!("a batch's task: {e}"))))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -869,5 +891,62 @@ mod tests {
             .expect("accepted");
         assert!(accepted.nodelay().expect("the option"));
         drop(client);
+    }
+
+    #[test]
+    fn a_batch_for_a_busy_session_waits_off_the_async_workers() {
+        use crate::sensors::samples::imu;
+        use crate::session::{OpenSpec, SnapshotKeys};
+        use std::sync::mpsc::channel;
+        let manager = Arc::new(SessionManager::new(
+            SourceRegistry::new(Default::default()),
+            ManagerLimits::default(),
+            "none",
+            SnapshotKeys::random().expect("key"),
+        ));
+        let a = manager
+            .open(OpenSpec::new("a", "none"))
+            .expect("a")
+            .session_id;
+        let b = manager
+            .open(OpenSpec::new("b", "none"))
+            .expect("b")
+            .session_id;
+        // a's batch in progress on another thread, until told to end
+        let (held, release) = (channel(), channel::<()>());
+        let busy = manager.get(&a).expect("live");
+        let holder = std::thread::spawn(move || {
+            let _guard = busy.lock();
+            let _ = held.0.send(());
+            let _ = release.1.recv();
+        });
+        held.1.recv().expect("held");
+        // one worker thread: a second batch of a, waited for on it, would leave none for b
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .expect("runtime");
+        let (done, finished) = channel();
+        let m = manager.clone();
+        let driver = std::thread::spawn(move || {
+            runtime.block_on(async move {
+                let waiting = tokio::spawn({
+                    let (m, a) = (m.clone(), a.clone());
+                    async move { push(&m, &a, vec![(0, imu(0.01))]).await.is_ok() }
+                });
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                let other =
+                    tokio::spawn(async move { push(&m, &b, vec![(0, imu(0.01))]).await.is_ok() });
+                let _ = done.send(other.await.ok());
+                waiting.await.ok()
+            })
+        });
+        let b_pushed = finished.recv_timeout(Duration::from_secs(60));
+        let _ = release.0.send(());
+        holder.join().expect("holder");
+        assert_eq!(b_pushed, Ok(Some(true)), "b waited on a's session");
+        // and a's batch went in once a was free
+        assert_eq!(driver.join().expect("driver"), Some(true));
     }
 }

@@ -89,6 +89,7 @@ impl From<ManagerError> for ApiError {
                 StatusCode::TOO_MANY_REQUESTS
             }
             ManagerError::Source(SourceError::Model(_)) => StatusCode::FAILED_DEPENDENCY,
+            ManagerError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             _ => StatusCode::BAD_REQUEST,
         };
         match e {
@@ -672,9 +673,8 @@ async fn push(
     may_touch(&s, &caller, &id)?;
     s.manager.get(&id).map_err(ApiError::from)?;
     let batch: BatchJson = parse(&body)?;
-    let pushed = s
-        .manager
-        .push(&id, batch.samples())
+    let pushed = super::push(&s.manager, &id, batch.samples())
+        .await
         .map_err(ApiError::from)?;
     let mut out = json!({
         "poses": pushed.poses.iter().map(pose_json).collect::<Vec<_>>(),

@@ -45,6 +45,9 @@ pub enum ManagerError {
     /// A batch was refused; the session is unchanged.
     #[error(transparent)]
     Batch(#[from] BatchError),
+    /// The server failed at its own work (a task that ended abnormally).
+    #[error("internal: {0}")]
+    Internal(String),
 }
 
 /// Identity of a session.
@@ -273,6 +276,15 @@ pub struct Pushed {
     /// Since when the car has been dead reckoned before its first fix
     /// ([`Session::aligning_since`]), while it is.
     pub aligning_since: Option<f64>,
+}
+
+/// Why [`SessionManager::try_push`] did not apply a batch.
+#[derive(Debug)]
+pub enum TryPush {
+    /// The session is busy: the batch, untouched.
+    Busy(Vec<(usize, Sample)>),
+    /// Refused, or no such session.
+    Failed(ManagerError),
 }
 
 /// Limits of the manager.
@@ -744,9 +756,28 @@ impl SessionManager {
 
     /// Applies a batch to a session.
     pub fn push(&self, id: &str, samples: Vec<(usize, Sample)>) -> Result<Pushed, ManagerError> {
+        let s = self.get(id)?;
+        let mut m = lock(&s);
+        Self::pushed(&mut m, samples)
+    }
+
+    /// [`SessionManager::push`] if the session is not busy with another batch (or a
+    /// read); else the samples back, for a caller that must not wait here (an async
+    /// worker thread, which every vehicle's requests share).
+    pub fn try_push(&self, id: &str, samples: Vec<(usize, Sample)>) -> Result<Pushed, TryPush> {
+        let s = self.get(id).map_err(TryPush::Failed)?;
+        let mut m = match s.try_lock() {
+            Ok(m) => m,
+            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => return Err(TryPush::Busy(samples)),
+        };
+        Self::pushed(&mut m, samples).map_err(TryPush::Failed)
+    }
+
+    fn pushed(m: &mut Managed, samples: Vec<(usize, Sample)>) -> Result<Pushed, ManagerError> {
         let started = Instant::now();
         let n = samples.len();
-        let out = self.with(id, |m| m.push(samples))?;
+        let out = m.push(samples);
         metrics::batch(n, started.elapsed(), out.as_ref().map(|_| ()));
         Ok(out?)
     }

@@ -37,7 +37,9 @@ use freeze::WheelFreeze;
 pub use gnss::{GNSS_ERRORS, GnssMonitor, HEALTHY_AFTER, INFLATE_AFTER, RESET_AFTER, Recovery};
 pub use init::{Initializer, Start};
 pub use integrity::{Integrity, exceeds};
-pub use manager::{Managed, ManagerError, ManagerLimits, Pushed, SessionInfo, SessionManager};
+pub use manager::{
+    Managed, ManagerError, ManagerLimits, Pushed, SessionInfo, SessionManager, TryPush,
+};
 pub use metrics::describe as describe_metrics;
 pub use monitor::{SourceMonitor, SourceState};
 pub use report::{Health, MonitorReport, PoseReport};
