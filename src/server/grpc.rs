@@ -156,10 +156,7 @@ impl Localization {
         if caller.sees_all() {
             return Ok(());
         }
-        let vehicle = self
-            .manager
-            .with(id, |m| m.info().vehicle_id.clone())
-            .map_err(status)?;
+        let vehicle = self.manager.vehicle_of(id).map_err(status)?;
         caller
             .may_act_for(&vehicle, "session_id")
             .map_err(|e| denied(self.guard.forbidden(e)))
@@ -407,17 +404,18 @@ impl pb::localization_server::Localization for Localization {
     ) -> Result<Response<pb::SessionState>, Status> {
         timed("GetSession", async {
             let caller = self.admit(&request)?;
-            let id = &request.get_ref().session_id;
-            self.may_touch(&caller, id)?;
-            let state = self
-                .manager
-                .with(id, |m| pb::SessionState {
+            let id = request.get_ref().session_id.clone();
+            self.may_touch(&caller, &id)?;
+            let state = super::unblocked(&self.manager, &id.clone(), move |manager| {
+                manager.with(&id, |m| pb::SessionState {
                     info: Some(convert::info(&m.info())),
                     pose: m.current().map(|p| convert::pose(&p)),
                     covariance15: m.covariance15().unwrap_or_default(),
                     snapshot: m.snapshot(),
                 })
-                .map_err(status)?;
+            })
+            .await
+            .map_err(status)?;
             Ok(Response::new(state))
         })
         .await
@@ -429,10 +427,10 @@ impl pb::localization_server::Localization for Localization {
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("ResetSession", async {
             let caller = self.admit(&request)?;
-            self.may_touch(&caller, &request.get_ref().session_id)?;
-            let info = self
-                .manager
-                .reset(&request.get_ref().session_id)
+            let id = request.get_ref().session_id.clone();
+            self.may_touch(&caller, &id)?;
+            let info = super::unblocked(&self.manager, &id.clone(), move |m| m.reset(&id))
+                .await
                 .map_err(status)?;
             Ok(Response::new(convert::info(&info)))
         })
@@ -445,10 +443,10 @@ impl pb::localization_server::Localization for Localization {
     ) -> Result<Response<pb::SessionInfo>, Status> {
         timed("CloseSession", async {
             let caller = self.admit(&request)?;
-            self.may_touch(&caller, &request.get_ref().session_id)?;
-            let info = self
-                .manager
-                .close(&request.get_ref().session_id)
+            let id = request.get_ref().session_id.clone();
+            self.may_touch(&caller, &id)?;
+            let info = super::unblocked(&self.manager, &id.clone(), move |m| m.close(&id))
+                .await
                 .map_err(status)?;
             self.persist.closed(&info).await;
             Ok(Response::new(convert::info(&info)))

@@ -873,6 +873,26 @@ async fn push(
     }
 }
 
+/// Runs a call on session `id` from an async task: on the blocking pool if the session
+/// is busy (as [`push`] does), so that waiting for it holds up no worker thread.
+async fn unblocked<T: Send + 'static>(
+    manager: &Arc<SessionManager>,
+    id: &str,
+    call: impl FnOnce(&SessionManager) -> Result<T, crate::session::ManagerError> + Send + 'static,
+) -> Result<T, crate::session::ManagerError> {
+    if !manager.is_busy(id) {
+        return call(manager);
+    }
+    let manager = manager.clone();
+    tokio::task::spawn_blocking(move || call(&manager))
+        .await
+        .unwrap_or_else(|e| {
+            Err(crate::session::ManagerError::Internal(format!(
+                "a session's task: {e}"
+            )))
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -908,6 +928,7 @@ mod tests {
             .open(OpenSpec::new("a", "none"))
             .expect("a")
             .session_id;
+        let a_id = a.clone();
         let b = manager
             .open(OpenSpec::new("b", "none"))
             .expect("b")
@@ -935,18 +956,28 @@ mod tests {
                     let (m, a) = (m.clone(), a.clone());
                     async move { push(&m, &a, vec![(0, imu(0.01))]).await.is_ok() }
                 });
+                let reading = tokio::spawn({
+                    let (m, a) = (m.clone(), a.clone());
+                    async move {
+                        let id = a.clone();
+                        unblocked(&m, &a, move |m| m.with(&id, |s| s.info().vehicle_id)).await
+                    }
+                });
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 let other =
                     tokio::spawn(async move { push(&m, &b, vec![(0, imu(0.01))]).await.is_ok() });
                 let _ = done.send(other.await.ok());
-                waiting.await.ok()
+                let read = reading.await.ok().and_then(Result::ok);
+                waiting.await.ok().filter(|_| read.as_deref() == Some("a"))
             })
         });
         let b_pushed = finished.recv_timeout(Duration::from_secs(60));
+        // whose a is, without waiting on it (a caller's permission is checked so)
+        assert_eq!(manager.vehicle_of(&a_id).ok().as_deref(), Some("a"));
         let _ = release.0.send(());
         holder.join().expect("holder");
         assert_eq!(b_pushed, Ok(Some(true)), "b waited on a's session");
-        // and a's batch went in once a was free
+        // and a's batch went in, and its read was answered, once a was free
         assert_eq!(driver.join().expect("driver"), Some(true));
     }
 }

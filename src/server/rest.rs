@@ -175,7 +175,7 @@ pub(super) fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Respo
     }
     let vehicle = s
         .manager
-        .with(id, |m| m.info().vehicle_id.clone())
+        .vehicle_of(id)
         .map_err(|e| ApiError::from(e).into_response())?;
     caller
         .may_act_for(&vehicle, "session_id")
@@ -704,9 +704,8 @@ async fn get_one(
 ) -> Result<Response, Response> {
     use base64::Engine;
     may_touch(&s, &caller, &id)?;
-    let v = s
-        .manager
-        .with(&id, |m| {
+    let v = super::unblocked(&s.manager, &id.clone(), move |manager| {
+        manager.with(&id, |m| {
             json!({
                 "info": info(&m.info()),
                 "pose": m.current().map(|p| pose_json(&p)),
@@ -714,7 +713,9 @@ async fn get_one(
                 "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
             })
         })
-        .map_err(ApiError::from)?;
+    })
+    .await
+    .map_err(ApiError::from)?;
     Ok(axum::Json(v).into_response())
 }
 
@@ -727,7 +728,9 @@ async fn reset(
     Path(id): Path<String>,
 ) -> Result<Response, Response> {
     may_touch(&s, &caller, &id)?;
-    let i = s.manager.reset(&id).map_err(ApiError::from)?;
+    let i = super::unblocked(&s.manager, &id.clone(), move |m| m.reset(&id))
+        .await
+        .map_err(ApiError::from)?;
     Ok(axum::Json(info(&i)).into_response())
 }
 
@@ -740,7 +743,9 @@ async fn delete(
     Path(id): Path<String>,
 ) -> Result<Response, Response> {
     may_touch(&s, &caller, &id)?;
-    let i = s.manager.close(&id).map_err(ApiError::from)?;
+    let i = super::unblocked(&s.manager, &id.clone(), move |m| m.close(&id))
+        .await
+        .map_err(ApiError::from)?;
     s.persist.closed(&i).await;
     Ok(axum::Json(info(&i)).into_response())
 }

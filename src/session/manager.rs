@@ -730,12 +730,27 @@ impl SessionManager {
         }
     }
 
+    /// The vehicle of a live session, read from the board of posts, not from the
+    /// session: a caller's permission is checked without waiting on a busy session.
+    pub fn vehicle_of(&self, id: &str) -> Result<String, ManagerError> {
+        self.lock_board()
+            .get(id)
+            .map(|p| p.vehicle_id.clone())
+            .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))
+    }
+
     /// A live session.
     pub fn get(&self, id: &str) -> Result<Shared, ManagerError> {
         self.lock_sessions()
             .get(id)
             .cloned()
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))
+    }
+
+    /// Whether a live session is busy now (a batch or a read under its lock).
+    pub fn is_busy(&self, id: &str) -> bool {
+        self.get(id)
+            .is_ok_and(|s| matches!(s.try_lock(), Err(std::sync::TryLockError::WouldBlock)))
     }
 
     /// Runs `f` on a live session under its lock.
