@@ -371,6 +371,52 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     let (code, _) = get(&server.http, "/ui/app.css", None);
     assert_eq!(code, 200);
 
+    // a vehicle's token holds a few streams at most: it does not take the operators'
+    let stream = |tok: &str, path: &str| {
+        agent()
+            .get(&format!("{}{path}", server.http))
+            .header("authorization", &format!("Bearer {tok}"))
+            .call()
+            .expect("stream")
+    };
+    let mine: Vec<_> = (0..driftless::server::live::MAX_WATCHERS_PER_VEHICLE)
+        .map(|k| {
+            let path = if k % 2 == 0 {
+                "/v1/fleet/events".to_string()
+            } else {
+                format!("/v1/sessions/{a}/trace/events")
+            };
+            let r = stream(&car_a, &path);
+            assert_eq!(r.status().as_u16(), 200);
+            r
+        })
+        .collect();
+    let (code, e) = get(&server.http, "/v1/fleet/events", Some(&car_a));
+    assert_eq!(code, 429, "{e}");
+    assert!(
+        e["error"]["reason"]
+            .as_str()
+            .is_some_and(|r| r.contains("this vehicle's token")),
+        "{e}"
+    );
+    assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
+    drop(mine);
+    // their places come back as the server sees the readers gone
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while {
+        let text = agent()
+            .get(&format!("{}/metrics", server.http))
+            .call()
+            .expect("metrics")
+            .body_mut()
+            .read_to_string()
+            .expect("text");
+        !text.lines().any(|l| l == "driftless_live_streams 0")
+    } {
+        assert!(Instant::now() < deadline, "the streams' places came back");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
     // at most MAX_WATCHERS streams at once; one more is told to come back
     let held: Vec<_> = (0..driftless::server::live::MAX_WATCHERS)
         .map(|_| {

@@ -31,6 +31,14 @@ const EVERY: Duration = Duration::from_secs(1);
 /// Most live-view streams open at once; past it a page is refused 429.
 pub const MAX_WATCHERS: usize = 100;
 
+/// Most live-view streams open at once with one vehicle's token (a page holds two): no
+/// vehicle takes the operators' places.
+pub const MAX_WATCHERS_PER_VEHICLE: usize = 4;
+
+/// A stream whose client has read nothing for this long is ended: its events would
+/// otherwise wait for it, holding its place, past the drain and its token's expiry.
+const STALLED: Duration = Duration::from_secs(10);
+
 /// One row of the fleet table.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
@@ -77,6 +85,22 @@ impl Table {
         rows.sort_by(|a, b| a.vehicle_id.cmp(&b.vehicle_id));
         let all = event_bytes("fleet", &columns_json(rows.iter()));
         Table { rows, all }
+    }
+
+    /// The rows a caller may see, and only those built (a vehicle's token asks for its
+    /// own row: the whole fleet's table is not made for it).
+    fn rows_for(manager: &SessionManager, caller: &Caller) -> String {
+        if caller.sees_all() {
+            return Table::of(manager).json_for(caller);
+        }
+        let mut rows: Vec<Row> = manager
+            .posted()
+            .iter()
+            .filter(|p| caller.may_act_for(&p.vehicle_id, "").is_ok())
+            .map(|p| row(p))
+            .collect();
+        rows.sort_by(|a, b| a.session_id.cmp(&b.session_id));
+        rows_json(rows.iter())
     }
 
     /// The JSON a caller may see.
@@ -201,6 +225,8 @@ pub struct Live {
     table: watch::Sender<Arc<Table>>,
     drain: watch::Receiver<bool>,
     watchers: Arc<Semaphore>,
+    /// Open streams by the vehicle whose token opened them.
+    by_vehicle: Arc<std::sync::Mutex<std::collections::HashMap<String, usize>>>,
     ticking: Arc<AtomicBool>,
 }
 
@@ -212,6 +238,7 @@ impl Live {
             table: watch::channel(Arc::new(Table::default())).0,
             drain,
             watchers: Arc::new(Semaphore::new(MAX_WATCHERS)),
+            by_vehicle: Arc::default(),
             ticking: Arc::new(AtomicBool::new(false)),
         }
     }
@@ -262,21 +289,71 @@ impl Live {
         }
     }
 
-    fn admit(&self) -> Result<Watcher, Response> {
-        self.watchers
-            .clone()
-            .try_acquire_owned()
-            .map(Watcher::new)
-            .map_err(|_| {
-                super::metrics::refusal("live_watchers");
-                ApiError(
-                    StatusCode::TOO_MANY_REQUESTS,
-                    String::new(),
-                    format!("too many live views open ({MAX_WATCHERS}); try again later"),
-                )
-                .into_response()
-            })
+    fn admit(&self, caller: &Caller) -> Result<Watcher, Response> {
+        let refused = |reason: String| {
+            super::metrics::refusal("live_watchers");
+            ApiError(StatusCode::TOO_MANY_REQUESTS, String::new(), reason).into_response()
+        };
+        let vehicle = caller.vehicle().map(str::to_string);
+        if let Some(v) = &vehicle {
+            let mut open = lock_counts(&self.by_vehicle);
+            let n = open.entry(v.clone()).or_insert(0);
+            if *n >= MAX_WATCHERS_PER_VEHICLE {
+                return Err(refused(format!(
+                    "this vehicle's token holds {MAX_WATCHERS_PER_VEHICLE} live views open, \
+                     the most it may; close one first"
+                )));
+            }
+            *n += 1;
+        }
+        let counted = Counted {
+            vehicle,
+            counts: self.by_vehicle.clone(),
+        };
+        match self.watchers.clone().try_acquire_owned() {
+            Ok(permit) => Ok(Watcher::new(permit, counted)),
+            Err(_) => Err(refused(format!(
+                "too many live views open ({MAX_WATCHERS}); try again later"
+            ))),
+        }
     }
+}
+
+fn lock_counts(
+    m: &std::sync::Mutex<std::collections::HashMap<String, usize>>,
+) -> std::sync::MutexGuard<'_, std::collections::HashMap<String, usize>> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// A vehicle's place among its live views, given back when dropped.
+struct Counted {
+    vehicle: Option<String>,
+    counts: Arc<std::sync::Mutex<std::collections::HashMap<String, usize>>>,
+}
+
+impl Drop for Counted {
+    fn drop(&mut self) {
+        let Some(v) = &self.vehicle else { return };
+        let mut open = lock_counts(&self.counts);
+        if let Some(n) = open.get_mut(v) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                open.remove(v);
+            }
+        }
+    }
+}
+
+/// Sends an event, or gives up on a client that has read nothing for [`STALLED`].
+async fn send(tx: &mpsc::Sender<Bytes>, event: Bytes) -> bool {
+    send_within(tx, event, STALLED).await
+}
+
+async fn send_within(tx: &mpsc::Sender<Bytes>, event: Bytes, limit: Duration) -> bool {
+    matches!(
+        tokio::time::timeout(limit, tx.send(event)).await,
+        Ok(Ok(()))
+    )
 }
 
 /// Waits for the drain (its guard not held across later awaits).
@@ -288,12 +365,16 @@ async fn drained(rx: &mut watch::Receiver<bool>) {
 /// lasts.
 struct Watcher {
     _permit: tokio::sync::OwnedSemaphorePermit,
+    _counted: Counted,
 }
 
 impl Watcher {
-    fn new(permit: tokio::sync::OwnedSemaphorePermit) -> Watcher {
+    fn new(permit: tokio::sync::OwnedSemaphorePermit, counted: Counted) -> Watcher {
         super::metrics::live_streams(1.0);
-        Watcher { _permit: permit }
+        Watcher {
+            _permit: permit,
+            _counted: counted,
+        }
     }
 }
 
@@ -331,10 +412,10 @@ fn end(reason: &str) -> Bytes {
     (status = 429, description = "over the caller's rate", body = super::rest::ErrorJson)))]
 pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     let m = s.manager.clone();
-    match tokio::task::spawn_blocking(move || Table::of(&m)).await {
-        Ok(t) => (
+    match tokio::task::spawn_blocking(move || Table::rows_for(&m, &caller)).await {
+        Ok(json) => (
             [(axum::http::header::CONTENT_TYPE, "application/json")],
-            t.json_for(&caller),
+            json,
         )
             .into_response(),
         Err(_) => StatusCode::INTERNAL_SERVER_ERROR.into_response(),
@@ -345,7 +426,7 @@ pub(super) async fn fleet(State(s): State<Rest>, Admitted(caller): Admitted) -> 
 /// server-sent events.
 pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     let live = s.live.clone();
-    let permit = match live.admit() {
+    let permit = match live.admit(&caller) {
         Ok(p) => p,
         Err(r) => return r,
     };
@@ -361,10 +442,10 @@ pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitt
         let mut current = first.map(Arc::new).unwrap_or_default();
         loop {
             if caller.expired() {
-                let _ = tx.send(end("token expired")).await;
+                send(&tx, end("token expired")).await;
                 break;
             }
-            if tx.send(current.event_for(&caller)).await.is_err() {
+            if !send(&tx, current.event_for(&caller)).await {
                 break;
             }
             tokio::select! {
@@ -375,7 +456,7 @@ pub(super) async fn fleet_events(State(s): State<Rest>, Admitted(caller): Admitt
                     current = table.borrow_and_update().clone();
                 }
                 _ = drained(&mut drain) => {
-                    let _ = tx.send(end("server draining")).await;
+                    send(&tx, end("server draining")).await;
                     break;
                 }
                 _ = tx.closed() => break,
@@ -472,7 +553,12 @@ pub(super) async fn trace(
     if let Err(r) = may_touch(&s, &caller, &id) {
         return r;
     }
-    match s.manager.with(&id, |m| trace_of(m, (t, t))) {
+    let read = id.clone();
+    match super::unblocked(&s.manager, &id, move |m| {
+        m.with(&read, |m| trace_of(m, (t, t)))
+    })
+    .await
+    {
         Ok(tr) => axum::Json(tr).into_response(),
         Err(e) => ApiError::from(e).into_response(),
     }
@@ -489,7 +575,7 @@ pub(super) async fn trace_events(
         return r;
     }
     let live = s.live.clone();
-    let permit = match live.admit() {
+    let permit = match live.admit(&caller) {
         Ok(p) => p,
         Err(r) => return r,
     };
@@ -504,17 +590,21 @@ pub(super) async fn trace_events(
             tokio::select! {
                 _ = tick.tick() => {}
                 _ = drained(&mut drain) => {
-                    let _ = tx.send(end("server draining")).await;
+                    send(&tx, end("server draining")).await;
                     break;
                 }
                 _ = tx.closed() => break,
             }
             if caller.expired() {
-                let _ = tx.send(end("token expired")).await;
+                send(&tx, end("token expired")).await;
                 break;
             }
-            let Ok(tr) = live.manager.with(&id, |m| trace_of(m, last)) else {
-                let _ = tx.send(end("session closed")).await;
+            let read = id.clone();
+            let traced = super::unblocked(&live.manager, &id, move |m| {
+                m.with(&read, |m| trace_of(m, last))
+            });
+            let Ok(tr) = traced.await else {
+                send(&tx, end("session closed")).await;
                 break;
             };
             if tr.restart {
@@ -527,7 +617,7 @@ pub(super) async fn trace_events(
                 last.1 = Some(f.t);
             }
             let data = serde_json::to_string(&tr).unwrap_or_default();
-            if tx.send(event_bytes("trace", &data)).await.is_err() {
+            if !send(&tx, event_bytes("trace", &data)).await {
                 break;
             }
         }
@@ -538,6 +628,19 @@ pub(super) async fn trace_events(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[tokio::test]
+    async fn a_stream_whose_client_reads_nothing_is_given_up() {
+        let (tx, mut rx) = mpsc::channel::<Bytes>(1);
+        let limit = Duration::from_millis(50);
+        assert!(send_within(&tx, Bytes::from_static(b"a"), limit).await);
+        // the channel is full and nobody reads: the send gives up, it does not wait on
+        assert!(!send_within(&tx, Bytes::from_static(b"b"), limit).await);
+        assert_eq!(rx.recv().await.as_deref(), Some(&b"a"[..]));
+        assert!(send_within(&tx, Bytes::from_static(b"c"), limit).await);
+        drop(rx);
+        assert!(!send_within(&tx, Bytes::from_static(b"d"), limit).await);
+    }
 
     fn rows() -> Vec<Row> {
         let glance = Glance {

@@ -366,6 +366,10 @@ pub struct SessionManager {
     /// reads, under a lock no batch takes.
     board: Mutex<HashMap<String, Arc<Posted>>>,
     by_vehicle: Mutex<HashMap<String, String>>,
+    /// Each live session's vehicle, by session id: a caller's permission is read here,
+    /// not from the session (which a batch may hold) nor from the board (which the
+    /// table thread, at the idle priority, may hold).
+    vehicle_of: Mutex<HashMap<String, String>>,
     /// Live sessions by the identity that opened them, for the per-caller quota.
     owners: Mutex<HashMap<String, usize>>,
     calibrations: Mutex<CalibrationStore>,
@@ -445,6 +449,7 @@ impl SessionManager {
             sessions: Mutex::new(HashMap::new()),
             board: Mutex::new(HashMap::new()),
             by_vehicle: Mutex::new(HashMap::new()),
+            vehicle_of: Mutex::new(HashMap::new()),
             owners: Mutex::new(HashMap::new()),
             calibrations: Mutex::new(CalibrationStore::default()),
             registry,
@@ -643,6 +648,8 @@ impl SessionManager {
             .insert(info.vehicle_id.clone(), id.clone());
         let posted = managed.posted.clone();
         posted.set_live(true);
+        self.lock_vehicle_of()
+            .insert(id.clone(), info.vehicle_id.clone());
         sessions.insert(id.clone(), Arc::new(Mutex::new(managed)));
         metrics::sessions(sessions.len());
         // not under the map's lock: the table thread, at the idle priority, may hold the
@@ -663,6 +670,10 @@ impl SessionManager {
 
     fn lock_owners(&self) -> MutexGuard<'_, HashMap<String, usize>> {
         self.owners.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn lock_vehicle_of(&self) -> MutexGuard<'_, HashMap<String, String>> {
+        self.vehicle_of.lock().unwrap_or_else(|p| p.into_inner())
     }
 
     fn lock_vehicles(&self) -> MutexGuard<'_, HashMap<String, String>> {
@@ -730,12 +741,12 @@ impl SessionManager {
         }
     }
 
-    /// The vehicle of a live session, read from the board of posts, not from the
-    /// session: a caller's permission is checked without waiting on a busy session.
+    /// The vehicle of a live session, not read from the session: a caller's permission
+    /// is checked without waiting on a busy session.
     pub fn vehicle_of(&self, id: &str) -> Result<String, ManagerError> {
-        self.lock_board()
+        self.lock_vehicle_of()
             .get(id)
-            .map(|p| p.vehicle_id.clone())
+            .cloned()
             .ok_or_else(|| ManagerError::NotFound(crate::velocity::registry::shown(id)))
     }
 
@@ -822,6 +833,7 @@ impl SessionManager {
             (m.info(), m.session.vehicle_calibration(), m.owner.clone())
         };
         self.lock_board().remove(id);
+        self.lock_vehicle_of().remove(id);
         if let Some(who) = owner {
             let mut owners = self.lock_owners();
             if let Some(n) = owners.get_mut(&who) {
@@ -1451,6 +1463,18 @@ mod tests {
         assert_eq!(listed[0].session_id, a.session_id);
         assert!(manager.list_of(Some("nobody")).is_empty());
         assert_eq!(manager.list_of(None).len(), 2);
+        // whose a session is, with its session and the board held (a batch; the table
+        // thread at the idle priority)
+        let busy = manager.get(&a.session_id).expect("live");
+        let (_session, _board) = (lock(&busy), manager.lock_board());
+        let id = a.session_id.clone();
+        let of = {
+            let manager = manager.clone();
+            finishes(Duration::from_secs(60), move || {
+                manager.vehicle_of(&id).ok()
+            })
+        };
+        assert_eq!(of, Some(Some("a".to_string())));
     }
 
     #[test]
