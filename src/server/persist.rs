@@ -243,7 +243,11 @@ impl Persist {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         let marks = self.cadence.marks(id);
-        let done = match self.manager.with(id, |m| (m.info(), m.take_snapshot())) {
+        let read = id.to_string();
+        let taken = super::unblocked(&self.manager, id, move |m| {
+            m.with(&read, |m| (m.info(), m.take_snapshot()))
+        });
+        let done = match taken.await {
             Ok((info, taken)) => {
                 let w = taken.encode_stored(marks.as_ref());
                 let (t, m) = (info.acknowledged_t, w.marks);
@@ -339,17 +343,22 @@ async fn writer(p: Persist, mut due: mpsc::UnboundedReceiver<String>, gather: Du
             ids.push(id);
         }
         let batch = std::mem::take(&mut ids);
-        // each state taken under its session's lock; encoded and signed off the async workers
+        // each state taken under its session's lock, if the session is not busy (the
+        // others' writes do not wait on it: it is written at its next batch); encoded and
+        // signed off the async workers
         let (m, c, ids_taken) = (p.manager.clone(), p.cadence.clone(), batch.clone());
         let taken = tokio::task::spawn_blocking(move || {
             ids_taken
                 .into_iter()
                 .map(|id| {
                     let marks = c.marks(&id);
-                    let w = m
-                        .with(&id, |m| (m.info(), m.take_snapshot()))
-                        .ok()
-                        .map(|(info, taken)| (info, taken.encode_stored(marks.as_ref())));
+                    let w = match m.try_with(&id, |m| (m.info(), m.take_snapshot())) {
+                        Ok(Some((info, taken))) => {
+                            Taken::Now(info, Box::new(taken.encode_stored(marks.as_ref())))
+                        }
+                        Ok(None) => Taken::Busy,
+                        Err(_) => Taken::Closed,
+                    };
                     (id, w)
                 })
                 .collect::<Vec<_>>()
@@ -365,9 +374,9 @@ async fn writer(p: Persist, mut due: mpsc::UnboundedReceiver<String>, gather: Du
         let mut writes = Vec::with_capacity(taken.len());
         for (id, w) in taken {
             match w {
-                Some((info, w)) => writes.push((id, info, w)),
-                // closed meanwhile
-                None => p.cadence.end(&id, None),
+                Taken::Now(info, w) => writes.push((id, info, *w)),
+                Taken::Busy => p.cadence.skip(&id),
+                Taken::Closed => p.cadence.end(&id, None),
             }
         }
         let stored = write_all(&store, &writes).await;
@@ -379,6 +388,16 @@ async fn writer(p: Persist, mut due: mpsc::UnboundedReceiver<String>, gather: Du
             }
         }
     }
+}
+
+/// What the writer took of a session that fell due.
+enum Taken {
+    /// Its state, encoded against what the store's logs hold.
+    Now(SessionInfo, Box<StoredWrite>),
+    /// Busy with a batch: skipped this time.
+    Busy,
+    /// Closed meanwhile.
+    Closed,
 }
 
 /// Writes several sessions' snapshots in one round trip; what became of each (`Err`:

@@ -361,6 +361,15 @@ impl Cadence {
         }
     }
 
+    /// A write begun by [`Cadence::begin`] did not take place (the session was busy): it
+    /// is due again at once, and the store holds what it held.
+    pub fn skip(&self, session: &str) {
+        if let Some(w) = self.lock().get_mut(session) {
+            w.busy = false;
+            w.at = None;
+        }
+    }
+
     /// What the store's logs of `session` hold, as far as this server knows.
     pub fn marks(&self, session: &str) -> Option<LogMarks> {
         self.lock().get(session).and_then(|w| w.marks)
@@ -413,6 +422,19 @@ mod tests {
             None,
             "its logs are unknown: written anew next"
         );
+        // a write skipped (its session was busy) is due again at once, the store's logs
+        // as they were
+        assert!(c.begin("a", t0 + Duration::from_secs(2)));
+        c.end("a", Some((Some(13.0), LogMarks::default())));
+        assert!(c.begin("a", t0 + Duration::from_secs(3)));
+        c.skip("a");
+        assert_eq!(c.marks("a"), Some(LogMarks::default()));
+        assert_eq!(c.stored_t("a"), Some(13.0));
+        assert!(
+            c.written_at("a").is_none(),
+            "not written: a drain writes it"
+        );
+        assert!(c.begin("a", t0 + Duration::from_millis(3100)), "due again");
         assert!(c.begin("b", t0), "sessions are their own");
         assert!(c.close("b"), "closed with its write under way");
         c.end("b", Some((Some(1.0), LogMarks::default())));

@@ -764,6 +764,22 @@ impl SessionManager {
             .is_ok_and(|s| matches!(s.try_lock(), Err(std::sync::TryLockError::WouldBlock)))
     }
 
+    /// Runs `f` on a live session under its lock if it is not busy now (`Ok(None)`: it
+    /// is; a caller that serves many sessions comes back to it rather than wait).
+    pub fn try_with<T>(
+        &self,
+        id: &str,
+        f: impl FnOnce(&mut Managed) -> T,
+    ) -> Result<Option<T>, ManagerError> {
+        let s = self.get(id)?;
+        let mut m = match s.try_lock() {
+            Ok(m) => m,
+            Err(std::sync::TryLockError::Poisoned(p)) => p.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => return Ok(None),
+        };
+        Ok(Some(f(&mut m)))
+    }
+
     /// Runs `f` on a live session under its lock.
     pub fn with<T>(&self, id: &str, f: impl FnOnce(&mut Managed) -> T) -> Result<T, ManagerError> {
         let s = self.get(id)?;
@@ -1438,7 +1454,16 @@ mod tests {
         let busy = manager.get(&b.session_id).expect("live");
         let guard = lock(&busy);
         assert_eq!(manager.evict_idle(), 1);
+        // what serves many sessions comes back to a busy one rather than wait
+        assert!(matches!(
+            manager.try_with(&b.session_id, |m| m.info()),
+            Ok(None)
+        ));
         drop(guard);
+        assert!(matches!(
+            manager.try_with(&b.session_id, |m| m.info()),
+            Ok(Some(_))
+        ));
         assert!(!manager.is_live("a"));
         assert_eq!(manager.live_session("b"), Some(b.session_id.clone()));
         assert!(manager.get(&a.session_id).is_err());
