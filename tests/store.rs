@@ -468,11 +468,20 @@ fn only_the_session_that_owns_a_vehicle_writes_or_forgets_its_keys() {
             s.snapshot("car-1").await.expect("read").is_none(),
             "forgotten"
         );
+        // the owner is left a closed mark: a write of the closed session still under way,
+        // or of an older one on another replica, does not put the state back
         assert_eq!(
-            s.owner("car-1").await.expect("owner"),
-            None,
-            "and its owner"
+            s.owner("car-1").await.expect("owner").as_deref(),
+            Some("closed:s-new")
         );
+        for late in ["s-new", "s-old"] {
+            assert_eq!(put(late, &new).await, Put::Moved, "{late}");
+        }
+        assert!(s.snapshot("car-1").await.expect("read").is_none());
+        // the vehicle's next open claims it over the mark
+        s.claim("car-1", "s-next").await.expect("claim");
+        assert_eq!(put("s-next", &new).await, Put::Stored);
+        assert!(s.snapshot("car-1").await.expect("read").is_some());
     });
 }
 

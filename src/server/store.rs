@@ -106,12 +106,17 @@ return 1
 ";
 
 /// A session's forget of its vehicle's snapshot, done only if the session owns it (or
-/// no one does). KEYS: [`snapshot_keys`]. ARGV: the session id. Answers 1 when
-/// forgotten, 0 when another session owns the vehicle.
+/// no one does). KEYS: [`snapshot_keys`]. ARGV: the session id, the lifetime (ms).
+/// Answers 1 when forgotten, 0 when another session owns the vehicle. The owner is not
+/// deleted but left to a closed mark for a snapshot's lifetime: a write of the closed
+/// session (or of an older one on another replica) still under way would otherwise
+/// find no owner, and put the forgotten state back. The vehicle's next open claims
+/// the keys over it.
 const FORGET: &str = r"
 local owner = redis.call('GET', KEYS[#KEYS])
 if owner and owner ~= ARGV[1] then return 0 end
-redis.call('DEL', unpack(KEYS))
+redis.call('DEL', unpack(KEYS, 1, #KEYS - 1))
+redis.call('SET', KEYS[#KEYS], 'closed:' .. ARGV[1], 'PX', ARGV[2])
 return 1
 ";
 
@@ -263,6 +268,7 @@ impl Store {
             .arg(keys.len())
             .arg(&keys)
             .arg(session)
+            .arg(self.ttl_ms())
             .query_async(&mut con)
             .await?;
         owned(&answer)
