@@ -787,6 +787,34 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
             "the batch is acknowledged"
         );
 
+        // a vehicle streaming over REST
+        let agent = ureq::Agent::new_with_config(
+            ureq::config::Config::builder()
+                .http_status_as_error(false)
+                .build(),
+        );
+        let mut r = agent
+            .post(&format!("{}/v1/sessions", server.http))
+            .header("content-type", "application/json")
+            .send(r#"{"vehicle_id": "rest-draining", "velocity_source": "none"}"#)
+            .expect("open");
+        assert_eq!(r.status().as_u16(), 201);
+        let opened: serde_json::Value =
+            serde_json::from_str(&r.body_mut().read_to_string().expect("body")).expect("json");
+        let rest_id = opened["session_id"].as_str().expect("id").to_string();
+        let push = |agent: &ureq::Agent| {
+            let mut r = agent
+                .post(&format!("{}/v1/sessions/{rest_id}/samples", server.http))
+                .header("content-type", "application/json")
+                .send(r#"{"imu": [{"t": 0.01, "accel": [0, 0, 9.81], "gyro": [0, 0, 0]}]}"#)
+                .expect("push");
+            (
+                r.status().as_u16(),
+                r.body_mut().read_to_string().unwrap_or_default(),
+            )
+        };
+        assert_eq!(push(&agent).0, 200);
+
         let killed = Command::new("kill")
             .args(["-TERM", &pid])
             .status()
@@ -826,6 +854,10 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
             .await
             .expect_err("draining");
         assert_eq!(e.code(), tonic::Code::Unavailable, "{e}");
+        // nor does a REST batch go in after the drain stored the session
+        let (code, body) = push(&agent);
+        assert_eq!(code, 503, "{body}");
+        assert!(body.contains("acknowledged_t"), "{body}");
     });
     let status = server.child.wait().expect("exit");
     assert!(status.success(), "a clean exit after draining: {status:?}");

@@ -654,7 +654,7 @@ async fn create(
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
     responses((status = 200, description = "`{\"poses\": [Pose], \"duplicates\": samples dropped as already had, \"acknowledged_t\": newest sample time taken (resume protocol), \"aligning_since_s\": since when a car that moved before its first fix is dead reckoned in a frame of its own (absent otherwise)}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
-              (status = 404, description = "unknown session", body = ErrorJson), (status = 409, description = "the session moved: its vehicle opened a newer session (with a session store), which holds the state", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
+              (status = 404, description = "unknown session", body = ErrorJson), (status = 409, description = "the session moved: its vehicle opened a newer session (with a session store), which holds the state", body = ErrorJson), (status = 503, description = "the server is draining: open the session again and resend after its acknowledged_t", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -672,6 +672,17 @@ async fn push(
     }
     may_touch(&s, &caller, &id)?;
     s.manager.get(&id).map_err(ApiError::from)?;
+    // the drain has stored the session: a batch taken now would be lost with the replica
+    if !s.ready.load(std::sync::atomic::Ordering::SeqCst) {
+        return Err(ApiError(
+            StatusCode::SERVICE_UNAVAILABLE,
+            String::new(),
+            "the server is draining: open the session again (another replica takes it) and \
+             resend the samples after its acknowledged_t"
+                .into(),
+        )
+        .into());
+    }
     let batch: BatchJson = parse(&body)?;
     let pushed = super::push(&s.manager, &id, batch.samples())
         .await
