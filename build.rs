@@ -15,6 +15,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .build_client(true)
         .build_server(true)
+        // prost's codec, with a bound on the samples a client message decodes into
+        .codec_path("crate::server::codec::BoundedCodec")
         .compile_fds(fds)?;
     Ok(())
 }

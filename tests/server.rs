@@ -1780,6 +1780,47 @@ fn an_oversize_frame_is_refused_in_band_and_a_silent_stream_is_ended() {
 }
 
 #[test]
+fn a_message_of_more_samples_than_any_may_hold_is_not_decoded() {
+    // 150 000 empty samples are 300 kB on the wire, 12 MB decoded: counted first, and
+    // the stream ended as for a frame beyond the transport's limit
+    let server = start(&[]);
+    let drive = fixture("sim-s21-001");
+    let all = batches(&drive, (0.0, 0.0));
+    rt().block_on(async {
+        let mut live = Live::open(
+            &server.grpc,
+            open_for_drive(&drive.meta, "many", "kinematic", 0.0),
+        )
+        .await;
+        assert!(matches!(
+            live.send(all[0].clone()).await,
+            server_message::Message::Poses(_)
+        ));
+        let many = pb::SampleBatch {
+            onboard: vec![Default::default(); 150_000],
+            ..Default::default()
+        };
+        assert!(prost::Message::encoded_len(&many) < 4 << 20);
+        live.tx.send(samples_msg(many)).await.expect("send");
+        let e = live.answers.message().await.expect_err("ended");
+        assert_eq!(e.code(), tonic::Code::OutOfRange, "{e}");
+        assert!(
+            e.message().starts_with("samples: 150000 in one message"),
+            "{e}"
+        );
+    });
+    // nor may a server be set to take batches larger than that
+    let e = driftless::server::ServeConfig {
+        max_batch_samples: 200_000,
+        max_pending_samples: 200_000,
+        ..Default::default()
+    }
+    .check()
+    .expect_err("too large");
+    assert!(e.to_string().contains("max_batch_samples"), "{e}");
+}
+
+#[test]
 fn a_client_that_never_finishes_its_headers_is_dropped() {
     use std::io::{Read, Write};
     let server = start(&["--http-header-timeout-s", "1"]);

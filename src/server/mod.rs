@@ -3,6 +3,7 @@
 //! module knows a transport.
 
 pub mod auth;
+mod codec;
 mod convert;
 pub mod fuzz;
 mod grpc;
@@ -308,6 +309,15 @@ impl ServeConfig {
             return bad(
                 "max_time_jump_s",
                 "must be above reorder_window_s and at most 3600 s",
+            );
+        }
+        if self.max_batch_samples > codec::MAX_DECODED_SAMPLES {
+            return bad(
+                "max_batch_samples",
+                &format!(
+                    "must be at most {} (what one message may decode into)",
+                    codec::MAX_DECODED_SAMPLES
+                ),
             );
         }
         if self.max_batch_samples == 0 || self.max_pending_samples < self.max_batch_samples {
