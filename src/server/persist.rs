@@ -39,7 +39,8 @@ pub struct Persist {
     /// To the writer: sessions whose periodic write is due.
     due: Option<mpsc::UnboundedSender<String>>,
     /// Sessions closed here because a newer session of their vehicle owns it, and when.
-    moved: Arc<Mutex<HashMap<String, Instant>>>,
+    /// Sessions closed here as moved: when, and their vehicle.
+    moved: Arc<Mutex<HashMap<String, (Instant, String)>>>,
 }
 
 /// What a moved session's stream or request is told.
@@ -182,7 +183,13 @@ impl Persist {
         self.lock_moved().contains_key(id)
     }
 
-    fn lock_moved(&self) -> std::sync::MutexGuard<'_, HashMap<String, Instant>> {
+    /// The vehicle of session `id`, if it was closed here as moved (a caller's right to
+    /// be told so is checked on it).
+    pub fn moved_vehicle(&self, id: &str) -> Option<String> {
+        self.lock_moved().get(id).map(|(_, v)| v.clone())
+    }
+
+    fn lock_moved(&self) -> std::sync::MutexGuard<'_, HashMap<String, (Instant, String)>> {
         self.moved.lock().unwrap_or_else(|p| p.into_inner())
     }
 
@@ -190,7 +197,9 @@ impl Persist {
     /// store's keys. The session is closed here, keeping what it learned of the vehicle.
     fn has_moved(&self, id: &str) {
         self.cadence.forget(id);
-        self.lock_moved().insert(id.to_string(), Instant::now());
+        let vehicle = self.manager.vehicle_of(id).unwrap_or_default();
+        self.lock_moved()
+            .insert(id.to_string(), (Instant::now(), vehicle));
         if let Ok(info) = self.manager.close(id) {
             tracing::info!(
                 "{}: session {} moved to a newer session of the vehicle: closed here",
@@ -323,7 +332,8 @@ impl Persist {
     pub fn prune(&self) {
         if self.store.is_some() {
             self.cadence.retain(&self.manager.live_ids());
-            self.lock_moved().retain(|_, at| at.elapsed() < MOVED_KEEP);
+            self.lock_moved()
+                .retain(|_, (at, _)| at.elapsed() < MOVED_KEEP);
         }
     }
 }

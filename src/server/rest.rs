@@ -662,7 +662,11 @@ async fn push(
     body: Bytes,
 ) -> Result<Response, Response> {
     // unknown sessions before body errors: the session is what the client got wrong
-    if s.persist.moved(&id) {
+    if let Some(vehicle) = s.persist.moved_vehicle(&id) {
+        // told only to the vehicle's own (or an operator): the id is another's otherwise
+        caller
+            .may_act_for(&vehicle, "session_id")
+            .map_err(|e| forbidden(&s, e))?;
         return Err(ApiError(
             StatusCode::CONFLICT,
             "session_id".into(),
