@@ -379,26 +379,38 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
             .call()
             .expect("stream")
     };
-    let mine: Vec<_> = (0..driftless::server::live::MAX_WATCHERS_PER_VEHICLE)
-        .map(|k| {
-            let path = if k % 2 == 0 {
+    let open_all = |tok: &str, n: usize, path: &dyn Fn(usize) -> String| -> Vec<_> {
+        (0..n)
+            .map(|k| {
+                let r = stream(tok, &path(k));
+                assert_eq!(r.status().as_u16(), 200);
+                r
+            })
+            .collect()
+    };
+    // one more stream is refused 429, saying why
+    let refused = |tok: &str, why: &str| {
+        let (code, e) = get(&server.http, "/v1/fleet/events", Some(tok));
+        assert_eq!(code, 429, "{e}");
+        assert!(
+            e["error"]["reason"]
+                .as_str()
+                .is_some_and(|r| r.contains(why)),
+            "{e}"
+        );
+    };
+    let mine = open_all(
+        &car_a,
+        driftless::server::live::MAX_WATCHERS_PER_VEHICLE,
+        &|k| {
+            if k % 2 == 0 {
                 "/v1/fleet/events".to_string()
             } else {
                 format!("/v1/sessions/{a}/trace/events")
-            };
-            let r = stream(&car_a, &path);
-            assert_eq!(r.status().as_u16(), 200);
-            r
-        })
-        .collect();
-    let (code, e) = get(&server.http, "/v1/fleet/events", Some(&car_a));
-    assert_eq!(code, 429, "{e}");
-    assert!(
-        e["error"]["reason"]
-            .as_str()
-            .is_some_and(|r| r.contains("this vehicle's token")),
-        "{e}"
+            }
+        },
     );
+    refused(&car_a, "this vehicle's token");
     assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
     drop(mine);
     // their places come back as the server sees the readers gone
@@ -418,25 +430,10 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     }
 
     // at most MAX_WATCHERS streams at once; one more is told to come back
-    let held: Vec<_> = (0..driftless::server::live::MAX_WATCHERS)
-        .map(|_| {
-            let r = agent()
-                .get(&format!("{}/v1/fleet/events", server.http))
-                .header("authorization", &format!("Bearer {operator}"))
-                .call()
-                .expect("stream");
-            assert_eq!(r.status().as_u16(), 200);
-            r
-        })
-        .collect();
-    let (code, e) = get(&server.http, "/v1/fleet/events", Some(&operator));
-    assert_eq!(code, 429, "{e}");
-    assert!(
-        e["error"]["reason"]
-            .as_str()
-            .expect("reason")
-            .contains("live views")
-    );
+    let held = open_all(&operator, driftless::server::live::MAX_WATCHERS, &|_| {
+        "/v1/fleet/events".to_string()
+    });
+    refused(&operator, "live views");
     let metrics = agent()
         .get(&format!("{}/metrics", server.http))
         .call()

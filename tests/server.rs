@@ -32,6 +32,15 @@ fn open_for_drive(
     })
 }
 
+/// A stream of `vehicle` opened on `server` for `drive` with the kinematic source.
+async fn kinematic_stream(server: &common::Server, drive: &Drive, vehicle: &str) -> Live {
+    Live::open(
+        &server.grpc,
+        open_for_drive(&drive.meta, vehicle, "kinematic", 0.0),
+    )
+    .await
+}
+
 fn samples_msg(b: pb::SampleBatch) -> pb::ClientMessage {
     pb::ClientMessage {
         message: Some(client_message::Message::Samples(b)),
@@ -1279,11 +1288,7 @@ fn a_clock_that_jumps_is_refused_and_a_vehicle_whose_clock_restarted_opens_fresh
     let drive = fixture("sim-s21-001");
     let all = batches(&drive, (0.0, 0.0));
     rt().block_on(async {
-        let mut live = Live::open(
-            &server.grpc,
-            open_for_drive(&drive.meta, "clock", "kinematic", 0.0),
-        )
-        .await;
+        let mut live = kinematic_stream(&server, &drive, "clock").await;
         for b in &all[..300] {
             live.send(b.clone()).await;
         }
@@ -1787,11 +1792,7 @@ fn a_message_of_more_samples_than_any_may_hold_is_not_decoded() {
     let drive = fixture("sim-s21-001");
     let all = batches(&drive, (0.0, 0.0));
     rt().block_on(async {
-        let mut live = Live::open(
-            &server.grpc,
-            open_for_drive(&drive.meta, "many", "kinematic", 0.0),
-        )
-        .await;
+        let mut live = kinematic_stream(&server, &drive, "many").await;
         assert!(matches!(
             live.send(all[0].clone()).await,
             server_message::Message::Poses(_)

@@ -324,12 +324,17 @@ mod tests {
         v.into_iter().enumerate().collect()
     }
 
+    /// The default limits with a reorder window (s).
+    fn window(reorder_window: f64) -> FeedLimits {
+        FeedLimits {
+            reorder_window,
+            ..FeedLimits::default()
+        }
+    }
+
     #[test]
     fn a_late_sample_inside_the_reorder_window_is_applied_in_order() {
-        let limits = FeedLimits {
-            reorder_window: 0.05,
-            ..FeedLimits::default()
-        };
+        let limits = window(0.05);
         let (mut feed, mut s) = (Feed::default(), session());
         let batch = vec![imu(1.00), imu(1.01), imu(1.02), imu(1.10)];
         feed.check(&indexed(batch.clone()), &limits).expect("fine");
@@ -377,9 +382,8 @@ mod tests {
     #[test]
     fn a_full_reorder_buffer_takes_the_batch_that_releases_it() {
         let limits = FeedLimits {
-            reorder_window: 1.0,
             max_pending: 3,
-            ..FeedLimits::default()
+            ..window(1.0)
         };
         let (mut feed, mut s) = (Feed::default(), session());
         feed.take(&mut s, vec![imu(1.0), imu(1.1), imu(1.2)], &limits);
@@ -401,10 +405,7 @@ mod tests {
 
     #[test]
     fn while_everything_is_held_back_a_sample_far_behind_is_still_late() {
-        let limits = FeedLimits {
-            reorder_window: 1.0,
-            ..FeedLimits::default()
-        };
+        let limits = window(1.0);
         let (mut feed, mut s) = (Feed::default(), session());
         feed.take(&mut s, vec![imu(100.0)], &limits);
         assert_eq!((feed.pending(), feed.last_applied), (1, None));

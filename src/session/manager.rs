@@ -1370,11 +1370,17 @@ mod tests {
         assert!(manager.list().is_empty());
     }
 
-    #[test]
-    fn a_resumed_open_does_not_hold_up_other_vehicles_while_its_session_is_busy() {
+    /// A shared plain manager with vehicles `a` and `b` open.
+    fn a_and_b() -> (Arc<SessionManager>, SessionInfo, SessionInfo) {
         let manager = Arc::new(plain_manager());
         let a = manager.open(OpenSpec::new("a", "none")).expect("a");
         let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        (manager, a, b)
+    }
+
+    #[test]
+    fn a_resumed_open_does_not_hold_up_other_vehicles_while_its_session_is_busy() {
+        let (manager, a, b) = a_and_b();
         let busy = manager.get(&a.session_id).expect("live");
         let guard = lock(&busy); // a's batch in progress
         let resuming = {
@@ -1473,9 +1479,7 @@ mod tests {
 
     #[test]
     fn a_vehicle_lists_its_own_session_without_waiting_on_anothers() {
-        let manager = Arc::new(plain_manager());
-        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
-        let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+        let (manager, a, b) = a_and_b();
         let busy = manager.get(&b.session_id).expect("live");
         let guard = lock(&busy); // b's batch in progress
         let listed = {
