@@ -413,18 +413,21 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     refused(&car_a, "this vehicle's token");
     assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
     drop(mine);
-    // their places come back as the server sees the readers gone
-    let deadline = Instant::now() + Duration::from_secs(10);
-    while {
-        let text = agent()
+    let metrics_text = || {
+        agent()
             .get(&format!("{}/metrics", server.http))
             .call()
             .expect("metrics")
             .body_mut()
             .read_to_string()
-            .expect("text");
-        !text.lines().any(|l| l == "driftless_live_streams 0")
-    } {
+            .expect("text")
+    };
+    // their places come back as the server sees the readers gone
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !metrics_text()
+        .lines()
+        .any(|l| l == "driftless_live_streams 0")
+    {
         assert!(Instant::now() < deadline, "the streams' places came back");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -434,13 +437,7 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
         "/v1/fleet/events".to_string()
     });
     refused(&operator, "live views");
-    let metrics = agent()
-        .get(&format!("{}/metrics", server.http))
-        .call()
-        .expect("metrics")
-        .body_mut()
-        .read_to_string()
-        .expect("text");
+    let metrics = metrics_text();
     let value = |name: &str| -> f64 {
         metrics
             .lines()
