@@ -413,15 +413,7 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     refused(&car_a, "this vehicle's token");
     assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
     drop(mine);
-    let metrics_text = || {
-        agent()
-            .get(&format!("{}/metrics", server.http))
-            .call()
-            .expect("metrics")
-            .body_mut()
-            .read_to_string()
-            .expect("text")
-    };
+    let metrics_text = || common::metrics_text(&server.http);
     // their places come back as the server sees the readers gone
     let deadline = Instant::now() + Duration::from_secs(10);
     while !metrics_text()

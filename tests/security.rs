@@ -20,7 +20,7 @@ use driftless::server::tls::make::Ca;
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{metric, rt, start, start_tls};
+use common::{metric, metrics_text, rt, start, start_tls};
 
 /// Certificates, a token-signing key and its JWKS, in a temporary folder.
 struct Keys {
@@ -610,12 +610,7 @@ fn a_caller_over_its_rate_or_session_quota_is_refused_and_others_are_not() {
     assert!(r.headers().get("retry-after").is_some());
     let body: serde_json::Value = r.body_mut().read_json().expect("json");
     assert_eq!(body["error"]["field"], "rate", "{body}");
-    let text = ureq::get(format!("{}/metrics", server.http))
-        .call()
-        .expect("metrics")
-        .body_mut()
-        .read_to_string()
-        .expect("text");
+    let text = metrics_text(&server.http);
     assert!(metric(&text, "driftless_refusals_total{reason=\"rate\"}") >= 6.0);
     assert!(metric(&text, "driftless_refusals_total{reason=\"session_quota\"}") >= 1.0);
 }

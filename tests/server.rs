@@ -1667,15 +1667,7 @@ fn a_fresh_server_lists_every_metric_and_counts_calls_by_status() {
             .http_status_as_error(false)
             .build(),
     );
-    let metrics = || {
-        agent
-            .get(&format!("{}/metrics", server.http))
-            .call()
-            .expect("metrics")
-            .body_mut()
-            .read_to_string()
-            .expect("text")
-    };
+    let metrics = || common::metrics_text(&server.http);
     let fresh = metrics();
     for line in [
         "# HELP driftless_grpc_requests_total",

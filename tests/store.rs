@@ -17,7 +17,7 @@ use driftless::server::{open_message, wire_batch, wire_batch_after as after};
 use driftless::session::OpenSpec;
 
 mod common;
-use common::{Live, Redis, Server, metric, redis, rt, start};
+use common::{Live, Redis, Server, metric, metrics_text, redis, rt, start};
 
 /// A snapshot key file that the replicas share.
 fn keys(dir: &Path) -> PathBuf {
@@ -202,12 +202,7 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
         let stored = stored.expect("the store holds the session");
         assert_eq!(stored, all[kill_at].0, "the write after the pause");
         // the first write put the delay's logs, the later ones appended to them
-        let text = ureq::get(format!("{}/metrics", a.http))
-            .call()
-            .expect("metrics")
-            .body_mut()
-            .read_to_string()
-            .expect("text");
+        let text = metrics_text(&a.http);
         assert!(
             metric(&text, "driftless_store_appends_total") >= 1.0,
             "{text}"
@@ -552,12 +547,7 @@ fn an_older_session_of_a_vehicle_opened_again_elsewhere_writes_nothing_and_ends(
         // the old connection sends again: its session takes the batch, but not the store
         old.send(all[half + 1].1.clone()).await;
         tokio::time::sleep(Duration::from_millis(400)).await;
-        let text = ureq::get(format!("{}/metrics", a.http))
-            .call()
-            .expect("metrics")
-            .body_mut()
-            .read_to_string()
-            .expect("text");
+        let text = metrics_text(&a.http);
         assert_eq!(
             metric(&text, "driftless_store_writes_total{outcome=\"moved\"}"),
             1.0,

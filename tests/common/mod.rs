@@ -228,6 +228,16 @@ pub fn fixture(name: &str) -> driftless::drive::Drive {
     .expect("fixture drive")
 }
 
+/// The server's Prometheus text (`GET {http}/metrics`, open without a token).
+pub fn metrics_text(http: &str) -> String {
+    ureq::get(format!("{http}/metrics"))
+        .call()
+        .expect("metrics")
+        .body_mut()
+        .read_to_string()
+        .expect("text")
+}
+
 /// A sample of the Prometheus text `text`: the value after `name_and_labels`.
 pub fn metric(text: &str, name_and_labels: &str) -> f64 {
     text.lines()
