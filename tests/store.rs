@@ -236,6 +236,68 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
 }
 
 #[test]
+fn a_reset_is_stored_before_it_is_answered() {
+    for rest in [false, true] {
+        reset_then_kill(rest);
+    }
+}
+
+/// A vehicle resets its session (over REST or gRPC) and its replica is killed at once:
+/// the next replica loads the reset state.
+fn reset_then_kill(rest: bool) {
+    let (_store, _keys, mut a, b) = two_replicas();
+    let drive = drive();
+    let all = batches(&drive, 8.0);
+    rt().block_on(async {
+        let mut v = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        let (last, before) = all.split_last().expect("batches");
+        for (_, batch) in before {
+            v.send(batch.clone()).await;
+        }
+        // the write the batches began runs in the background
+        tokio::time::sleep(Duration::from_millis(600)).await;
+        let stored = v.send(last.1.clone()).await.stored_t;
+        assert!(stored.is_some(), "the store holds the session's state");
+        let id = v.opened().session_id.clone();
+        if rest {
+            let url = format!("{}/v1/sessions/{id}/reset", a.http);
+            let status = tokio::task::spawn_blocking(move || {
+                ureq::post(&url).send_empty().map(|r| r.status().as_u16())
+            })
+            .await
+            .expect("the request's task")
+            .expect("reset");
+            assert_eq!(status, 200);
+        } else {
+            let mut client = LocalizationClient::connect(a.grpc.clone())
+                .await
+                .expect("connect");
+            let info = client
+                .reset_session(pb::SessionRef { session_id: id })
+                .await
+                .expect("reset")
+                .into_inner();
+            assert_eq!(info.acknowledged_t, None, "a reset session has nothing");
+        }
+        // no batch since: only the reset itself can have written the store
+        a.child.kill().expect("SIGKILL");
+        a.child.wait().expect("killed");
+        let v = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
+        let text = metrics_text(&b.http);
+        assert_eq!(
+            metric(&text, "driftless_store_loads_total{outcome=\"loaded\"}"),
+            1.0,
+            "loaded from the store: {text}"
+        );
+        assert_eq!(
+            v.opened().acknowledged_t,
+            None,
+            "the state the vehicle reset to, not the one it dropped (rest: {rest})"
+        );
+    });
+}
+
+#[test]
 fn sigterm_stores_each_streams_last_state_before_ending_it_and_a_close_forgets_it() {
     let (_store, _keys, mut a, b) = two_replicas();
     let drive = drive();

@@ -432,6 +432,9 @@ impl pb::localization_server::Localization for Localization {
             let info = super::unblocked(&self.manager, &id.clone(), move |m| m.reset(&id))
                 .await
                 .map_err(status)?;
+            // stored before the answer: a replica that dies now leaves the reset state,
+            // not the one the vehicle asked to drop, for the next to load
+            self.persist.flush(&info.session_id).await;
             Ok(Response::new(convert::info(&info)))
         })
         .await

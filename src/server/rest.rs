@@ -746,6 +746,8 @@ async fn reset(
     let i = super::unblocked(&s.manager, &id.clone(), move |m| m.reset(&id))
         .await
         .map_err(ApiError::from)?;
+    // stored before the answer, as gRPC's reset
+    s.persist.flush(&i.session_id).await;
     Ok(axum::Json(info(&i)).into_response())
 }
 
