@@ -235,16 +235,24 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
     });
 }
 
+/// How a vehicle drops its session's state.
+#[derive(Debug, Clone, Copy)]
+enum Dropping {
+    GrpcReset,
+    RestReset,
+    FreshOpen,
+}
+
 #[test]
-fn a_reset_is_stored_before_it_is_answered() {
-    for rest in [false, true] {
-        reset_then_kill(rest);
+fn a_reset_or_a_fresh_open_is_stored_before_it_is_answered() {
+    for how in [Dropping::GrpcReset, Dropping::RestReset, Dropping::FreshOpen] {
+        drop_then_kill(how);
     }
 }
 
-/// A vehicle resets its session (over REST or gRPC) and its replica is killed at once:
-/// the next replica loads the reset state.
-fn reset_then_kill(rest: bool) {
+/// A vehicle drops its session's state and its replica is killed at once: the next
+/// replica loads the state it dropped to.
+fn drop_then_kill(how: Dropping) {
     let (_store, _keys, mut a, b) = two_replicas();
     let drive = drive();
     let all = batches(&drive, 8.0);
@@ -259,27 +267,41 @@ fn reset_then_kill(rest: bool) {
         let stored = v.send(last.1.clone()).await.stored_t;
         assert!(stored.is_some(), "the store holds the session's state");
         let id = v.opened().session_id.clone();
-        if rest {
-            let url = format!("{}/v1/sessions/{id}/reset", a.http);
-            let status = tokio::task::spawn_blocking(move || {
-                ureq::post(&url).send_empty().map(|r| r.status().as_u16())
-            })
-            .await
-            .expect("the request's task")
-            .expect("reset");
-            assert_eq!(status, 200);
-        } else {
-            let mut client = LocalizationClient::connect(a.grpc.clone())
+        match how {
+            Dropping::RestReset => {
+                let url = format!("{}/v1/sessions/{id}/reset", a.http);
+                let status = tokio::task::spawn_blocking(move || {
+                    ureq::post(&url).send_empty().map(|r| r.status().as_u16())
+                })
                 .await
-                .expect("connect");
-            let info = client
-                .reset_session(pb::SessionRef { session_id: id })
-                .await
-                .expect("reset")
-                .into_inner();
-            assert_eq!(info.acknowledged_t, None, "a reset session has nothing");
+                .expect("the request's task")
+                .expect("reset");
+                assert_eq!(status, 200);
+            }
+            Dropping::GrpcReset => {
+                let mut client = LocalizationClient::connect(a.grpc.clone())
+                    .await
+                    .expect("connect");
+                let info = client
+                    .reset_session(pb::SessionRef { session_id: id })
+                    .await
+                    .expect("reset")
+                    .into_inner();
+                assert_eq!(info.acknowledged_t, None, "a reset session has nothing");
+            }
+            Dropping::FreshOpen => {
+                let again = Vehicle::open(
+                    &a.grpc,
+                    pb::OpenSession {
+                        fresh: true,
+                        ..open(&drive, "car-1")
+                    },
+                )
+                .await;
+                assert_eq!(again.opened().acknowledged_t, None, "a new session");
+            }
         }
-        // no batch since: only the reset itself can have written the store
+        // no batch since: only the reset or the open can have written the store
         a.child.kill().expect("SIGKILL");
         a.child.wait().expect("killed");
         let v = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
@@ -292,7 +314,7 @@ fn reset_then_kill(rest: bool) {
         assert_eq!(
             v.opened().acknowledged_t,
             None,
-            "the state the vehicle reset to, not the one it dropped (rest: {rest})"
+            "the state the vehicle dropped to, not the one it dropped ({how:?})"
         );
     });
 }

@@ -98,7 +98,7 @@ impl Persist {
         let Some(store) = &self.store else {
             return self.manager.open_as(spec, owner);
         };
-        let vehicle = spec.vehicle_id.clone();
+        let (vehicle, fresh) = (spec.vehicle_id.clone(), spec.fresh);
         if !spec.fresh_calibration {
             self.load_calibration(&vehicle).await;
         }
@@ -158,6 +158,12 @@ impl Persist {
         // the vehicle opens again
         if let Err(e) = store.claim(&vehicle, &opened.session_id).await {
             tracing::warn!("{vehicle}: {e}: its session not claimed in the store");
+        }
+        // a vehicle that opened anew on purpose is stored anew before it is answered:
+        // until this session's first batch the store would hold the state it replaced,
+        // for a replica that takes over now to load
+        if fresh {
+            self.flush(&opened.session_id).await;
         }
         Ok(opened)
     }
