@@ -235,6 +235,96 @@ fn a_vehicle_continues_to_the_bit_on_another_replica_after_its_replica_is_killed
     });
 }
 
+#[test]
+fn a_store_that_hangs_past_a_writes_timeout_is_appended_to_after_it_catches_up() {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let config = dir.path().join("serve.toml");
+    std::fs::write(&config, "store_timeout_s = 0.2\n").expect("config");
+    let mut a = start(&[
+        "--config",
+        config.to_str().expect("utf-8 path"),
+        "--store-url",
+        &store.url,
+        "--snapshot-keys-file",
+        keys.to_str().expect("utf-8 path"),
+        "--snapshot-every-s",
+        "0.5",
+        "--shutdown-delay-s",
+        "0",
+    ]);
+    let b = replica(&store, &keys);
+    let reference_server = start(&[]);
+    let drive = drive();
+    let all = batches(&drive, 62.0);
+    let full_writes = |text: &str| {
+        metric(text, "driftless_store_writes_total{outcome=\"ok\"}")
+            - metric(text, "driftless_store_appends_total")
+    };
+    rt().block_on(async {
+        let reference = uninterrupted(&reference_server.grpc, &drive, &all).await;
+        let mut v = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
+        let mut next = all.iter();
+        for (_, batch) in next.by_ref().take(400) {
+            v.send(batch.clone()).await;
+        }
+        // a batch every 200 ms (a write falls due every 0.5 s) until the store says `done`
+        let metric_of = |name: &str| metric(&metrics_text(&a.http), name);
+        let mut stored = None;
+        let mut until = async |done: &dyn Fn() -> bool| {
+            for _ in 0..50 {
+                if done() {
+                    return;
+                }
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                let p = v.send(next.next().expect("a batch").1.clone()).await;
+                stored = p.stored_t.or(stored);
+            }
+            panic!("not within 10 s: {}", metrics_text(&a.http));
+        };
+        // the first write puts the logs; the next appends to them
+        until(&|| metric_of("driftless_store_appends_total") >= 1.0).await;
+        let text = metrics_text(&a.http);
+        assert_eq!(full_writes(&text), 1.0, "{text}");
+        // a write while the store hangs times out; Redis runs it once it goes on
+        store.signal("STOP");
+        until(&|| metric_of("driftless_store_writes_total{outcome=\"failed\"}") >= 1.0).await;
+        store.signal("CONT");
+        // the writes after it append to the logs as the timed-out write left them
+        let appended = metric_of("driftless_store_appends_total");
+        until(&|| metric_of("driftless_store_appends_total") >= appended + 3.0).await;
+        let text = metrics_text(&a.http);
+        assert_eq!(
+            full_writes(&text),
+            1.0,
+            "no log written anew after the hang: {text}"
+        );
+        assert_eq!(
+            metric(&text, "driftless_store_writes_total{outcome=\"diverged\"}"),
+            0.0,
+            "{text}"
+        );
+        let stored = stored.expect("stored");
+        // and what they stored is whole: the vehicle continues to the bit elsewhere
+        a.child.kill().expect("SIGKILL");
+        a.child.wait().expect("killed");
+        let mut v = Vehicle::open(&b.grpc, open(&drive, "car-1")).await;
+        let ack = v.opened().acknowledged_t.expect("loaded from the store");
+        // (a write may have ended after the last answer that told of one)
+        assert!(
+            ack >= stored,
+            "the state stored last: {ack} against {stored}"
+        );
+        let first = all.partition_point(|(t, _)| *t <= ack);
+        let mut track = Track::new();
+        for (_, batch) in &all[first..] {
+            track.extend(positions(&v.send(after(batch, ack)).await));
+        }
+        same_track(&track, &reference);
+    });
+}
+
 /// How a vehicle drops its session's state.
 #[derive(Debug, Clone, Copy)]
 enum Dropping {
@@ -245,7 +335,11 @@ enum Dropping {
 
 #[test]
 fn a_reset_or_a_fresh_open_is_stored_before_it_is_answered() {
-    for how in [Dropping::GrpcReset, Dropping::RestReset, Dropping::FreshOpen] {
+    for how in [
+        Dropping::GrpcReset,
+        Dropping::RestReset,
+        Dropping::FreshOpen,
+    ] {
         drop_then_kill(how);
     }
 }
@@ -255,16 +349,22 @@ fn a_reset_or_a_fresh_open_is_stored_before_it_is_answered() {
 fn drop_then_kill(how: Dropping) {
     let (_store, _keys, mut a, b) = two_replicas();
     let drive = drive();
-    let all = batches(&drive, 8.0);
+    let all = batches(&drive, 20.0);
     rt().block_on(async {
         let mut v = Vehicle::open(&a.grpc, open(&drive, "car-1")).await;
-        let (last, before) = all.split_last().expect("batches");
+        let (before, later) = all.split_at(80);
         for (_, batch) in before {
             v.send(batch.clone()).await;
         }
-        // the write the batches began runs in the background
-        tokio::time::sleep(Duration::from_millis(600)).await;
-        let stored = v.send(last.1.clone()).await.stored_t;
+        // the writes the batches begin run in the background: until one is answered
+        let mut stored = None;
+        for (_, batch) in later {
+            if stored.is_some() {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+            stored = v.send(batch.clone()).await.stored_t;
+        }
         assert!(stored.is_some(), "the store holds the session's state");
         let id = v.opened().session_id.clone();
         match how {
@@ -451,6 +551,7 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
             head: head.to_vec(),
             logs: [vec![1, 2, 3], Vec::new(), Vec::new()],
             append: true,
+            appends_to: [0; 3],
             marks: LogMarks::default(),
         };
         let (a, b, c) = (write(b"head a"), write(b"head b"), write(b"head c"));
@@ -488,6 +589,68 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
 }
 
 #[test]
+fn an_append_to_logs_not_where_the_session_left_them_writes_nothing() {
+    use driftless::server::store::{Put, Store};
+    use driftless::session::{LogMarks, StoredWrite};
+    use redis::AsyncCommands;
+
+    let store = redis();
+    rt().block_on(async {
+        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
+            .await
+            .expect("store");
+        let mut con = raw(&store).await;
+        let write = |head: &[u8], gyro: &[u8], appends_to: Option<[usize; 3]>| StoredWrite {
+            head: head.to_vec(),
+            logs: [gyro.to_vec(), vec![9], Vec::new()],
+            append: appends_to.is_some(),
+            appends_to: appends_to.unwrap_or_default(),
+            marks: LogMarks::default(),
+        };
+        let put = async |w: &StoredWrite| {
+            let mut out = s
+                .put_snapshots(&[("car-1", "s-1", w)])
+                .await
+                .expect("the round trip");
+            out.pop().expect("one outcome").expect("written or refused")
+        };
+        let held = async || {
+            let got = s.snapshot("car-1").await.expect("read").expect("stored");
+            (got.head, got.logs[0].clone(), got.logs[1].clone())
+        };
+        assert_eq!(put(&write(b"h1", &[1, 2, 3], None)).await, Put::Stored);
+        assert_eq!(put(&write(b"h2", &[4], Some([3, 1, 0]))).await, Put::Stored);
+        assert_eq!(held().await, (b"h2".to_vec(), vec![1, 2, 3, 4], vec![9, 9]));
+        // an append after the logs as they were before h2: as if h2's answer had been
+        // lost and the writer had guessed wrong that it did not arrive
+        assert_eq!(
+            put(&write(b"h3", &[5], Some([3, 1, 0]))).await,
+            Put::Diverged
+        );
+        assert_eq!(
+            held().await,
+            (b"h2".to_vec(), vec![1, 2, 3, 4], vec![9, 9]),
+            "nothing written"
+        );
+        // the lengths the store holds: appended
+        assert_eq!(put(&write(b"h3", &[5], Some([4, 2, 0]))).await, Put::Stored);
+        assert_eq!(
+            held().await,
+            (b"h3".to_vec(), vec![1, 2, 3, 4, 5], vec![9, 9, 9])
+        );
+        // a log that went (evicted) is not appended to as if it were whole
+        let () = con.del("driftless:{car-1}:log:onboard").await.expect("del");
+        assert_eq!(
+            put(&write(b"h4", &[6], Some([5, 3, 0]))).await,
+            Put::Diverged
+        );
+        // a replacement checks nothing
+        assert_eq!(put(&write(b"h4", &[6], None)).await, Put::Stored);
+        assert_eq!(held().await, (b"h4".to_vec(), vec![6], vec![9]));
+    });
+}
+
+#[test]
 fn only_the_session_that_owns_a_vehicle_writes_or_forgets_its_keys() {
     use driftless::server::store::{Put, Store};
     use driftless::session::{LogMarks, StoredWrite};
@@ -501,6 +664,7 @@ fn only_the_session_that_owns_a_vehicle_writes_or_forgets_its_keys() {
             head: head.to_vec(),
             logs: [vec![7; 4], Vec::new(), vec![1]],
             append,
+            appends_to: [0; 3],
             marks: LogMarks::default(),
         };
         let (old, new) = (write(b"old", true), write(b"new", false));

@@ -70,6 +70,7 @@ pub fn store_write(
     let outcome = match out {
         Ok(Put::Stored) => "ok",
         Ok(Put::Moved) => "moved",
+        Ok(Put::Diverged) => "diverged",
         Err(()) => "failed",
     };
     metrics::counter!("driftless_store_writes_total", "outcome" => outcome).increment(1);
@@ -126,7 +127,9 @@ pub fn describe() {
     metrics::describe_counter!(
         "driftless_store_writes_total",
         "Session snapshots written to the session store, by outcome (ok; failed; moved: \
-         refused, a newer session of the vehicle owns it, and the session was closed here)"
+         refused, a newer session of the vehicle owns it, and the session was closed here; \
+         diverged: refused, the logs are not where the session's last write left them, \
+         and its next write replaces them)"
     );
     metrics::describe_counter!(
         "driftless_store_written_bytes_total",
@@ -149,7 +152,7 @@ pub fn describe() {
         "Opens of a vehicle not held here, by what the session store had: loaded, none, \
          unusable (did not load here: opened anew), failed (the store did not answer)"
     );
-    for outcome in ["ok", "failed", "moved"] {
+    for outcome in ["ok", "failed", "moved", "diverged"] {
         metrics::counter!("driftless_store_writes_total", "outcome" => outcome).absolute(0);
     }
     for outcome in STORE_LOADS {

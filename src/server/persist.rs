@@ -263,22 +263,33 @@ impl Persist {
         let taken = super::unblocked(&self.manager, id, move |m| {
             m.with(&read, |m| (m.info(), m.take_snapshot()))
         });
-        let done = match taken.await {
+        match taken.await {
             Ok((info, taken)) => {
                 let w = taken.encode_stored(marks.as_ref());
-                let (t, m) = (info.acknowledged_t, w.marks);
-                match write_all(store, &[(id.to_string(), info, w)]).await.first() {
-                    Some(Ok(Put::Stored)) => Some((t, m)),
-                    Some(Ok(Put::Moved)) => {
-                        self.has_moved(id);
-                        return;
-                    }
-                    _ => None,
-                }
+                let writes = [(id.to_string(), info, w)];
+                let outcome = write_all(store, &writes).await;
+                let [(id, info, w)] = writes;
+                self.settle(
+                    &id,
+                    &info,
+                    &w,
+                    outcome.first().copied().unwrap_or(Outcome::Unknown),
+                );
             }
-            Err(_) => None,
-        };
-        self.cadence.end(id, done);
+            Err(_) => self.cadence.end(id, None),
+        }
+    }
+
+    /// What the store's answer to a write of session `id` leaves.
+    fn settle(&self, id: &str, info: &SessionInfo, w: &StoredWrite, outcome: Outcome) {
+        match outcome {
+            Outcome::Done(Put::Stored) => {
+                self.cadence.end(id, Some((info.acknowledged_t, w.marks)))
+            }
+            Outcome::Done(Put::Moved) => self.has_moved(id),
+            Outcome::Done(Put::Diverged) | Outcome::Refused => self.cadence.end(id, None),
+            Outcome::Unknown => self.cadence.unknown(id, w.marks),
+        }
     }
 
     /// Writes every live session not written since `since` (a drain: the sessions
@@ -323,7 +334,8 @@ impl Persist {
         // so does the calibration, which that session learned further and writes itself
         match store.remove_snapshot(vehicle, &info.session_id).await {
             Ok(Put::Moved) => return,
-            Ok(Put::Stored) => {}
+            // a forget checks no logs
+            Ok(Put::Stored | Put::Diverged) => {}
             Err(e) => tracing::warn!("{vehicle}: {e}"),
         }
         if let Some(c) = self.manager.kept_calibration(vehicle)
@@ -396,13 +408,9 @@ async fn writer(p: Persist, mut due: mpsc::UnboundedReceiver<String>, gather: Du
                 Taken::Closed => p.cadence.end(&id, None),
             }
         }
-        let stored = write_all(&store, &writes).await;
-        for ((id, info, w), out) in writes.into_iter().zip(stored) {
-            match out {
-                Ok(Put::Stored) => p.cadence.end(&id, Some((info.acknowledged_t, w.marks))),
-                Ok(Put::Moved) => p.has_moved(&id),
-                Err(()) => p.cadence.end(&id, None),
-            }
+        let outcomes = write_all(&store, &writes).await;
+        for ((id, info, w), outcome) in writes.iter().zip(outcomes) {
+            p.settle(id, info, w, outcome);
         }
     }
 }
@@ -417,12 +425,21 @@ enum Taken {
     Closed,
 }
 
-/// Writes several sessions' snapshots in one round trip; what became of each (`Err`:
-/// not known to be stored, warned of).
-async fn write_all(
-    store: &Store,
-    writes: &[(String, SessionInfo, StoredWrite)],
-) -> Vec<Result<Put, ()>> {
+/// What became of one write of a round trip.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Outcome {
+    /// The store's answer.
+    Done(Put),
+    /// The store answered with an error (warned of): nothing of the write is known to
+    /// be there, and the next write replaces the logs.
+    Refused,
+    /// The round trip failed or timed out (warned of): the write may have reached the
+    /// store, and most likely did (a timed-out write still runs once Redis gets to it).
+    Unknown,
+}
+
+/// Writes several sessions' snapshots in one round trip; what became of each.
+async fn write_all(store: &Store, writes: &[(String, SessionInfo, StoredWrite)]) -> Vec<Outcome> {
     if writes.is_empty() {
         return Vec::new();
     }
@@ -433,19 +450,29 @@ async fn write_all(
         .collect();
     let outcomes = store.put_snapshots(&batch).await;
     let took = started.elapsed();
-    let each: Vec<Result<Put, ()>> = match outcomes {
+    let each: Vec<Outcome> = match outcomes {
         Ok(each) => each
             .into_iter()
             .zip(writes)
-            .map(|(out, (_, info, _))| out.map_err(|e| tracing::warn!("{}: {e}", info.vehicle_id)))
+            .map(|(out, (_, info, _))| match out {
+                Ok(put) => Outcome::Done(put),
+                Err(e) => {
+                    tracing::warn!("{}: {e}", info.vehicle_id);
+                    Outcome::Refused
+                }
+            })
             .collect(),
         Err(e) => {
-            tracing::warn!("{} sessions not stored: {e}", writes.len());
-            vec![Err(()); writes.len()]
+            tracing::warn!("{} sessions not known to be stored: {e}", writes.len());
+            vec![Outcome::Unknown; writes.len()]
         }
     };
     for ((_, _, w), out) in writes.iter().zip(&each) {
-        super::metrics::store_write(w.bytes(), w.append, took, *out);
+        let out = match out {
+            Outcome::Done(put) => Ok(*put),
+            Outcome::Refused | Outcome::Unknown => Err(()),
+        };
+        super::metrics::store_write(w.bytes(), w.append, took, out);
     }
     each
 }

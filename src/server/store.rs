@@ -85,11 +85,18 @@ fn snapshot_keys(vehicle: &str) -> Vec<String> {
 
 /// One session's write of its vehicle's keys, done only if the session owns them (or
 /// no one does). KEYS: [`snapshot_keys`]. ARGV: the session id, the lifetime (ms), `1`
-/// to append to the logs (else they are replaced), the head, each log's bytes.
-/// Answers 1 when written, 0 when another session owns the vehicle (nothing written).
+/// to append to the logs (else they are replaced), the head, each log's bytes, then
+/// each log's length that an append expects. Answers 1 when written, 0 when another
+/// session owns the vehicle, 2 when a log to append to is not of the length expected
+/// (nothing written in either case).
 const PUT: &str = r"
 local owner = redis.call('GET', KEYS[#KEYS])
 if owner and owner ~= ARGV[1] then return 0 end
+if ARGV[3] == '1' then
+  for i = 2, #KEYS - 1 do
+    if redis.call('STRLEN', KEYS[i]) ~= tonumber(ARGV[#KEYS + 1 + i]) then return 2 end
+  end
+end
 local ms = ARGV[2]
 redis.call('SET', KEYS[1], ARGV[4], 'PX', ms)
 for i = 2, #KEYS - 1 do
@@ -128,13 +135,19 @@ pub enum Put {
     /// Not written: a newer session of the vehicle (on this replica or another) owns
     /// its keys.
     Moved,
+    /// Not written: the logs are not what the session's last write left (it expired,
+    /// or a write of unknown outcome did not reach the store); the next write replaces
+    /// them.
+    Diverged,
 }
 
-/// A script's answer: 1 done, 0 refused because another session owns the vehicle.
+/// A script's answer: 1 done, 0 refused because another session owns the vehicle, 2
+/// refused because the logs are not where the write expected them.
 fn owned(answer: &Value) -> Result<Put, StoreError> {
     match answer {
         Value::Int(1) => Ok(Put::Stored),
         Value::Int(0) => Ok(Put::Moved),
+        Value::Int(2) => Ok(Put::Diverged),
         Value::ServerError(e) => Err(StoreError(e.to_string())),
         other => Err(StoreError(format!(
             "unexpected answer to a write: {other:?}"
@@ -199,6 +212,9 @@ impl Store {
                 .arg(&w.head);
             for bytes in &w.logs {
                 cmd.arg(bytes);
+            }
+            for len in w.appends_to {
+                cmd.arg(len);
             }
         }
         let answers: Vec<Value> = pipe.query_async(&mut con).await?;
@@ -306,8 +322,8 @@ struct Written {
     stored_t: Option<f64>,
     /// A write is under way.
     busy: bool,
-    /// What the store's logs hold after the last write (`None`: unknown, the next
-    /// write replaces them).
+    /// What the store's logs hold after the last write, or would after one of unknown
+    /// outcome (`None`: unknown, the next write replaces them).
     marks: Option<LogMarks>,
 }
 
@@ -355,15 +371,27 @@ impl Cadence {
     }
 
     /// A write begun by [`Cadence::begin`] ended: where it succeeded, the newest sample
-    /// time it stored and what its logs hold.
+    /// time it stored and what its logs hold; otherwise (refused) the next write
+    /// replaces the logs.
     pub fn end(&self, session: &str, stored: Option<(Option<f64>, LogMarks)>) {
         if let Some(w) = self.lock().get_mut(session) {
             w.busy = false;
-            // a failed write may or may not have reached the store
             w.marks = stored.map(|(_, m)| m);
             if let Some((t, _)) = stored {
                 w.stored_t = t;
             }
+        }
+    }
+
+    /// A write begun by [`Cadence::begin`] may or may not have reached the store (its
+    /// round trip failed or timed out): the next write appends as if it had (a write
+    /// still queued in Redis when its answer timed out runs all the same), and the
+    /// store refuses that append where it had not ([`Put::Diverged`]). The stored time
+    /// stays what is known to be stored.
+    pub fn unknown(&self, session: &str, would_leave: LogMarks) {
+        if let Some(w) = self.lock().get_mut(session) {
+            w.busy = false;
+            w.marks = Some(would_leave);
         }
     }
 
@@ -420,7 +448,15 @@ mod tests {
         assert_eq!(c.stored_t("a"), Some(12.5));
         assert!(!c.begin("a", t0 + Duration::from_millis(900)), "not yet");
         assert!(c.begin("a", t0 + Duration::from_secs(1)));
-        // a failed write keeps what the store had
+        // a write of unknown outcome: the next appends as if it had arrived, and the
+        // stored time stays what is known to be stored
+        c.unknown("a", LogMarks::default());
+        assert_eq!(c.marks("a"), Some(LogMarks::default()));
+        assert_eq!(c.stored_t("a"), Some(12.5));
+        assert!(c.begin("a", t0 + Duration::from_secs(2)), "not under way");
+        c.end("a", Some((Some(12.5), LogMarks::default())));
+        assert!(c.begin("a", t0 + Duration::from_secs(3)));
+        // a refused write keeps what the store had
         c.end("a", None);
         assert_eq!(c.stored_t("a"), Some(12.5));
         assert_eq!(
@@ -430,9 +466,9 @@ mod tests {
         );
         // a write skipped (its session was busy) is due again at once, the store's logs
         // as they were
-        assert!(c.begin("a", t0 + Duration::from_secs(2)));
+        assert!(c.begin("a", t0 + Duration::from_secs(4)));
         c.end("a", Some((Some(13.0), LogMarks::default())));
-        assert!(c.begin("a", t0 + Duration::from_secs(3)));
+        assert!(c.begin("a", t0 + Duration::from_secs(5)));
         c.skip("a");
         assert_eq!(c.marks("a"), Some(LogMarks::default()));
         assert_eq!(c.stored_t("a"), Some(13.0));
@@ -440,7 +476,7 @@ mod tests {
             c.written_at("a").is_none(),
             "not written: a drain writes it"
         );
-        assert!(c.begin("a", t0 + Duration::from_millis(3100)), "due again");
+        assert!(c.begin("a", t0 + Duration::from_millis(5100)), "due again");
         assert!(c.begin("b", t0), "sessions are their own");
         assert!(c.close("b"), "closed with its write under way");
         c.end("b", Some((Some(1.0), LogMarks::default())));

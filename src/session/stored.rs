@@ -11,8 +11,10 @@
 //! carries a SHA-256 chain over them
 //! (`h₀ = SHA-256("driftless-log/1")`, `hₖ₊₁ = SHA-256(hₖ ‖ recordₖ)`): under the
 //! head's MAC a log cannot be changed, cut or spliced without the load noticing. A log
-//! is written anew once it holds twice its live samples, and whenever the session began
-//! another run (a reset, a restore) or the last write's outcome is unknown.
+//! is written anew once it holds twice its live samples, whenever the session began
+//! another run (a reset, a restore), and when the store refused an append because a log
+//! was not of the length the write expected (a write of unknown outcome that did not
+//! arrive after all, a log that expired).
 //!
 //! The head is binary: `driftless-head/1`'s magic, the MAC of the body (BLAKE3 keyed
 //! with a key derived from the snapshot keys, 32 bytes), and the body in CBOR, where the
@@ -90,7 +92,8 @@ impl LogMark {
 }
 
 /// What a session's logs held after its last successful write: the next one appends to
-/// them. Kept by the writer per session; forgotten when a write fails.
+/// them. Kept by the writer per session; after a write of unknown outcome, what that
+/// write would have left (the store refuses an append to logs that do not hold it).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LogMarks {
     generation: u64,
@@ -117,6 +120,10 @@ pub struct StoredWrite {
     pub logs: [Vec<u8>; LOGS],
     /// Whether `logs` are appended to what the store has.
     pub append: bool,
+    /// Per log, the bytes it holds before an append (the store appends only where it
+    /// holds exactly these: a log that expired, or one an earlier write of unknown
+    /// outcome did or did not reach, is written anew instead); none for a replacement.
+    pub appends_to: [usize; LOGS],
     /// What the logs hold once this write succeeded.
     pub marks: LogMarks,
 }
@@ -281,6 +288,7 @@ impl TakenSnapshot {
             head,
             logs,
             append: append.is_some(),
+            appends_to: append.map_or([0; LOGS], |p| p.logs.map(|m| m.stored)),
             marks: LogMarks {
                 generation,
                 logs: marks,

@@ -146,6 +146,19 @@ impl Drop for Redis {
     }
 }
 
+impl Redis {
+    /// Stops (`STOP`) or continues (`CONT`) the server: a store that hangs, then
+    /// catches up with what was sent meanwhile.
+    pub fn signal(&self, signal: &str) {
+        let ok = Command::new("kill")
+            .arg(format!("-{signal}"))
+            .arg(self.child.id().to_string())
+            .status()
+            .is_ok_and(|s| s.success());
+        assert!(ok, "kill -{signal} redis-server");
+    }
+}
+
 /// Starts one (Debian's redis-server, which `scripts/setup-services` installs).
 pub fn redis() -> Redis {
     let port = free_port();
