@@ -288,7 +288,10 @@ impl Persist {
             }
             Outcome::Done(Put::Moved) => self.has_moved(id),
             Outcome::Done(Put::Diverged) | Outcome::Refused => self.cadence.end(id, None),
-            Outcome::Unknown => self.cadence.unknown(id, w.marks),
+            // an append that arrived or not is told apart by the logs' lengths; a
+            // replacement's may happen to equal the logs it replaced
+            Outcome::Unknown if w.append => self.cadence.unknown(id, w.marks),
+            Outcome::Unknown => self.cadence.end(id, None),
         }
     }
 
