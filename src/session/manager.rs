@@ -358,13 +358,20 @@ impl CalibrationStore {
     }
 }
 
+/// The fleet table's rows by session id.
+type Board = HashMap<String, Arc<Posted>>;
+
 /// All live sessions.
 #[derive(Debug)]
 pub struct SessionManager {
     sessions: Mutex<HashMap<String, Shared>>,
     /// The live sessions' rows of the fleet table, by session id: what the live view
-    /// reads, under a lock no batch takes.
-    board: Mutex<HashMap<String, Arc<Posted>>>,
+    /// reads, under a lock no batch takes. A reader takes the map (an `Arc`) and lets
+    /// go of the lock at once: the table thread runs at the idle priority, and one set
+    /// aside by the core while it held the lock for a walk over the fleet held up every
+    /// open and close. An open or a close copies the map only while a reader still has
+    /// it.
+    board: Mutex<Arc<Board>>,
     by_vehicle: Mutex<HashMap<String, String>>,
     /// Each live session's vehicle, by session id: a caller's permission is read here,
     /// not from the session (which a batch may hold) nor from the board (which the
@@ -447,7 +454,7 @@ impl SessionManager {
         SessionManager {
             keys: Arc::new(keys),
             sessions: Mutex::new(HashMap::new()),
-            board: Mutex::new(HashMap::new()),
+            board: Mutex::new(Arc::new(HashMap::new())),
             by_vehicle: Mutex::new(HashMap::new()),
             vehicle_of: Mutex::new(HashMap::new()),
             owners: Mutex::new(HashMap::new()),
@@ -652,11 +659,15 @@ impl SessionManager {
             .insert(id.clone(), info.vehicle_id.clone());
         sessions.insert(id.clone(), Arc::new(Mutex::new(managed)));
         metrics::sessions(sessions.len());
-        // not under the map's lock: the table thread, at the idle priority, may hold the
-        // board's (a close in between leaves a post that is no longer live, which the
-        // board drops when it is next read)
+        // not under the map's lock. A close in between took the post off before it was
+        // put on: it is no longer live, and comes off again
         drop(sessions);
-        self.lock_board().insert(id, posted);
+        let mut board = self.lock_board();
+        let rows = Arc::make_mut(&mut board);
+        rows.insert(id.clone(), posted.clone());
+        if !posted.is_live() {
+            rows.remove(&id);
+        }
         Ok(info)
     }
 
@@ -664,8 +675,13 @@ impl SessionManager {
         self.sessions.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn lock_board(&self) -> MutexGuard<'_, HashMap<String, Arc<Posted>>> {
+    fn lock_board(&self) -> MutexGuard<'_, Arc<Board>> {
         self.board.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The board as it is now, the lock let go of at once.
+    fn board(&self) -> Arc<Board> {
+        Arc::clone(&self.lock_board())
     }
 
     fn lock_owners(&self) -> MutexGuard<'_, HashMap<String, usize>> {
@@ -706,9 +722,11 @@ impl SessionManager {
     /// taking a lock that a batch takes (the live view's table thread, at the idle
     /// priority, must not hold one while the core sets it aside).
     pub fn posted(&self) -> Vec<Arc<Posted>> {
-        let mut board = self.lock_board();
-        board.retain(|_, p| p.is_live());
-        board.values().cloned().collect()
+        self.board()
+            .values()
+            .filter(|p| p.is_live())
+            .cloned()
+            .collect()
     }
 
     /// The ids of the live sessions.
@@ -848,7 +866,7 @@ impl SessionManager {
             m.posted.set_live(false);
             (m.info(), m.session.vehicle_calibration(), m.owner.clone())
         };
-        self.lock_board().remove(id);
+        Arc::make_mut(&mut self.lock_board()).remove(id);
         self.lock_vehicle_of().remove(id);
         if let Some(who) = owner {
             let mut owners = self.lock_owners();
@@ -1288,6 +1306,32 @@ mod tests {
         manager.close(&b.session_id).expect("closed");
         assert!(post(&b.session_id).is_none());
         assert_eq!(manager.posted().len(), 1);
+    }
+
+    #[test]
+    fn opens_and_closes_go_on_while_the_table_walks_the_board() {
+        let manager = Arc::new(plain_manager());
+        let a = manager.open(OpenSpec::new("a", "none")).expect("a");
+        // the table thread, set aside by the core halfway through its walk
+        let walking = manager.board();
+        let opened = {
+            let (manager, a) = (manager.clone(), a.session_id.clone());
+            finishes(Duration::from_secs(60), move || {
+                let b = manager.open(OpenSpec::new("b", "none")).expect("b");
+                manager.close(&a).expect("closed");
+                b.session_id
+            })
+        };
+        // its walk sees the board as it found it; the next sees the change
+        assert_eq!(walking.keys().collect::<Vec<_>>(), [&a.session_id]);
+        let now: Vec<String> = manager
+            .posted()
+            .iter()
+            .map(|p| p.session_id.clone())
+            .collect();
+        assert_eq!(now, [opened.expect("the open and the close finished")]);
+        drop(walking);
+        assert_eq!(manager.board().len(), 1, "the closed session's row is gone");
     }
 
     #[test]
