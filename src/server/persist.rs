@@ -251,9 +251,13 @@ impl Persist {
     pub async fn flush(&self, id: &str) {
         let Some(store) = &self.store else { return };
         let started = Instant::now();
-        // a periodic write under way holds an older state: let it end, then write again
+        // a periodic write under way holds an older state: let it end, then write again.
+        // It may wait behind the writer's round trip before its own, each up to the
+        // store's timeout, and the gathering
+        let limit = 2 * store.timeout() + Duration::from_secs(1);
         while !self.cadence.begin_now(id) {
-            if started.elapsed() > Duration::from_secs(2) {
+            if started.elapsed() > limit {
+                tracing::warn!("{id}: a write under way did not end in {limit:?}: not written now");
                 return;
             }
             tokio::time::sleep(Duration::from_millis(5)).await;
@@ -287,7 +291,7 @@ impl Persist {
                 self.cadence.end(id, Some((info.acknowledged_t, w.marks)))
             }
             Outcome::Done(Put::Moved) => self.has_moved(id),
-            Outcome::Done(Put::Diverged) | Outcome::Refused => self.cadence.end(id, None),
+            Outcome::Done(Put::Diverged) | Outcome::Refused => self.cadence.refused(id),
             // an append that arrived or not is told apart by the logs' lengths; a
             // replacement's may happen to equal the logs it replaced
             Outcome::Unknown if w.append => self.cadence.unknown(id, w.marks),

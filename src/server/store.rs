@@ -53,6 +53,8 @@ pub struct Store {
     con: ConnectionManager,
     /// A stored snapshot's lifetime.
     ttl: Duration,
+    /// How long a command may take.
+    timeout: Duration,
     /// The SHA-1 by which Redis knows [`PUT`].
     put_sha: String,
 }
@@ -176,7 +178,17 @@ impl Store {
             .arg(PUT)
             .query_async(&mut con)
             .await?;
-        Ok(Store { con, ttl, put_sha })
+        Ok(Store {
+            con,
+            ttl,
+            timeout,
+            put_sha,
+        })
+    }
+
+    /// How long a command may take before it fails.
+    pub fn timeout(&self) -> Duration {
+        self.timeout
     }
 
     /// Stores writes of vehicles' snapshots, each over the vehicle's previous one (the
@@ -383,6 +395,16 @@ impl Cadence {
         }
     }
 
+    /// A write begun by [`Cadence::begin`] was refused, its logs not where the session
+    /// left them: it is due again at once, to write them anew.
+    pub fn refused(&self, session: &str) {
+        if let Some(w) = self.lock().get_mut(session) {
+            w.busy = false;
+            w.marks = None;
+            w.at = None;
+        }
+    }
+
     /// A write begun by [`Cadence::begin`] may or may not have reached the store (its
     /// round trip failed or timed out): the next write appends as if it had (a write
     /// still queued in Redis when its answer timed out runs all the same), and the
@@ -456,19 +478,22 @@ mod tests {
         assert!(c.begin("a", t0 + Duration::from_secs(2)), "not under way");
         c.end("a", Some((Some(12.5), LogMarks::default())));
         assert!(c.begin("a", t0 + Duration::from_secs(3)));
-        // a refused write keeps what the store had
-        c.end("a", None);
+        // a refused write keeps what the store had, and is due again at once to write
+        // the logs anew
+        c.refused("a");
         assert_eq!(c.stored_t("a"), Some(12.5));
         assert_eq!(
             c.marks("a"),
             None,
             "its logs are unknown: written anew next"
         );
+        assert!(c.begin("a", t0 + Duration::from_millis(3100)), "due again");
+        c.end("a", None);
         // a write skipped (its session was busy) is due again at once, the store's logs
         // as they were
-        assert!(c.begin("a", t0 + Duration::from_secs(4)));
+        assert!(c.begin("a", t0 + Duration::from_millis(4100)));
         c.end("a", Some((Some(13.0), LogMarks::default())));
-        assert!(c.begin("a", t0 + Duration::from_secs(5)));
+        assert!(c.begin("a", t0 + Duration::from_millis(5100)));
         c.skip("a");
         assert_eq!(c.marks("a"), Some(LogMarks::default()));
         assert_eq!(c.stored_t("a"), Some(13.0));
@@ -476,7 +501,7 @@ mod tests {
             c.written_at("a").is_none(),
             "not written: a drain writes it"
         );
-        assert!(c.begin("a", t0 + Duration::from_millis(5100)), "due again");
+        assert!(c.begin("a", t0 + Duration::from_millis(5200)), "due again");
         assert!(c.begin("b", t0), "sessions are their own");
         assert!(c.close("b"), "closed with its write under way");
         c.end("b", Some((Some(1.0), LogMarks::default())));
