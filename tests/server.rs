@@ -1648,6 +1648,30 @@ fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
         r#"{"vehicle_id": "r", "gnss_antenna": {"rpy_rad": [0, 1, 0]}}"#,
     );
     assert_eq!(code, 400, "{json}");
+    assert_eq!(json["error"]["field"], "gnss_antenna.rpy_rad", "{json}");
+    // what gRPC reads from an unset field, written out: unknown, the default, left out
+    let (code, json) = send(
+        "POST",
+        "/v1/sessions",
+        Some("application/json"),
+        r#"{"vehicle_id": "rest-zeros", "gravity_mps2": 0,
+            "vehicle": {"steering_ratio": 0, "track_rear_m": 0},
+            "gnss_antenna": {"position_m": [0, 0, 1], "rpy_rad": [0, 0, 0], "auto": false}}"#,
+    );
+    assert_eq!(code, 201, "{json}");
+    // a client's strings are not echoed whole: a value of the wrong type, an unknown key
+    for body in [
+        format!(
+            r#"{{"vehicle_id": "r", "output_rate_hz": "{}"}}"#,
+            "z".repeat(30_000)
+        ),
+        format!(r#"{{"vehicle_id": "r", "{}": 1}}"#, "k".repeat(30_000)),
+    ] {
+        let (code, json) = send("POST", "/v1/sessions", Some("application/json"), &body);
+        assert_eq!(code, 400, "{json}");
+        let e = json["error"].to_string();
+        assert!(e.len() < 600, "{} bytes: {e}", e.len());
+    }
     // the source named as the gRPC answer names it
     let (code, json) = send(
         "POST",

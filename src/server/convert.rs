@@ -59,21 +59,29 @@ fn antenna(m: Option<&pb::Mount>) -> Result<[f64; 3], ManagerError> {
     let Some(m) = m else {
         return Ok([0.0; 3]);
     };
-    if m.rpy_rad
-        .is_some_and(|r| r.x != 0.0 || r.y != 0.0 || r.z != 0.0)
-    {
+    antenna_mount(arr(m.position_m.as_ref()), arr(m.rpy_rad.as_ref()), m.auto)
+}
+
+/// The antenna's position from a mount message (gRPC's or REST's): a zero rotation and
+/// no `auto` are what an unset field reads, and are taken as left out.
+pub(super) fn antenna_mount(
+    position_m: [f64; 3],
+    rpy_rad: [f64; 3],
+    auto: bool,
+) -> Result<[f64; 3], ManagerError> {
+    if rpy_rad.iter().any(|a| *a != 0.0) {
         return Err(ManagerError::Invalid {
             field: "gnss_antenna.rpy_rad".into(),
             reason: "an antenna is a point: leave its rotation out".into(),
         });
     }
-    if m.auto {
+    if auto {
         return Err(ManagerError::Invalid {
             field: "gnss_antenna.auto".into(),
             reason: "only the IMU's mount is estimated".into(),
         });
     }
-    Ok(arr(m.position_m.as_ref()))
+    Ok(position_m)
 }
 
 /// An open request into what the manager needs (absent mounts: at the CoG, unrotated).

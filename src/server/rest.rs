@@ -182,17 +182,65 @@ pub(super) fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Respo
         .map_err(|e| forbidden(s, e))
 }
 
-/// Parses a JSON body, naming the path of a bad field (`imu[2].accel`).
+/// Parses a JSON body, naming the path of a bad field (`imu[2].accel`). Neither the
+/// path nor the reason echoes a client's string whole: serde quotes a value of the
+/// wrong type and an unknown key in full.
 fn parse<T: serde::de::DeserializeOwned>(body: &Bytes) -> Result<T, ApiError> {
     let de = &mut serde_json::Deserializer::from_slice(body);
     serde_path_to_error::deserialize(de).map_err(|e| {
         let path = e.path().to_string();
         ApiError(
             StatusCode::BAD_REQUEST,
-            if path == "." { String::new() } else { path },
-            e.into_inner().to_string(),
+            if path == "." {
+                String::new()
+            } else {
+                crate::velocity::registry::shown(&path)
+            },
+            elided(&e.into_inner().to_string()),
         )
     })
+}
+
+/// A parser's message with every quoted part (`"..."`, `` `...` ``) cut to 32
+/// characters, and the whole to 400.
+fn elided(message: &str) -> String {
+    const QUOTED: usize = 32;
+    const WHOLE: usize = 400;
+    let mut out = String::new();
+    let mut kept = 0;
+    let mut push = |out: &mut String, c: char| {
+        out.push(c);
+        kept += 1;
+        kept < WHOLE
+    };
+    // inside a quote: its closing character, how many of its characters so far, and
+    // whether the last one was a backslash
+    let mut quote: Option<(char, usize, bool)> = None;
+    for c in message.chars() {
+        let room = match &mut quote {
+            Some((q, n, escaped)) if c == *q && !*escaped => {
+                let cut = *n > QUOTED;
+                quote = None;
+                (!cut || push(&mut out, '…')) && push(&mut out, c)
+            }
+            Some((_, n, escaped)) => {
+                *escaped = c == '\\' && !*escaped;
+                *n += 1;
+                *n > QUOTED || push(&mut out, c)
+            }
+            None => {
+                if c == '"' || c == '`' {
+                    quote = Some((c, 0, false));
+                }
+                push(&mut out, c)
+            }
+        };
+        if !room {
+            out.push('…');
+            break;
+        }
+    }
+    out
 }
 
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
@@ -209,13 +257,26 @@ struct MountJson {
     auto: bool,
 }
 
-/// The GNSS antenna: a point, so a position only.
+/// The GNSS antenna: a point, so a position only (a zero rotation and `auto: false`,
+/// which a proto's mount written out in full carries, are taken as left out).
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct AntennaJson {
     #[serde(default, deserialize_with = "vec3")]
     #[schema(schema_with = lever_arm)]
     position_m: [f64; 3],
+    /// Zeros only.
+    #[serde(default, deserialize_with = "vec3")]
+    #[schema(schema_with = no_rotation)]
+    rpy_rad: [f64; 3],
+    /// `false` only.
+    #[serde(default)]
+    auto: bool,
+}
+
+/// An antenna's rotation: three zeros.
+fn no_rotation() -> utoipa::openapi::schema::Array {
+    vec3_schema(0.0, 0.0, "zero: an antenna is a point")
 }
 
 /// The schema of three numbers within ±`max` (`min_abs`: each at least that).
@@ -274,18 +335,22 @@ fn vec3<'de, D: serde::Deserializer<'de>>(d: D) -> Result<[f64; 3], D::Error> {
 #[derive(Debug, Deserialize, Default, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 struct VehicleJson {
-    /// 0 (unknown) or 0.5 .. 20 m.
+    /// 0 or absent (unknown), or 0.5 .. 20 m.
+    #[serde(default)]
     #[schema(minimum = 0.0, maximum = 20.0)]
     wheelbase_m: f64,
-    /// 0 (unknown) or up to the wheelbase.
+    /// 0 or absent (unknown), or up to the wheelbase.
+    #[serde(default)]
     #[schema(minimum = 0.0, maximum = 20.0)]
     cog_to_front_axle_m: f64,
+    /// 0 or absent (unknown: the kinematic source needs it), or 1 .. 50.
     #[serde(default)]
-    #[schema(minimum = 1.0, maximum = 50.0)]
+    #[schema(minimum = 0.0, maximum = 50.0)]
     steering_ratio: Option<f64>,
-    /// Rear track width (m), where known (a bundle with derived channels may need it).
+    /// Rear track width (m): 0 or absent (unknown: a bundle with derived channels may
+    /// need it), or 0.3 .. 5.
     #[serde(default)]
-    #[schema(minimum = 0.3, maximum = 5.0)]
+    #[schema(minimum = 0.0, maximum = 5.0)]
     track_rear_m: Option<f64>,
 }
 
@@ -324,8 +389,9 @@ struct OpenJson {
     #[serde(default)]
     #[schema(minimum = 0.0, maximum = 1000.0)]
     output_rate_hz: f64,
+    /// m/s²: 0 or absent (9.80665), or between 9 and 10.5.
     #[serde(default)]
-    #[schema(exclusive_minimum = 9.0, exclusive_maximum = 10.5)]
+    #[schema(minimum = 0.0, exclusive_maximum = 10.5)]
     gravity_mps2: Option<f64>,
     /// navigation (default), tactical, automotive, consumer.
     #[serde(default)]
@@ -552,19 +618,28 @@ fn open_spec(o: OpenJson) -> Result<OpenSpec, ApiError> {
         imu_rpy: o.imu.as_ref().map_or([0.0; 3], |m| m.rpy_rad),
         mount_auto: o.imu.as_ref().map(|m| m.auto),
         imu_grade: crate::server::convert::grade(&o.imu_grade).map_err(ApiError::from)?,
-        antenna: o.gnss_antenna.position_m,
+        antenna: crate::server::convert::antenna_mount(
+            o.gnss_antenna.position_m,
+            o.gnss_antenna.rpy_rad,
+            o.gnss_antenna.auto,
+        )
+        .map_err(ApiError::from)?,
         geometry: Geometry {
             wheelbase_m: o.vehicle.wheelbase_m,
             cog_to_front_axle_m: o.vehicle.cog_to_front_axle_m,
-            steering_ratio: o.vehicle.steering_ratio,
-            track_rear_m: o.vehicle.track_rear_m,
+            // 0 is unknown, as in the proto (where 0 is also what an unset field reads)
+            steering_ratio: o.vehicle.steering_ratio.filter(|v| *v != 0.0),
+            track_rear_m: o.vehicle.track_rear_m.filter(|v| *v != 0.0),
         },
         origin: o.origin.map(|g| Geodetic {
             lat_deg: g.lat_deg,
             lon_deg: g.lon_deg,
             alt_m: g.alt_m,
         }),
-        gravity: o.gravity_mps2.unwrap_or(crate::units::G),
+        gravity: o
+            .gravity_mps2
+            .filter(|g| *g != 0.0)
+            .unwrap_or(crate::units::G),
         output_rate_hz: o.output_rate_hz,
         snapshot: {
             use base64::Engine;
@@ -1054,6 +1129,29 @@ mod tests {
     /// The OpenAPI document's bounds are the ones the server checks (`sensors::LIMITS`,
     /// `OpenSpec::validate`): written twice, they are kept equal here, so that a
     /// schema-invalid request is refused and the schema promises nothing it refuses.
+    #[test]
+    fn a_parsers_message_keeps_its_words_and_cuts_the_clients() {
+        let long = "a".repeat(1000);
+        let m = elided(&format!(
+            "invalid type: string \"{long}\", expected f64 at line 1 column 1020"
+        ));
+        assert_eq!(
+            m,
+            format!(
+                "invalid type: string \"{}…\", expected f64 at line 1 column 1020",
+                "a".repeat(32)
+            )
+        );
+        // an escaped quote does not end the quote; a backticked key is cut the same way
+        let m = elided(&format!("unknown field `{long}`, expected `vehicle_id`"));
+        assert!(m.ends_with("…`, expected `vehicle_id`"), "{m}");
+        let m = elided(&format!("string \"\\\"{long}\" and more"));
+        assert!(m.ends_with("…\" and more"), "{m}");
+        // short messages are left as they are; a long one is cut whole
+        assert_eq!(elided("missing field `t`"), "missing field `t`");
+        assert_eq!(elided(&"w ".repeat(1000)).chars().count(), 401);
+    }
+
     #[test]
     fn the_documents_bounds_are_the_servers() {
         let doc = serde_json::to_value(<ApiDoc as utoipa::OpenApi>::openapi()).expect("json");
