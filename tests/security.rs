@@ -224,6 +224,13 @@ fn over_tls_a_vehicles_token_reaches_its_own_sessions_only() {
             .expect_err("another vehicle");
         assert_eq!(e.code(), Code::PermissionDenied, "{e}");
         assert!(e.message().starts_with("vehicle_id: "), "{e}");
+        // a malformed id is refused as malformed, whoever asks (as over REST)
+        let e = a
+            .create_session(open("car-a\n"))
+            .await
+            .expect_err("a control character");
+        assert_eq!(e.code(), Code::InvalidArgument, "{e}");
+        assert!(e.message().starts_with("vehicle_id"), "{e}");
         let sa = a
             .create_session(open("car-a"))
             .await

@@ -285,7 +285,11 @@ async fn drive_stream(
         }
         let reply = match msg.message {
             Some(In::Open(o)) => {
-                let spec = match convert::open_spec(&o) {
+                // a malformed id is the request's fault, whoever asks (as over REST)
+                let spec = match convert::open_spec(&o).and_then(|spec| {
+                    crate::session::check_vehicle_id(&spec.vehicle_id)?;
+                    Ok(spec)
+                }) {
                     Ok(spec) => spec,
                     Err(e) => return end(status(e)).await,
                 };
@@ -385,6 +389,8 @@ impl pb::localization_server::Localization for Localization {
             self.open_allowed()?;
             self.fits(request.get_ref())?;
             let spec = convert::open_spec(request.get_ref()).map_err(status)?;
+            // a malformed id is the request's fault, whoever asks (as over REST)
+            crate::session::check_vehicle_id(&spec.vehicle_id).map_err(status)?;
             caller
                 .may_act_for(&spec.vehicle_id, "vehicle_id")
                 .map_err(|e| denied(self.guard.forbidden(e)))?;
