@@ -418,6 +418,8 @@ fn the_rest_flow_end_to_end() {
         Some(o.state.p.x),
         "REST gives the offline pose"
     );
+    // the kinematic source's velocity is the body frame's, as gRPC says
+    assert_eq!(pose["virtual_velocity"]["frame"], "body", "{pose}");
 
     let mut r = agent
         .get(&format!("{http}/v1/sessions/{id}"))

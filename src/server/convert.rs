@@ -8,7 +8,6 @@ use crate::geo::Geodetic;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
 use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, Start, VehicleCalibration};
 use crate::units;
-use crate::velocity::VelocityFrame;
 use crate::velocity::registry::Geometry;
 
 use super::proto as pb;
@@ -281,11 +280,7 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
                 aleatoric_y: parts.map_or(0.0, |p| p.aleatoric.y),
                 epistemic_x: parts.map_or(0.0, |p| p.epistemic.x),
                 epistemic_y: parts.map_or(0.0, |p| p.epistemic.y),
-                frame: match e.frame {
-                    VelocityFrame::Horizontal => "horizontal",
-                    VelocityFrame::Body => "body",
-                }
-                .into(),
+                frame: e.frame.name().into(),
             }
         }),
         status: Some(pb::Status {

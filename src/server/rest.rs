@@ -582,6 +582,7 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "t": e.t, "v": [e.v.x, e.v.y], "var": [e.var.x, e.var.y],
             "aleatoric": e.parts.map(|p| [p.aleatoric.x, p.aleatoric.y]),
             "epistemic": e.parts.map(|p| [p.epistemic.x, p.epistemic.y]),
+            "frame": e.frame.name(),
         })),
         "status": {
             "since_gnss_s": r.since_gnss,

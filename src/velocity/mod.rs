@@ -33,6 +33,16 @@ pub enum VelocityFrame {
     Body,
 }
 
+impl VelocityFrame {
+    /// Its name on the wire: `horizontal` or `body`.
+    pub fn name(self) -> &'static str {
+        match self {
+            VelocityFrame::Horizontal => "horizontal",
+            VelocityFrame::Body => "body",
+        }
+    }
+}
+
 /// One velocity estimate of the CoG.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct VelocityEstimate {
