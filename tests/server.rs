@@ -319,6 +319,18 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     assert!(text.contains("\"field\":\"imu.position_m\""), "{text}");
     let (code, text) = post("/v1/sessions/s999999/samples", "{}");
     assert_eq!(code, 404, "{text}");
+    // a bad sample named by its path in the body, not the proto's
+    let (code, text) = post("/v1/sessions", r#"{"vehicle_id": "rest-bad-sample"}"#);
+    assert_eq!(code, 201, "{text}");
+    let opened: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let sid = opened["session_id"].as_str().expect("session_id");
+    let (code, text) = post(
+        &format!("/v1/sessions/{sid}/samples"),
+        r#"{"imu": [{"t": 1, "accel": [0, 0, 9.8], "gyro": [0, 0, 0]},
+                    {"t": 1.01, "accel": [1e9, 0, 9.8], "gyro": [0, 0, 0]}]}"#,
+    );
+    assert_eq!(code, 400, "{text}");
+    assert!(text.contains("\"field\":\"imu[1].accel[0]\""), "{text}");
     let big = format!(
         "{{\"imu\": [{}]}}",
         vec!["{\"t\": 1, \"accel\": [0,0,9.8], \"gyro\": [0,0,0]}"; 2_000].join(",")

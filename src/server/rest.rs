@@ -94,7 +94,7 @@ impl From<ManagerError> for ApiError {
         };
         match e {
             ManagerError::Invalid { field, reason } => ApiError(code, field, reason),
-            ManagerError::Batch(b) => ApiError(code, b.field, b.reason),
+            ManagerError::Batch(b) => ApiError(code, body_path(&b.field), b.reason),
             ManagerError::NotFound(id) => ApiError(
                 code,
                 "session_id".into(),
@@ -180,6 +180,22 @@ pub(super) fn may_touch(s: &Rest, caller: &Caller, id: &str) -> Result<(), Respo
     caller
         .may_act_for(&vehicle, "session_id")
         .map_err(|e| forbidden(s, e))
+}
+
+/// A batch's field as the shared checks name it, after the proto
+/// (`samples.imu[3].accel.x`), as the path in a REST body (`imu[3].accel[0]`): no
+/// `samples` around the streams, vectors as arrays. The batch as a whole stays
+/// `samples`.
+fn body_path(field: &str) -> String {
+    let Some(path) = field.strip_prefix("samples.") else {
+        return field.to_string();
+    };
+    for (axis, index) in [(".x", "[0]"), (".y", "[1]"), (".z", "[2]")] {
+        if let Some(vector) = path.strip_suffix(axis) {
+            return format!("{vector}{index}");
+        }
+    }
+    path.to_string()
 }
 
 /// Parses a JSON body, naming the path of a bad field (`imu[2].accel`). Neither the
@@ -1130,6 +1146,20 @@ mod tests {
     /// The OpenAPI document's bounds are the ones the server checks (`sensors::LIMITS`,
     /// `OpenSpec::validate`): written twice, they are kept equal here, so that a
     /// schema-invalid request is refused and the schema promises nothing it refuses.
+    #[test]
+    fn a_batchs_fields_are_named_as_the_body_has_them() {
+        for (shared, body) in [
+            ("samples.imu[3].accel.x", "imu[3].accel[0]"),
+            ("samples.gnss[0].sigma.z", "gnss[0].sigma[2]"),
+            ("samples.gnss[0].sigma", "gnss[0].sigma"),
+            ("samples.onboard[1].t", "onboard[1].t"),
+            ("samples.external_velocity[2].vx", "external_velocity[2].vx"),
+            ("samples", "samples"),
+        ] {
+            assert_eq!(body_path(shared), body);
+        }
+    }
+
     #[test]
     fn a_parsers_message_keeps_its_words_and_cuts_the_clients() {
         let long = "a".repeat(1000);
