@@ -487,11 +487,9 @@ impl pb::localization_server::Localization for Localization {
         timed("ListSessions", async {
             // a vehicle sees its own sessions; operators every vehicle's
             let caller = self.admit(&request)?;
-            let sessions = self
-                .manager
-                .list_of(caller.vehicle())
+            let sessions = super::listed(&self.manager, &caller)
+                .await
                 .iter()
-                .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
                 .map(convert::info)
                 .collect();
             Ok(Response::new(pb::ListSessionsResponse { sessions }))

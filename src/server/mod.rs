@@ -893,6 +893,16 @@ async fn unblocked<T: Send + 'static>(
     if !manager.is_busy(id) {
         return call(manager);
     }
+    blocking(manager, call).await
+}
+
+/// Runs a call on the blocking pool: one that may wait on sessions' locks (a list, a
+/// resumed open) or restore a snapshot, which on an async worker, shared by every
+/// vehicle's requests, would hold them all up behind one busy session.
+async fn blocking<T: Send + 'static>(
+    manager: &Arc<SessionManager>,
+    call: impl FnOnce(&SessionManager) -> Result<T, crate::session::ManagerError> + Send + 'static,
+) -> Result<T, crate::session::ManagerError> {
     let manager = manager.clone();
     tokio::task::spawn_blocking(move || call(&manager))
         .await
@@ -901,6 +911,21 @@ async fn unblocked<T: Send + 'static>(
                 "a session's task: {e}"
             )))
         })
+}
+
+/// The live sessions a caller may see (a vehicle's token its own vehicle's), off the
+/// async workers (see [`blocking`]).
+async fn listed(
+    manager: &Arc<SessionManager>,
+    caller: &auth::Caller,
+) -> Vec<crate::session::SessionInfo> {
+    let vehicle = caller.vehicle().map(str::to_string);
+    let all = blocking(manager, move |m| Ok(m.list_of(vehicle.as_deref())))
+        .await
+        .unwrap_or_default();
+    all.into_iter()
+        .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
+        .collect()
 }
 
 #[cfg(test)]
@@ -973,12 +998,21 @@ mod tests {
                         unblocked(&m, &a, move |m| m.with(&id, |s| s.info().vehicle_id)).await
                     }
                 });
+                // a list, which reads every session, a's among them
+                let listing = tokio::spawn({
+                    let m = m.clone();
+                    async move { listed(&m, &auth::Caller::Anonymous(None)).await.len() }
+                });
                 tokio::time::sleep(Duration::from_millis(200)).await;
                 let other =
                     tokio::spawn(async move { push(&m, &b, vec![(0, imu(0.01))]).await.is_ok() });
                 let _ = done.send(other.await.ok());
                 let read = reading.await.ok().and_then(Result::ok);
-                waiting.await.ok().filter(|_| read.as_deref() == Some("a"))
+                let both = listing.await.ok() == Some(2);
+                waiting
+                    .await
+                    .ok()
+                    .filter(|_| read.as_deref() == Some("a") && both)
             })
         });
         let b_pushed = finished.recv_timeout(Duration::from_secs(60));
@@ -987,7 +1021,7 @@ mod tests {
         let _ = release.0.send(());
         holder.join().expect("holder");
         assert_eq!(b_pushed, Ok(Some(true)), "b waited on a's session");
-        // and a's batch went in, and its read was answered, once a was free
+        // and a's batch went in, and its read and the list were answered, once a was free
         assert_eq!(driver.join().expect("driver"), Some(true));
     }
 }

@@ -95,8 +95,13 @@ impl Persist {
     ) -> Result<SessionInfo, ManagerError> {
         // an id no session may have is asked of no store
         crate::session::check_vehicle_id(&spec.vehicle_id)?;
+        // a resumed open waits on its busy session, and a restore decodes a snapshot:
+        // neither on an async worker
+        let open_as = |spec: OpenSpec, owner: Option<(String, usize)>| {
+            super::blocking(&self.manager, move |m| m.open_as(spec, owner))
+        };
         let Some(store) = &self.store else {
-            return self.manager.open_as(spec, owner);
+            return open_as(spec, owner).await;
         };
         let (vehicle, fresh) = (spec.vehicle_id.clone(), spec.fresh);
         if !spec.fresh_calibration {
@@ -137,13 +142,13 @@ impl Persist {
             snapshot: Vec::new(),
             ..spec.clone()
         });
-        let opened = match (self.manager.open_as(spec, owner.clone()), retry) {
+        let opened = match (open_as(spec, owner.clone()).await, retry) {
             (Err(ManagerError::Invalid { field, reason }), Some(spec)) if field == "snapshot" => {
                 tracing::warn!(
                     "{vehicle}: its stored snapshot does not load here ({reason}): opening anew"
                 );
                 super::metrics::store_load("unusable");
-                self.manager.open_as(spec, owner)
+                open_as(spec, owner).await
             }
             (out, retry) => {
                 if retry.is_some() && out.is_ok() {

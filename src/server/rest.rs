@@ -881,11 +881,9 @@ async fn vehicle_calibration(
 #[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`"), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     // a vehicle sees its own sessions; operators every vehicle's
-    let sessions: Vec<Value> = s
-        .manager
-        .list_of(caller.vehicle())
+    let sessions: Vec<Value> = super::listed(&s.manager, &caller)
+        .await
         .iter()
-        .filter(|i| caller.may_act_for(&i.vehicle_id, "").is_ok())
         .map(info)
         .collect();
     axum::Json(json!({ "sessions": sessions })).into_response()
