@@ -164,6 +164,30 @@ fn a_replay_with_nothing_to_stream_is_an_error_before_any_connection() {
     );
 }
 
+#[test]
+fn a_replays_flags_out_of_range_are_refused_by_name_not_by_a_panic() {
+    let drive = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000");
+    for (flag, value) in [
+        ("--batch-ms", "0.0001"),
+        ("--speed", "1e-300"),
+        ("--speed", "NaN"),
+        ("--reconnect-timeout-s", "-1"),
+        ("--stagger-s", "1e300"),
+        ("--seconds", "NaN"),
+        ("--resend-buffer-s", "-5"),
+    ] {
+        let (o, _, stderr) = run(bin()
+            .args(["replay", "--server", "http://127.0.0.1:9", "--drive"])
+            .arg(&drive)
+            .arg(format!("{flag}={value}")));
+        assert!(!o.status.success(), "{flag} {value}");
+        assert!(
+            stderr.contains(flag) && !stderr.contains("panicked"),
+            "{flag} {value}: {stderr}"
+        );
+    }
+}
+
 // ---- Every flag of `driftless drive import revsted`, and its effect. ----
 
 use driftless::drive::Drive;

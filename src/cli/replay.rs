@@ -517,11 +517,34 @@ async fn vehicle(
 /// Streams the drive and prints the report.
 pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.vehicles >= 1, "--vehicles must be at least 1");
-    anyhow::ensure!(args.batch_ms > 0.0, "--batch-ms must be > 0");
-    anyhow::ensure!(args.speed >= 0.0, "--speed must be >= 0");
+    // a batch under a millisecond is not a vehicle's, and below the spacing of a Unix
+    // clock's floats it would never end
+    anyhow::ensure!(
+        args.batch_ms.is_finite() && (1.0..=60_000.0).contains(&args.batch_ms),
+        "--batch-ms must be within 1 .. 60000"
+    );
+    // 0: as fast as the server answers; otherwise a real-time factor whose waits are
+    // durations (a drive of days at 1e-6 would be one)
+    anyhow::ensure!(
+        args.speed == 0.0 || (args.speed.is_finite() && (1e-3..=1e6).contains(&args.speed)),
+        "--speed must be 0 (as fast as answered) or within 0.001 .. 1e6"
+    );
     anyhow::ensure!(
         args.warmup_s.is_finite() && args.warmup_s >= 0.0,
         "--warmup-s must be >= 0"
+    );
+    anyhow::ensure!(
+        args.reconnect_timeout_s.is_finite()
+            && (0.0..=86_400.0).contains(&args.reconnect_timeout_s),
+        "--reconnect-timeout-s must be within 0 .. 86400"
+    );
+    anyhow::ensure!(
+        args.resend_buffer_s.is_finite() && args.resend_buffer_s >= 0.0,
+        "--resend-buffer-s must be >= 0"
+    );
+    anyhow::ensure!(
+        args.seconds.is_none_or(|s| s.is_finite() && s > 0.0),
+        "--seconds must be > 0"
     );
     let drive = Drive::load(&args.drive)?;
     let samples = drive.samples();
@@ -578,8 +601,8 @@ pub fn run(args: ReplayArgs) -> anyhow::Result<()> {
     let outage_windows = Arc::new(outages.clone());
     let stagger = args.stagger_s.unwrap_or(args.batch_ms / 1e3);
     anyhow::ensure!(
-        stagger.is_finite() && stagger >= 0.0,
-        "--stagger-s must be >= 0"
+        stagger.is_finite() && (0.0..=86_400.0).contains(&stagger),
+        "--stagger-s must be within 0 .. 86400"
     );
     let started = Instant::now();
     let rt = tokio::runtime::Builder::new_multi_thread()

@@ -296,8 +296,15 @@ impl ServeConfig {
         if self.max_vehicles == 0 {
             return bad("max_vehicles", "must be at least 1");
         }
-        if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
-            return bad("idle_timeout_s", "must be > 0");
+        // bounded: each becomes a Duration, which a huge float cannot be
+        if !(self.idle_timeout_s.is_finite()
+            && self.idle_timeout_s > 0.0
+            && self.idle_timeout_s <= 30.0 * 86_400.0)
+        {
+            return bad(
+                "idle_timeout_s",
+                "must be > 0 and at most 30 days (2592000 s)",
+            );
         }
         if !(self.reorder_window_s.is_finite() && (0.0..=10.0).contains(&self.reorder_window_s)) {
             return bad("reorder_window_s", "must be within 0 .. 10 s");
@@ -346,8 +353,8 @@ impl ServeConfig {
         if !(self.shutdown_delay_s.is_finite() && (0.0..=60.0).contains(&self.shutdown_delay_s)) {
             return bad("shutdown_delay_s", "must be within 0 .. 60 s");
         }
-        if !(self.shutdown_grace_s.is_finite() && self.shutdown_grace_s >= 0.0) {
-            return bad("shutdown_grace_s", "must be >= 0");
+        if !(self.shutdown_grace_s.is_finite() && (0.0..=3600.0).contains(&self.shutdown_grace_s)) {
+            return bad("shutdown_grace_s", "must be within 0 .. 3600 s");
         }
         if !(self.snapshot_every_s.is_finite() && (0.05..=3600.0).contains(&self.snapshot_every_s))
         {
@@ -931,6 +938,33 @@ async fn listed(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn durations_a_configuration_gives_are_bounded() {
+        assert!(ServeConfig::default().check().is_ok());
+        for (key, set) in [
+            (
+                "idle_timeout_s",
+                (|c: &mut ServeConfig| c.idle_timeout_s = 1e20) as fn(&mut _),
+            ),
+            ("idle_timeout_s", |c| c.idle_timeout_s = f64::NAN),
+            ("shutdown_grace_s", |c| c.shutdown_grace_s = 1e20),
+            ("shutdown_grace_s", |c| c.shutdown_grace_s = -1.0),
+        ] {
+            let mut c = ServeConfig::default();
+            set(&mut c);
+            let e = c.check().expect_err("refused").to_string();
+            assert!(e.contains(key), "{e}");
+            // what the server makes of the ones it accepts
+            let mut ok = ServeConfig::default();
+            (ok.idle_timeout_s, ok.shutdown_grace_s) = (30.0 * 86_400.0, 3600.0);
+            assert!(ok.check().is_ok());
+            let _ = (
+                Duration::from_secs_f64(ok.idle_timeout_s),
+                Duration::from_secs_f64(ok.shutdown_grace_s),
+            );
+        }
+    }
 
     #[tokio::test]
     async fn accepted_grpc_connections_have_nagle_off() {

@@ -247,19 +247,24 @@ impl Mamba {
             ));
         }
         let h = &meta.hyper;
+        // sizes a file says: bounded before any product or allocation is made of them
         let need = |v: Option<usize>, field: &str| {
-            v.filter(|x| *x > 0).ok_or_else(|| {
+            v.filter(|x| (1..=MAX_SIZE).contains(x)).ok_or_else(|| {
                 ModelError::invalid(
                     format!("{}/model.json: hyper.{field}", bundle.origin),
-                    "missing or zero",
+                    format!("missing, zero or over {MAX_SIZE}"),
                 )
             })
         };
-        let (m, d) = (meta.inputs.channels.len(), h.d_model);
+        let (m, d) = (
+            meta.inputs.channels.len(),
+            need(Some(h.d_model), "d_model")?,
+        );
         let n = need(h.d_state, "d_state")?;
         let k = need(h.d_conv, "d_conv")?;
         let di = need(h.d_inner, "d_inner")?;
         let r = need(h.dt_rank, "dt_rank")?;
+        need(Some(h.n_layers), "n_layers")?;
         let bytes = bundle.weights.as_deref().ok_or_else(|| {
             ModelError::invalid(format!("{}/weights.safetensors", bundle.origin), "missing")
         })?;
@@ -269,7 +274,8 @@ impl Mamba {
                 e.to_string(),
             )
         })?;
-        let mut layers = Vec::with_capacity(h.n_layers);
+        // grown as the layers' tensors are found, not as the file says
+        let mut layers = Vec::new();
         for l in 0..h.n_layers {
             let p = |name: &str| format!("layers.{l}.{name}");
             let a_log = tensor(&st, &p("mixer.A_log"), &[di, n])?;
@@ -291,6 +297,20 @@ impl Mamba {
             let v = tensor(&st, name, &[2])?;
             Ok([v[0], v[1]])
         };
+        let norm_std = tensor(&st, "norm_std", &[m])?;
+        if norm_std.iter().any(|s| s.is_nan() || *s <= 0.0) {
+            return Err(ModelError::invalid(
+                format!("{}/weights.safetensors: norm_std", bundle.origin),
+                "every input's spread must be above 0 (the inputs are divided by it)",
+            ));
+        }
+        let out_scale = pair("out_scale")?;
+        if out_scale.contains(&0.0) {
+            return Err(ModelError::invalid(
+                format!("{}/weights.safetensors: out_scale", bundle.origin),
+                "a zero scale leaves the output without its units",
+            ));
+        }
         Ok(Mamba {
             m,
             d,
@@ -299,13 +319,13 @@ impl Mamba {
             r,
             k,
             norm_mean: tensor(&st, "norm_mean", &[m])?,
-            norm_std: tensor(&st, "norm_std", &[m])?,
+            norm_std,
             up_w: matrix(&st, "up.weight", d, m)?,
             up_b: tensor(&st, "up.bias", &[d])?,
             layers,
             head_w: matrix(&st, "head.weight", 8, d)?,
             head_b: tensor(&st, "head.bias", &[8])?,
-            out_scale: pair("out_scale")?,
+            out_scale,
             out_offset: pair("out_offset")?,
         })
     }
@@ -664,6 +684,11 @@ fn update(h: &mut [f32], a: &[f32], b: &[f32], delta: f32, du: f32) {
     }
 }
 
+/// The largest size (`d_model`, `d_state`, ..., `n_layers`) a bundle may say: far
+/// beyond any model a vehicle's step could run in time, and small enough that no
+/// product of two of them overflows.
+const MAX_SIZE: usize = 1 << 16;
+
 /// The state size of the paper (and of every bundle so far), which [`scan16`] unrolls.
 const STATE: usize = 16;
 
@@ -949,6 +974,46 @@ mod tests {
         duy: (&[f32], &[f32], &mut [f32]),
     ) {
         scan16::<true>(layer, ssm, bc, duy);
+    }
+
+    #[test]
+    fn sizes_and_spreads_a_file_gets_wrong_are_refused_by_name() {
+        // a model.json's size: refused before anything is allocated for it
+        let mut b = Bundle::embedded();
+        b.meta.hyper.n_layers = 1 << 60;
+        let e = Mamba::from_bundle(&b)
+            .expect_err("too many layers")
+            .to_string();
+        assert!(e.contains("hyper.n_layers"), "{e}");
+        let mut b = Bundle::embedded();
+        b.meta.hyper.d_inner = Some(usize::MAX / 2 + 1);
+        let e = Mamba::from_bundle(&b).expect_err("too wide").to_string();
+        assert!(e.contains("hyper.d_inner"), "{e}");
+        // an input spread of zero, which every input is divided by
+        let bundle = Bundle::embedded();
+        let st = SafeTensors::deserialize(bundle.weights.as_deref().expect("weights"))
+            .expect("safetensors");
+        let mut std: Vec<f32> = st
+            .tensor("norm_std")
+            .expect("norm_std")
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        std[0] = 0.0;
+        let bytes: Vec<u8> = std.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let mut tensors: Vec<(String, TensorView<'_>)> = st.tensors();
+        for (name, view) in tensors.iter_mut() {
+            if name == "norm_std" {
+                *view = TensorView::new(Dtype::F32, vec![std.len()], &bytes).expect("view");
+            }
+        }
+        let mut b = bundle.clone();
+        b.weights = Some(Cow::Owned(
+            safetensors::serialize(tensors, None).expect("serialize"),
+        ));
+        let e = Mamba::from_bundle(&b).expect_err("zero spread").to_string();
+        assert!(e.contains("norm_std"), "{e}");
     }
 
     #[test]
