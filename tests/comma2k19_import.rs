@@ -153,3 +153,56 @@ fn a_dbc_folder_without_a_known_car_is_refused_by_name() {
         .to_string();
     assert!(e.contains("not a comma2k19 segment"), "{e}");
 }
+
+/// A copy of `from` (a folder tree) under `to`.
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).expect("mkdir");
+    for entry in std::fs::read_dir(from).expect("read_dir") {
+        let entry = entry.expect("entry");
+        let target = to.join(entry.file_name());
+        if entry.file_type().expect("type").is_dir() {
+            copy_tree(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).expect("copy");
+        }
+    }
+}
+
+/// A `.npy` of float64 rows of `cols` columns.
+fn write_rows(path: &Path, values: &[f64], cols: usize) {
+    let header = format!(
+        "{{'descr': '<f8', 'fortran_order': False, 'shape': ({}, {cols}), }}",
+        values.len() / cols
+    );
+    let mut h = header.into_bytes();
+    while !(10 + h.len() + 1).is_multiple_of(64) {
+        h.push(b' ');
+    }
+    h.push(b'\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend(u16::try_from(h.len()).expect("short header").to_le_bytes());
+    out.extend(h);
+    for v in values {
+        out.extend(v.to_le_bytes());
+    }
+    std::fs::write(path, out).expect("write");
+}
+
+#[test]
+fn a_reference_pose_that_is_not_one_is_refused_by_row() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let seg = dir.path().join("segment");
+    copy_tree(&segment(), &seg);
+    let path = seg.join("global_pose/frame_orientations");
+    let mut q = npy::f64_rows(&path, 4).expect("orientations");
+    // a zero quaternion (and, below, a NaN): nalgebra's rotation of it never converged
+    q[4..8].fill(0.0);
+    write_rows(&path, &q, 4);
+    let opts = ImportOptions::new("x", data().join("dbc"));
+    let e = comma2k19::import(&seg, &opts).unwrap_err().to_string();
+    assert!(e.contains("global_pose: row 1"), "{e}");
+    q[4..8].copy_from_slice(&[f64::NAN, 0.0, 0.0, 1.0]);
+    write_rows(&path, &q, 4);
+    let e = comma2k19::import(&seg, &opts).unwrap_err().to_string();
+    assert!(e.contains("global_pose: row 1"), "{e}");
+}

@@ -549,6 +549,14 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
         lon_deg: g_v[1],
         alt_m: g_v[4],
     };
+    // the frame of every other array: a NaN here would make each rotation NaN (and
+    // nalgebra's re-orthogonalisation of a NaN matrix never ends)
+    if !(first.lat_deg.abs() <= 90.0 && first.lon_deg.abs() <= 180.0 && first.alt_m.is_finite()) {
+        return Err(ImportError::Invalid(format!(
+            "GNSS: the first fix ({}, {}, {}) is not a place on Earth",
+            first.lat_deg, first.lon_deg, first.alt_m
+        )));
+    }
     let frame = EnuFrame::new(first);
     let mut gnss: Vec<GnssSample> = Vec::with_capacity(g_t.len());
     let mut latency = Vec::new();
@@ -782,6 +790,18 @@ fn reference(
     let ecef_to_enu = frame.ecef_to_enu();
     let mut out = Vec::with_capacity(n);
     for i in 0..n {
+        let row = [
+            &p[3 * i..3 * i + 3],
+            &v[3 * i..3 * i + 3],
+            &q[4 * i..4 * i + 4],
+        ];
+        let norm = row[2].iter().map(|x| x * x).sum::<f64>().sqrt();
+        if row.iter().any(|r| r.iter().any(|x| !x.is_finite())) || norm <= 1e-6 {
+            return Err(ImportError::Invalid(format!(
+                "global_pose: row {i} is not a pose (a number not finite, or a zero \
+                 orientation quaternion)"
+            )));
+        }
         let pos = frame.ecef_to_enu_point(&Vector3::new(p[3 * i], p[3 * i + 1], p[3 * i + 2]));
         let vel = ecef_to_enu * Vector3::new(v[3 * i], v[3 * i + 1], v[3 * i + 2]);
         let qd = UnitQuaternion::from_quaternion(Quaternion::new(
