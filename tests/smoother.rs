@@ -51,6 +51,19 @@ fn the_smoothed_velocity_is_closer_to_the_truth_than_the_filtered_one() {
         // a learned source's error is ~0.1 m/s: the target must be far better than that
         assert!(check.smoothed_rmse[k] < 0.01, "{:?}", check.smoothed_rmse);
     }
+    // a truth of one sample, at a mark's time, has nothing to compare between
+    let mut one = drive.clone();
+    let at = rows[10].t;
+    one.truth = drive
+        .truth
+        .as_ref()
+        .map(|t| t.iter().filter(|s| s.t == at).copied().take(1).collect());
+    assert_eq!(
+        one.truth.as_ref().map(Vec::len),
+        Some(1),
+        "a truth sample at {at}"
+    );
+    assert!(check_against_truth(&one, &rows).is_none());
 }
 
 #[test]

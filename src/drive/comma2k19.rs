@@ -306,7 +306,7 @@ impl RawCan {
         }
         let Some(bus) = per_bus
             .into_iter()
-            .max_by_key(|(b, n)| (*n, -*b))
+            .max_by_key(|(b, n)| (*n, std::cmp::Reverse(*b)))
             .map(|(b, _)| b)
         else {
             return Vec::new();

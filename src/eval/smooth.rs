@@ -111,9 +111,9 @@ pub struct SmootherCheck {
 }
 
 /// Compares `smoothed` with the truth's horizontal velocity (linear between its
-/// samples); `None` without a truth or marks inside it.
+/// samples); `None` without a truth of two samples or more, or marks inside it.
 pub fn check_against_truth(drive: &Drive, smoothed: &[SmoothedVelocity]) -> Option<SmootherCheck> {
-    let truth = drive.truth.as_deref()?;
+    let truth = drive.truth.as_deref().filter(|t| t.len() >= 2)?;
     let (first, last) = (truth.first()?.t, truth.last()?.t);
     let mut n = 0usize;
     let (mut se_s, mut se_f, mut inside) = ([0.0; 2], [0.0; 2], [0usize; 2]);
