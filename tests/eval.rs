@@ -680,3 +680,35 @@ fn eval_calibrated_by_vehicle_starts_a_vehicles_drive_from_its_drive_before() {
         "the second drive started calibrated"
     );
 }
+
+#[test]
+fn a_drive_the_server_would_not_open_is_not_evaluated() {
+    use driftless::eval::{EvalConfig, evaluate};
+    let dir = tempfile::tempdir().expect("tmp");
+    let drive = dir.path().join("sim-s21-000");
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/drives/sim-s21-000");
+    std::fs::create_dir_all(&drive).expect("mkdir");
+    for entry in std::fs::read_dir(&fixture).expect("fixture") {
+        let entry = entry.expect("entry");
+        if entry.file_type().expect("type").is_file() {
+            std::fs::copy(entry.path(), drive.join(entry.file_name())).expect("copy");
+        }
+    }
+    // the CoG behind the rear axle: a kinematic source would flip v_y's sign
+    let meta = drive.join("drive.json");
+    let mut json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&meta).expect("read")).expect("json");
+    json["vehicle"]["cog_to_front_axle_m"] = serde_json::json!(4.0);
+    std::fs::write(&meta, json.to_string()).expect("write");
+    let mut config = EvalConfig::standard(vec!["kinematic".into()]);
+    (config.outages, config.scenarios, config.converge) = (vec![30.0], 1, 10.0);
+    config.velocity_table = false;
+    let e = match evaluate(&[drive.as_path()], &config, |_| {}) {
+        Ok(_) => panic!("evaluated"),
+        Err(e) => e.to_string(),
+    };
+    assert!(
+        e.contains("sim-s21-000") && e.contains("vehicle.cog_to_front_axle_m"),
+        "{e}"
+    );
+}

@@ -413,6 +413,10 @@ impl Sources {
         filter: &FilterSettings,
     ) -> Result<Session, EvalError> {
         let spec = open_spec(&drive.meta, &drive.meta.name, method);
+        // what the server would refuse to open (a CoG behind the rear axle, a gravity
+        // of 0) is not evaluated as if it were a vehicle
+        spec.validate()
+            .map_err(|e| EvalError::Config(format!("{}: drive.json: {e}", drive.meta.name)))?;
         let mut config = spec.config();
         config.noise.accel_white *= filter.noise_scale[0];
         config.noise.gyro_white *= filter.noise_scale[1];
