@@ -712,3 +712,23 @@ fn a_drive_the_server_would_not_open_is_not_evaluated() {
         "{e}"
     );
 }
+
+#[test]
+fn an_evaluations_settings_out_of_range_are_refused_by_name() {
+    use driftless::eval::EvalConfig;
+    let ok = EvalConfig::standard(vec!["none".into()]);
+    assert!(ok.check().is_ok());
+    let refused = |change: fn(&mut EvalConfig)| {
+        let mut c = ok.clone();
+        change(&mut c);
+        c.check().expect_err("refused").to_string()
+    };
+    assert!(refused(|c| c.outages = vec![0.0]).contains("outages"));
+    assert!(refused(|c| c.outages = vec![-60.0]).contains("outages"));
+    assert!(refused(|c| c.outages = vec![f64::NAN]).contains("outages"));
+    assert!(refused(|c| c.outages = vec![120.0, 120.0]).contains("twice"));
+    assert!(refused(|c| c.converge = -1.0).contains("converge"));
+    assert!(refused(|c| c.scenarios = 1_000_000_000_000).contains("scenarios"));
+    assert!(refused(|c| c.noise_scale = [f64::NAN, 1.0]).contains("noise"));
+    assert!(refused(|c| c.skip = f64::INFINITY).contains("skip"));
+}

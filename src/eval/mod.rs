@@ -281,6 +281,46 @@ impl std::str::FromStr for Errors {
 }
 
 impl EvalConfig {
+    /// Whether the settings make an evaluation: outages finite, positive and each once
+    /// (the report keys them by whole seconds), at least one window per duration and at
+    /// most a million, the GNSS before each, the skip and the noise factors finite and not
+    /// negative.
+    pub fn check(&self) -> Result<(), EvalError> {
+        let bad = |what: String| Err(EvalError::Config(what));
+        let mut keys = std::collections::BTreeSet::new();
+        for &d in &self.outages {
+            if !(d.is_finite() && d >= 1.0) {
+                return bad(format!("outages: {d} s is not a duration of 1 s or more"));
+            }
+            if !keys.insert(format!("{d:.0}")) {
+                return bad(format!("outages: {d:.0} s given twice"));
+            }
+        }
+        if !(1..=1_000_000).contains(&self.scenarios) {
+            return bad(format!(
+                "scenarios: {} is not within 1 .. 1000000",
+                self.scenarios
+            ));
+        }
+        if !(self.converge.is_finite() && self.converge >= 0.0) {
+            return bad(format!("converge: {} s must be >= 0", self.converge));
+        }
+        if !(self.skip.is_finite() && self.skip >= 0.0) {
+            return bad(format!("skip: {} s must be >= 0", self.skip));
+        }
+        if self
+            .noise_scale
+            .iter()
+            .any(|f| !(f.is_finite() && *f > 0.0))
+        {
+            return bad(format!(
+                "noise scales: {:?} must be finite and above 0",
+                self.noise_scale
+            ));
+        }
+        Ok(())
+    }
+
     /// The evaluation's standard settings for `methods`: outages of 2, 5 and 10 min, five
     /// windows each after 60 s of GNSS, the grade's noise, identified error models.
     pub fn standard(methods: Vec<String>) -> EvalConfig {
@@ -1142,6 +1182,7 @@ pub fn evaluate(
     config: &EvalConfig,
     mut progress: impl FnMut(&str),
 ) -> Result<Report, EvalError> {
+    config.check()?;
     let mut report = Report {
         skip_s: config.skip,
         calibrated: config.calibrated && config.skip > 0.0,
