@@ -646,3 +646,22 @@ fn skip_checks_alone_changes_nothing_when_checks_pass() {
     assert!(!stderr.contains("imported anyway"), "{stderr}");
     assert!(a.truth == b.truth && a.imu == b.imu);
 }
+
+#[cfg(unix)]
+#[test]
+fn secret_keys_are_the_owners_alone_even_over_a_file_that_was_there() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = tempfile::tempdir().expect("tmp");
+    let signing = dir.path().join("token-signing.pem");
+    std::fs::write(&signing, "old").expect("write");
+    std::fs::set_permissions(&signing, std::fs::Permissions::from_mode(0o644)).expect("chmod");
+    let (o, _, stderr) = run(bin().args(["keys", "token", "--out"]).arg(dir.path()));
+    assert!(o.status.success(), "{stderr}");
+    let mode = |p: &Path| std::fs::metadata(p).expect("metadata").permissions().mode() & 0o777;
+    assert_eq!(mode(&signing), 0o600);
+    assert_ne!(std::fs::read_to_string(&signing).expect("read"), "old");
+    let tls = dir.path().join("tls");
+    let (o, _, stderr) = run(bin().args(["keys", "tls", "--out"]).arg(&tls));
+    assert!(o.status.success(), "{stderr}");
+    assert_eq!(mode(&tls.join("server-key.pem")), 0o600);
+}

@@ -74,15 +74,30 @@ pub struct TokenArgs {
     audience: Option<String>,
 }
 
+/// Writes `text` to `dir/name`; a secret is the owner's alone before a byte of it is
+/// written (a file made with the default mode and narrowed after could be read in
+/// between, and opened by another process that then keeps reading).
 fn write(dir: &Path, name: &str, text: &str, secret: bool) -> anyhow::Result<()> {
+    use std::io::Write;
     let path = dir.join(name);
-    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+    let context = || format!("writing {}", path.display());
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create(true).truncate(true);
+    #[cfg(unix)]
+    if secret {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.mode(0o600);
+    }
+    let mut file = options.open(&path).with_context(context)?;
+    // a file that was there keeps its mode through the open: narrowed before the write
     #[cfg(unix)]
     if secret {
         use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(0o600))?;
+        file.set_permissions(std::fs::Permissions::from_mode(0o600))
+            .with_context(context)?;
     }
     let _ = secret;
+    file.write_all(text.as_bytes()).with_context(context)?;
     println!("{}", path.display());
     Ok(())
 }
