@@ -412,6 +412,18 @@ fn with_tokens_a_vehicle_sees_only_its_own_vehicle_and_streams_are_bounded() {
     );
     refused(&car_a, "this vehicle's token");
     assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
+    // vehicles together leave the operators their share
+    let per = driftless::server::live::MAX_WATCHERS_PER_VEHICLE;
+    let others: Vec<String> = (1..driftless::server::live::MAX_VEHICLE_WATCHERS / per)
+        .map(|k| tok(&format!("car-{k}"), false))
+        .collect();
+    let theirs: Vec<_> = others
+        .iter()
+        .flat_map(|t| open_all(t, per, &|_| "/v1/fleet/events".to_string()))
+        .collect();
+    refused(&tok("car-late", false), "vehicles hold");
+    assert_eq!(stream(&operator, "/v1/fleet/events").status().as_u16(), 200);
+    drop(theirs);
     drop(mine);
     let metrics_text = || common::metrics_text(&server.http);
     // their places come back as the server sees the readers gone

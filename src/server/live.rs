@@ -32,8 +32,13 @@ const EVERY: Duration = Duration::from_secs(1);
 pub const MAX_WATCHERS: usize = 100;
 
 /// Most live-view streams open at once with one vehicle's token (a page holds two): no
-/// vehicle takes the operators' places.
+/// vehicle takes the others' places.
 pub const MAX_WATCHERS_PER_VEHICLE: usize = 4;
+
+/// Most live-view streams open at once with vehicles' tokens, all vehicles together:
+/// the rest of [`MAX_WATCHERS`] is the operators' (25 vehicles' pages would otherwise
+/// take every place).
+pub const MAX_VEHICLE_WATCHERS: usize = 80;
 
 /// A stream whose client has read nothing for this long is ended: its events would
 /// otherwise wait for it, holding its place, past the drain and its token's expiry.
@@ -297,6 +302,12 @@ impl Live {
         let vehicle = caller.vehicle().map(str::to_string);
         if let Some(v) = &vehicle {
             let mut open = lock_counts(&self.by_vehicle);
+            if open.values().sum::<usize>() >= MAX_VEHICLE_WATCHERS {
+                return Err(refused(format!(
+                    "vehicles hold {MAX_VEHICLE_WATCHERS} live views open, the most they \
+                     may together; try again later"
+                )));
+            }
             let n = open.entry(v.clone()).or_insert(0);
             if *n >= MAX_WATCHERS_PER_VEHICLE {
                 return Err(refused(format!(
