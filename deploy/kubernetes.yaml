@@ -30,6 +30,8 @@ data:
     tls_cert_file = "/etc/driftless-tls/tls.crt"
     tls_key_file = "/etc/driftless-tls/tls.key"
     jwks_file = "/etc/driftless-jwks/jwks.json"
+    # tokens for this service only: one the same issuer signed for another is refused
+    jwt_audience = "driftless"
     requests_per_identity_s = 200
     request_burst = 400
     # the session store: every session's snapshot each second, so that another replica
