@@ -432,6 +432,8 @@ fn the_rest_flow_end_to_end() {
     );
     // the kinematic source's velocity is the body frame's, as gRPC says
     assert_eq!(pose["virtual_velocity"]["frame"], "body", "{pose}");
+    assert_eq!(pose["status"]["initialised"], true, "{pose}");
+    assert!(pose["status"]["onboard_delay_known"].is_boolean(), "{pose}");
 
     let mut r = agent
         .get(&format!("{http}/v1/sessions/{id}"))

@@ -601,6 +601,8 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "frame": e.frame.name(),
         })),
         "status": {
+            // as the proto's Status: a pose is of a running filter
+            "initialised": true,
             "since_gnss_s": r.since_gnss,
             "dead_reckoning": r.dead_reckoning,
             "health": r.health.name(),
@@ -613,6 +615,7 @@ pub fn pose_json(r: &PoseReport) -> Value {
             "calibrated": r.calibrated,
             "gnss_resets": r.gnss_resets,
             "onboard_delay_s": r.onboard_delay,
+            "onboard_delay_known": r.onboard_delay.is_some(),
             "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),
             "imu_grade": r.imu_grade.name(),
             "start": r.start.map(Start::name),
