@@ -229,10 +229,12 @@ impl Authenticator {
         if header.len() > MAX_TOKEN_BYTES {
             return Err(AuthError::Invalid("too long"));
         }
+        // the scheme's name is case-insensitive (RFC 9110, 11.1)
         let token = header
-            .strip_prefix("Bearer ")
-            .or_else(|| header.strip_prefix("bearer "))
+            .split_once(' ')
+            .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
             .ok_or(AuthError::Invalid("not a bearer token"))?
+            .1
             .trim();
         let head = jsonwebtoken::decode_header(token).map_err(|_| AuthError::Invalid("shape"))?;
         let candidates = self.keys.iter().filter(|k| {
@@ -377,6 +379,15 @@ mod tests {
         let auth = Authenticator::from_jwks(&jwks, None, None).expect("jwks");
         let t = token(&pem, &spec("car-7")).expect("token");
         let c = auth.verify(Some(&format!("Bearer {t}"))).expect("verifies");
+        for scheme in ["bearer", "BEARER", "BeArEr"] {
+            assert!(
+                auth.verify(Some(&format!("{scheme} {t}"))).is_ok(),
+                "{scheme}"
+            );
+        }
+        for not in [format!("Basic {t}"), t.clone(), format!("Bearer{t}")] {
+            assert!(auth.verify(Some(&not)).is_err(), "{not}");
+        }
         assert!(matches!(&c, Caller::Vehicle { id, .. } if id == "car-7"));
         assert!(c.may_act_for("car-7", "vehicle_id").is_ok());
         let e = c
