@@ -883,6 +883,15 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
         let (code, body) = push(&agent);
         assert_eq!(code, 503, "{body}");
         assert!(body.contains("acknowledged_t"), "{body}");
+        // nor a REST open, which is told to go elsewhere whatever it holds (as gRPC's)
+        for body in [r#"{"vehicle_id": "rest-late"}"#, r#"{"vehicle_id": 7}"#] {
+            let r = agent
+                .post(&format!("{}/v1/sessions", server.http))
+                .header("content-type", "application/json")
+                .send(body)
+                .expect("open");
+            assert_eq!(r.status().as_u16(), 503, "{body}");
+        }
     });
     let status = server.child.wait().expect("exit");
     assert!(status.success(), "a clean exit after draining: {status:?}");

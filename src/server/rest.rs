@@ -720,11 +720,8 @@ async fn create(
     Admitted(caller): Admitted,
     body: Bytes,
 ) -> Result<Response, Response> {
-    let spec = open_spec(parse(&body)?)?;
-    crate::session::check_vehicle_id(&spec.vehicle_id).map_err(ApiError::from)?;
-    caller
-        .may_act_for(&spec.vehicle_id, "vehicle_id")
-        .map_err(|e| forbidden(&s, e))?;
+    // a draining server says so first, as gRPC's CreateSession does: the request goes
+    // to another replica whatever is in it
     if !s.ready.load(std::sync::atomic::Ordering::SeqCst) {
         return Err(ApiError(
             StatusCode::SERVICE_UNAVAILABLE,
@@ -733,6 +730,11 @@ async fn create(
         )
         .into());
     }
+    let spec = open_spec(parse(&body)?)?;
+    crate::session::check_vehicle_id(&spec.vehicle_id).map_err(ApiError::from)?;
+    caller
+        .may_act_for(&spec.vehicle_id, "vehicle_id")
+        .map_err(|e| forbidden(&s, e))?;
     let i = s
         .persist
         .open(spec, s.guard.session_quota(&caller))
