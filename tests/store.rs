@@ -152,6 +152,17 @@ fn same_track(got: &Track, reference: &Track) {
 }
 
 /// A connection of its own to the store's Redis, to look at its keys.
+/// The store's client on `store`: snapshots live a minute, commands wait 2 s.
+async fn connected(store: &Redis) -> driftless::server::store::Store {
+    driftless::server::store::Store::connect(
+        &store.url,
+        Duration::from_secs(60),
+        Duration::from_secs(2),
+    )
+    .await
+    .expect("store")
+}
+
 async fn raw(store: &Redis) -> redis::aio::MultiplexedConnection {
     redis::Client::open(store.url.as_str())
         .expect("url")
@@ -535,15 +546,13 @@ fn what_a_vehicle_learned_on_one_replica_is_read_and_used_on_another() {
 
 #[test]
 fn writes_sent_together_succeed_or_fail_each_on_its_own() {
-    use driftless::server::store::{Put, Store};
+    use driftless::server::store::Put;
     use driftless::session::{LogMarks, StoredWrite};
     use redis::AsyncCommands;
 
     let store = redis();
     rt().block_on(async {
-        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
-            .await
-            .expect("store");
+        let s = connected(&store).await;
         let mut con = raw(&store).await;
         // car-b's gyro log is not a string: appending to it fails
         let () = con
@@ -593,15 +602,13 @@ fn writes_sent_together_succeed_or_fail_each_on_its_own() {
 
 #[test]
 fn an_append_to_logs_not_where_the_session_left_them_writes_nothing() {
-    use driftless::server::store::{Put, Store};
+    use driftless::server::store::Put;
     use driftless::session::{LogMarks, StoredWrite};
     use redis::AsyncCommands;
 
     let store = redis();
     rt().block_on(async {
-        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
-            .await
-            .expect("store");
+        let s = connected(&store).await;
         let mut con = raw(&store).await;
         let write = |head: &[u8], gyro: &[u8], appends_to: Option<[usize; 3]>| StoredWrite {
             head: head.to_vec(),
@@ -655,14 +662,12 @@ fn an_append_to_logs_not_where_the_session_left_them_writes_nothing() {
 
 #[test]
 fn only_the_session_that_owns_a_vehicle_writes_or_forgets_its_keys() {
-    use driftless::server::store::{Put, Store};
+    use driftless::server::store::Put;
     use driftless::session::{LogMarks, StoredWrite};
 
     let store = redis();
     rt().block_on(async {
-        let s = Store::connect(&store.url, Duration::from_secs(60), Duration::from_secs(2))
-            .await
-            .expect("store");
+        let s = connected(&store).await;
         let write = |head: &[u8], append: bool| StoredWrite {
             head: head.to_vec(),
             logs: [vec![7; 4], Vec::new(), vec![1]],
