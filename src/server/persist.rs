@@ -251,8 +251,8 @@ impl Persist {
         self.cadence.stored_t(id)
     }
 
-    /// Writes session `id` now (a drain, a reset), waiting for a write under way to end
-    /// first.
+    /// Writes session `id` now (a drain, a reset, a fresh open), waiting for a write under
+    /// way to end first.
     pub async fn flush(&self, id: &str) {
         let Some(store) = &self.store else { return };
         let started = Instant::now();
