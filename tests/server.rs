@@ -339,6 +339,70 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
     assert_eq!(code, 413, "a body over max_message_bytes");
 }
 
+/// `json` is the JSON of `driftless.v1.{message}`: an object with the proto's field
+/// names, every one (an absent `optional` or message field aside), nested messages
+/// likewise, repeated fields as arrays and scalars as the proto's types.
+fn assert_proto_shaped(json: &serde_json::Value, message: &str) {
+    use prost::Message;
+    use prost_types::field_descriptor_proto::{Label, Type};
+    let set = prost_types::FileDescriptorSet::decode(pb::DESCRIPTOR_SET).expect("descriptor");
+    let messages: Vec<_> = set.file.iter().flat_map(|f| &f.message_type).collect();
+    fn walk(
+        messages: &[&prost_types::DescriptorProto],
+        json: &serde_json::Value,
+        message: &str,
+        path: &str,
+    ) {
+        let d = messages
+            .iter()
+            .find(|m| m.name() == message)
+            .unwrap_or_else(|| panic!("no message {message}"));
+        let object = json
+            .as_object()
+            .unwrap_or_else(|| panic!("{path}: not an object: {json}"));
+        for key in object.keys() {
+            assert!(
+                d.field.iter().any(|f| f.name() == key),
+                "{path}.{key}: not a field of {message}"
+            );
+        }
+        for f in &d.field {
+            let at = format!("{path}.{}", f.name());
+            let Some(v) = object.get(f.name()) else {
+                assert!(
+                    f.proto3_optional() || f.r#type() == Type::Message,
+                    "{at}: missing"
+                );
+                continue;
+            };
+            let one = |v: &serde_json::Value, at: &str| match f.r#type() {
+                Type::Message => {
+                    let name = f.type_name().rsplit('.').next().expect("a type name");
+                    if !v.is_null() {
+                        walk(messages, v, name, at);
+                    }
+                }
+                Type::Double => assert!(v.is_f64(), "{at}: not a number: {v}"),
+                Type::Bool => assert!(v.is_boolean(), "{at}: not a bool: {v}"),
+                Type::String => assert!(v.is_string(), "{at}: not a string: {v}"),
+                Type::Uint32 | Type::Uint64 => assert!(v.is_u64(), "{at}: not a count: {v}"),
+                other => panic!("{at}: {other:?} is not checked here"),
+            };
+            if f.label() == Label::Repeated {
+                let items = v
+                    .as_array()
+                    .unwrap_or_else(|| panic!("{at}: not an array: {v}"));
+                for (i, item) in items.iter().enumerate() {
+                    one(item, &format!("{at}[{i}]"));
+                }
+            } else {
+                one(v, &at);
+            }
+        }
+    }
+    walk(&messages, json, message, message);
+}
+
 #[test]
 fn the_rest_flow_end_to_end() {
     let server = start(&[]);
@@ -394,13 +458,10 @@ fn the_rest_flow_end_to_end() {
         assert_eq!(r.status().as_u16(), 200);
         last = json(&mut r);
     }
+    // driftless.v1.PoseBatch, field for field
+    assert_proto_shaped(&last, "PoseBatch");
     let pose = &last["poses"][0];
-    assert!(
-        pose["position_enu"]
-            .as_array()
-            .is_some_and(|p| p.len() == 3),
-        "{last}"
-    );
+    assert!(pose["position_enu"]["z"].is_f64(), "{last}");
     assert!(
         pose["protection_level_m"]
             .as_f64()
@@ -426,7 +487,7 @@ fn the_rest_flow_end_to_end() {
         .find(|p| p.t == t)
         .expect("the same time offline");
     assert_eq!(
-        pose["position_enu"][0].as_f64(),
+        pose["position_enu"]["x"].as_f64(),
         Some(o.state.p.x),
         "REST gives the offline pose"
     );
@@ -441,6 +502,8 @@ fn the_rest_flow_end_to_end() {
         .expect("get");
     // driftless.v1.SessionState: info, pose, the 15x15 covariance, the snapshot
     let state = json(&mut r);
+    assert_proto_shaped(&state["info"], "SessionInfo");
+    assert_proto_shaped(&state["pose"], "Pose");
     assert_eq!(state["pose"]["t"].as_f64(), Some(t));
     assert_eq!(state["info"]["session_id"], id.as_str(), "{state}");
     let cov = state["covariance15"].as_array().expect("covariance15");
@@ -461,11 +524,9 @@ fn the_rest_flow_end_to_end() {
         .get(&format!("{http}/v1/sessions"))
         .call()
         .expect("list");
-    assert!(
-        json(&mut r)["sessions"]
-            .as_array()
-            .is_some_and(|s| s.len() == 1)
-    );
+    let listed = json(&mut r);
+    assert_proto_shaped(&listed, "ListSessionsResponse");
+    assert!(listed["sessions"].as_array().is_some_and(|s| s.len() == 1));
     let r = agent
         .delete(&format!("{http}/v1/sessions/{id}"))
         .call()
@@ -1248,13 +1309,11 @@ fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
         let (code, body) = get("cal-1");
         assert_eq!(code, 200, "{body}");
         assert_eq!(
-            body["sources"]["kinematic"]["scale"].as_f64(),
-            Some(k.scale)
+            body,
+            serde_json::to_value(&c).expect("json"),
+            "REST answers the gRPC message, field for field"
         );
-        assert_eq!(
-            body["sources"]["kinematic"]["noise_ratio"][1].as_f64(),
-            Some(k.noise_ratio_y)
-        );
+        assert_eq!(body["sources"][0]["noise_ratio_y"].as_f64(), Some(k.noise_ratio_y));
 
         // the vehicle's next session starts from it: the filter's scale where the last
         // one left it (the car stands when the filter starts: nothing moves the scale),

@@ -6,7 +6,9 @@ use nalgebra::{Vector2, Vector3};
 use crate::filter::ImuGrade;
 use crate::geo::Geodetic;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample, Sample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, Start, VehicleCalibration};
+use crate::session::{
+    ManagerError, OpenSpec, PoseReport, Pushed, SessionInfo, Start, VehicleCalibration,
+};
 use crate::units;
 use crate::velocity::registry::Geometry;
 
@@ -322,6 +324,18 @@ pub fn pose(r: &PoseReport) -> pb::Pose {
                 })
                 .collect(),
         }),
+    }
+}
+
+/// A batch's answer to the wire; `stored_t` the session's newest stored sample time
+/// (with a session store).
+pub fn pose_batch(pushed: &Pushed, stored_t: Option<f64>) -> pb::PoseBatch {
+    pb::PoseBatch {
+        poses: pushed.poses.iter().map(pose).collect(),
+        acknowledged_t: pushed.acknowledged_t,
+        duplicates: u32::try_from(pushed.duplicates).unwrap_or(u32::MAX),
+        stored_t,
+        aligning_since_s: pushed.aligning_since,
     }
 }
 

@@ -319,13 +319,10 @@ async fn drive_stream(
                     Err(e) => Err(e),
                 };
                 match pushed {
-                    Ok(pushed) => answer(Out::Poses(pb::PoseBatch {
-                        poses: pushed.poses.iter().map(convert::pose).collect(),
-                        acknowledged_t: pushed.acknowledged_t,
-                        duplicates: u32::try_from(pushed.duplicates).unwrap_or(u32::MAX),
-                        stored_t: persist.after_push(id),
-                        aligning_since_s: pushed.aligning_since,
-                    })),
+                    Ok(pushed) => answer(Out::Poses(convert::pose_batch(
+                        &pushed,
+                        persist.after_push(id),
+                    ))),
                     Err(ManagerError::Batch(e)) => answer(Out::Rejected(pb::Rejection {
                         field: e.field,
                         reason: e.reason,

@@ -17,10 +17,12 @@ use serde_json::{Value, json};
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionInfo, SessionManager, Start};
+use crate::session::{ManagerError, OpenSpec, PoseReport, SessionManager};
 use crate::velocity::registry::{Geometry, SourceError};
 
 use super::auth::{AuthError, Caller};
+use super::convert;
+use super::proto as pb;
 use super::guard::{Guard, Refusal};
 
 /// What the handlers share.
@@ -560,72 +562,25 @@ impl BatchJson {
     }
 }
 
+/// `GET /v1/sessions/{id}`: `driftless.v1.SessionState`, its snapshot in base64 (as
+/// proto3's JSON mapping writes bytes).
 #[derive(Serialize, utoipa::ToSchema)]
-struct InfoJson<'a> {
-    session_id: &'a str,
-    vehicle_id: &'a str,
-    velocity_source: &'a str,
-    resumed: bool,
-    /// The newest sample time the session has taken (resume protocol); absent before
-    /// its first sample.
+struct SessionState {
+    info: pb::SessionInfo,
+    /// Absent before the filter runs.
     #[serde(skip_serializing_if = "Option::is_none")]
-    acknowledged_t: Option<f64>,
+    pose: Option<pb::Pose>,
+    /// 15x15 covariance of the navigation error state [p, v, dtheta, b_a, b_w],
+    /// row-major; empty before the filter starts.
+    covariance15: Vec<f64>,
+    /// Bytes to resume from (`snapshot` of `POST /v1/sessions`), base64.
+    #[schema(format = Byte)]
+    snapshot: String,
 }
 
-fn info(i: &SessionInfo) -> Value {
-    json!(InfoJson {
-        session_id: &i.session_id,
-        vehicle_id: &i.vehicle_id,
-        velocity_source: &i.source,
-        resumed: i.resumed,
-        acknowledged_t: i.acknowledged_t,
-    })
-}
-
-/// A pose report as JSON (the REST mirror of `driftless.v1.Pose`).
+/// A pose report as JSON: `driftless.v1.Pose` itself.
 pub fn pose_json(r: &PoseReport) -> Value {
-    let x = &r.pose.state;
-    json!({
-        "t": r.pose.t,
-        "position_enu": [x.p.x, x.p.y, x.p.z],
-        "position_wgs84": r.geodetic.map(|g| json!({"lat_deg": g.lat_deg, "lon_deg": g.lon_deg, "alt_m": g.alt_m})),
-        "orientation_wxyz": [x.q.w, x.q.i, x.q.j, x.q.k],
-        "velocity_enu": [x.v.x, x.v.y, x.v.z],
-        "covariance": r.covariance,
-        "protection_level_m": r.protection_level,
-        "integrity_alert": r.integrity_alert,
-        "virtual_velocity": r.velocity.map(|e| json!({
-            "t": e.t, "v": [e.v.x, e.v.y], "var": [e.var.x, e.var.y],
-            "aleatoric": e.parts.map(|p| [p.aleatoric.x, p.aleatoric.y]),
-            "epistemic": e.parts.map(|p| [p.epistemic.x, p.epistemic.y]),
-            "frame": e.frame.name(),
-        })),
-        "status": {
-            // as the proto's Status: a pose is of a running filter
-            "initialised": true,
-            "since_gnss_s": r.since_gnss,
-            "dead_reckoning": r.dead_reckoning,
-            "health": r.health.name(),
-            "rejected": r.rejected,
-            "source": r.source,
-            "velocity_scale": x.s,
-            "velocity_scale_std": r.velocity_scale_std,
-            "velocity_boresight_rad": x.m,
-            "velocity_boresight_std_rad": r.velocity_boresight_std,
-            "calibrated": r.calibrated,
-            "gnss_resets": r.gnss_resets,
-            "onboard_delay_s": r.onboard_delay,
-            "onboard_delay_known": r.onboard_delay.is_some(),
-            "imu_mount": r.imu_mount.map(|(rpy, sigma)| json!({"rpy_rad": rpy, "sigma_rad": sigma})),
-            "imu_grade": r.imu_grade.name(),
-            "start": r.start.map(Start::name),
-            "source_in_use": r.source_in_use,
-            "monitors": r.monitors.iter().map(|m| json!({
-                "source": m.source, "state": m.state.name(), "statistic": m.statistic,
-                "suspensions": m.suspensions,
-            })).collect::<Vec<_>>(),
-        },
-    })
+    json!(convert::pose(r))
 }
 
 /// The session an open request asks for.
@@ -713,7 +668,7 @@ pub(super) fn fuzz_batch_json(samples: &[Sample]) -> String {
 
 /// Opens a session for a vehicle (or resumes its live one: 200 instead of 201).
 #[utoipa::path(post, path = "/v1/sessions", request_body = OpenJson,
-    responses((status = 201, description = "opened", body = InfoJson), (status = 200, description = "resumed", body = InfoJson),
+    responses((status = 201, description = "opened", body = pb::SessionInfo), (status = 200, description = "resumed", body = pb::SessionInfo),
               (status = 400, description = "a field is wrong (the body names it)", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson), (status = 503, description = "the server is draining: open again (another replica takes the session)", body = ErrorJson)))]
 async fn create(
     State(s): State<Rest>,
@@ -745,12 +700,12 @@ async fn create(
     } else {
         StatusCode::CREATED
     };
-    Ok((code, axum::Json(info(&i))).into_response())
+    Ok((code, axum::Json(convert::info(&i))).into_response())
 }
 
 /// Applies a batch of samples whole (or refuses it whole); the poses it yields.
 #[utoipa::path(post, path = "/v1/sessions/{id}/samples", request_body = BatchJson, params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"poses\": [Pose], \"duplicates\": samples dropped as already had, \"acknowledged_t\": newest sample time taken (resume protocol), \"aligning_since_s\": since when a car that moved before its first fix is dead reckoned in a frame of its own (absent otherwise)}`"), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
+    responses((status = 200, description = "the poses it yields (`driftless.v1.PoseBatch`)", body = pb::PoseBatch), (status = 400, description = "refused; the session is unchanged", body = ErrorJson),
               (status = 404, description = "unknown session", body = ErrorJson), (status = 409, description = "the session moved: its vehicle opened a newer session (with a session store), which holds the state", body = ErrorJson), (status = 503, description = "the server is draining: open the session again and resend after its acknowledged_t", body = ErrorJson), (status = 413, description = "body over max_message_bytes", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson), (status = 415, description = "the body is not Content-Type: application/json", body = ErrorJson)))]
 async fn push(
     State(s): State<Rest>,
@@ -788,19 +743,7 @@ async fn push(
     let pushed = super::push(&s.manager, &id, batch.samples())
         .await
         .map_err(ApiError::from)?;
-    let mut out = json!({
-        "poses": pushed.poses.iter().map(pose_json).collect::<Vec<_>>(),
-        "duplicates": pushed.duplicates,
-    });
-    if let Some(t) = pushed.acknowledged_t {
-        out["acknowledged_t"] = json!(t);
-    }
-    if let Some(t) = s.persist.after_push(&id) {
-        out["stored_t"] = json!(t);
-    }
-    if let Some(t) = pushed.aligning_since {
-        out["aligning_since_s"] = json!(t);
-    }
+    let out = convert::pose_batch(&pushed, s.persist.after_push(&id));
     Ok(axum::Json(out).into_response())
 }
 
@@ -808,7 +751,7 @@ async fn push(
 /// navigation covariance (row-major; empty before the filter starts) and its snapshot
 /// (base64, as proto3's JSON mapping writes bytes).
 #[utoipa::path(get, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "`{\"info\": SessionInfo, \"pose\": Pose | null, \"covariance15\": [f64; 225] | [], \"snapshot\": base64}`"), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "the session (`driftless.v1.SessionState`)", body = SessionState), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn get_one(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -818,12 +761,12 @@ async fn get_one(
     may_touch(&s, &caller, &id)?;
     let v = super::unblocked(&s.manager, &id.clone(), move |manager| {
         manager.with(&id, |m| {
-            json!({
-                "info": info(&m.info()),
-                "pose": m.current().map(|p| pose_json(&p)),
-                "covariance15": m.covariance15().unwrap_or_default(),
-                "snapshot": base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
-            })
+            SessionState {
+                info: convert::info(&m.info()),
+                pose: m.current().map(|p| convert::pose(&p)),
+                covariance15: m.covariance15().unwrap_or_default(),
+                snapshot: base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
+            }
         })
     })
     .await
@@ -833,7 +776,7 @@ async fn get_one(
 
 /// Back to uninitialised with the same configuration (`ResetSession`).
 #[utoipa::path(post, path = "/v1/sessions/{id}/reset", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "reset", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "reset", body = pb::SessionInfo), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn reset(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -845,12 +788,12 @@ async fn reset(
         .map_err(ApiError::from)?;
     // stored before the answer, as gRPC's reset
     s.persist.flush(&i.session_id).await;
-    Ok(axum::Json(info(&i)).into_response())
+    Ok(axum::Json(convert::info(&i)).into_response())
 }
 
 /// Closes a session.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", params(("id" = String, Path, description = "session id")),
-    responses((status = 200, description = "closed", body = InfoJson), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
+    responses((status = 200, description = "closed", body = pb::SessionInfo), (status = 404, description = "unknown session", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn delete(
     State(s): State<Rest>,
     Admitted(caller): Admitted,
@@ -861,13 +804,13 @@ async fn delete(
         .await
         .map_err(ApiError::from)?;
     s.persist.closed(&i).await;
-    Ok(axum::Json(info(&i)).into_response())
+    Ok(axum::Json(convert::info(&i)).into_response())
 }
 
 /// What a vehicle's sessions learned about its velocity sources while GNSS was good
 /// (its live session's over its last closed one's): its next session starts from it.
 #[utoipa::path(get, path = "/v1/vehicles/{id}/calibration", params(("id" = String, Path, description = "vehicle id")),
-    responses((status = 200, description = "`{\"vehicle_id\": String, \"sources\": {name: SourceCalibration}}`"),
+    responses((status = 200, description = "its calibration (`driftless.v1.VehicleCalibration`)", body = pb::VehicleCalibration),
               (status = 404, description = "no calibration for this vehicle", body = ErrorJson), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn vehicle_calibration(
     State(s): State<Rest>,
@@ -879,19 +822,19 @@ async fn vehicle_calibration(
         .map_err(|e| forbidden(&s, e))?;
     s.persist.load_calibration(&id).await;
     let c = s.manager.vehicle_calibration(&id).map_err(ApiError::from)?;
-    Ok(axum::Json(json!({"vehicle_id": id, "sources": c.sources})).into_response())
+    Ok(axum::Json(convert::vehicle_calibration(&id, &c)).into_response())
 }
 
 /// The live sessions.
-#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "`{\"sessions\": [SessionInfo]}`"), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
+#[utoipa::path(get, path = "/v1/sessions", responses((status = 200, description = "the live sessions (`driftless.v1.ListSessionsResponse`)", body = pb::ListSessionsResponse), (status = 401, description = "no valid token (with jwks_file)", body = ErrorJson), (status = 403, description = "another vehicle's (the token's subject is not its vehicle)", body = ErrorJson), (status = 429, description = "at max_sessions, over the caller's rate, or at its session quota", body = ErrorJson)))]
 async fn list(State(s): State<Rest>, Admitted(caller): Admitted) -> Response {
     // a vehicle sees its own sessions; operators every vehicle's
-    let sessions: Vec<Value> = super::listed(&s.manager, &caller)
+    let sessions = super::listed(&s.manager, &caller)
         .await
         .iter()
-        .map(info)
+        .map(convert::info)
         .collect();
-    axum::Json(json!({ "sessions": sessions })).into_response()
+    axum::Json(pb::ListSessionsResponse { sessions }).into_response()
 }
 
 /// Liveness.
@@ -1086,7 +1029,19 @@ async fn not_found() -> ApiError {
         OnboardJson,
         GnssJson,
         ExternalJson,
-        InfoJson,
+        pb::SessionInfo,
+        pb::PoseBatch,
+        pb::Pose,
+        pb::Vector3,
+        pb::Geodetic,
+        pb::VirtualVelocity,
+        pb::Status,
+        pb::RejectionCount,
+        pb::SourceMonitor,
+        SessionState,
+        pb::ListSessionsResponse,
+        pb::VehicleCalibration,
+        pb::SourceCalibration,
         ErrorJson,
         ErrorDetailJson
     ))
