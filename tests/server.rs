@@ -1819,6 +1819,39 @@ fn a_fresh_server_lists_every_metric_and_counts_calls_by_status() {
     }
 }
 
+/// `--metrics` moves `/metrics` to a port of its own: the port vehicles reach no longer
+/// tells the fleet's numbers (the count of sessions, who was refused and why).
+#[test]
+fn metrics_on_a_port_of_their_own_are_served_there_alone() {
+    let server = start(&["--metrics", "127.0.0.1:0"]);
+    let agent = ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    );
+    let own = server.metrics.as_deref().expect("the metrics address");
+    let text = common::metrics_text(own);
+    assert!(text.contains("# HELP driftless_sessions"), "{text}");
+    let mut r = agent
+        .get(&format!("{}/metrics", server.http))
+        .call()
+        .expect("get");
+    assert_eq!(r.status().as_u16(), 404, "not on the HTTP port");
+    let body: serde_json::Value = r.body_mut().read_json().expect("a JSON error");
+    assert!(body["error"]["reason"].is_string(), "{body}");
+    // the metrics port serves nothing else
+    let r = agent
+        .get(&format!("{own}/v1/sessions"))
+        .call()
+        .expect("get");
+    assert_eq!(r.status().as_u16(), 404);
+    let r = agent
+        .get(&format!("{}/healthz", server.http))
+        .call()
+        .expect("get");
+    assert_eq!(r.status().as_u16(), 200, "the rest of the HTTP port stays");
+}
+
 #[test]
 fn an_oversize_frame_is_refused_in_band_and_a_silent_stream_is_ended() {
     let server = start(&["--max-message-bytes", "65536", "--stream-idle-s", "1"]);

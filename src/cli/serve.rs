@@ -213,21 +213,18 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         let (g, h) = (server.grpc_addr(), server.http_addr());
         // one line tests and scripts read the ports from
         println!(
-            "driftless: serving gRPC on {}, HTTP on {}",
+            "driftless: serving gRPC on {}, HTTP on {}{}",
             g.map_or("?".into(), |a| a.to_string()),
-            h.map_or("?".into(), |a| a.to_string())
+            h.map_or("?".into(), |a| a.to_string()),
+            server
+                .metrics_addr()
+                .map_or(String::new(), |a| format!(", metrics on {a}"))
         );
         if let Some(a) = h {
             let scheme = if server.serves_tls() { "https" } else { "http" };
             eprintln!("driftless: live view on {scheme}://{a}/ui/");
         }
-        eprintln!(
-            "driftless: {}{}",
-            server.security(),
-            server
-                .metrics_addr()
-                .map_or(String::new(), |a| format!("; metrics on {a}"))
-        );
+        eprintln!("driftless: {}", server.security());
         server.run(signal()).await?;
         anyhow::Ok(())
     })

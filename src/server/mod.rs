@@ -815,6 +815,9 @@ impl Server {
             persist: self.persist.clone(),
             live,
         };
+        // with a port of its own, /metrics is served there alone: an operator who gave it
+        // one keeps the fleet's numbers off the port vehicles reach
+        let metrics_here = self.metrics.is_none();
         if let Some(listener) = self.metrics {
             let app = rest::metrics_router(state.clone());
             tokio::spawn(serve_http(
@@ -825,7 +828,7 @@ impl Server {
                 wait(stop_rx.clone()),
             ));
         }
-        let app = rest::router(state, self.config.max_message_bytes);
+        let app = rest::router(state, self.config.max_message_bytes, metrics_here);
         let http = serve_http(self.http, app, http_tls, handshake, wait(stop_rx.clone()));
         let grpc = tokio::spawn(grpc);
         let http = tokio::spawn(http);

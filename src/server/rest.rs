@@ -1062,9 +1062,16 @@ pub fn metrics_router(state: Rest) -> Router {
         .with_state(state)
 }
 
-/// The router; `max_body` bounds a request body (bytes).
-pub fn router(state: Rest, max_body: usize) -> Router {
-    Router::new()
+/// The router; `max_body` bounds a request body (bytes); `metrics`: it serves
+/// `/metrics` (not when [`metrics_router`] serves it on a port of its own).
+pub fn router(state: Rest, max_body: usize, metrics: bool) -> Router {
+    let routes = Router::new();
+    let routes = if metrics {
+        routes.route("/metrics", get(self::metrics))
+    } else {
+        routes
+    };
+    routes
         .route("/v1/sessions", get(list).post(create))
         .route("/v1/sessions/{id}", get(get_one).delete(delete))
         .route("/v1/sessions/{id}/samples", axum::routing::post(push))
@@ -1082,7 +1089,6 @@ pub fn router(state: Rest, max_body: usize) -> Router {
         .route("/ui/{file}", get(super::ui::asset))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
         .route("/openapi.json", get(openapi))
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(max_body))

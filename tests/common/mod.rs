@@ -21,6 +21,8 @@ pub struct Server {
     pub grpc: String,
     /// The same for the HTTP port.
     pub http: String,
+    /// The same for the metrics port, if it has one (`--metrics`).
+    pub metrics: Option<String>,
 }
 
 impl Drop for Server {
@@ -54,7 +56,7 @@ fn launch(extra: &[&str], scheme: &str) -> Server {
     BufReader::new(stdout)
         .read_line(&mut line)
         .expect("the serving line");
-    // "driftless: serving gRPC on A, HTTP on B"
+    // "driftless: serving gRPC on A, HTTP on B[, metrics on C]"
     let grpc = line
         .split("gRPC on ")
         .nth(1)
@@ -62,16 +64,18 @@ fn launch(extra: &[&str], scheme: &str) -> Server {
         .unwrap_or_else(|| panic!("no gRPC address in {line:?}"))
         .trim()
         .to_string();
-    let http = line
-        .split("HTTP on ")
-        .nth(1)
-        .expect("HTTP address")
-        .trim()
-        .to_string();
+    let after = |label: &str| {
+        line.split(label)
+            .nth(1)
+            .and_then(|s| s.split(',').next())
+            .map(|s| s.trim().to_string())
+    };
+    let http = after("HTTP on ").expect("HTTP address");
     Server {
         child,
         grpc: format!("{scheme}://{grpc}"),
         http: format!("{scheme}://{http}"),
+        metrics: after("metrics on ").map(|m| format!("{scheme}://{m}")),
     }
 }
 
