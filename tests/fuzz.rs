@@ -247,6 +247,7 @@ fn mutated_rest_bodies_never_panic_the_router() {
             ready: Arc::new(std::sync::atomic::AtomicBool::new(true)),
         },
         1 << 20,
+        true,
     );
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()

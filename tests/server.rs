@@ -1313,7 +1313,10 @@ fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
             serde_json::to_value(&c).expect("json"),
             "REST answers the gRPC message, field for field"
         );
-        assert_eq!(body["sources"][0]["noise_ratio_y"].as_f64(), Some(k.noise_ratio_y));
+        assert_eq!(
+            body["sources"][0]["noise_ratio_y"].as_f64(),
+            Some(k.noise_ratio_y)
+        );
 
         // the vehicle's next session starts from it: the filter's scale where the last
         // one left it (the car stands when the filter starts: nothing moves the scale),

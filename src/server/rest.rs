@@ -22,8 +22,8 @@ use crate::velocity::registry::{Geometry, SourceError};
 
 use super::auth::{AuthError, Caller};
 use super::convert;
-use super::proto as pb;
 use super::guard::{Guard, Refusal};
+use super::proto as pb;
 
 /// What the handlers share.
 #[derive(Clone)]
@@ -760,13 +760,11 @@ async fn get_one(
     use base64::Engine;
     may_touch(&s, &caller, &id)?;
     let v = super::unblocked(&s.manager, &id.clone(), move |manager| {
-        manager.with(&id, |m| {
-            SessionState {
-                info: convert::info(&m.info()),
-                pose: m.current().map(|p| convert::pose(&p)),
-                covariance15: m.covariance15().unwrap_or_default(),
-                snapshot: base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
-            }
+        manager.with(&id, |m| SessionState {
+            info: convert::info(&m.info()),
+            pose: m.current().map(|p| convert::pose(&p)),
+            covariance15: m.covariance15().unwrap_or_default(),
+            snapshot: base64::engine::general_purpose::STANDARD.encode(m.snapshot()),
         })
     })
     .await
