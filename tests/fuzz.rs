@@ -246,7 +246,10 @@ fn mutated_rest_bodies_never_panic_the_router() {
             ),
             ready: Arc::new(std::sync::atomic::AtomicBool::new(true)),
         },
-        1 << 20,
+        driftless::server::BodyLimits {
+            max_bytes: 1 << 20,
+            timeout: std::time::Duration::from_secs(30),
+        },
         true,
     );
     let rt = tokio::runtime::Builder::new_current_thread()

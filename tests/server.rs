@@ -1822,6 +1822,62 @@ fn a_fresh_server_lists_every_metric_and_counts_calls_by_status() {
     }
 }
 
+/// A client that sends its headers and then trickles its body, or stops halfway, is
+/// answered 408 at `http_body_timeout_s` and its connection closed; one that sends its
+/// body in time is served on the same kind of connection.
+#[test]
+fn a_rest_body_that_does_not_all_arrive_in_time_is_answered_408() {
+    use std::io::{Read, Write};
+    let server = start(&["--http-body-timeout-s", "0.5"]);
+    let addr = server.http.trim_start_matches("http://").to_string();
+    let request = |body: &str, declared: usize| {
+        format!(
+            "POST /v1/sessions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+             Content-Length: {declared}\r\n\r\n{body}"
+        )
+    };
+    let answer = |tcp: &mut std::net::TcpStream| {
+        tcp.set_read_timeout(Some(std::time::Duration::from_secs(10)))
+            .expect("timeout");
+        let mut text = String::new();
+        // to the end: the server closes the connection after its answer
+        let _ = tcp.read_to_string(&mut text);
+        text
+    };
+    // half a body, then nothing
+    let whole = r#"{"vehicle_id": "slow-1", "velocity_source": "none"}"#;
+    // (the client waits 10 s, twenty times the deadline: an answer is the server's)
+    let mut tcp = std::net::TcpStream::connect(&addr).expect("connect");
+    tcp.write_all(request(&whole[..20], whole.len()).as_bytes())
+        .expect("send");
+    let text = answer(&mut tcp);
+    assert!(text.starts_with("HTTP/1.1 408"), "{text}");
+    assert!(text.contains("\"field\":\"body\""), "{text}");
+    assert!(text.contains("http_body_timeout_s"), "{text}");
+    // a trickle that keeps sending, a byte every 0.1 s, is no way around it
+    let mut tcp = std::net::TcpStream::connect(&addr).expect("connect");
+    tcp.write_all(request("", whole.len()).as_bytes())
+        .expect("send");
+    for b in whole.as_bytes()[..10].iter() {
+        if tcp.write_all(&[*b]).is_err() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    assert!(answer(&mut tcp).starts_with("HTTP/1.1 408"));
+    // a body sent in time is served, and opens the vehicle anew (201): the late ones
+    // opened nothing
+    let mut tcp = std::net::TcpStream::connect(&addr).expect("connect");
+    tcp.write_all(
+        request(whole, whole.len())
+            .replace("HTTP/1.1\r\n", "HTTP/1.1\r\nConnection: close\r\n")
+            .as_bytes(),
+    )
+    .expect("send");
+    let text = answer(&mut tcp);
+    assert!(text.starts_with("HTTP/1.1 201"), "{text}");
+}
+
 /// `--metrics` moves `/metrics` to a port of its own: the port vehicles reach no longer
 /// tells the fleet's numbers (the count of sessions, who was refused and why).
 #[test]

@@ -70,6 +70,9 @@ pub struct ServeArgs {
     /// An HTTP client that has not sent its headers this long (s) is dropped.
     #[arg(long, env = "DRIFTLESS_HTTP_HEADER_TIMEOUT_S")]
     http_header_timeout_s: Option<f64>,
+    /// A REST body not all arrived this long (s) after its headers is answered 408.
+    #[arg(long, env = "DRIFTLESS_HTTP_BODY_TIMEOUT_S")]
+    http_body_timeout_s: Option<f64>,
     /// A stream that sends nothing this long (s) is ended.
     #[arg(long, env = "DRIFTLESS_STREAM_IDLE_S")]
     stream_idle_s: Option<f64>,
@@ -149,6 +152,7 @@ impl ServeArgs {
               idle_timeout_s => idle_timeout_s,
               reorder_window_s => reorder_window_s, max_time_jump_s => max_time_jump_s,
               stream_idle_s => stream_idle_s, http_header_timeout_s => http_header_timeout_s,
+              http_body_timeout_s => http_body_timeout_s,
               max_message_bytes => max_message_bytes, snapshot_every_s => snapshot_every_s,
               shutdown_delay_s => shutdown_delay_s);
         macro_rules! some {

@@ -42,7 +42,7 @@ pub use guard::{Guard, IdentityLimits, Refusal};
 pub use live::Live;
 pub use persist::Persist;
 pub use rest::pose_json;
-pub use rest::{Rest, router as rest_router};
+pub use rest::{BodyLimits, Rest, router as rest_router};
 
 /// Errors starting or running the server.
 #[derive(Debug, thiserror::Error)]
@@ -146,6 +146,9 @@ pub struct ServeConfig {
     pub stream_idle_s: f64,
     /// An HTTP client that has not sent its request headers this long is dropped (s).
     pub http_header_timeout_s: f64,
+    /// A REST request whose body has not all arrived this long after its headers is
+    /// answered 408 and its connection closed (s).
+    pub http_body_timeout_s: f64,
     /// HTTP/2 initial stream window (bytes).
     pub http2_stream_window_bytes: u32,
     /// HTTP/2 initial connection window (bytes).
@@ -209,6 +212,7 @@ impl Default for ServeConfig {
             stream_queue: 32,
             stream_idle_s: 60.0,
             http_header_timeout_s: 10.0,
+            http_body_timeout_s: 30.0,
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
             max_concurrent_streams: 2048,
@@ -350,6 +354,11 @@ impl ServeConfig {
         {
             return bad("http_header_timeout_s", "must be within 0.1 .. 300 s");
         }
+        if !(self.http_body_timeout_s.is_finite()
+            && (0.1..=3600.0).contains(&self.http_body_timeout_s))
+        {
+            return bad("http_body_timeout_s", "must be within 0.1 .. 3600 s");
+        }
         if !(self.shutdown_delay_s.is_finite() && (0.0..=60.0).contains(&self.shutdown_delay_s)) {
             return bad("shutdown_delay_s", "must be within 0 .. 60 s");
         }
@@ -486,7 +495,12 @@ async fn serve_http(
         .http1()
         .timer(TokioTimer::new())
         .header_read_timeout(header_timeout);
-    builder.http2().timer(TokioTimer::new());
+    // a peer gone without a word is found out, as on the gRPC port
+    builder
+        .http2()
+        .timer(TokioTimer::new())
+        .keep_alive_interval(Duration::from_secs(30))
+        .keep_alive_timeout(Duration::from_secs(20));
     let builder = Arc::new(builder);
     let graceful = GracefulShutdown::new();
     tokio::pin!(stop);
@@ -828,7 +842,14 @@ impl Server {
                 wait(stop_rx.clone()),
             ));
         }
-        let app = rest::router(state, self.config.max_message_bytes, metrics_here);
+        let app = rest::router(
+            state,
+            rest::BodyLimits {
+                max_bytes: self.config.max_message_bytes,
+                timeout: Duration::from_secs_f64(self.config.http_body_timeout_s),
+            },
+            metrics_here,
+        );
         let http = serve_http(self.http, app, http_tls, handshake, wait(stop_rx.clone()));
         let grpc = tokio::spawn(grpc);
         let http = tokio::spawn(http);
@@ -953,6 +974,8 @@ mod tests {
             ("idle_timeout_s", |c| c.idle_timeout_s = f64::NAN),
             ("shutdown_grace_s", |c| c.shutdown_grace_s = 1e20),
             ("shutdown_grace_s", |c| c.shutdown_grace_s = -1.0),
+            ("http_body_timeout_s", |c| c.http_body_timeout_s = 0.0),
+            ("http_body_timeout_s", |c| c.http_body_timeout_s = f64::INFINITY),
         ] {
             let mut c = ServeConfig::default();
             set(&mut c);

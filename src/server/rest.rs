@@ -2,6 +2,8 @@
 //! JSON batches in, poses out; errors are 4xx with `{"error": {"field", "reason"}}`.
 
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
 
 use axum::Router;
 use axum::body::Bytes;
@@ -957,6 +959,78 @@ async fn too_large(
     next.run(req).await
 }
 
+/// A request body that has not all arrived `timeout` after its headers: the request is
+/// answered 408 (its connection then closes, the rest of the body unread). The body is
+/// still read where the handler reads it, after the caller is authenticated; only its
+/// reading is bounded.
+async fn body_deadline(
+    req: axum::extract::Request,
+    next: axum::middleware::Next,
+    timeout: Duration,
+) -> Response {
+    let empty = req.headers().get(header::TRANSFER_ENCODING).is_none()
+        && req
+            .headers()
+            .get(header::CONTENT_LENGTH)
+            .is_none_or(|v| v.as_bytes() == b"0");
+    if empty {
+        return next.run(req).await;
+    }
+    let late = Arc::new(AtomicBool::new(false));
+    let (parts, body) = req.into_parts();
+    let body = axum::body::Body::from_stream(Deadline {
+        body: body.into_data_stream(),
+        at: Box::pin(tokio::time::sleep(timeout)),
+        late: late.clone(),
+    });
+    let res = next
+        .run(axum::extract::Request::from_parts(parts, body))
+        .await;
+    if late.load(Ordering::Relaxed) {
+        return ApiError(
+            StatusCode::REQUEST_TIMEOUT,
+            "body".into(),
+            format!(
+                "the body did not all arrive within {} s of the headers (http_body_timeout_s)",
+                timeout.as_secs_f64()
+            ),
+        )
+        .into_response();
+    }
+    res
+}
+
+/// A body's data that ends in an error at a deadline.
+struct Deadline {
+    body: axum::body::BodyDataStream,
+    at: std::pin::Pin<Box<tokio::time::Sleep>>,
+    /// The deadline ended it.
+    late: Arc<AtomicBool>,
+}
+
+impl tokio_stream::Stream for Deadline {
+    type Item = Result<Bytes, axum::Error>;
+
+    fn poll_next(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Self::Item>> {
+        use std::task::Poll;
+        if self.late.load(Ordering::Relaxed) {
+            return Poll::Ready(None);
+        }
+        if let Poll::Ready(chunk) = std::pin::Pin::new(&mut self.body).poll_next(cx) {
+            return Poll::Ready(chunk);
+        }
+        if self.at.as_mut().poll(cx).is_ready() {
+            self.late.store(true, Ordering::Relaxed);
+            let e = std::io::Error::new(std::io::ErrorKind::TimedOut, "body deadline");
+            return Poll::Ready(Some(Err(axum::Error::new(e))));
+        }
+        Poll::Pending
+    }
+}
+
 /// Every 4xx carries the JSON error body, those that axum answers itself too (405 for a
 /// wrong method, 413 for a body over the limit, a rejected path).
 async fn json_errors(res: Response) -> Response {
@@ -1060,9 +1134,19 @@ pub fn metrics_router(state: Rest) -> Router {
         .with_state(state)
 }
 
-/// The router; `max_body` bounds a request body (bytes); `metrics`: it serves
-/// `/metrics` (not when [`metrics_router`] serves it on a port of its own).
-pub fn router(state: Rest, max_body: usize, metrics: bool) -> Router {
+/// What a request body may be.
+#[derive(Debug, Clone, Copy)]
+pub struct BodyLimits {
+    /// Its most bytes (`max_message_bytes`).
+    pub max_bytes: usize,
+    /// How long after its headers all of it must have arrived (`http_body_timeout_s`).
+    pub timeout: Duration,
+}
+
+/// The router; `metrics`: it serves `/metrics` (not when [`metrics_router`] serves it
+/// on a port of its own).
+pub fn router(state: Rest, body: BodyLimits, metrics: bool) -> Router {
+    let max_body = body.max_bytes;
     let routes = Router::new();
     let routes = if metrics {
         routes.route("/metrics", get(self::metrics))
@@ -1095,6 +1179,9 @@ pub fn router(state: Rest, max_body: usize, metrics: bool) -> Router {
         }))
         .layer(axum::middleware::from_fn(move |req, next| {
             too_large(req, next, max_body)
+        }))
+        .layer(axum::middleware::from_fn(move |req, next| {
+            body_deadline(req, next, body.timeout)
         }))
         .layer(axum::middleware::map_response(json_errors))
         .route_layer(axum::middleware::from_fn(timed))
