@@ -95,8 +95,9 @@ impl Database {
         Ok(())
     }
 
-    /// The id and definition of the signal `message.signal`.
-    pub fn signal(&self, message: &str, signal: &str) -> Result<(u32, &Signal), DbcError> {
+    /// The id and definition of the signal `message.signal`, with its message's payload
+    /// size (bytes, at most 8: classic CAN).
+    pub fn signal(&self, message: &str, signal: &str) -> Result<Located<'_>, DbcError> {
         let id = *self
             .by_name
             .get(message)
@@ -105,7 +106,17 @@ impl Database {
         let s = m.signals.iter().find(|s| s.name == signal).ok_or_else(|| {
             DbcError::Missing(format!("message {message} has no signal {signal}"))
         })?;
-        Ok((id, s))
+        let size = usize::try_from(m.size).unwrap_or(usize::MAX);
+        if size > 8 {
+            return Err(DbcError::Missing(format!(
+                "message {message}: {size} bytes, more than a classic CAN frame's 8"
+            )));
+        }
+        Ok(Located {
+            id,
+            size,
+            signal: s,
+        })
     }
 
     /// The number of messages known.
@@ -119,9 +130,21 @@ impl Database {
     }
 }
 
-/// The raw (unscaled) value of `signal` in a frame's payload, or `None` when the
-/// signal does not fit in the payload.
-pub fn raw(signal: &Signal, data: &[u8; 8]) -> Option<i64> {
+/// A signal of a DBC message.
+#[derive(Debug, Clone, Copy)]
+pub struct Located<'a> {
+    /// The message's CAN id.
+    pub id: u32,
+    /// The message's payload size (bytes): the bits a signal may take.
+    pub size: usize,
+    /// The signal's definition.
+    pub signal: &'a Signal,
+}
+
+/// The raw (unscaled) value of `signal` in a frame's payload `data` (the message's
+/// bytes: a signal past them reads no padding), or `None` when the signal does not fit
+/// in it. Wide enough for every signal of up to 64 bits, signed or not.
+pub fn raw(signal: &Signal, data: &[u8]) -> Option<i128> {
     let (start, size) = (
         usize::try_from(signal.start_bit).ok()?,
         signal.size as usize,
@@ -152,16 +175,17 @@ pub fn raw(signal: &Signal, data: &[u8; 8]) -> Option<i64> {
         }
     }
     Some(match signal.value_type {
-        ValueType::Unsigned => v as i64,
+        ValueType::Unsigned => i128::from(v),
         ValueType::Signed => {
             let shift = 64 - size;
-            ((v << shift) as i64) >> shift
+            i128::from(((v << shift) as i64) >> shift)
         }
     })
 }
 
-/// The physical value `raw * factor + offset` of `signal` in a frame's payload.
-pub fn value(signal: &Signal, data: &[u8; 8]) -> Option<f64> {
+/// The physical value `raw * factor + offset` of `signal` in a frame's payload `data`
+/// (its message's bytes).
+pub fn value(signal: &Signal, data: &[u8]) -> Option<f64> {
     raw(signal, data).map(|r| r as f64 * signal.factor + signal.offset)
 }
 
@@ -197,5 +221,30 @@ mod tests {
         // a signal beyond the payload is not read
         let s = signal(" SG_ C : 60|8@1+ (1,0) [0|0] \"\" XXX");
         assert_eq!(raw(&s, &[0; 8]), None);
+        // nor past the message's own bytes, into the frame's padding
+        let s = signal(" SG_ D : 16|8@1+ (1,0) [0|0] \"\" XXX");
+        assert_eq!(raw(&s, &[0, 0, 7]), Some(7));
+        assert_eq!(raw(&s, &[0, 0]), None);
+    }
+
+    #[test]
+    fn an_unsigned_64_bit_signal_keeps_its_top_bit() {
+        let s = signal(" SG_ A : 0|64@1+ (1,0) [0|0] \"\" XXX");
+        assert_eq!(raw(&s, &[0xFF; 8]), Some(i128::from(u64::MAX)));
+        assert_eq!(value(&s, &[0xFF; 8]), Some(u64::MAX as f64));
+        let s = signal(" SG_ B : 0|64@1- (1,0) [0|0] \"\" XXX");
+        assert_eq!(raw(&s, &[0xFF; 8]), Some(-1));
+    }
+
+    #[test]
+    fn a_message_larger_than_a_classic_frame_is_refused() {
+        let text = "VERSION \"\"\n\nNS_ :\n\nBS_:\n\nBU_: XXX\n\nBO_ 1 M: 64 XXX\n \
+                    SG_ A : 0|8@1+ (1,0) [0|0] \"\" XXX\n";
+        let dir = tempfile::tempdir().expect("dir");
+        let path = dir.path().join("fd.dbc");
+        std::fs::write(&path, text).expect("write");
+        let db = Database::load(&path).expect("a valid DBC");
+        let e = db.signal("M", "A").expect_err("64 bytes");
+        assert!(e.to_string().contains("64 bytes"), "{e}");
     }
 }

@@ -24,7 +24,7 @@ use serde_json::{Map, Value, json};
 
 use super::can::{self, Database, DbcError};
 use super::checks::{self, CheckStatus};
-use super::inspect::measured_rate;
+use super::inspect::nominal_rate;
 use super::meta::{DriveMeta, ImuGrade, Mount, Mounts, Origin, Source, SourceKind, Vehicle};
 use super::npy::{self, NpyError};
 use super::{Drive, FORMAT, FileKind, TruthSample};
@@ -326,22 +326,22 @@ pub fn decode(
     signals: &[&str],
 ) -> Result<Vec<(f64, f64)>, ImportError> {
     let mut defs = Vec::new();
-    let mut id = None;
     for s in signals {
-        let (i, def) = db.signal(message, s)?;
-        id = Some(i);
-        defs.push(def);
+        defs.push(db.signal(message, s)?);
     }
-    let Some(id) = id else {
+    let Some(first) = defs.first() else {
         return Ok(Vec::new());
     };
-    let frames = can.frames(id);
+    let frames = can.frames(first.id);
     let mut out = Vec::with_capacity(frames.len());
     for (t, data) in frames {
         let mut sum = 0.0;
         for d in &defs {
-            sum += can::value(d, &data).ok_or_else(|| {
-                ImportError::Invalid(format!("{message}.{}: beyond the payload", d.name))
+            sum += can::value(d.signal, &data[..d.size]).ok_or_else(|| {
+                ImportError::Invalid(format!(
+                    "{message}.{}: beyond the message's {} bytes",
+                    d.signal.name, d.size
+                ))
             })?;
         }
         out.push((t, sum));
@@ -651,7 +651,7 @@ pub fn import(segment: &Path, opts: &ImportOptions) -> Result<(Drive, Findings),
     let mut rates_hz = BTreeMap::new();
     let mut unit_map = BTreeMap::new();
     let mut add = |kind: FileKind, t: Vec<f64>| {
-        let rate = measured_rate(&t).map_or(0.0, |r| (r * 100.0).round() / 100.0);
+        let rate = nominal_rate(&t);
         rates_hz.insert(kind.stem().to_owned(), rate);
         unit_map.insert(kind.file_name().to_owned(), DriveMeta::spec_units(kind));
     };

@@ -119,6 +119,23 @@ pub fn measured_rate(t: &[f64]) -> Option<f64> {
     median(t.windows(2).map(|w| w[1] - w[0]).collect()).map(|dt| 1.0 / dt)
 }
 
+/// The rate a drive records for a stream stamped `t`: the median-interval rate to 0.01
+/// Hz, or to three significant digits below 1 Hz (a fixed 0.01 Hz made a stream slower
+/// than 0.005 Hz 0, which no drive may record); 0 where it cannot be measured (fewer
+/// than two samples, or stamps that do not increase). A nominal rate, not a measurement
+/// of jitter.
+pub fn nominal_rate(t: &[f64]) -> f64 {
+    match measured_rate(t) {
+        Some(r) if r.is_finite() && r > 0.0 => {
+            // decimals; a power of ten up to 1e22 is exact, so the division rounds once
+            let k = (2 - r.log10().floor() as i32).clamp(2, 22);
+            let scale = 10f64.powi(k);
+            (r * scale).round() / scale
+        }
+        _ => 0.0,
+    }
+}
+
 fn gaps(t: &[f64], nominal_rate_hz: Option<f64>) -> Gaps {
     let Some(rate) = nominal_rate_hz else {
         return Gaps {
@@ -310,6 +327,20 @@ impl Summary {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_nominal_rate_keeps_its_digits_at_any_rate() {
+        let stamps = |dt: f64| (0..5).map(|k| f64::from(k) * dt).collect::<Vec<_>>();
+        assert_eq!(nominal_rate(&stamps(0.01)), 100.0);
+        assert_eq!(nominal_rate(&stamps(1.0 / 99.987)), 99.99);
+        assert_eq!(nominal_rate(&stamps(0.2)), 5.0);
+        // a fix every 250 s: 0.004 Hz, which 0.01 Hz steps rounded to 0
+        assert_eq!(nominal_rate(&stamps(250.0)), 0.004);
+        assert_eq!(nominal_rate(&stamps(3.0)), 0.333);
+        assert_eq!(nominal_rate(&[1.0]), 0.0);
+        assert_eq!(nominal_rate(&[1.0, 1.0, 1.0]), 0.0);
+        assert_eq!(nominal_rate(&[2.0, 1.0, 0.0]), 0.0);
+    }
     use crate::drive::tests::sample_drive;
 
     #[test]

@@ -38,7 +38,7 @@ pub use reader::{GPS_EPOCH_UNIX_S, gps_time_s};
 use super::Drive;
 use super::checks::{self, CheckStatus};
 use super::format::{FORMAT, FileKind, Record};
-use super::inspect::measured_rate;
+use super::inspect;
 use super::meta::{AltRef, DriveMeta, Mount, Mounts, Origin, Source, SourceKind, Vehicle};
 use crate::sensors::OnboardSample;
 
@@ -97,11 +97,10 @@ fn assemble<T: Record>(
     Ok(Some(out))
 }
 
-/// Median-interval rate, rounded to 0.01 Hz (a nominal rate, not a
-/// measurement of jitter).
+/// The samples' nominal rate ([`inspect::nominal_rate`]).
 fn nominal_rate<T: Record>(samples: &[T]) -> f64 {
     let t: Vec<f64> = samples.iter().map(Record::t).collect();
-    measured_rate(&t).map_or(0.0, |r| (r * 100.0).round() / 100.0)
+    inspect::nominal_rate(&t)
 }
 
 /// Imports ReV-StED CSV files into a drive (not yet written).

@@ -975,7 +975,9 @@ mod tests {
             ("shutdown_grace_s", |c| c.shutdown_grace_s = 1e20),
             ("shutdown_grace_s", |c| c.shutdown_grace_s = -1.0),
             ("http_body_timeout_s", |c| c.http_body_timeout_s = 0.0),
-            ("http_body_timeout_s", |c| c.http_body_timeout_s = f64::INFINITY),
+            ("http_body_timeout_s", |c| {
+                c.http_body_timeout_s = f64::INFINITY
+            }),
         ] {
             let mut c = ServeConfig::default();
             set(&mut c);
