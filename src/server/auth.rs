@@ -174,17 +174,33 @@ impl std::fmt::Debug for Authenticator {
 
 impl Authenticator {
     /// Reads a JWKS (`{"keys": [...]}`): Ed25519 (`OKP`) keys verify EdDSA tokens and
-    /// P-256 (`EC`) keys ES256 ones; any other key is an error, as is an empty set.
-    /// `issuer` and `audience`, when given, are required of every token.
+    /// P-256 (`EC`) keys ES256 ones; any other key is an error, as is an empty set. A
+    /// key that says it is not for verifying signatures (`use` other than `sig`,
+    /// `key_ops` without `verify`: an identity provider's set may hold encryption keys)
+    /// is left out, and one whose `alg` names another algorithm than its curve's is an
+    /// error. `issuer` and `audience`, when given, are required of every token.
     pub fn from_jwks(
         text: &str,
         issuer: Option<&str>,
         audience: Option<&str>,
     ) -> Result<Authenticator, String> {
-        use jsonwebtoken::jwk::{AlgorithmParameters, EllipticCurve};
+        use jsonwebtoken::jwk::{
+            AlgorithmParameters, EllipticCurve, KeyAlgorithm, KeyOperations, PublicKeyUse,
+        };
         let set: JwkSet = serde_json::from_str(text).map_err(|e| format!("not a JWKS: {e}"))?;
         let mut keys = Vec::new();
         for (i, jwk) in set.keys.iter().enumerate() {
+            let c = &jwk.common;
+            let verifies = c
+                .public_key_use
+                .as_ref()
+                .is_none_or(|u| *u == PublicKeyUse::Signature)
+                && c.key_operations
+                    .as_ref()
+                    .is_none_or(|ops| ops.contains(&KeyOperations::Verify));
+            if !verifies {
+                continue;
+            }
             let alg = match &jwk.algorithm {
                 AlgorithmParameters::OctetKeyPair(p) if p.curve == EllipticCurve::Ed25519 => {
                     Algorithm::EdDSA
@@ -198,6 +214,21 @@ impl Authenticator {
                     ));
                 }
             };
+            let named = match c.key_algorithm {
+                None => alg,
+                Some(KeyAlgorithm::EdDSA) => Algorithm::EdDSA,
+                Some(KeyAlgorithm::ES256) => Algorithm::ES256,
+                Some(other) => {
+                    return Err(format!(
+                        "key {i}: alg {other:?} is not its curve's ({alg:?})"
+                    ));
+                }
+            };
+            if named != alg {
+                return Err(format!(
+                    "key {i}: alg {named:?} is not its curve's ({alg:?})"
+                ));
+            }
             let key = DecodingKey::from_jwk(jwk).map_err(|e| format!("key {i}: {e}"))?;
             keys.push(Key {
                 kid: jwk.common.key_id.clone(),
@@ -206,7 +237,7 @@ impl Authenticator {
             });
         }
         if keys.is_empty() {
-            return Err("no keys".into());
+            return Err("no keys that verify signatures".into());
         }
         Ok(Authenticator {
             keys,
@@ -475,5 +506,42 @@ mod tests {
         let e = Authenticator::from_jwks(hmac, None, None).expect_err("an HMAC key");
         assert!(e.contains("key 0"), "{e}");
         assert!(Authenticator::from_jwks("not json", None, None).is_err());
+    }
+
+    /// A key the set marks for encryption, or for operations other than verifying,
+    /// verifies no token; a key whose `alg` is not its curve's is an error.
+    #[test]
+    fn only_keys_for_verifying_signatures_verify_tokens() {
+        let (pem, jwks) = ed25519_keypair("k1").expect("keys");
+        let (_, other) = ed25519_keypair("k2").expect("keys");
+        let token = issue::token(&pem, &spec("car-1")).expect("token");
+        let header = format!("Bearer {token}");
+        let with = |edit: &dyn Fn(&mut serde_json::Value)| {
+            let mut set: serde_json::Value = serde_json::from_str(&jwks).expect("json");
+            // a second, usable key keeps the set from being empty
+            let k2: serde_json::Value = serde_json::from_str(&other).expect("json");
+            edit(&mut set["keys"][0]);
+            set["keys"]
+                .as_array_mut()
+                .expect("keys")
+                .push(k2["keys"][0].clone());
+            Authenticator::from_jwks(&set.to_string(), None, None)
+        };
+        let verified = |edit: &dyn Fn(&mut serde_json::Value)| {
+            with(edit).expect("a set").verify(Some(&header)).is_ok()
+        };
+        assert!(verified(&|_| {}));
+        assert!(verified(&|k| k["use"] = "sig".into()));
+        assert!(verified(&|k| k["key_ops"] = serde_json::json!(["verify"])));
+        assert!(!verified(&|k| k["use"] = "enc".into()));
+        assert!(!verified(&|k| k["key_ops"] = serde_json::json!(["encrypt"])));
+        assert!(verified(&|k| k["alg"] = "EdDSA".into()));
+        let e = with(&|k| k["alg"] = "ES256".into()).expect_err("another alg");
+        assert!(e.contains("key 0"), "{e}");
+        // a set of nothing but encryption keys is no set
+        let mut set: serde_json::Value = serde_json::from_str(&jwks).expect("json");
+        set["keys"][0]["use"] = "enc".into();
+        let e = Authenticator::from_jwks(&set.to_string(), None, None).expect_err("empty");
+        assert!(e.contains("no keys"), "{e}");
     }
 }
