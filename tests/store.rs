@@ -336,6 +336,63 @@ fn a_store_that_hangs_past_a_writes_timeout_is_appended_to_after_it_catches_up()
     });
 }
 
+/// A drain whose store hangs writes for its grace period, not for every session's
+/// timeout in turn: with 600 sessions, 16 written at a time, each write waiting its
+/// 0.5 s timeout, the drain would take at least 19 s; it gives up after the 2.5 s it
+/// is allowed (three timeouts and a second, over a grace of 1 s) and the process exits.
+#[test]
+fn a_drain_while_the_store_hangs_ends_within_its_bound() {
+    let store = redis();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let keys = keys(dir.path());
+    let config = dir.path().join("serve.toml");
+    std::fs::write(&config, "store_timeout_s = 0.5\nshutdown_grace_s = 1.0\n").expect("config");
+    let mut a = start(&[
+        "--config",
+        config.to_str().expect("utf-8 path"),
+        "--store-url",
+        &store.url,
+        "--snapshot-keys-file",
+        keys.to_str().expect("utf-8 path"),
+        "--shutdown-delay-s",
+        "0",
+    ]);
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(a.grpc.clone())
+            .await
+            .expect("connect");
+        for k in 0..600 {
+            client
+                .create_session(pb::OpenSession {
+                    vehicle_id: format!("parked-{k}"),
+                    velocity_source: "none".into(),
+                    ..Default::default()
+                })
+                .await
+                .expect("open");
+        }
+    });
+    store.signal("STOP");
+    let started = std::time::Instant::now();
+    let term = Command::new("kill")
+        .args(["-TERM", &a.child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(term.success());
+    let mut exited = None;
+    // far over the bound, and under half of what writing each session in turn takes
+    while started.elapsed() < Duration::from_secs(9) {
+        if let Some(status) = a.child.try_wait().expect("wait") {
+            exited = Some(status);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    store.signal("CONT");
+    let status = exited.expect("the drain outlasted its bound");
+    assert!(status.success(), "{status}");
+}
+
 /// How a vehicle drops its session's state.
 #[derive(Debug, Clone, Copy)]
 enum Dropping {

@@ -745,6 +745,12 @@ impl Server {
             let health = health.clone();
             let persist = self.persist.clone();
             let delay = Duration::from_secs_f64(self.config.shutdown_delay_s);
+            // the drain's writes get the grace period, and at least one write's time (a
+            // write under way, then its own): a store that hangs does not hold the
+            // process past it
+            let writes_for = Duration::from_secs_f64(self.config.shutdown_grace_s).max(
+                Duration::from_secs_f64(3.0 * self.config.store_timeout_s + 1.0),
+            );
             tokio::spawn(async move {
                 shutdown.await;
                 tracing::info!(
@@ -763,7 +769,15 @@ impl Server {
                 let drained = std::time::Instant::now();
                 let _ = drain_tx.send(true);
                 // each stream writes its own session before it ends; then the rest
-                persist.flush_all(drained).await;
+                if tokio::time::timeout(writes_for, persist.flush_all(drained))
+                    .await
+                    .is_err()
+                {
+                    tracing::warn!(
+                        "the session store did not take every session's last state in \
+                         {writes_for:?}: the rest continue from their last periodic write"
+                    );
+                }
                 tokio::time::sleep(delay.saturating_sub(drained.elapsed())).await;
                 let _ = stop_tx.send(true);
                 // the streams have ended: nothing is left for the drain's receivers
