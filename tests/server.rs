@@ -1878,6 +1878,56 @@ fn a_rest_body_that_does_not_all_arrive_in_time_is_answered_408() {
     assert!(text.starts_with("HTTP/1.1 201"), "{text}");
 }
 
+/// The CPU time (s) process `pid` has used so far (Linux: `/proc/PID/stat`, in clock
+/// ticks of 1/100 s).
+fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).expect("stat");
+    // the fields after the command's name, which is in parentheses
+    let rest = stat.rsplit_once(')').expect("a stat line").1;
+    let field = |k: usize| -> f64 {
+        rest.split_whitespace()
+            .nth(k)
+            .and_then(|v| v.parse().ok())
+            .expect("a tick count")
+    };
+    // utime and stime: fields 14 and 15 of the line, 12 and 13 after the name
+    (field(11) + field(12)) / 100.0
+}
+
+/// Out of file descriptors, a listener pauses between accepts rather than spinning a
+/// core (tonic's own loop goes straight on after a failed accept), and serves again once
+/// connections close.
+#[test]
+fn a_server_out_of_file_descriptors_waits_rather_than_spins() {
+    let server = common::start_with_open_files(64, &[]);
+    let pid = server.child.id();
+    let grpc = server.grpc.trim_start_matches("http://").to_string();
+    // more connections than the process may hold files: the last ones wait in the backlog
+    let held: Vec<_> = (0..100)
+        .map(|_| std::net::TcpStream::connect(&grpc).expect("connect"))
+        .collect();
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let before = cpu_seconds(pid);
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    let used = cpu_seconds(pid) - before;
+    // a loop that spins uses the 2 s whole; one that waits 50 ms between tries, nothing
+    assert!(used < 0.5, "{used} s of CPU in 2 s out of descriptors");
+    drop(held);
+    rt().block_on(async {
+        let mut client = LocalizationClient::connect(server.grpc.clone())
+            .await
+            .expect("connects again");
+        client
+            .create_session(pb::OpenSession {
+                vehicle_id: "after".into(),
+                velocity_source: "none".into(),
+                ..Default::default()
+            })
+            .await
+            .expect("served again");
+    });
+}
+
 /// `--metrics` moves `/metrics` to a port of its own: the port vehicles reach no longer
 /// tells the fleet's numbers (the count of sessions, who was refused and why).
 #[test]

@@ -209,6 +209,10 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         print!("{}", toml::to_string(&config)?);
         return Ok(());
     }
+    match driftless::server::listen::raise_open_files() {
+        Ok(n) => tracing::info!("open files: up to {n}"),
+        Err(e) => tracing::warn!("open-file limit not raised: {e}"),
+    }
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

@@ -8,6 +8,7 @@ mod convert;
 pub mod fuzz;
 mod grpc;
 mod guard;
+pub mod listen;
 pub mod live;
 mod metrics;
 mod persist;
@@ -27,7 +28,6 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
 
 use crate::session::{FeedLimits, ManagerLimits, SessionDefaults, SessionManager};
 use crate::velocity::learned::Mode;
@@ -512,7 +512,7 @@ async fn serve_http(
                     Err(e) => {
                         // out of descriptors and the like: let them drain
                         tracing::warn!("HTTP accept: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
+                        tokio::time::sleep(listen::ACCEPT_BACKOFF).await;
                         continue;
                     }
                 };
@@ -834,7 +834,7 @@ impl Server {
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(service)
-            .serve_with_incoming_shutdown(no_delay(self.grpc), wait(stop_rx.clone()));
+            .serve_with_incoming_shutdown(listen::Accepting::new(self.grpc), wait(stop_rx.clone()));
         let state = rest::Rest {
             manager: self.manager.clone(),
             guard: self.guard.clone(),
@@ -887,23 +887,6 @@ impl Server {
             .map_err(|e| ServeError::Io(format!("HTTP: {e}")))?;
         Ok(())
     }
-}
-
-/// The accepted connections of `listener` with Nagle's algorithm off: a pose batch is a
-/// few hundred bytes, and one held back for the acknowledgement of the last costs a
-/// vehicle up to the peer's delayed-ACK time. (tonic's `tcp_nodelay` applies only to
-/// the listeners it binds itself, not to an incoming stream such as this one.)
-fn no_delay(
-    listener: TcpListener,
-) -> impl tokio_stream::Stream<Item = std::io::Result<tokio::net::TcpStream>> {
-    use tokio_stream::StreamExt;
-    TcpListenerStream::new(listener).map(|accepted| {
-        accepted.inspect(|s| {
-            if let Err(e) = s.set_nodelay(true) {
-                tracing::debug!("TCP_NODELAY on an accepted connection: {e}");
-            }
-        })
-    })
 }
 
 /// Applies a batch to a session from an async task. A session busy with another batch
@@ -1006,22 +989,6 @@ mod tests {
                 Duration::from_secs_f64(ok.shutdown_grace_s),
             );
         }
-    }
-
-    #[tokio::test]
-    async fn accepted_grpc_connections_have_nagle_off() {
-        use tokio_stream::StreamExt;
-        let listener = TcpListener::bind("127.0.0.1:0").await.expect("bind");
-        let addr = listener.local_addr().expect("address");
-        let mut incoming = Box::pin(no_delay(listener));
-        let client = tokio::net::TcpStream::connect(addr).await.expect("connect");
-        let accepted = incoming
-            .next()
-            .await
-            .expect("a connection")
-            .expect("accepted");
-        assert!(accepted.nodelay().expect("the option"));
-        drop(client);
     }
 
     #[test]

@@ -42,8 +42,24 @@ pub fn start_tls(extra: &[&str]) -> Server {
     launch(extra, "https")
 }
 
+/// A server with `extra` flags that may hold no more than `open_files` files (its soft
+/// and hard limit, which it cannot raise).
+pub fn start_with_open_files(open_files: u64, extra: &[&str]) -> Server {
+    let mut shell = Command::new("sh");
+    shell.args([
+        "-c",
+        &format!("ulimit -n {open_files} && exec \"$0\" \"$@\""),
+        env!("CARGO_BIN_EXE_driftless"),
+    ]);
+    launch_from(shell, extra, "http")
+}
+
 fn launch(extra: &[&str], scheme: &str) -> Server {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_driftless"))
+    launch_from(Command::new(env!("CARGO_BIN_EXE_driftless")), extra, scheme)
+}
+
+fn launch_from(mut command: Command, extra: &[&str], scheme: &str) -> Server {
+    let mut child = command
         .args(["serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
         .args(["--models", concat!(env!("CARGO_MANIFEST_DIR"), "/models")])
         .args(extra)
