@@ -85,7 +85,7 @@ pub fn raise_open_files() -> std::io::Result<u64> {
             }
             limit = raised;
         }
-        Ok(u64::try_from(limit.rlim_cur).unwrap_or(u64::MAX))
+        Ok(limit.rlim_cur)
     }
     #[cfg(not(unix))]
     {
@@ -129,6 +129,6 @@ mod tests {
             0
         );
         assert_eq!(limit.rlim_cur, limit.rlim_max);
-        assert_eq!(u64::try_from(limit.rlim_cur).ok(), Some(now));
+        assert_eq!(limit.rlim_cur, now);
     }
 }
