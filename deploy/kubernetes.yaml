@@ -60,7 +60,9 @@ spec:
       labels:
         app.kubernetes.io/name: driftless
     spec:
-      terminationGracePeriodSeconds: 30
+      # a drain takes at most max(shutdown_delay_s, its writes) + shutdown_grace_s:
+      # 20 + 20 s here (docs/service.md, "Configuration")
+      terminationGracePeriodSeconds: 45
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001

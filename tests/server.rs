@@ -713,6 +713,41 @@ fn the_configuration_is_checked_at_start_naming_the_key() {
         out.contains("max_sessions = 8") && out.contains("idle_timeout_s = 11.0"),
         "{out}"
     );
+    // every key has its variable, DRIFTLESS_ and the key in capitals
+    let (ok, out, err) = run(
+        "",
+        &[
+            ("DRIFTLESS_SHUTDOWN_GRACE_S", "3.5"),
+            ("DRIFTLESS_STORE_TIMEOUT_S", "0.25"),
+            ("DRIFTLESS_MAX_CONCURRENT_STREAMS", "64"),
+        ],
+        &["--stream-queue", "5"],
+    );
+    assert!(ok, "{err}");
+    for line in [
+        "shutdown_grace_s = 3.5",
+        "store_timeout_s = 0.25",
+        "max_concurrent_streams = 64",
+        "stream_queue = 5",
+    ] {
+        assert!(out.contains(line), "{line} missing from {out}");
+    }
+    // a file's insecure_plaintext, turned off by the variable or the flag
+    for (env, flags) in [
+        (&[("DRIFTLESS_INSECURE_PLAINTEXT", "false")][..], &[][..]),
+        (&[][..], &["--insecure-plaintext", "false"][..]),
+    ] {
+        let (ok, out, err) = run("insecure_plaintext = true\n", env, flags);
+        assert!(
+            ok && out.contains("insecure_plaintext = false"),
+            "{out} {err}"
+        );
+    }
+    let (ok, out, err) = run("", &[], &["--insecure-plaintext"]);
+    assert!(
+        ok && out.contains("insecure_plaintext = true"),
+        "{out} {err}"
+    );
 }
 
 #[test]

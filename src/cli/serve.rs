@@ -79,7 +79,7 @@ pub struct ServeArgs {
     /// Largest gRPC message and REST body (bytes).
     #[arg(long, env = "DRIFTLESS_MAX_MESSAGE_BYTES")]
     max_message_bytes: Option<usize>,
-    /// `/metrics` on a port of its own as well.
+    /// `/metrics` on a port of its own instead (the HTTP port then answers it 404).
     #[arg(long, env = "DRIFTLESS_METRICS_ADDR")]
     metrics: Option<SocketAddr>,
     /// The server's TLS certificate chain (PEM); with --tls-key both ports speak TLS.
@@ -103,9 +103,11 @@ pub struct ServeArgs {
     /// Clock skew allowed on a token's `exp` and `nbf` (s; default 30).
     #[arg(long, env = "DRIFTLESS_JWT_LEEWAY_S")]
     jwt_leeway_s: Option<u64>,
-    /// Listen beyond loopback without TLS or tokens (behind a proxy that does both).
-    #[arg(long, env = "DRIFTLESS_INSECURE_PLAINTEXT")]
-    insecure_plaintext: bool,
+    /// Listen beyond loopback without TLS or tokens (behind a proxy that does both);
+    /// `--insecure-plaintext false` (or the variable `false`) turns a file's `true` off.
+    #[arg(long, env = "DRIFTLESS_INSECURE_PLAINTEXT", num_args = 0..=1,
+          default_missing_value = "true")]
+    insecure_plaintext: Option<bool>,
     /// Requests per second of one caller (0: unlimited; default 200 with --jwks, else
     /// unlimited).
     #[arg(long, env = "DRIFTLESS_REQUESTS_PER_IDENTITY_S")]
@@ -124,9 +126,38 @@ pub struct ServeArgs {
     /// A session that took samples is written to the store this often (s; default 1).
     #[arg(long, env = "DRIFTLESS_SNAPSHOT_EVERY_S")]
     snapshot_every_s: Option<f64>,
-    /// On SIGTERM the server drains, then stays up NOT_SERVING this long (s; default 2).
+    /// On SIGTERM the server drains, then stays up NOT_SERVING this long (s; default 2),
+    /// counted from the drain's start.
     #[arg(long, env = "DRIFTLESS_SHUTDOWN_DELAY_S")]
     shutdown_delay_s: Option<f64>,
+    /// The drain's last session writes, and then the connections left, each get this
+    /// long (s; default 10).
+    #[arg(long, env = "DRIFTLESS_SHUTDOWN_GRACE_S")]
+    shutdown_grace_s: Option<f64>,
+    /// A session store command that takes longer fails (s; default 1).
+    #[arg(long, env = "DRIFTLESS_STORE_TIMEOUT_S")]
+    store_timeout_s: Option<f64>,
+    /// A learned source runs its model every this many onboard samples (default 5).
+    #[arg(long, env = "DRIFTLESS_LEARNED_UPDATE_EVERY")]
+    learned_update_every: Option<usize>,
+    /// Samples one batch may carry (default 10000).
+    #[arg(long, env = "DRIFTLESS_MAX_BATCH_SAMPLES")]
+    max_batch_samples: Option<usize>,
+    /// Samples a session may hold back, out of order (default 20000).
+    #[arg(long, env = "DRIFTLESS_MAX_PENDING_SAMPLES")]
+    max_pending_samples: Option<usize>,
+    /// Answers queued per stream before the server stops reading it (default 32).
+    #[arg(long, env = "DRIFTLESS_STREAM_QUEUE")]
+    stream_queue: Option<usize>,
+    /// HTTP/2 initial stream window (bytes; default 1 MiB).
+    #[arg(long, env = "DRIFTLESS_HTTP2_STREAM_WINDOW_BYTES")]
+    http2_stream_window_bytes: Option<u32>,
+    /// HTTP/2 initial connection window (bytes; default 16 MiB).
+    #[arg(long, env = "DRIFTLESS_HTTP2_CONNECTION_WINDOW_BYTES")]
+    http2_connection_window_bytes: Option<u32>,
+    /// HTTP/2 streams per connection (default 2048).
+    #[arg(long, env = "DRIFTLESS_MAX_CONCURRENT_STREAMS")]
+    max_concurrent_streams: Option<u32>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -154,7 +185,13 @@ impl ServeArgs {
               stream_idle_s => stream_idle_s, http_header_timeout_s => http_header_timeout_s,
               http_body_timeout_s => http_body_timeout_s,
               max_message_bytes => max_message_bytes, snapshot_every_s => snapshot_every_s,
-              shutdown_delay_s => shutdown_delay_s);
+              shutdown_delay_s => shutdown_delay_s, shutdown_grace_s => shutdown_grace_s,
+              store_timeout_s => store_timeout_s, learned_update_every => learned_update_every,
+              max_batch_samples => max_batch_samples, max_pending_samples => max_pending_samples,
+              stream_queue => stream_queue, http2_stream_window_bytes => http2_stream_window_bytes,
+              http2_connection_window_bytes => http2_connection_window_bytes,
+              max_concurrent_streams => max_concurrent_streams,
+              insecure_plaintext => insecure_plaintext);
         macro_rules! some {
             ($($field:ident => $key:ident),*) => {$(
                 if self.$field.is_some() {
@@ -169,9 +206,6 @@ impl ServeArgs {
               max_sessions_per_identity => max_sessions_per_identity, store_url => store_url);
         if let Some(s) = self.jwt_leeway_s {
             c.jwt_leeway_s = s;
-        }
-        if self.insecure_plaintext {
-            c.insecure_plaintext = true;
         }
         if self.snapshot_keys_file.is_some() {
             c.snapshot_keys_file = self.snapshot_keys_file.clone();

@@ -64,7 +64,7 @@ pub struct ServeConfig {
     pub grpc_addr: SocketAddr,
     /// REST, health and metrics listen address.
     pub http_addr: SocketAddr,
-    /// `/metrics` on a port of its own as well (`/metrics` stays on `http_addr`).
+    /// `/metrics` on a port of its own instead (`http_addr` then answers it 404).
     pub metrics_addr: Option<SocketAddr>,
     /// The server's TLS certificate chain (PEM): with `tls_key_file`, both ports speak
     /// TLS only.
@@ -155,10 +155,14 @@ pub struct ServeConfig {
     pub http2_connection_window_bytes: u32,
     /// HTTP/2 streams per connection.
     pub max_concurrent_streams: u32,
-    /// After SIGTERM the server keeps accepting, NOT_SERVING, this long (s), so that load
-    /// balancers see it leave before connections are told to go away.
+    /// After SIGTERM the server drains at once (streams are ended `UNAVAILABLE`, new
+    /// ones and opens refused, every session written to the store), and stays up
+    /// NOT_SERVING until this long after the drain began (s), so that load balancers see
+    /// it leave before it stops listening.
     pub shutdown_delay_s: f64,
-    /// Then open streams get this long to finish (s).
+    /// The drain's session writes get this long (s; at least three store timeouts and a
+    /// second); once the server stops listening, so do the connections left. A shutdown
+    /// takes at most `max(shutdown_delay_s, writes) + shutdown_grace_s`.
     pub shutdown_grace_s: f64,
     /// The session store (`redis://HOST:PORT/DB`, `rediss://` with TLS): replicas that
     /// share it and `snapshot_keys_file` continue each other's vehicles. Unset: sessions
@@ -693,8 +697,8 @@ impl Server {
         format!("{transport}, {auth}")
     }
 
-    /// Serves until `shutdown` resolves; then health turns NOT_SERVING, readiness off,
-    /// and open streams get `shutdown_grace_s` to finish.
+    /// Serves until `shutdown` resolves; then drains (see
+    /// [`ServeConfig::shutdown_delay_s`] and [`ServeConfig::shutdown_grace_s`]).
     pub async fn run(
         self,
         shutdown: impl Future<Output = ()> + Send + 'static,
