@@ -16,6 +16,11 @@ use serde::{Deserialize, Serialize};
 /// within it.
 pub const MAX_ONBOARD_DELAY: f64 = 0.3;
 
+/// The highest rate (Hz) a session's histories are sized for: a buffer that keeps
+/// seconds of a stream keeps at most this many samples a second of them, whatever a
+/// client sends (far above a car's sensors: IMUs at 100-1000 Hz, CAN messages at 100 Hz).
+pub const MAX_BUFFERED_RATE_HZ: f64 = 2000.0;
+
 /// One IMU reading in the IMU's own sensor frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ImuSample {
@@ -148,6 +153,21 @@ impl Sample {
     /// The application order key.
     pub fn key(&self) -> (f64, u8) {
         (self.t(), self.rank())
+    }
+
+    /// The least time (s) between two samples of its stream: a closer one is no sensor's
+    /// and is refused, as samples a microsecond apart would fill the session's
+    /// histories, which keep seconds of a stream. Far below any real sensor's period: an
+    /// IMU at 10 kHz, a GNSS receiver at 200 Hz, an optical velocity sensor at 2 kHz; CAN
+    /// rows, which a recording stamps as they arrived (0.2 ms apart on a real car), at
+    /// 100 kHz.
+    pub fn min_interval(&self) -> f64 {
+        match self {
+            Sample::Onboard(_) => 1e-5,
+            Sample::ExternalVelocity(_) => 5e-4,
+            Sample::Gnss(_) => 5e-3,
+            Sample::Imu(_) => 1e-4,
+        }
     }
 
     /// The stream's name, for messages.

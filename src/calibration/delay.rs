@@ -162,7 +162,9 @@ impl DelayEstimator {
             let Some(&(newest, _)) = h.back() else {
                 continue;
             };
-            while h.front().is_some_and(|(t, _)| newest - t > span) {
+            // the span in samples too, at the highest rate a history is sized for
+            let most = (span * crate::sensors::MAX_BUFFERED_RATE_HZ) as usize;
+            while h.len() > most || h.front().is_some_and(|(t, _)| newest - t > span) {
                 h.pop_front();
             }
         }
@@ -262,6 +264,20 @@ impl DelayEstimator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn its_histories_keep_a_bounded_number_of_samples() {
+        let mut est = DelayEstimator::new();
+        // a client's samples a microsecond apart: 200 000 in 0.2 s of sample time
+        for k in 0..200_000 {
+            let t = f64::from(k) * 1e-6;
+            est.on_gyro(t, 0.0);
+            est.on_onboard(t, 0.0);
+        }
+        let rate = crate::sensors::MAX_BUFFERED_RATE_HZ;
+        assert_eq!(est.gyro.len(), ((HISTORY + MAX_DELAY) * rate) as usize);
+        assert_eq!(est.onboard.len(), (HISTORY * rate) as usize);
+    }
 
     #[test]
     fn finds_the_lag_of_the_onboard_yaw_rate() {

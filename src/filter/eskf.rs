@@ -9,6 +9,12 @@ use super::smoother::{History, navigation_block};
 use super::so3::{exp_m, exp_q, right_jacobian, skew};
 use super::state::{Cov, ErrorIndex as I, ErrorVec, N, Nominal};
 
+/// Numbers a journal holds at most (8 MB; about 14 kB a second of a 100 Hz IMU): past
+/// it the journal ends, as at an operation it cannot take, and the session starts
+/// another. Its span is counted in sample time, which a client sets: this bounds its
+/// memory whatever the samples' spacing.
+pub const MAX_JOURNAL_NUMBERS: usize = 1 << 20;
+
 /// Continuous-time IMU noise densities for the process noise.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImuNoise {
@@ -395,7 +401,7 @@ impl Eskf {
     /// ends it.
     fn journal_op(&mut self, op: impl FnOnce() -> Op) {
         if let Some(j) = &mut self.journal
-            && !j.record(&op())
+            && (!j.record(&op()) || j.len() > MAX_JOURNAL_NUMBERS)
         {
             self.journal = None;
         }

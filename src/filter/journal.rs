@@ -402,6 +402,25 @@ mod tests {
         f
     }
 
+    /// A journal ends once it holds its most numbers, however little sample time that
+    /// took: its memory is bounded whatever the samples' spacing.
+    #[test]
+    fn a_journal_ends_at_its_most_numbers() {
+        let mut f = filter(Vector3::zeros());
+        f.keep_journal(0.0);
+        let (accel, gyro) = (Vector3::new(0.0, 0.0, 9.81), Vector3::zeros());
+        // eight numbers a prediction
+        let steps = crate::filter::eskf::MAX_JOURNAL_NUMBERS / 8;
+        for _ in 0..steps - 1 {
+            f.predict(&accel, &gyro, 1e-6);
+        }
+        assert!(f.journal().is_some(), "under its most");
+        for _ in 0..2 {
+            f.predict(&accel, &gyro, 1e-6);
+        }
+        assert!(f.journal().is_none(), "ended past its most");
+    }
+
     /// Five seconds of every operation a journal keeps.
     fn drive(f: &mut Eskf) {
         for k in 0..500 {

@@ -82,6 +82,10 @@ pub struct Feed {
     last_applied: Option<(f64, u8)>,
     newest: Option<f64>,
     last_output: Option<f64>,
+    /// Each stream's last applied sample time, by [`Sample::key`]'s rank (onboard,
+    /// external, GNSS, IMU): the spacing a next one keeps from it.
+    #[serde(default)]
+    last_of: [Option<f64>; 4],
 }
 
 impl Feed {
@@ -136,6 +140,7 @@ impl Feed {
                 clock = Some(c.max(t));
             }
         }
+        self.check_spacing(batch)?;
         for (k, (i, s)) in batch.iter().enumerate() {
             // made only for an error: this loop runs over every sample of every batch
             let name = || format!("samples.{}[{i}]", s.stream());
@@ -182,6 +187,56 @@ impl Feed {
                     ),
                     kind: "late",
                 });
+            }
+        }
+        Ok(())
+    }
+
+    /// Each stream's new samples keep [`Sample::min_interval`] from the stream's others
+    /// (in the batch, held back, or applied last). Samples the feed already has are left
+    /// to be dropped as duplicates.
+    fn check_spacing(&self, batch: &[(usize, Sample)]) -> Result<(), BatchError> {
+        let mut by_stream: [Vec<(f64, Option<usize>)>; 4] = Default::default();
+        for (i, s) in batch {
+            if s.problem().is_none() && !self.has(s) {
+                by_stream[usize::from(s.key().1)].push((s.t(), Some(*i)));
+            }
+        }
+        for (rank, times) in by_stream.iter_mut().enumerate() {
+            if times.is_empty() {
+                continue;
+            }
+            let stream = batch
+                .iter()
+                .map(|(_, s)| s)
+                .find(|s| usize::from(s.key().1) == rank)
+                .copied();
+            let Some(stream) = stream else { continue };
+            times.extend(self.last_of[rank].map(|t| (t, None)));
+            times.extend(
+                self.pending
+                    .iter()
+                    .filter(|p| usize::from(p.key().1) == rank)
+                    .map(|p| (p.t(), None)),
+            );
+            times.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let min = stream.min_interval();
+            for w in times.windows(2) {
+                let ((a, ia), (b, ib)) = (w[0], w[1]);
+                if b - a < min
+                    && let Some(i) = ib.or(ia)
+                {
+                    return Err(BatchError {
+                        field: format!("samples.{}[{i}].t", stream.stream()),
+                        reason: format!(
+                            "{:.6} s from another {} sample, closer than {min} s: no \
+                             sensor's rate",
+                            b - a,
+                            stream.stream()
+                        ),
+                        kind: "too_dense",
+                    });
+                }
             }
         }
         Ok(())
@@ -235,6 +290,7 @@ impl Feed {
         for s in self.pending.drain(..ready) {
             session.apply(&s);
             self.last_applied = Some(s.key());
+            self.last_of[usize::from(s.key().1)] = Some(s.t());
             if let Sample::Imu(imu) = s {
                 applied_imu = true;
                 if limits.output_rate_hz > 0.0 {
@@ -330,6 +386,56 @@ mod tests {
             reorder_window,
             ..FeedLimits::default()
         }
+    }
+
+    #[test]
+    fn samples_closer_than_any_sensor_are_refused_and_resends_still_dropped() {
+        let limits = FeedLimits::default();
+        let (mut feed, mut s) = (Feed::default(), session());
+        let first = vec![imu(1.00), imu(1.01), osd(1.005), osd(1.0052)];
+        feed.check(&indexed(first.clone()), &limits)
+            .expect("a real car's spacing: CAN rows 0.2 ms apart");
+        feed.take(&mut s, first, &limits);
+        // within a batch
+        let e = feed
+            .check(&indexed(vec![imu(1.02), imu(1.02005)]), &limits)
+            .expect_err("an IMU at 20 kHz");
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            ("too_dense", "samples.imu[1].t")
+        );
+        // against the stream's last applied sample, across batches
+        let e = feed
+            .check(&indexed(vec![imu(1.01004)]), &limits)
+            .expect_err("40 us after the last applied");
+        assert_eq!(
+            (e.kind, e.field.as_str()),
+            ("too_dense", "samples.imu[0].t")
+        );
+        // two streams at once are no stream too dense
+        feed.check(&indexed(vec![imu(1.02), osd(1.02)]), &limits)
+            .expect("two streams");
+        // a resend of what the feed has is left to be dropped
+        feed.check(&indexed(vec![imu(1.00), imu(1.01), imu(1.02)]), &limits)
+            .expect("a resend and one new sample");
+        let e = feed
+            .check(
+                &indexed(vec![
+                    Sample::Gnss(GnssSample {
+                        t: 1.0101,
+                        position: Vector3::zeros(),
+                        sigma: Vector3::repeat(1.0),
+                    }),
+                    Sample::Gnss(GnssSample {
+                        t: 1.0111,
+                        position: Vector3::zeros(),
+                        sigma: Vector3::repeat(1.0),
+                    }),
+                ]),
+                &limits,
+            )
+            .expect_err("fixes 1 ms apart");
+        assert_eq!(e.field, "samples.gnss[1].t");
     }
 
     #[test]

@@ -5,11 +5,12 @@ use std::time::Duration;
 use super::BatchError;
 
 /// The reasons a batch is refused for (`BatchError::kind`).
-const REFUSALS: [&str; 6] = [
+const REFUSALS: [&str; 7] = [
     "not_finite",
     "invalid",
     "late",
     "too_many",
+    "too_dense",
     "time_jump",
     "diverged",
 ];

@@ -126,7 +126,11 @@ impl SourceMonitor {
             CAP
         };
         self.window.push_back((t, v));
-        while self.window.front().is_some_and(|(t0, _)| t - t0 > WINDOW_S) {
+        // the window in estimates too, whatever the spacing of a client's samples
+        let most = (WINDOW_S * crate::sensors::MAX_BUFFERED_RATE_HZ) as usize;
+        while self.window.len() > most
+            || self.window.front().is_some_and(|(t0, _)| t - t0 > WINDOW_S)
+        {
             self.window.pop_front();
         }
         let Some(stat) = self.statistic() else {
@@ -168,6 +172,18 @@ mod tests {
             m.observe(t, 3.0 * nis_per_dof, 3);
             t += 0.1;
         }
+    }
+
+    #[test]
+    fn its_window_keeps_a_bounded_number_of_estimates() {
+        let mut m = SourceMonitor::default();
+        // a hundred thousand estimates within a second of sample time
+        for k in 0..100_000 {
+            m.observe(f64::from(k) * 1e-5, 3.0, 3);
+        }
+        let most = (WINDOW_S * crate::sensors::MAX_BUFFERED_RATE_HZ) as usize;
+        assert_eq!(m.window.len(), most);
+        assert_eq!(m.state(), SourceState::Trusted);
     }
 
     #[test]
