@@ -425,6 +425,20 @@ fn the_velocity_source_gives_the_model_output_with_its_variance_parts() {
             let (a, p) = (parts.aleatoric[k], parts.epistemic[k]);
             assert!((e.var[k] - a - p).abs() <= 2.0 * f64::EPSILON * (a.abs() + p.abs()));
         }
+        // a state whose count of rows seen is short of the rows it keeps does not load
+        // (the window's stride counts from it); the source's own does
+        let saved = src.save();
+        let mut forged: ciborium::Value = saved.typed().expect("a value");
+        for (k, v) in forged.as_map_mut().expect("a map") {
+            if k.as_text() == Some("seen") {
+                *v = ciborium::Value::from(3);
+            }
+        }
+        let forged = driftless::velocity::SourceState::of(&forged).expect("a state");
+        if matches!(mode, Mode::Window { .. }) {
+            assert!(src.load(&forged).is_err(), "{mode:?}: 3 seen of 250 kept");
+        }
+        src.load(&saved).expect("its own state");
         // a NaN input is skipped, not fed to the state
         let mut bad = osd(&p.inputs[1][0], 5.0);
         bad.yaw_rate = f64::NAN;

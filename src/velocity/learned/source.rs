@@ -322,6 +322,8 @@ impl VelocitySource for Learned {
             || s.rows.len() > self.window
             || s.rows.iter().any(|r| r.len() != m)
             || s.seen > 1 << 48
+            // every row kept was seen: the window's stride counts from `seen`
+            || s.seen < s.rows.len()
         {
             return Err(format!("{} state: does not fit this model", self.name));
         }
