@@ -1963,6 +1963,33 @@ fn a_server_out_of_file_descriptors_waits_rather_than_spins() {
     });
 }
 
+/// A port holds at most `max_connections` open: the next connection waits, unanswered,
+/// until one closes, and is then served.
+#[test]
+fn a_port_at_its_most_connections_serves_the_next_once_one_closes() {
+    let server = start(&["--max-connections", "2", "--http-header-timeout-s", "60"]);
+    let addr = server.http.trim_start_matches("http://").to_string();
+    let held: Vec<_> = (0..2)
+        .map(|_| std::net::TcpStream::connect(&addr).expect("connect"))
+        .collect();
+    // (the server accepts in its own time: give it the two first)
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let ask = |timeout_s: u64| {
+        let agent = ureq::Agent::new_with_config(
+            ureq::config::Config::builder()
+                .timeout_global(Some(std::time::Duration::from_secs(timeout_s)))
+                .build(),
+        );
+        agent
+            .get(&format!("{}/healthz", server.http))
+            .call()
+            .map(|r| r.status().as_u16())
+    };
+    assert!(ask(1).is_err(), "a third while two are open");
+    drop(held);
+    assert_eq!(ask(10).expect("served"), 200, "once they closed");
+}
+
 /// `--metrics` moves `/metrics` to a port of its own: the port vehicles reach no longer
 /// tells the fleet's numbers (the count of sessions, who was refused and why).
 #[test]

@@ -158,6 +158,10 @@ pub struct ServeArgs {
     /// HTTP/2 streams per connection (default 2048).
     #[arg(long, env = "DRIFTLESS_MAX_CONCURRENT_STREAMS")]
     max_concurrent_streams: Option<u32>,
+    /// Connections each port holds open at once; more wait until one closes (default
+    /// 10000).
+    #[arg(long, env = "DRIFTLESS_MAX_CONNECTIONS")]
+    max_connections: Option<usize>,
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     print_config: bool,
@@ -190,7 +194,7 @@ impl ServeArgs {
               max_batch_samples => max_batch_samples, max_pending_samples => max_pending_samples,
               stream_queue => stream_queue, http2_stream_window_bytes => http2_stream_window_bytes,
               http2_connection_window_bytes => http2_connection_window_bytes,
-              max_concurrent_streams => max_concurrent_streams,
+              max_concurrent_streams => max_concurrent_streams, max_connections => max_connections,
               insecure_plaintext => insecure_plaintext);
         macro_rules! some {
             ($($field:ident => $key:ident),*) => {$(

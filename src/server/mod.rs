@@ -155,6 +155,10 @@ pub struct ServeConfig {
     pub http2_connection_window_bytes: u32,
     /// HTTP/2 streams per connection.
     pub max_concurrent_streams: u32,
+    /// Connections each port holds open at once: past it, the next waits in the kernel's
+    /// backlog until one closes (a vehicle keeps one; the process's open files stay
+    /// within its limit).
+    pub max_connections: usize,
     /// After SIGTERM the server drains at once (streams are ended `UNAVAILABLE`, new
     /// ones and opens refused, every session written to the store), and stays up
     /// NOT_SERVING until this long after the drain began (s), so that load balancers see
@@ -220,6 +224,7 @@ impl Default for ServeConfig {
             http2_stream_window_bytes: 1 << 20,
             http2_connection_window_bytes: 16 << 20,
             max_concurrent_streams: 2048,
+            max_connections: 10_000,
             shutdown_delay_s: 2.0,
             shutdown_grace_s: 10.0,
             store_url: None,
@@ -349,6 +354,9 @@ impl ServeConfig {
         }
         if self.stream_queue == 0 {
             return bad("stream_queue", "must be at least 1");
+        }
+        if self.max_connections == 0 {
+            return bad("max_connections", "must be at least 1");
         }
         if !(self.stream_idle_s.is_finite() && (1.0..=3600.0).contains(&self.stream_idle_s)) {
             return bad("stream_idle_s", "must be within 1 .. 3600 s");
@@ -487,6 +495,7 @@ async fn serve_http(
     app: axum::Router,
     tls: Option<tokio_rustls::TlsAcceptor>,
     header_timeout: Duration,
+    connections: listen::Connections,
     stop: impl Future<Output = ()>,
 ) -> std::io::Result<()> {
     use hyper_util::rt::{TokioExecutor, TokioIo, TokioTimer};
@@ -509,6 +518,12 @@ async fn serve_http(
     let graceful = GracefulShutdown::new();
     tokio::pin!(stop);
     loop {
+        // a place among the port's connections first: past them, the next waits in the
+        // kernel's backlog until one closes
+        let permit = tokio::select! {
+            p = connections.admit() => p,
+            _ = &mut stop => break,
+        };
         tokio::select! {
             accepted = listener.accept() => {
                 let (stream, peer) = match accepted {
@@ -531,6 +546,7 @@ async fn serve_http(
                 ));
                 let (builder, watcher, tls) = (builder.clone(), graceful.watcher(), tls.clone());
                 tokio::spawn(async move {
+                    let _permit = permit;
                     let done = match tls {
                         None => {
                             let conn = builder
@@ -838,7 +854,13 @@ impl Server {
             .add_service(reflection_v1)
             .add_service(reflection_v1alpha)
             .add_service(service)
-            .serve_with_incoming_shutdown(listen::Accepting::new(self.grpc), wait(stop_rx.clone()));
+            .serve_with_incoming_shutdown(
+                listen::Accepting::new(
+                    self.grpc,
+                    listen::Connections::new(self.config.max_connections),
+                ),
+                wait(stop_rx.clone()),
+            );
         let state = rest::Rest {
             manager: self.manager.clone(),
             guard: self.guard.clone(),
@@ -857,6 +879,7 @@ impl Server {
                 app,
                 http_tls.clone(),
                 handshake,
+                listen::Connections::new(self.config.max_connections),
                 wait(stop_rx.clone()),
             ));
         }
@@ -868,7 +891,14 @@ impl Server {
             },
             metrics_here,
         );
-        let http = serve_http(self.http, app, http_tls, handshake, wait(stop_rx.clone()));
+        let http = serve_http(
+            self.http,
+            app,
+            http_tls,
+            handshake,
+            listen::Connections::new(self.config.max_connections),
+            wait(stop_rx.clone()),
+        );
         let grpc = tokio::spawn(grpc);
         let http = tokio::spawn(http);
         let mut rx = stop_rx;
