@@ -156,15 +156,14 @@ impl Sample {
     }
 
     /// The least time (s) between two samples of its stream: a closer one is no sensor's
-    /// and is refused, as samples a microsecond apart would fill the session's
-    /// histories, which keep seconds of a stream. Far below any real sensor's period: an
-    /// IMU at 10 kHz, a GNSS receiver at 200 Hz, an optical velocity sensor at 2 kHz; CAN
-    /// rows, which a recording stamps as they arrived (0.2 ms apart on a real car), at
-    /// 100 kHz.
+    /// and is refused (a client's samples 1e-300 s apart turn every rate the session
+    /// derives from them infinite, and would crowd its histories). Far below any real
+    /// sensor's period: an IMU at 10 kHz, a GNSS receiver at 200 Hz; onboard rows and an
+    /// external sensor's samples at 1 MHz, as a logger stamps CAN frames as they arrive
+    /// (5 µs apart within one poll of comma2k19's).
     pub fn min_interval(&self) -> f64 {
         match self {
-            Sample::Onboard(_) => 1e-5,
-            Sample::ExternalVelocity(_) => 5e-4,
+            Sample::Onboard(_) | Sample::ExternalVelocity(_) => 1e-6,
             Sample::Gnss(_) => 5e-3,
             Sample::Imu(_) => 1e-4,
         }

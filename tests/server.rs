@@ -1875,8 +1875,10 @@ fn a_rest_body_that_does_not_all_arrive_in_time_is_answered_408() {
         tcp.set_read_timeout(Some(std::time::Duration::from_secs(10)))
             .expect("timeout");
         let mut text = String::new();
-        // to the end: the server closes the connection after its answer
-        let _ = tcp.read_to_string(&mut text);
+        // to the end: the server closes the connection after its answer (a read that
+        // times out instead is an error)
+        tcp.read_to_string(&mut text)
+            .expect("the connection closed after the answer");
         text
     };
     // half a body, then nothing

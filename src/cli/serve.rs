@@ -248,7 +248,21 @@ pub fn run(args: ServeArgs) -> anyhow::Result<()> {
         return Ok(());
     }
     match driftless::server::listen::raise_open_files() {
-        Ok(n) => tracing::info!("open files: up to {n}"),
+        Ok(n) => {
+            tracing::info!("open files: up to {n}");
+            let ports = 2 + usize::from(config.metrics_addr.is_some());
+            let wanted = ports
+                .saturating_mul(config.max_connections)
+                .saturating_add(256);
+            if wanted as u64 > n {
+                tracing::warn!(
+                    "max_connections ({}) on {ports} ports, and the server's own files, are \
+                     more than the {n} open files the process may have: past them the \
+                     listeners pause between accepts",
+                    config.max_connections
+                );
+            }
+        }
         Err(e) => tracing::warn!("open-file limit not raised: {e}"),
     }
     let rt = tokio::runtime::Builder::new_multi_thread()

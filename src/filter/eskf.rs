@@ -9,11 +9,12 @@ use super::smoother::{History, navigation_block};
 use super::so3::{exp_m, exp_q, right_jacobian, skew};
 use super::state::{Cov, ErrorIndex as I, ErrorVec, N, Nominal};
 
-/// Numbers a journal holds at most (8 MB; about 14 kB a second of a 100 Hz IMU): past
-/// it the journal ends, as at an operation it cannot take, and the session starts
-/// another. Its span is counted in sample time, which a client sets: this bounds its
-/// memory whatever the samples' spacing.
-pub const MAX_JOURNAL_NUMBERS: usize = 1 << 20;
+/// Numbers a journal holds at most (16 MB: the longest span a session journals, 180 s,
+/// of a 1 kHz IMU; about 14 kB a second at 100 Hz): past it the journal ends, as at an
+/// operation it cannot take, and the session starts another. Its span is counted in
+/// sample time, which a client sets: this bounds its memory whatever the samples'
+/// spacing.
+pub const MAX_JOURNAL_NUMBERS: usize = 1 << 21;
 
 /// Continuous-time IMU noise densities for the process noise.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -960,7 +960,8 @@ async fn too_large(
 }
 
 /// A request body that has not all arrived `timeout` after its headers: the request is
-/// answered 408 (its connection then closes, the rest of the body unread). The body is
+/// answered 408 (an HTTP/1 connection then closes, the rest of the body unread; on
+/// HTTP/2 the stream ends). The body is
 /// still read where the handler reads it, after the caller is authenticated; only its
 /// reading is bounded.
 async fn body_deadline(
@@ -968,12 +969,9 @@ async fn body_deadline(
     next: axum::middleware::Next,
     timeout: Duration,
 ) -> Response {
-    let empty = req.headers().get(header::TRANSFER_ENCODING).is_none()
-        && req
-            .headers()
-            .get(header::CONTENT_LENGTH)
-            .is_none_or(|v| v.as_bytes() == b"0");
-    if empty {
+    // from the body itself: an HTTP/2 request needs neither Content-Length nor
+    // Transfer-Encoding to carry one
+    if axum::body::HttpBody::is_end_stream(req.body()) {
         return next.run(req).await;
     }
     let late = Arc::new(AtomicBool::new(false));

@@ -192,50 +192,49 @@ impl Feed {
         Ok(())
     }
 
-    /// Each stream's new samples keep [`Sample::min_interval`] from the stream's others
-    /// (in the batch, held back, or applied last). Samples the feed already has are left
-    /// to be dropped as duplicates.
+    /// Each stream's new samples keep [`Sample::min_interval`] from the stream's others:
+    /// in the batch, held back, or applied last. Samples the feed already has, and a
+    /// batch's exact copies of its own samples, are left to be dropped as duplicates.
     fn check_spacing(&self, batch: &[(usize, Sample)]) -> Result<(), BatchError> {
-        let mut by_stream: [Vec<(f64, Option<usize>)>; 4] = Default::default();
+        let mut by_stream: [Vec<(usize, Sample)>; 4] = Default::default();
         for (i, s) in batch {
             if s.problem().is_none() && !self.has(s) {
-                by_stream[usize::from(s.key().1)].push((s.t(), Some(*i)));
+                by_stream[usize::from(s.key().1)].push((*i, *s));
             }
         }
-        for (rank, times) in by_stream.iter_mut().enumerate() {
-            if times.is_empty() {
-                continue;
+        let too_close = |i: usize, s: &Sample, gap: f64| BatchError {
+            field: format!("samples.{}[{i}].t", s.stream()),
+            reason: format!(
+                "{gap:.6} s from another {} sample, closer than {} s: no sensor's rate",
+                s.stream(),
+                s.min_interval()
+            ),
+            kind: "too_dense",
+        };
+        for (rank, mine) in by_stream.iter_mut().enumerate() {
+            mine.sort_by(|a, b| a.1.t().total_cmp(&b.1.t()));
+            mine.dedup_by(|b, a| a.1 == b.1);
+            for w in mine.windows(2) {
+                let ((_, a), (i, b)) = (w[0], w[1]);
+                if b.t() - a.t() < b.min_interval() {
+                    return Err(too_close(i, &b, b.t() - a.t()));
+                }
             }
-            let stream = batch
-                .iter()
-                .map(|(_, s)| s)
-                .find(|s| usize::from(s.key().1) == rank)
-                .copied();
-            let Some(stream) = stream else { continue };
-            times.extend(self.last_of[rank].map(|t| (t, None)));
-            times.extend(
-                self.pending
-                    .iter()
-                    .filter(|p| usize::from(p.key().1) == rank)
-                    .map(|p| (p.t(), None)),
-            );
-            times.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let min = stream.min_interval();
-            for w in times.windows(2) {
-                let ((a, ia), (b, ib)) = (w[0], w[1]);
-                if b - a < min
-                    && let Some(i) = ib.or(ia)
+            for &(i, s) in mine.iter() {
+                let min = s.min_interval();
+                if let Some(last) = self.last_of[rank]
+                    && (s.t() - last).abs() < min
                 {
-                    return Err(BatchError {
-                        field: format!("samples.{}[{i}].t", stream.stream()),
-                        reason: format!(
-                            "{:.6} s from another {} sample, closer than {min} s: no \
-                             sensor's rate",
-                            b - a,
-                            stream.stream()
-                        ),
-                        kind: "too_dense",
-                    });
+                    return Err(too_close(i, &s, (s.t() - last).abs()));
+                }
+                // held back in key order: the stream's within reach, found by bisection
+                let from = self.pending.partition_point(|p| p.t() <= s.t() - min);
+                let near = self.pending[from..]
+                    .iter()
+                    .take_while(|p| p.t() < s.t() + min)
+                    .find(|p| usize::from(p.key().1) == rank && **p != s);
+                if let Some(p) = near {
+                    return Err(too_close(i, &s, (s.t() - p.t()).abs()));
                 }
             }
         }
@@ -330,6 +329,10 @@ impl Feed {
             ("last_applied", self.last_applied.map(|k| k.0)),
             ("newest", self.newest),
             ("last_output", self.last_output),
+            ("last_of[0]", self.last_of[0]),
+            ("last_of[1]", self.last_of[1]),
+            ("last_of[2]", self.last_of[2]),
+            ("last_of[3]", self.last_of[3]),
         ] {
             if t.is_some_and(|t| !time(t)) {
                 return Err(format!("feed.{name}: out of range"));
@@ -339,6 +342,9 @@ impl Feed {
             self.last_applied.map_or(f64::NEG_INFINITY, |k| k.0),
             self.newest.unwrap_or(f64::INFINITY),
         );
+        if self.last_of.iter().flatten().any(|t| *t > after) {
+            return Err("feed.last_of: after last_applied".into());
+        }
         for (i, s) in self.pending.iter().enumerate() {
             if let Some((field, reason)) = s.problem() {
                 return Err(format!("feed.pending[{i}].{field}: {reason}"));
@@ -415,9 +421,12 @@ mod tests {
         // two streams at once are no stream too dense
         feed.check(&indexed(vec![imu(1.02), osd(1.02)]), &limits)
             .expect("two streams");
-        // a resend of what the feed has is left to be dropped
+        // a resend of what the feed has is left to be dropped, and so is a batch's exact
+        // copy of its own sample
         feed.check(&indexed(vec![imu(1.00), imu(1.01), imu(1.02)]), &limits)
             .expect("a resend and one new sample");
+        feed.check(&indexed(vec![imu(1.02), imu(1.03), imu(1.02)]), &limits)
+            .expect("a sample twice in one batch");
         let e = feed
             .check(
                 &indexed(vec![

@@ -121,11 +121,12 @@ impl Managed {
             return Err(e);
         }
         let n = samples.len();
-        let batch: Vec<Sample> = samples
+        let mut batch: Vec<Sample> = samples
             .into_iter()
             .map(|(_, s)| s)
             .filter(|s| !self.feed.has(s))
             .collect();
+        once_each(&mut batch);
         let duplicates = n - batch.len();
         let fixes: Vec<(f64, nalgebra::Vector3<f64>)> = batch
             .iter()
@@ -956,6 +957,29 @@ impl SessionManager {
     }
 }
 
+/// Drops a batch's exact copies of its own samples (a client that joined what it had
+/// not seen acknowledged with what it sends next), keeping the first of each.
+fn once_each(batch: &mut Vec<Sample>) {
+    let mut order: Vec<usize> = (0..batch.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (ka, kb) = (batch[a].key(), batch[b].key());
+        ka.0.total_cmp(&kb.0).then(ka.1.cmp(&kb.1))
+    });
+    let mut copy = vec![false; batch.len()];
+    for w in order.windows(2) {
+        if batch[w[0]] == batch[w[1]] {
+            copy[w[1].max(w[0])] = true;
+        }
+    }
+    if copy.iter().any(|c| *c) {
+        let mut k = 0;
+        batch.retain(|_| {
+            k += 1;
+            !copy[k - 1]
+        });
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use nalgebra::Vector3;
@@ -1013,6 +1037,25 @@ mod tests {
 
     fn config() -> SessionConfig {
         crate::session::test_config()
+    }
+
+    #[test]
+    fn a_batchs_exact_copies_of_its_own_samples_are_dropped_as_duplicates() {
+        let mut m = driving(config());
+        m.push(tenth(0.0)).expect("the first tenth");
+        let mut batch = tenth(0.1);
+        let copies: Vec<(usize, Sample)> = batch[..3].to_vec();
+        batch.extend(copies);
+        let pushed = m.push(batch).expect("copies are no refusal");
+        assert_eq!(pushed.duplicates, 3);
+        // the same as the batch without them
+        let mut other = driving(config());
+        other.push(tenth(0.0)).expect("the first tenth");
+        other.push(tenth(0.1)).expect("the second");
+        assert_eq!(
+            m.session.filter().map(|f| *f.nominal()),
+            other.session.filter().map(|f| *f.nominal())
+        );
     }
 
     #[test]
