@@ -252,7 +252,9 @@ fn mutated_rest_bodies_never_panic_the_router() {
         },
         true,
     );
+    // with timers, as the server's: a body's read has a deadline
     let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
         .build()
         .unwrap_or_else(|e| panic!("{e}"));
     let info = m

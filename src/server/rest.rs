@@ -1142,7 +1142,8 @@ pub struct BodyLimits {
 }
 
 /// The router; `metrics`: it serves `/metrics` (not when [`metrics_router`] serves it
-/// on a port of its own).
+/// on a port of its own). It runs on a Tokio runtime with timers (a body's read has a
+/// deadline).
 pub fn router(state: Rest, body: BodyLimits, metrics: bool) -> Router {
     let max_body = body.max_bytes;
     let routes = Router::new();
