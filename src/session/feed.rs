@@ -196,6 +196,9 @@ impl Feed {
     /// in the batch, held back, or applied last. Samples the feed already has, and a
     /// batch's exact copies of its own samples, are left to be dropped as duplicates.
     fn check_spacing(&self, batch: &[(usize, Sample)]) -> Result<(), BatchError> {
+        if self.pending.is_empty() && self.spaced_in_order(batch) {
+            return Ok(());
+        }
         let mut by_stream: [Vec<(usize, Sample)>; 4] = Default::default();
         for (i, s) in batch {
             if s.problem().is_none() && !self.has(s) {
@@ -239,6 +242,30 @@ impl Feed {
             }
         }
         Ok(())
+    }
+
+    /// The usual batch, with nothing held back: each stream's new samples in time order,
+    /// spaced from each other and from the stream's last applied one (one pass, nothing
+    /// allocated). False sends the batch to the full check, which decides.
+    fn spaced_in_order(&self, batch: &[(usize, Sample)]) -> bool {
+        let mut previous = self.last_of;
+        for (_, s) in batch {
+            // what the feed has is dropped as a duplicate: no spacing to keep
+            if s.problem().is_some()
+                || self.last_applied.is_some_and(|last| {
+                    let k = s.key();
+                    k.0 < last.0 || (k.0 == last.0 && k.1 <= last.1)
+                })
+            {
+                continue;
+            }
+            let rank = usize::from(s.key().1);
+            if previous[rank].is_some_and(|p| s.t() - p < s.min_interval()) {
+                return false;
+            }
+            previous[rank] = Some(s.t());
+        }
+        true
     }
 
     /// The time of the newest sample the feed has taken (applied or held back): what a

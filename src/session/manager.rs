@@ -960,6 +960,18 @@ impl SessionManager {
 /// Drops a batch's exact copies of its own samples (a client that joined what it had
 /// not seen acknowledged with what it sends next), keeping the first of each.
 fn once_each(batch: &mut Vec<Sample>) {
+    // the usual batch: each stream's samples in time order, so no two of one key
+    let mut previous = [f64::NEG_INFINITY; 4];
+    let increasing = batch.iter().all(|s| {
+        let (t, rank) = s.key();
+        let p = &mut previous[usize::from(rank)];
+        let later = t > *p;
+        *p = t;
+        later
+    });
+    if increasing {
+        return;
+    }
     let mut order: Vec<usize> = (0..batch.len()).collect();
     order.sort_by(|&a, &b| {
         let (ka, kb) = (batch[a].key(), batch[b].key());
