@@ -27,7 +27,12 @@ fn keys(dir: &Path) -> PathBuf {
 }
 
 fn replica(store: &Redis, keys: &Path) -> Server {
-    start(&[
+    replica_with(store, keys, &[])
+}
+
+/// A replica with `extra` flags.
+fn replica_with(store: &Redis, keys: &Path, extra: &[&str]) -> Server {
+    let mut flags = vec![
         "--store-url",
         &store.url,
         "--snapshot-keys-file",
@@ -36,7 +41,9 @@ fn replica(store: &Redis, keys: &Path) -> Server {
         "0.5",
         "--shutdown-delay-s",
         "0",
-    ])
+    ];
+    flags.extend_from_slice(extra);
+    start(&flags)
 }
 
 /// A store and two replicas that share it and a snapshot key (kept while the folder
@@ -251,20 +258,7 @@ fn a_store_that_hangs_past_a_writes_timeout_is_appended_to_after_it_catches_up()
     let store = redis();
     let dir = tempfile::tempdir().expect("tempdir");
     let keys = keys(dir.path());
-    let config = dir.path().join("serve.toml");
-    std::fs::write(&config, "store_timeout_s = 0.5\n").expect("config");
-    let mut a = start(&[
-        "--config",
-        config.to_str().expect("utf-8 path"),
-        "--store-url",
-        &store.url,
-        "--snapshot-keys-file",
-        keys.to_str().expect("utf-8 path"),
-        "--snapshot-every-s",
-        "0.5",
-        "--shutdown-delay-s",
-        "0",
-    ]);
+    let mut a = replica_with(&store, &keys, &["--store-timeout-s", "0.5"]);
     let b = replica(&store, &keys);
     let reference_server = start(&[]);
     let drive = drive();
@@ -345,18 +339,11 @@ fn a_drain_while_the_store_hangs_ends_within_its_bound() {
     let store = redis();
     let dir = tempfile::tempdir().expect("tempdir");
     let keys = keys(dir.path());
-    let config = dir.path().join("serve.toml");
-    std::fs::write(&config, "store_timeout_s = 0.5\nshutdown_grace_s = 1.0\n").expect("config");
-    let mut a = start(&[
-        "--config",
-        config.to_str().expect("utf-8 path"),
-        "--store-url",
-        &store.url,
-        "--snapshot-keys-file",
-        keys.to_str().expect("utf-8 path"),
-        "--shutdown-delay-s",
-        "0",
-    ]);
+    let mut a = replica_with(
+        &store,
+        &keys,
+        &["--store-timeout-s", "0.5", "--shutdown-grace-s", "1"],
+    );
     rt().block_on(async {
         let mut client = LocalizationClient::connect(a.grpc.clone())
             .await

@@ -41,7 +41,6 @@ pub use grpc::Localization;
 pub use guard::{Guard, IdentityLimits, Refusal};
 pub use live::Live;
 pub use persist::Persist;
-pub use rest::pose_json;
 pub use rest::{BodyLimits, Rest, router as rest_router};
 
 /// Errors starting or running the server.

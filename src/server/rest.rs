@@ -14,12 +14,12 @@ use axum::routing::get;
 use metrics_exporter_prometheus::PrometheusHandle;
 use nalgebra::{Vector2, Vector3};
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
+use serde_json::json;
 
 use crate::geo::Geodetic;
 use crate::sensors::Sample;
 use crate::sensors::{ExternalVelocitySample, GnssSample, ImuSample, OnboardSample};
-use crate::session::{ManagerError, OpenSpec, PoseReport, SessionManager};
+use crate::session::{ManagerError, OpenSpec, SessionManager};
 use crate::velocity::registry::{Geometry, SourceError};
 
 use super::auth::{AuthError, Caller};
@@ -578,11 +578,6 @@ struct SessionState {
     /// Bytes to resume from (`snapshot` of `POST /v1/sessions`), base64.
     #[schema(format = Byte)]
     snapshot: String,
-}
-
-/// A pose report as JSON: `driftless.v1.Pose` itself.
-pub fn pose_json(r: &PoseReport) -> Value {
-    json!(convert::pose(r))
 }
 
 /// The session an open request asks for.

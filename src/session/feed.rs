@@ -140,7 +140,6 @@ impl Feed {
                 clock = Some(c.max(t));
             }
         }
-        self.check_spacing(batch)?;
         for (k, (i, s)) in batch.iter().enumerate() {
             // made only for an error: this loop runs over every sample of every batch
             let name = || format!("samples.{}[{i}]", s.stream());
@@ -189,11 +188,12 @@ impl Feed {
                 });
             }
         }
-        Ok(())
+        // every sample is a valid one now
+        self.check_spacing(batch)
     }
 
     /// Each stream's new samples keep [`Sample::min_interval`] from the stream's others:
-    /// in the batch, held back, or applied last. Samples the feed already has, and a
+    /// in the batch, held back, or applied last (of a batch whose samples are each valid). Samples the feed already has, and a
     /// batch's exact copies of its own samples, are left to be dropped as duplicates.
     fn check_spacing(&self, batch: &[(usize, Sample)]) -> Result<(), BatchError> {
         if self.pending.is_empty() && self.spaced_in_order(batch) {
@@ -201,7 +201,7 @@ impl Feed {
         }
         let mut by_stream: [Vec<(usize, Sample)>; 4] = Default::default();
         for (i, s) in batch {
-            if s.problem().is_none() && !self.has(s) {
+            if !self.has(s) {
                 by_stream[usize::from(s.key().1)].push((*i, *s));
             }
         }
@@ -251,12 +251,7 @@ impl Feed {
         let mut previous = self.last_of;
         for (_, s) in batch {
             // what the feed has is dropped as a duplicate: no spacing to keep
-            if s.problem().is_some()
-                || self.last_applied.is_some_and(|last| {
-                    let k = s.key();
-                    k.0 < last.0 || (k.0 == last.0 && k.1 <= last.1)
-                })
-            {
+            if self.applied_already(s) {
                 continue;
             }
             let rank = usize::from(s.key().1);
@@ -278,19 +273,23 @@ impl Feed {
     /// order samples are applied), or equal to one held back? A client that reconnects
     /// resends what came after the acknowledged time, and may resend a little more.
     pub fn has(&self, s: &Sample) -> bool {
-        let k = s.key();
-        if self
-            .last_applied
-            .is_some_and(|last| k.0 < last.0 || (k.0 == last.0 && k.1 <= last.1))
-        {
+        if self.applied_already(s) {
             return true;
         }
+        let k = s.key();
         // held back in the order they apply: the ones of the same key, found by bisection
         let from = self.pending.partition_point(|p| before(p.key(), k));
         self.pending[from..]
             .iter()
             .take_while(|p| p.key() == k)
             .any(|p| p == s)
+    }
+
+    /// Is `s` at or before the last applied sample, in the order samples are applied?
+    fn applied_already(&self, s: &Sample) -> bool {
+        let k = s.key();
+        self.last_applied
+            .is_some_and(|last| k.0 < last.0 || (k.0 == last.0 && k.1 <= last.1))
     }
 
     /// Takes a checked batch: holds it back, applies what is older than the newest time
