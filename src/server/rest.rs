@@ -853,7 +853,7 @@ async fn readyz(State(s): State<Rest>) -> Response {
 }
 
 /// Prometheus metrics.
-#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format")))]
+#[utoipa::path(get, path = "/metrics", responses((status = 200, description = "Prometheus text format"), (status = 404, description = "served on a port of its own instead (metrics_addr)", body = ErrorJson)))]
 async fn metrics(State(s): State<Rest>) -> Response {
     match &s.metrics {
         Some(h) => (
