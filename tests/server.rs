@@ -294,11 +294,7 @@ fn bad_input_is_refused_naming_the_field_and_changes_nothing() {
 
     // REST: malformed JSON, a short vector, an oversized body, unknown sessions
     let http = &server.http;
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let post = |path: &str, body: &str| {
         let mut r = agent
             .post(&format!("{http}{path}"))
@@ -407,11 +403,7 @@ fn assert_proto_shaped(json: &serde_json::Value, message: &str) {
 fn the_rest_flow_end_to_end() {
     let server = start(&[]);
     let http = &server.http;
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let json = |r: &mut ureq::http::Response<ureq::Body>| -> serde_json::Value {
         serde_json::from_str(&r.body_mut().read_to_string().expect("body")).expect("json")
     };
@@ -909,11 +901,7 @@ fn sigterm_drains_health_off_open_streams_end_unavailable_and_opens_are_refused(
         );
 
         // a vehicle streaming over REST
-        let agent = ureq::Agent::new_with_config(
-            ureq::config::Config::builder()
-                .http_status_as_error(false)
-                .build(),
-        );
+        let agent = common::answering_agent();
         let mut r = agent
             .post(&format!("{}/v1/sessions", server.http))
             .header("content-type", "application/json")
@@ -1197,11 +1185,7 @@ fn imu_grade_and_mount_auto_reach_the_status() {
 
     // and over REST
     let http = &server.http;
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let post = |body: serde_json::Value| {
         let mut r = agent
             .post(&format!("{http}/v1/sessions"))
@@ -1248,11 +1232,7 @@ fn a_vehicles_next_session_starts_from_what_its_last_one_learned() {
     let server = start(&[]);
     let drive = fixture("sim-s21-000");
     let all = batches(&drive, (0.0, 0.0));
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let get = |vehicle: &str| {
         let mut r = agent
             .get(&format!(
@@ -1703,11 +1683,7 @@ fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
     });
 
     // REST: JSON only, and every 4xx answers the JSON error body
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let send = |method: &str, path: &str, content_type: Option<&str>, body: &str| {
         let url = format!("{}{path}", server.http);
         let mut req = ureq::http::Request::builder().method(method).uri(url);
@@ -1808,11 +1784,7 @@ fn open_requests_are_range_checked_and_errors_neither_echo_nor_leak() {
 #[test]
 fn a_fresh_server_lists_every_metric_and_counts_calls_by_status() {
     let server = start(&[]);
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let metrics = || common::metrics_text(&server.http);
     let fresh = metrics();
     for line in [
@@ -1997,11 +1969,7 @@ fn a_port_at_its_most_connections_serves_the_next_once_one_closes() {
 #[test]
 fn metrics_on_a_port_of_their_own_are_served_there_alone() {
     let server = start(&["--metrics", "127.0.0.1:0"]);
-    let agent = ureq::Agent::new_with_config(
-        ureq::config::Config::builder()
-            .http_status_as_error(false)
-            .build(),
-    );
+    let agent = common::answering_agent();
     let own = server.metrics.as_deref().expect("the metrics address");
     let text = common::metrics_text(own);
     assert!(text.contains("# HELP driftless_sessions"), "{text}");

@@ -856,19 +856,15 @@ fn an_older_session_of_a_vehicle_opened_again_elsewhere_writes_nothing_and_ends(
         // and its next batch ends the stream: the vehicle is told to open again
         told_it_moved(&mut old, all[half + 2].1.clone()).await;
         // a REST batch to the moved session is told the same (409)
-        let mut r = ureq::Agent::new_with_config(
-            ureq::config::Config::builder()
-                .http_status_as_error(false)
-                .build(),
-        )
-        .post(&format!(
-            "{}/v1/sessions/{}/samples",
-            a.http,
-            old.opened().session_id
-        ))
-        .header("content-type", "application/json")
-        .send(r#"{"imu": []}"#)
-        .expect("push");
+        let mut r = common::answering_agent()
+            .post(&format!(
+                "{}/v1/sessions/{}/samples",
+                a.http,
+                old.opened().session_id
+            ))
+            .header("content-type", "application/json")
+            .send(r#"{"imu": []}"#)
+            .expect("push");
         let body = r.body_mut().read_to_string().unwrap_or_default();
         assert_eq!(r.status().as_u16(), 409, "{body}");
         assert!(body.contains("moved"), "{body}");

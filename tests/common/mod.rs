@@ -262,6 +262,16 @@ pub fn fixture(name: &str) -> driftless::drive::Drive {
 }
 
 /// The server's Prometheus text (`GET {http}/metrics`, open without a token).
+/// An HTTP client that hands back 4xx and 5xx answers as answers, not errors: the tests
+/// read their status and JSON body.
+pub fn answering_agent() -> ureq::Agent {
+    ureq::Agent::new_with_config(
+        ureq::config::Config::builder()
+            .http_status_as_error(false)
+            .build(),
+    )
+}
+
 pub fn metrics_text(http: &str) -> String {
     ureq::get(format!("{http}/metrics"))
         .call()
